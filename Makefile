@@ -1,0 +1,45 @@
+# Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DEMO_OUT ?= demo_out
+
+.PHONY: demo test bench sysdeps venv samples clean
+
+# open3d needs the system library libusb-1.0 (Debian package libusb-1.0-0).
+sysdeps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing libusb-1.0-0 (needed by open3d) with apt-get" >&2; \
+	    (apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 || \
+	     (apt-get update -qq >/dev/null && apt-get install -y -qq libusb-1.0-0 >/dev/null)) || \
+	     { echo "error: apt-get could not install libusb-1.0-0; install it and rerun" >&2; exit 1; }; \
+	  else \
+	    echo "error: open3d needs libusb-1.0; install it (Debian/Ubuntu: sudo apt-get install libusb-1.0-0) and rerun" >&2; exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml constraints.txt
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,bench]'
+	@touch $(STAMP)
+
+venv: sysdeps $(STAMP)
+
+demo: venv
+	@bash samples/demo.sh $(BIN)/loctool $(DEMO_OUT)
+
+test: venv
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+
+bench: venv
+	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+# Regenerates the bundled sample logs (committed; see samples/README.md).
+samples: venv
+	@bash samples/regenerate.sh $(BIN)/loctool
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT) build *.egg-info

@@ -1,0 +1,1 @@
+"""loctool's command line: thin commands over loctool.formats and loctool.pipeline."""

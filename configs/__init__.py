@@ -1,0 +1,1 @@
+"""Stage default configs and the robot profile (package data)."""

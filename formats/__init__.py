@@ -1,0 +1,1 @@
+"""All of loctool's I/O: logs, datasets, trajectories, maps, configs, run folders."""

@@ -1,0 +1,237 @@
+"""Strict YAML → frozen-dataclass loading shared by every stage.
+
+Unknown keys are rejected at any depth with the closest valid key; wrong types and
+out-of-range values are rejected with what was expected. Later sources override earlier
+ones; ``--set a.b=value`` overrides are typed by the schema.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from pathlib import Path
+from typing import Any, Iterable, Literal, Mapping, Union
+
+import yaml
+
+from loctool.pipeline.errors import ConfigError
+from loctool.pipeline.schema import to_plain
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _where(path: str, source: str) -> str:
+    return f"`{path}` in {source}" if path else source
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin in (Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0])}"
+        return f"a list of {len(args)} values ({', '.join(_type_name(a) for a in args)})"
+    if tp is type(None):
+        return "null"
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(
+        tp, getattr(tp, "__name__", str(tp))
+    )
+
+
+def _convert(tp: Any, value: Any, path: str, source: str, meta: Mapping[str, Any]) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return build(tp, value, path, source)
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _convert(a, value, path, source, meta)
+            except ConfigError as err:
+                errors.append(err)
+        raise ConfigError(f"{_where(path, source)} must be {_type_name(tp)}, got {value!r}")
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            close = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
+            hint = f"; did you mean `{close[0]}`?" if close else ""
+            raise ConfigError(
+                f"{_where(path, source)} must be {_type_name(tp)}, got {value!r}{hint}"
+            )
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{_where(path, source)} must be {_type_name(tp)}, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(
+                _convert(args[0], v, f"{path}[{i}]", source, {}) for i, v in enumerate(value)
+            )
+        if len(value) != len(args):
+            raise ConfigError(
+                f"{_where(path, source)} must be {_type_name(tp)}, got {len(value)} values"
+            )
+        return tuple(
+            _convert(a, v, f"{path}[{i}]", source, {}) for i, (a, v) in enumerate(zip(args, value))
+        )
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{_where(path, source)} must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{_where(path, source)} must be an integer, got {value!r}")
+        return _check_range(value, path, source, meta)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{_where(path, source)} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{_where(path, source)} must be finite, got {value!r}")
+        return _check_range(float(value), path, source, meta)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{_where(path, source)} must be a string, got {value!r}")
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(
+                f"{_where(path, source)} must be one of {', '.join(choices)}, got {value!r}"
+            )
+        return value
+    raise TypeError(f"unsupported config type {tp!r} at {path}")  # a schema bug, not user error
+
+
+def _check_range(value: float, path: str, source: str, meta: Mapping[str, Any]) -> Any:
+    lo, hi = meta.get("min"), meta.get("max")
+    excl = meta.get("min_exclusive", False)
+    if lo is not None and (value < lo or (excl and value == lo)):
+        rng = f"> {lo}" if excl else f">= {lo}"
+        if hi is not None:
+            rng += f" and <= {hi}"
+        raise ConfigError(f"{_where(path, source)} must be {rng}, got {value!r}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{_where(path, source)} must be <= {hi}, got {value!r}")
+    return value
+
+
+def build(cls: type, data: Any, path: str = "", source: str = "config") -> Any:
+    """Build the frozen dataclass ``cls`` from a mapping, rejecting anything unknown."""
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{_where(path, source)} must be a mapping of keys, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = _hints(cls)
+    for key in data:
+        if key not in fields:
+            full = f"{path}.{key}" if path else str(key)
+            close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.6)
+            hint = f"; did you mean `{close[0]}`?" if close else (
+                f"; valid keys here: {', '.join(fields)}")
+            raise ConfigError(f"unknown key `{full}` in {source}{hint}")
+    kwargs = {}
+    for name, f in fields.items():
+        if name in data:
+            sub = f"{path}.{name}" if path else name
+            kwargs[name] = _convert(hints[name], data[name], sub, source, f.metadata)
+    try:
+        return cls(**kwargs)
+    except (ValueError, ConfigError) as err:
+        raise ConfigError(f"{_where(path, source)}: {err}") from err
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def read_yaml(path: Path) -> Any:
+    """Parse one YAML file, turning every failure into a one-line ConfigError."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except OSError as err:
+        raise ConfigError(f"cannot read config file {path}: {err.strerror}") from err
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}{where} is not valid YAML: {getattr(err, 'problem', err)}") from err
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``a.b.c=value`` as a nested mapping; the value is read as YAML (typed by the schema)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r} must look like key.path=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set {text!r} has an empty key path")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    node: Any = value
+    for part in reversed(key.split(".")):
+        node = {part: node}
+    return node
+
+
+def load_config(
+    cls: type,
+    files: Iterable[Path] = (),
+    overrides: Iterable[str] = (),
+    base: Mapping[str, Any] | None = None,
+) -> Any:
+    """Defaults, then ``base``, then each file, then each ``--set`` override, validated."""
+    merged: dict[str, Any] = dict(base or {})
+    if base:
+        build(cls, base, source="built-in settings")
+    for f in files:
+        data = read_yaml(Path(f))
+        build(cls, data, source=str(f))  # attribute errors to the file that has them
+        merged = _merge(merged, data or {})
+    for text in overrides:
+        data = parse_override(text)
+        build(cls, data, source=f"--set {text}")
+        merged = _merge(merged, data)
+    return build(cls, merged, source="the merged configuration")
+
+
+def render_yaml(obj: Any, indent: int = 0) -> str:
+    """The config as YAML with one comment per key (documentation and unit)."""
+    lines: list[str] = []
+    pad = "  " * indent
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        doc = f.metadata.get("doc", "")
+        unit = f.metadata.get("unit")
+        comment = doc + (f" [{unit}]" if unit else "")
+        if dataclasses.is_dataclass(value):
+            lines.append(f"{pad}{f.name}:" + (f"  # {comment}" if comment else ""))
+            lines.append(render_yaml(value, indent + 1))
+        else:
+            scalar = yaml.safe_dump(to_plain(value), default_flow_style=True, width=10_000)
+            scalar = scalar.strip().removesuffix("...").strip()
+            lines.append(f"{pad}{f.name}: {scalar}" + (f"  # {comment}" if comment else ""))
+    return "\n".join(line for line in lines if line)

@@ -1,0 +1,1 @@
+"""Pure computation over numpy arrays: every stage's algorithm and its config."""

@@ -1,0 +1,55 @@
+"""SE(2)/SO(3) helpers over batched numpy arrays (angles in rad, quaternions x, y, z, w)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+def wrap_angle(a: F64 | float) -> F64:
+    """Angles wrapped to (-pi, pi]."""
+    w = np.remainder(np.asarray(a, dtype=np.float64) + np.pi, 2 * np.pi) - np.pi
+    return np.where(w == -np.pi, np.pi, w)
+
+
+def yaw_to_quat(yaw: F64 | float) -> F64:
+    """(N, 4) quaternions (x, y, z, w) of rotations about z."""
+    y = np.asarray(yaw, dtype=np.float64)
+    q = np.zeros(y.shape + (4,))
+    q[..., 2] = np.sin(y / 2)
+    q[..., 3] = np.cos(y / 2)
+    return q
+
+
+def quat_to_yaw(q: F64) -> F64:
+    """Yaw (rad) of (N, 4) quaternions (x, y, z, w), ZYX convention."""
+    q = np.asarray(q, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def rpy_to_quat(roll: float, pitch: float, yaw: float) -> F64:
+    """Quaternion (x, y, z, w) of R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    return np.array([
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    ])
+
+
+def compose2(a: F64, b: F64) -> F64:
+    """a ⊕ b for (…, 3) SE(2) poses (x, y, theta)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    return np.stack([
+        a[..., 0] + c * b[..., 0] - s * b[..., 1],
+        a[..., 1] + s * b[..., 0] + c * b[..., 1],
+        wrap_angle(a[..., 2] + b[..., 2]),
+    ], axis=-1)

@@ -1,0 +1,94 @@
+"""Ingest settings, and the pure stream clean-up every reader's output goes through:
+sorting by stamp, dropping exact duplicates, finding gaps and time jumps."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import numpy as np
+
+from .schema import param, section
+
+
+@dataclass(frozen=True)
+class Topics:
+    """Topic per stream; null means "found by message type" (see the README's rule)."""
+
+    scan: Optional[str] = param(None, "sensor_msgs/LaserScan topic")
+    pointcloud: Optional[str] = param(None, "sensor_msgs/PointCloud2 topic")
+    odometry: Optional[str] = param(None, "nav_msgs/Odometry topic")
+    wheels: Optional[str] = param(None, "sensor_msgs/JointState topic with the wheel joints")
+    imu: Optional[str] = param(None, "sensor_msgs/Imu topic")
+    ground_truth: Optional[str] = param(
+        None, "PoseStamped / PoseWithCovarianceStamped / Odometry topic of the reference")
+
+
+@dataclass(frozen=True)
+class Carmen:
+    """Defaults for CARMEN logs, whose FLASER lines do not carry their beam geometry."""
+
+    fov: float = param(math.pi, "FLASER field of view", unit="rad", min=0.0, min_exclusive=True,
+                       max=2 * math.pi)
+    angle_min: float = param(-math.pi / 2, "angle of the first FLASER beam", unit="rad")
+    max_range: float = param(81.0, "ranges at or above this are no-return beams", unit="m",
+                             min=0.0, min_exclusive=True)
+    nominal_rate_hz: float = param(
+        10.0, "stamp rate given to lines without timestamps", unit="Hz", min=0.0,
+        min_exclusive=True)
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """How logs are read into streams."""
+
+    time_source: Literal["header", "log"] = param(
+        "header", "stamp of each record: the message header's, or the log's receive time")
+    topics: Topics = section(Topics, "topic overrides")
+    carmen: Carmen = section(Carmen, "CARMEN log defaults")
+    max_interpolation_gap_s: float = param(
+        0.5, "longest odometry/ground-truth gap a scan stamp may be interpolated across",
+        unit="s", min=0.0, min_exclusive=True)
+    gap_warning_s: float = param(1.0, "a stream gap longer than this is reported", unit="s",
+                                 min=0.0, min_exclusive=True)
+    strict: bool = param(False, "treat a truncated or partly unreadable log as an error")
+
+
+@dataclass(frozen=True)
+class StampCleanup:
+    """What sorting a stream's stamps found."""
+
+    order: np.ndarray  # indices that sort the stream and drop duplicates
+    out_of_order: int
+    duplicates: int
+    gaps: list[tuple[int, int]]  # (stamp before, stamp after) of each gap, ns
+
+
+def clean_stamps(stamps_ns: np.ndarray, keys: np.ndarray | None = None,
+                 gap_ns: int = 1_000_000_000) -> StampCleanup:
+    """Stable sort by stamp; drop records equal in stamp and ``keys`` (exact duplicates).
+
+    ``keys`` is an optional per-record hash of the payload: two records are duplicates only
+    when both stamp and payload agree, so bursts of distinct scans at one stamp are kept.
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    n = stamps.size
+    if n == 0:
+        return StampCleanup(np.zeros(0, np.int64), 0, 0, [])
+    out_of_order = int(np.count_nonzero(np.diff(stamps) < 0))
+    if keys is None:
+        order = np.argsort(stamps, kind="stable")
+        dup = np.zeros(n, bool)
+    else:
+        k = np.asarray(keys)
+        order = np.lexsort((k, stamps))
+        s, kk = stamps[order], k[order]
+        dup = np.zeros(n, bool)
+        dup[1:] = (s[1:] == s[:-1]) & (kk[1:] == kk[:-1])
+    order = order[~dup]
+    st = stamps[order]
+    d = np.diff(st)
+    idx = np.nonzero(d > gap_ns)[0]
+    gaps = [(int(st[i]), int(st[i + 1])) for i in idx]
+    return StampCleanup(order.astype(np.int64), out_of_order, int(dup.sum()), gaps)

@@ -1,0 +1,490 @@
+"""A deterministic differential-drive robot in a 2D world of wall segments.
+
+The robot is commanded in wheel rotations through its *nominal* profile; the true motion
+uses the true wheel diameters and wheelbase (systematic errors E_d = D_R/D_L and
+E_b = b_true/b_nominal, the chapter's and Borenstein's definitions) plus non-systematic
+wheel slip with var(ds) = k*|ds| per wheel (the chapter's Sigma_Delta). Everything random
+is drawn from the one generator passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import DataError
+from .geometry import wrap_angle
+from .robot import RobotProfile
+from .schema import param, section
+from .worlds import RunPlan, World
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TrueErrors:
+    """The robot's true deviations from its nominal profile."""
+
+    E_d: float = param(1.0, "true wheel-diameter ratio D_R/D_L", min=0.5, max=2.0)
+    E_b: float = param(1.0, "true wheelbase / nominal wheelbase", min=0.5, max=2.0)
+    k_r: float = param(1e-5, "true slip constant of the right wheel, var = k_r*|ds_r|",
+                       unit="m", min=0.0)
+    k_l: float = param(1e-5, "true slip constant of the left wheel, var = k_l*|ds_l|",
+                       unit="m", min=0.0)
+
+
+@dataclass(frozen=True)
+class LaserSim:
+    """The simulated planar laser."""
+
+    beams: int = param(360, "beams per scan", min=2, max=8192)
+    fov: float = param(2 * math.pi, "field of view", unit="rad", min=0.0, min_exclusive=True,
+                       max=2 * math.pi)
+    rate_hz: float = param(10.0, "scan rate", unit="Hz", min=0.1, max=100.0)
+    range_max: float = param(12.0, "maximum range; beyond it the beam returns +inf", unit="m",
+                             min=0.0, min_exclusive=True)
+    range_min: float = param(0.05, "minimum range", unit="m", min=0.0)
+    sigma: float = param(0.01, "Gaussian range noise sigma_rho", unit="m", min=0.0)
+    dropout: float = param(0.0, "probability that a beam returns NaN", min=0.0, max=1.0)
+    wall_intensity: float = param(100.0, "intensity of a wall return", min=0.0)
+    beacon_intensity: float = param(1000.0, "intensity of a retro-reflective beacon", min=0.0)
+
+
+@dataclass(frozen=True)
+class ImuSim:
+    """The simulated IMU (gyro about z, orientation integrated from it, accelerometer)."""
+
+    rate_hz: float = param(100.0, "IMU rate", unit="Hz", min=1.0, max=1000.0)
+    gyro_noise: float = param(0.002, "gyro white noise per sample", unit="rad/s", min=0.0)
+    gyro_bias: float = param(0.001, "constant gyro bias about z", unit="rad/s")
+    accel_noise: float = param(0.02, "accelerometer noise per sample", unit="m/s^2", min=0.0)
+
+
+@dataclass(frozen=True)
+class MotionSim:
+    """Velocity and acceleration limits of the controller."""
+
+    v_max: float = param(0.4, "maximum forward speed", unit="m/s", min=0.0, min_exclusive=True)
+    w_max: float = param(0.8, "maximum turn rate", unit="rad/s", min=0.0, min_exclusive=True)
+    accel: float = param(0.5, "forward acceleration limit", unit="m/s^2", min=0.0,
+                         min_exclusive=True)
+    ang_accel: float = param(1.5, "angular acceleration limit", unit="rad/s^2", min=0.0,
+                             min_exclusive=True)
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """`loctool simulate`: robot, sensors, rates and errors."""
+
+    runs: int = param(0, "number of runs; 0 takes the scenario's own", min=0, max=1000)
+    physics_rate_hz: float = param(200.0, "integration rate of the true motion", unit="Hz",
+                                   min=10.0, max=5000.0)
+    odometry_rate_hz: float = param(50.0, "rate of JointState, Odometry and /tf", unit="Hz",
+                                    min=1.0, max=1000.0)
+    ground_truth_rate_hz: float = param(50.0, "rate of /ground_truth", unit="Hz", min=1.0,
+                                        max=1000.0)
+    start_time_s: float = param(1_700_000_000.0, "stamp of the first message", unit="s",
+                                min=0.0)
+    return_position_noise: float = param(
+        0.003, "sigma of the tape measurement of the return position (square path)", unit="m",
+        min=0.0)
+    errors: TrueErrors = section(TrueErrors, "true systematic and non-systematic errors")
+    laser: LaserSim = section(LaserSim, "planar laser")
+    imu: ImuSim = section(ImuSim, "IMU")
+    motion: MotionSim = section(MotionSim, "controller limits")
+    scan_topic: str = param("/scan", "LaserScan topic")
+    odom_topic: str = param("/odom", "Odometry topic")
+    joint_topic: str = param("/joint_states", "JointState topic")
+    imu_topic: str = param("/imu", "Imu topic")
+    ground_truth_topic: str = param("/ground_truth", "PoseStamped topic of the true pose")
+
+
+@dataclass(frozen=True)
+class TrueRobot:
+    """True geometry derived from the nominal profile and the true errors."""
+
+    d_left: float
+    d_right: float
+    wheelbase: float
+
+    @staticmethod
+    def from_errors(nominal: RobotProfile, err: TrueErrors) -> "TrueRobot":
+        """Mean diameter kept, ratio D_R/D_L = E_d; wheelbase scaled by E_b."""
+        d = 0.5 * (nominal.wheel_diameter_left + nominal.wheel_diameter_right)
+        d_left = 2 * d / (err.E_d + 1)
+        return TrueRobot(d_left, err.E_d * d_left, err.E_b * nominal.wheelbase)
+
+
+@dataclass(frozen=True)
+class SimRun:
+    """Everything one run produced, at the physics rate and at each sensor's rate."""
+
+    t_ns: NDArray[np.int64]         # physics stamps
+    true_pose: F64                  # (N, 3) in the world frame
+    true_twist: F64                 # (N, 2) v, omega (true)
+    wheel_angle: F64                # (N, 2) measured encoder angles left, right (rad)
+    wheel_rate: F64                 # (N, 2) commanded wheel rates (rad/s)
+    odom_pose: F64                  # (N, 3) the robot's own odometry in its odom frame
+    odom_twist: F64                 # (N, 2) v, omega from the odometry
+    scan_idx: NDArray[np.int64]     # physics indices of the scans
+    ranges: NDArray[np.float32]     # (S, beams)
+    intensities: NDArray[np.float32]
+    imu_idx: NDArray[np.int64]
+    gyro: F64                       # (I, 3)
+    accel: F64                      # (I, 3)
+    imu_yaw: F64                    # (I,) orientation integrated from the gyro
+    kidnap_index: Optional[int]     # physics index at which the robot was carried away
+    angle_min: float
+    angle_increment: float
+
+
+def raycast(world: World, origins: F64, angles: F64, range_max: float) -> tuple[F64, NDArray]:
+    """Ranges of rays from ``origins`` (S, 2) at world ``angles`` (S, B) to walls/beacons.
+
+    Returns (ranges (S, B) with +inf for no hit within range_max, hit_beacon (S, B) bool).
+    """
+    dx, dy = np.cos(angles), np.sin(angles)
+    ox, oy = origins[:, 0:1, None], origins[:, 1:2, None]
+    seg = world.segments
+    rng = np.full(angles.shape, np.inf)
+    if len(seg):
+        px, py = seg[:, 0], seg[:, 1]
+        ex, ey = seg[:, 2] - px, seg[:, 3] - py
+        ddx, ddy = dx[..., None], dy[..., None]
+        denom = ddx * ey - ddy * ex
+        wx, wy = px - ox, py - oy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (wx * ey - wy * ex) / denom
+            t = (wx * ddy - wy * ddx) / denom
+        ok = (np.abs(denom) > 1e-12) & (s > 1e-9) & (t >= 0.0) & (t <= 1.0)
+        rng = np.where(ok, s, np.inf).min(axis=-1)
+    beacon = np.zeros(angles.shape, bool)
+    if len(world.beacons):
+        cx, cy, r = world.beacons[:, 0], world.beacons[:, 1], world.beacons[:, 2]
+        ddx, ddy = dx[..., None], dy[..., None]
+        wx, wy = ox - cx, oy - cy
+        b = ddx * wx + ddy * wy
+        c = wx * wx + wy * wy - r * r
+        disc = b * b - c
+        with np.errstate(invalid="ignore"):
+            s = -b - np.sqrt(disc)
+        s = np.where((disc >= 0) & (s > 1e-9), s, np.inf).min(axis=-1)
+        beacon = s < rng
+        rng = np.minimum(rng, s)
+    rng = np.where(rng <= range_max, rng, np.inf)
+    return rng, beacon
+
+
+class _Controller:
+    """Turn on the spot to face each waypoint, then drive to it (trapezoidal profiles)."""
+
+    def __init__(self, plan: RunPlan, motion: MotionSim, dt: float):
+        self.goals = list(plan.waypoints)
+        self.final_heading = plan.final_heading
+        self.m = motion
+        self.dt = dt
+        self.i = 0
+        self.phase = "turn"
+        self.seg_start: F64 | None = None
+        self.v = 0.0
+        self.w = 0.0
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    def _turn_rate(self, err: float) -> float:
+        m, dt = self.m, self.dt
+        mag = min(m.w_max, math.sqrt(2 * m.ang_accel * abs(err)), abs(err) / dt,
+                  abs(self.w) + m.ang_accel * dt)
+        return math.copysign(mag, err)
+
+    def command(self, pose: F64) -> tuple[float, float, bool]:
+        """(v, omega, reached_waypoint) for the believed pose."""
+        m, dt = self.m, self.dt
+        if self.phase == "done":
+            return 0.0, 0.0, False
+        if self.phase == "final":
+            err = float(wrap_angle(self.final_heading - pose[2]))
+            if abs(err) < 1e-7:
+                self.phase = "done"
+                self.w = 0.0
+                return 0.0, 0.0, False
+            self.w = self._turn_rate(err)
+            return 0.0, self.w, False
+        gx, gy = self.goals[self.i]
+        dxg, dyg = gx - pose[0], gy - pose[1]
+        if self.phase == "turn":
+            if math.hypot(dxg, dyg) < 1e-6:
+                return self._next()
+            err = float(wrap_angle(math.atan2(dyg, dxg) - pose[2]))
+            if abs(err) < 1e-7:
+                self.phase = "drive"
+                self.seg_start = pose[:2].copy()
+                self.w = 0.0
+            else:
+                self.w = self._turn_rate(err)
+                return 0.0, self.w, False
+        assert self.seg_start is not None
+        ux, uy = gx - self.seg_start[0], gy - self.seg_start[1]
+        norm = math.hypot(ux, uy)
+        ux, uy = ux / norm, uy / norm
+        along = dxg * ux + dyg * uy
+        if along < 1e-7:
+            self.v = 0.0
+            return self._next()
+        cross = -(pose[0] - self.seg_start[0]) * uy + (pose[1] - self.seg_start[1]) * ux
+        head_err = float(wrap_angle(math.atan2(uy, ux) - pose[2]))
+        self.v = min(m.v_max, math.sqrt(2 * m.accel * along), along / dt, self.v + m.accel * dt)
+        w = 2.0 * head_err - 4.0 * cross * (1.0 if self.v > 0 else 0.0)
+        self.w = max(-m.w_max, min(m.w_max, w))
+        return self.v, self.w, False
+
+    def _next(self) -> tuple[float, float, bool]:
+        self.i += 1
+        self.w = 0.0
+        if self.i >= len(self.goals):
+            self.phase = "final" if self.final_heading is not None else "done"
+        else:
+            self.phase = "turn"
+        return 0.0, 0.0, True
+
+
+def _midpoint(pose: F64, ds_r: float, ds_l: float, b: float) -> F64:
+    ds = 0.5 * (ds_r + ds_l)
+    dth = (ds_r - ds_l) / b
+    a = pose[2] + 0.5 * dth
+    return np.array([pose[0] + ds * math.cos(a), pose[1] + ds * math.sin(a),
+                     float(wrap_angle(pose[2] + dth))])
+
+
+def simulate_run(world: World, plan: RunPlan, cfg: SimulateConfig, nominal: RobotProfile,
+                 rng: np.random.Generator, max_duration_s: float = 3600.0) -> SimRun:
+    """Drive ``plan`` through ``world`` and record every sensor (see the module doc)."""
+    true = TrueRobot.from_errors(nominal, cfg.errors)
+    dt = 1.0 / cfg.physics_rate_hz
+    ticks = nominal.encoder_ticks_per_rev
+    rn, ln = nominal.wheel_diameter_right / 2, nominal.wheel_diameter_left / 2
+    rt, lt = true.d_right / 2, true.d_left / 2
+    bn = nominal.wheelbase
+    ctrl = _Controller(plan, cfg.motion, dt)
+    pose = np.array(plan.start, dtype=float)
+    odom = np.zeros(3)
+    belief_odom = np.zeros(3)  # from the exact commanded wheel angles (the motor controller's)
+    phi = np.zeros(2)  # true cumulative wheel angles (l, r)
+    meas_prev = np.zeros(2)
+    poses, twists, angles, rates, odoms, otw = [], [], [], [], [], []
+    kidnap_index = None
+    waypoint = 0
+    n_max = int(max_duration_s / dt)
+    k = 0
+    while True:
+        belief = belief_odom if plan.controller == "odometry" else pose
+        v, w, reached = ctrl.command(belief)
+        if reached:
+            waypoint += 1
+            if plan.kidnap is not None and kidnap_index is None and \
+                    waypoint == plan.kidnap.after_waypoint + 1:
+                pose = np.array(plan.kidnap.to, dtype=float)
+                kidnap_index = k
+        wr = (v + w * bn / 2) / rn
+        wl = (v - w * bn / 2) / ln
+        dphi = np.array([wl, wr]) * dt
+        phi = phi + dphi
+        meas = np.round(phi / (2 * np.pi) * ticks) * (2 * np.pi) / ticks
+        # true travel: true radii plus slip noise with variance k*|ds| (chapter's Sigma_Delta)
+        ds_l, ds_r = dphi[0] * lt, dphi[1] * rt
+        ds_l += rng.normal() * math.sqrt(cfg.errors.k_l * abs(ds_l))
+        ds_r += rng.normal() * math.sqrt(cfg.errors.k_r * abs(ds_r))
+        new_pose = _midpoint(pose, ds_r, ds_l, true.wheelbase)
+        dm = meas - meas_prev
+        new_odom = _midpoint(odom, dm[1] * rn, dm[0] * ln, bn)
+        belief_odom = _midpoint(belief_odom, dphi[1] * rn, dphi[0] * ln, bn)
+        poses.append(pose)
+        odoms.append(odom)
+        twists.append(((ds_r + ds_l) / 2 / dt, (ds_r - ds_l) / true.wheelbase / dt))
+        otw.append(((dm[1] * rn + dm[0] * ln) / 2 / dt, (dm[1] * rn - dm[0] * ln) / bn / dt))
+        angles.append(meas_prev.copy())
+        rates.append((wl, wr))
+        pose, odom, meas_prev = new_pose, new_odom, meas
+        k += 1
+        if ctrl.done:
+            break
+        if k >= n_max:
+            raise DataError(f"simulated run did not reach its last waypoint within "
+                            f"{max_duration_s:.0f} s; check the route against the world")
+    # one more sample after the last step so the final pose is recorded
+    poses.append(pose)
+    odoms.append(odom)
+    twists.append((0.0, 0.0))
+    otw.append((0.0, 0.0))
+    angles.append(meas_prev.copy())
+    rates.append((0.0, 0.0))
+    n = len(poses)
+    t0 = int(round(cfg.start_time_s * 1e9))
+    step_ns = int(round(dt * 1e9))
+    t_ns = t0 + step_ns * np.arange(n, dtype=np.int64)
+    true_pose = np.array(poses)
+    true_twist = np.array(twists)
+    # laser
+    lz = cfg.laser
+    scan_every = max(1, int(round(cfg.physics_rate_hz / lz.rate_hz)))
+    scan_idx = np.arange(0, n, scan_every, dtype=np.int64)
+    if lz.fov >= 2 * math.pi - 1e-9:
+        inc = 2 * math.pi / lz.beams
+        amin = -math.pi
+    else:
+        inc = lz.fov / (lz.beams - 1)
+        amin = -lz.fov / 2
+    beam = amin + inc * np.arange(lz.beams)
+    mount = nominal.laser
+    p = true_pose[scan_idx]
+    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    origin = np.stack([p[:, 0] + c * mount.x - s * mount.y, p[:, 1] + s * mount.x + c * mount.y],
+                      axis=1)
+    world_angles = (p[:, 2] + mount.yaw)[:, None] + beam[None, :]
+    ranges = np.empty((len(scan_idx), lz.beams), np.float32)
+    inten = np.empty((len(scan_idx), lz.beams), np.float32)
+    chunk = 64
+    for i in range(0, len(scan_idx), chunk):
+        r, hit_beacon = raycast(world, origin[i:i + chunk], world_angles[i:i + chunk],
+                                lz.range_max)
+        noisy = r + lz.sigma * rng.standard_normal(r.shape)
+        noisy = np.where(np.isfinite(r), np.maximum(noisy, lz.range_min), np.inf)
+        noisy = np.where(noisy > lz.range_max, np.inf, noisy)
+        if lz.dropout > 0:
+            noisy = np.where(rng.random(r.shape) < lz.dropout, np.nan, noisy)
+        ranges[i:i + chunk] = noisy
+        inten[i:i + chunk] = np.where(hit_beacon, lz.beacon_intensity,
+                                      np.where(np.isfinite(r), lz.wall_intensity, 0.0))
+    # IMU
+    im = cfg.imu
+    imu_every = max(1, int(round(cfg.physics_rate_hz / im.rate_hz)))
+    imu_idx = np.arange(0, n, imu_every, dtype=np.int64)
+    w_true = true_twist[imu_idx, 1]
+    gyro = np.zeros((len(imu_idx), 3))
+    gyro[:, 2] = w_true + im.gyro_bias + im.gyro_noise * rng.standard_normal(len(imu_idx))
+    v_true = true_twist[:, 0]
+    a_fwd = np.gradient(v_true, dt)[imu_idx]
+    accel = np.zeros((len(imu_idx), 3))
+    accel[:, 0] = a_fwd
+    accel[:, 1] = v_true[imu_idx] * w_true
+    accel[:, 2] = 9.80665
+    accel += im.accel_noise * rng.standard_normal(accel.shape)
+    dt_imu = imu_every * dt
+    imu_yaw = wrap_angle(plan.start[2] + np.concatenate([[0.0], np.cumsum(gyro[:-1, 2]) * dt_imu]))
+    return SimRun(
+        t_ns=t_ns, true_pose=true_pose, true_twist=true_twist,
+        wheel_angle=np.array(angles), wheel_rate=np.array(rates),
+        odom_pose=np.array(odoms), odom_twist=np.array(otw),
+        scan_idx=scan_idx, ranges=ranges, intensities=inten,
+        imu_idx=imu_idx, gyro=gyro, accel=accel, imu_yaw=imu_yaw,
+        kidnap_index=kidnap_index, angle_min=amin, angle_increment=inc,
+    )
+
+
+def sim_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list[tuple]:
+    """The run as ``(stamp_ns, topic, record or [Transform...], static)`` in time order.
+
+    Odometry starts at the identity of the ``odom`` frame (the robot's start); ground truth
+    is the pose of ``base_link`` in the world frame.
+    """
+    from .geometry import rpy_to_quat, yaw_to_quat
+    from .records import GroundTruth, Imu, Odometry, Scan, Transform, WheelEncoders
+
+    out: list[tuple] = []
+    base = nominal.base_frame
+    t = run.t_ns
+    # static mountings first, latched, at the first stamp
+    mounts = []
+    for m in (nominal.laser, nominal.imu):
+        mounts.append(Transform(int(t[0]), base, m.frame_id, np.array([m.x, m.y, m.z]),
+                                rpy_to_quat(m.roll, m.pitch, m.yaw), static=True))
+    out.append((int(t[0]), "/tf_static", mounts, True))
+    odo_every = max(1, int(round(cfg.physics_rate_hz / cfg.odometry_rate_hz)))
+    q_odom = yaw_to_quat(run.odom_pose[:, 2])
+    cov_twist = np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-3])
+    for i in range(0, len(t), odo_every):
+        s = int(t[i])
+        pos = np.array([run.odom_pose[i, 0], run.odom_pose[i, 1], 0.0])
+        out.append((s, cfg.odom_topic, Odometry(
+            s, "odom", base, pos, q_odom[i], np.array([run.odom_twist[i, 0], 0.0, 0.0]),
+            np.array([0.0, 0.0, run.odom_twist[i, 1]]), twist_covariance=cov_twist), False))
+        out.append((s, cfg.joint_topic, WheelEncoders(
+            s, float(run.wheel_angle[i, 0]), float(run.wheel_angle[i, 1]),
+            float(run.wheel_rate[i, 0]), float(run.wheel_rate[i, 1])), False))
+        out.append((s, "/tf", [Transform(s, "odom", base, pos, q_odom[i])], False))
+    gt_every = max(1, int(round(cfg.physics_rate_hz / cfg.ground_truth_rate_hz)))
+    q_true = yaw_to_quat(run.true_pose[:, 2])
+    for i in range(0, len(t), gt_every):
+        s = int(t[i])
+        out.append((s, cfg.ground_truth_topic, GroundTruth(
+            s, "world", np.array([run.true_pose[i, 0], run.true_pose[i, 1], 0.0]), q_true[i]),
+            False))
+    lz = cfg.laser
+    for k, i in enumerate(run.scan_idx):
+        s = int(t[i])
+        out.append((s, cfg.scan_topic, Scan(
+            s, nominal.laser.frame_id, run.angle_min, run.angle_increment, lz.range_min,
+            lz.range_max, run.ranges[k], run.intensities[k]), False))
+    q_imu = yaw_to_quat(run.imu_yaw)
+    im = cfg.imu
+    ocov = np.diag([1e-6, 1e-6, 1e-3])
+    gcov = np.eye(3) * im.gyro_noise ** 2
+    acov = np.eye(3) * im.accel_noise ** 2
+    for k, i in enumerate(run.imu_idx):
+        s = int(t[i])
+        out.append((s, cfg.imu_topic, Imu(s, nominal.imu.frame_id, q_imu[k], run.gyro[k],
+                                          run.accel[k], ocov, gcov, acov), False))
+    out.sort(key=lambda e: e[0])  # stable: same-stamp messages keep their order
+    return out
+
+
+def truth_summary(run: SimRun, plan: RunPlan, cfg: SimulateConfig, nominal: RobotProfile,
+                  rng: np.random.Generator) -> dict:
+    """truth.yaml's content: true parameters, start, events, final poses, return error."""
+    true = TrueRobot.from_errors(nominal, cfg.errors)
+    start = np.array(plan.start, float)
+    final = run.true_pose[-1]
+    c, s = math.cos(start[2]), math.sin(start[2])
+    d = final[:2] - start[:2]
+    final_in_start = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    odo = run.odom_pose[-1]
+    err = final_in_start - odo[:2]
+    measured = err + cfg.return_position_noise * rng.standard_normal(2)
+    steps = np.diff(run.true_pose[:, :2], axis=0)
+    jumps = np.zeros(len(steps), bool)
+    if run.kidnap_index is not None:
+        jumps[run.kidnap_index - 1] = True
+    events = []
+    if run.kidnap_index is not None:
+        k = run.kidnap_index
+        events.append({"type": "kidnap", "stamp_ns": int(run.t_ns[k]),
+                       "from": [float(v) for v in run.true_pose[k - 1]],
+                       "to": [float(v) for v in run.true_pose[k]]})
+    return {
+        "format_version": 1,
+        "label": plan.label,
+        "controller": plan.controller,
+        "direction": plan.label if plan.label in ("cw", "ccw") else None,
+        "start_pose": [float(v) for v in start],
+        "start_stamp_ns": int(run.t_ns[0]),
+        "duration_s": float((run.t_ns[-1] - run.t_ns[0]) * 1e-9),
+        "distance_m": float(np.linalg.norm(steps[~jumps], axis=1).sum()),
+        "errors": {"E_d": cfg.errors.E_d, "E_b": cfg.errors.E_b, "k_r": cfg.errors.k_r,
+                   "k_l": cfg.errors.k_l},
+        "true_robot": {"wheel_diameter_left": true.d_left, "wheel_diameter_right": true.d_right,
+                       "wheelbase": true.wheelbase},
+        "laser": {"sigma": cfg.laser.sigma, "beams": cfg.laser.beams,
+                  "range_max": cfg.laser.range_max, "dropout": cfg.laser.dropout},
+        "imu": {"gyro_bias": cfg.imu.gyro_bias, "gyro_noise": cfg.imu.gyro_noise},
+        "events": events,
+        "final_true_pose": [float(v) for v in final],
+        "final_odometry_pose": [float(v) for v in odo],
+        "return_error": [float(v) for v in err],
+        "return_error_measured": [float(v) for v in measured],
+    }

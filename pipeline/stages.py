@@ -1,0 +1,40 @@
+"""The registry of stage configs: what `loctool config show STAGE` prints."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .ingest import IngestConfig
+from .robot import RobotProfile
+from .schema import section
+from .simulate import SimulateConfig
+
+
+@dataclass(frozen=True)
+class IngestStage:
+    """`loctool info` and `loctool ingest`."""
+
+    robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
+    ingest: IngestConfig = section(IngestConfig, "reading logs")
+
+
+@dataclass(frozen=True)
+class SimulateStage:
+    """`loctool simulate`."""
+
+    robot: RobotProfile = section(RobotProfile, "nominal robot profile (what the robot believes)")
+    simulate: SimulateConfig = section(SimulateConfig, "the simulated robot, sensors and errors")
+
+
+#: stage name -> its root config class
+STAGES: dict[str, type] = {
+    "ingest": IngestStage,
+    "simulate": SimulateStage,
+}
+
+#: top-level section name -> its class (a file given to `config validate` without --stage)
+SECTIONS: dict[str, type] = {
+    "robot": RobotProfile,
+    "ingest": IngestConfig,
+    "simulate": SimulateConfig,
+}

@@ -1,0 +1,117 @@
+"""2D worlds (wall segments and retro-reflective beacons) and the built-in scenarios."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+WORLD_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class World:
+    """Wall segments (K, 4) as x0, y0, x1, y1 and beacons (M, 3) as x, y, radius, in m."""
+
+    segments: F64
+    beacons: F64 = field(default_factory=lambda: np.zeros((0, 3)))
+    frame_id: str = "world"
+
+
+@dataclass(frozen=True)
+class Kidnap:
+    """After reaching waypoint ``after_waypoint`` the robot is carried to ``to`` (x, y, th)."""
+
+    after_waypoint: int
+    to: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """One run through a world: start pose, waypoints, who steers, events."""
+
+    start: tuple[float, float, float]
+    waypoints: tuple[tuple[float, float], ...]
+    final_heading: float | None = None
+    controller: str = "truth"  # "truth": steers on the true pose; "odometry": on its belief
+    kidnap: Kidnap | None = None
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A world and the runs made through it."""
+
+    name: str
+    world: World
+    runs: tuple[RunPlan, ...]
+
+
+def _box(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
+    return [[x0, y0, x1, y0], [x1, y0, x1, y1], [x1, y1, x0, y1], [x0, y1, x0, y0]]
+
+
+def square_path(n_per_direction: int = 5, side: float = 4.0) -> Scenario:
+    """Borenstein's bidirectional square: n runs clockwise, n counter-clockwise from (0,0,0)."""
+    room = _box(-3.0, -side - 3.0, side + 3.0, side + 3.0)
+    world = World(np.array(room, dtype=float))
+    L = side
+    ccw = ((L, 0.0), (L, L), (0.0, L), (0.0, 0.0))
+    cw = ((L, 0.0), (L, -L), (0.0, -L), (0.0, 0.0))
+    runs = [RunPlan((0.0, 0.0, 0.0), cw, 0.0, "odometry", label="cw")
+            for _ in range(n_per_direction)]
+    runs += [RunPlan((0.0, 0.0, 0.0), ccw, 0.0, "odometry", label="ccw")
+             for _ in range(n_per_direction)]
+    return Scenario("square-path", world, tuple(runs))
+
+
+def office_world() -> World:
+    """A 20 m x 12 m floor: a ring corridor around rooms, doors, alcoves, boxes, beacons.
+
+    Deliberately asymmetric (boxes and alcoves at distinct places) so that global
+    localization has a unique answer.
+    """
+    seg: list[list[float]] = []
+    seg += [[20.0, 0.0, 20.0, 12.0], [20.0, 12.0, 0.0, 12.0], [0.0, 12.0, 0.0, 0.0]]  # outer
+    seg += [[0.0, 0.0, 6.0, 0.0], [8.0, 0.0, 20.0, 0.0]]   # south wall, alcove at x 6..8
+    # inner block 3..17 x 3..9 with two rooms; doors are gaps in the walls
+    seg += [[3.0, 3.0, 9.0, 3.0], [10.0, 3.0, 17.0, 3.0]]  # south wall, door at x 9..10
+    seg += [[17.0, 3.0, 17.0, 9.0]]                          # east wall
+    seg += [[17.0, 9.0, 13.0, 9.0], [12.0, 9.0, 3.0, 9.0]]  # north wall, door at x 12..13
+    seg += [[3.0, 9.0, 3.0, 3.0]]                            # west wall
+    seg += [[11.0, 3.0, 11.0, 9.0]]                          # partition between the rooms
+    # an alcove in the outer south wall and boxes in the corridors
+    seg += [[6.0, 0.0, 6.0, -1.0], [6.0, -1.0, 8.0, -1.0], [8.0, -1.0, 8.0, 0.0]]
+    seg += _box(18.6, 5.0, 19.4, 5.6)                        # box in the east corridor
+    seg += _box(14.0, 10.9, 15.2, 11.5)                      # box in the north corridor
+    seg += _box(0.4, 7.5, 1.0, 8.5)                          # cabinet in the west corridor
+    beacons = [[2.9, 1.0, 0.05], [19.5, 1.5, 0.05], [19.5, 10.5, 0.05], [10.5, 11.7, 0.05],
+               [0.3, 11.5, 0.05], [4.5, 2.9, 0.05], [16.0, 9.1, 0.05]]
+    return World(np.array(seg, dtype=float), np.array(beacons, dtype=float))
+
+
+_LOOP_CW = ((18.5, 1.5), (18.5, 10.5), (1.5, 10.5), (1.5, 1.5))
+
+
+def office() -> Scenario:
+    """Two runs through the office: a loop and a half anti-clockwise, then another start."""
+    w = office_world()
+    run0 = RunPlan((1.5, 1.5, 0.0), _LOOP_CW + ((18.5, 1.5), (18.5, 6.0)), label="loop")
+    run1 = RunPlan((18.5, 10.5, np.pi), ((1.5, 10.5), (1.5, 1.5), (18.5, 1.5), (18.5, 10.5),
+                                         (9.5, 10.5)), label="reverse")
+    return Scenario("office", w, (run0, run1))
+
+
+def kidnap() -> Scenario:
+    """The office loop, with the robot carried from the east corridor to the west one."""
+    w = office_world()
+    # after the kidnapping it keeps heading for the next waypoints from where it was put
+    run = RunPlan(run.start, ((18.5, 1.5), (18.5, 8.0), (1.5, 1.5), (18.5, 1.5)),
+                  kidnap=Kidnap(after_waypoint=1, to=(1.5, 6.0, -np.pi / 2)), label="kidnap")
+    return Scenario("kidnap", w, (run,))
+
+
+BUILTIN_SCENARIOS = {"square-path": square_path, "office": office, "kidnap": kidnap}

@@ -1,0 +1,47 @@
+"""Shared fixtures: run the CLI in-process, locate the shared public data."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from loctool.cli.main import run
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class CliResult:
+    def __init__(self, code: int, out: str, err: str):
+        self.code, self.out, self.err = code, out, err
+
+    def __repr__(self) -> str:
+        return f"CliResult(code={self.code}, out={self.out[-400:]!r}, err={self.err[-400:]!r})"
+
+
+@pytest.fixture
+def loctool(capsys):
+    """Call ``loctool(*args)`` → CliResult with exit code, stdout and stderr."""
+
+    def call(*args: str) -> CliResult:
+        capsys.readouterr()
+        code = run([str(a) for a in args])
+        cap = capsys.readouterr()
+        return CliResult(code, cap.out, cap.err)
+
+    return call
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The shared public data set (LOCTOOL_DATA), or skip with the reason."""
+    env = os.environ.get("LOCTOOL_DATA")
+    if not env:
+        pytest.skip("LOCTOOL_DATA is not set (CI sets it to ../shared/data)")
+    path = Path(env)
+    if not path.is_absolute():
+        path = (REPO / path).resolve()
+    if not path.is_dir():
+        pytest.skip(f"LOCTOOL_DATA={env} is not a folder")
+    return path

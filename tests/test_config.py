@@ -1,0 +1,113 @@
+"""Strict configuration loading: unknown keys, types, ranges, overrides, defaults files."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import yaml
+
+from loctool.formats.config import build, load_config, parse_override, render_yaml
+from loctool.pipeline.errors import ConfigError
+from loctool.pipeline.schema import to_plain
+from loctool.pipeline.stages import SECTIONS, STAGES, SimulateStage
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_nested_unknown_key_names_path_and_suggestion(tmp_path):
+    f = write(tmp_path, "my.yaml", "simulate:\n  laser:\n    sigmma: 0.02\n")
+    with pytest.raises(ConfigError, match=r"unknown key `simulate\.laser\.sigmma` in .*my\.yaml; "
+                                          r"did you mean `sigma`\?"):
+        load_config(SimulateStage, [f])
+
+
+def test_unknown_top_level_key(tmp_path):
+    f = write(tmp_path, "a.yaml", "simulat: {}\n")
+    with pytest.raises(ConfigError, match="unknown key `simulat`.*did you mean `simulate`"):
+        load_config(SimulateStage, [f])
+
+
+@pytest.mark.parametrize("text, match", [
+    ("simulate:\n  laser:\n    beams: 3.5\n", r"`simulate\.laser\.beams` .* must be an integer"),
+    ("simulate:\n  laser:\n    beams: true\n", r"must be an integer, got True"),
+    ("simulate:\n  laser:\n    sigma: fast\n", r"`simulate\.laser\.sigma` .* must be a number"),
+    ("simulate:\n  laser:\n    sigma: -0.1\n", r"must be >= 0.0, got -0.1"),
+    ("simulate:\n  laser:\n    dropout: 1.5\n", r"must be <= 1.0"),
+    ("robot:\n  wheelbase: 0\n", r"`robot\.wheelbase` .* must be > 0.0"),
+    ("simulate:\n  laser: 3\n", r"`simulate\.laser` .* must be a mapping"),
+    ("simulate:\n  laser:\n    sigma: .nan\n", r"must be finite"),
+])
+def test_wrong_type_and_range_rejected(tmp_path, text, match):
+    f = write(tmp_path, "bad.yaml", text)
+    with pytest.raises(ConfigError, match=match):
+        load_config(SimulateStage, [f])
+
+
+def test_literal_choice_suggests(tmp_path):
+    from loctool.pipeline.stages import IngestStage
+    f = write(tmp_path, "i.yaml", "ingest:\n  time_source: heder\n")
+    with pytest.raises(ConfigError, match="one of 'header', 'log'.*did you mean `header`"):
+        load_config(IngestStage, [f])
+
+
+def test_later_files_and_overrides_win(tmp_path):
+    a = write(tmp_path, "a.yaml", "simulate:\n  laser:\n    sigma: 0.02\n    beams: 100\n")
+    b = write(tmp_path, "b.yaml", "simulate:\n  laser:\n    sigma: 0.03\n")
+    cfg = load_config(SimulateStage, [a, b], ["simulate.laser.beams=200", "robot.wheelbase=0.5"])
+    assert cfg.simulate.laser.sigma == 0.03
+    assert cfg.simulate.laser.beams == 200
+    assert cfg.robot.wheelbase == 0.5
+    assert cfg.simulate.imu == SimulateStage().simulate.imu  # untouched sections keep defaults
+
+
+def test_override_typed_by_schema():
+    with pytest.raises(ConfigError, match=r"--set simulate.laser.beams=many.*must be an integer"):
+        load_config(SimulateStage, [], ["simulate.laser.beams=many"])
+    with pytest.raises(ConfigError, match="unknown key `simulate.lazer`.*`laser`"):
+        load_config(SimulateStage, [], ["simulate.lazer.beams=3"])
+    with pytest.raises(ConfigError, match="must look like key.path=value"):
+        parse_override("simulate.laser.beams")
+
+
+def test_configs_are_frozen():
+    cfg = SimulateStage()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.simulate.laser.beams = 3  # type: ignore[misc]
+
+
+def test_missing_and_invalid_yaml_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(SimulateStage, [tmp_path / "nope.yaml"])
+    f = write(tmp_path, "broken.yaml", "simulate: [1, 2\n")
+    with pytest.raises(ConfigError, match="broken.yaml line .* not valid YAML"):
+        load_config(SimulateStage, [f])
+
+
+@pytest.mark.parametrize("stage", sorted(STAGES))
+def test_rendered_defaults_round_trip(stage):
+    cls = STAGES[stage]
+    text = render_yaml(cls())
+    assert "#" in text
+    assert build(cls, yaml.safe_load(text)) == cls()
+
+
+@pytest.mark.parametrize("name", sorted(SECTIONS))
+def test_shipped_config_files_equal_the_defaults(name):
+    """configs/<section>.yaml is what people copy: it must say what the code does."""
+    path = REPO / "configs" / f"{name}.yaml"
+    data = yaml.safe_load(path.read_text())
+    assert list(data) == [name]
+    assert to_plain(build(SECTIONS[name], data[name], name, str(path))) == to_plain(SECTIONS[name]())
+
+
+def test_configs_ship_as_package_data():
+    from importlib.resources import files
+    assert files("loctool.configs").joinpath("robot.yaml").is_file()
