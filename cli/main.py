@@ -45,10 +45,11 @@ def cli(debug: bool, verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import config_cmd, simulate_cmd
+    from . import config_cmd, logs_cmd, simulate_cmd
 
     cli.add_command(config_cmd.config)
-    cli.add_command(simulate_cmd.simulate)
+    for cmd in (logs_cmd.info, logs_cmd.ingest, simulate_cmd.simulate):
+        cli.add_command(cmd)
 
 
 _register()

@@ -22,8 +22,9 @@ from .common import echo, log, progress, resolve_config, run_folder, stage_optio
 
 @click.command()
 @click.argument("scenario")
-@click.option("--format", "fmt", type=click.Choice(["mcap", "ros1", "ros2"]), default="mcap",
-              show_default=True, help="Log format of each run.")
+@click.option("--format", "fmt", type=click.Choice(["mcap", "ros1", "ros2", "ros2-mcap"]),
+              default="mcap", show_default=True,
+              help="Log format of each run (ros2: rosbag2 sqlite3; ros2-mcap: rosbag2 mcap).")
 @stage_options
 def simulate(scenario: str, fmt: str, configs, overrides, out, seed, force) -> None:
     """Simulate SCENARIO (square-path, office, kidnap, or a scenario YAML) into OUT.

@@ -12,17 +12,19 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-LogFormat = Literal["mcap", "ros1", "ros2"]
+LogFormat = Literal["mcap", "ros1", "ros2", "ros2-mcap"]
 
 #: file or folder name of a written log, per format
-LOG_NAMES: dict[str, str] = {"mcap": "log.mcap", "ros1": "log.bag", "ros2": "log"}
+LOG_NAMES: dict[str, str] = {"mcap": "log.mcap", "ros1": "log.bag", "ros2": "log",
+                             "ros2-mcap": "log"}
 
 
 class LogWriter:
     """Write messages (rosbags typestore objects) to a log; topics are added on first use.
 
     ``mcap``: one .mcap file (ROS 2 CDR, ros2msg schemas, chunked, indexed);
-    ``ros1``: a ROS 1 bag v2.0; ``ros2``: a rosbag2 folder with sqlite3 storage.
+    ``ros1``: a ROS 1 bag v2.0; ``ros2``: a rosbag2 folder with sqlite3 storage;
+    ``ros2-mcap``: a rosbag2 folder with mcap storage.
     """
 
     def __init__(self, path: Path, fmt: LogFormat):
@@ -39,6 +41,8 @@ class LogWriter:
             self._writer: Any = Ros1Writer(self.path)
         elif fmt == "ros2":
             self._writer = Ros2Writer(self.path, version=8, storage_plugin=StoragePlugin.SQLITE3)
+        elif fmt == "ros2-mcap":
+            self._writer = Ros2Writer(self.path, version=8, storage_plugin=StoragePlugin.MCAP)
         elif fmt == "mcap":
             self._tmp = Path(tempfile.mkdtemp(prefix=".mcapw-", dir=self.path.parent))
             self._writer = Ros2Writer(self._tmp / "bag", version=8,

@@ -6,7 +6,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from loctool.pipeline.records import GroundTruth, Imu, Odometry, Scan, Transform, WheelEncoders
+from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Scan, Transform,
+                                      WheelEncoders)
 
 
 def _time(ts: Any, stamp_ns: int) -> Any:
@@ -99,3 +100,117 @@ def pose_stamped_msg(ts: Any, r: GroundTruth) -> Any:
     """geometry_msgs/PoseStamped."""
     return ts.types["geometry_msgs/msg/PoseStamped"](
         header=_header(ts, r.stamp_ns, r.frame_id), pose=_pose(ts, r.position, r.orientation))
+
+
+# --------------------------------------------------------------------------------------------
+# ROS messages → records (decoding side)
+
+def normalize_msgtype(name: str) -> str:
+    """`sensor_msgs/LaserScan` (ROS 1) and `sensor_msgs/msg/LaserScan` alike → the latter."""
+    parts = name.split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    return name
+
+
+def stamp_ns(t: Any) -> int:
+    """int64 nanoseconds of a builtin_interfaces/Time (ROS 1 and ROS 2)."""
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def _v3(v: Any) -> np.ndarray:
+    return np.array([v.x, v.y, v.z], dtype=np.float64)
+
+
+def _q(q: Any) -> np.ndarray:
+    return np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+
+
+_PF_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def pointcloud2_dtype(msg: Any) -> np.dtype:
+    """Structured dtype of a PointCloud2's points from its `fields` (offsets, counts, endian)."""
+    endian = ">" if msg.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for f in msg.fields:
+        if f.datatype not in _PF_DTYPES:
+            raise ValueError(f"PointField {f.name!r} has unknown datatype {f.datatype}")
+        base = endian + _PF_DTYPES[f.datatype]
+        names.append(f.name)
+        formats.append(base if f.count <= 1 else (base, (f.count,)))
+        offsets.append(f.offset)
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                     "itemsize": msg.point_step})
+
+
+def pointcloud2_points(msg: Any) -> np.ndarray:
+    """The points of a PointCloud2 as a native-endian structured array (no loop per point)."""
+    dt = pointcloud2_dtype(msg)
+    n = int(msg.height) * int(msg.width)
+    data = np.frombuffer(memoryview(msg.data), dtype=np.uint8)
+    row = int(msg.width) * int(msg.point_step)
+    if int(msg.row_step) != row and msg.height > 1:
+        data = data[: int(msg.row_step) * int(msg.height)].reshape(msg.height, msg.row_step)
+        data = np.ascontiguousarray(data[:, :row]).reshape(-1)
+    if data.size < n * msg.point_step:
+        raise ValueError(f"PointCloud2 holds {data.size} bytes, its fields say "
+                         f"{n * msg.point_step}")
+    pts = np.frombuffer(data[: n * msg.point_step].tobytes(), dtype=dt, count=n)
+    return pts.astype(pts.dtype.newbyteorder("="), copy=False)
+
+
+class MissingJoints(ValueError):
+    """A JointState without the configured wheel joints."""
+
+
+def convert(msgtype: str, msg: Any, log_ns: int, use_log_time: bool, static: bool = False,
+            left_joint: str = "", right_joint: str = "") -> Any:
+    """A decoded ROS message as a record (or a list of Transforms); None if not a stream type.
+
+    Raises ValueError when the message cannot stand for its record (e.g. missing joints).
+    """
+    def stamp(h: Any) -> int:
+        return log_ns if use_log_time else stamp_ns(h.stamp)
+
+    if msgtype == "sensor_msgs/msg/LaserScan":
+        inten = np.asarray(msg.intensities, np.float32)
+        ranges = np.asarray(msg.ranges, np.float32)
+        return Scan(stamp(msg.header), msg.header.frame_id, float(msg.angle_min),
+                    float(msg.angle_increment), float(msg.range_min), float(msg.range_max),
+                    ranges, inten if inten.size == ranges.size else None)
+    if msgtype == "nav_msgs/msg/Odometry":
+        return Odometry(stamp(msg.header), msg.header.frame_id, msg.child_frame_id,
+                        _v3(msg.pose.pose.position), _q(msg.pose.pose.orientation),
+                        _v3(msg.twist.twist.linear), _v3(msg.twist.twist.angular),
+                        np.asarray(msg.pose.covariance, np.float64).reshape(6, 6),
+                        np.asarray(msg.twist.covariance, np.float64).reshape(6, 6))
+    if msgtype == "sensor_msgs/msg/Imu":
+        return Imu(stamp(msg.header), msg.header.frame_id, _q(msg.orientation),
+                   _v3(msg.angular_velocity), _v3(msg.linear_acceleration),
+                   np.asarray(msg.orientation_covariance, np.float64).reshape(3, 3),
+                   np.asarray(msg.angular_velocity_covariance, np.float64).reshape(3, 3),
+                   np.asarray(msg.linear_acceleration_covariance, np.float64).reshape(3, 3))
+    if msgtype == "sensor_msgs/msg/JointState":
+        names = list(msg.name)
+        if left_joint not in names or right_joint not in names:
+            raise MissingJoints(f"joints {left_joint!r}/{right_joint!r} not in {names}")
+        il, ir = names.index(left_joint), names.index(right_joint)
+        vel = np.asarray(msg.velocity, np.float64)
+        return WheelEncoders(stamp(msg.header), float(msg.position[il]), float(msg.position[ir]),
+                             float(vel[il]) if vel.size == len(names) else float("nan"),
+                             float(vel[ir]) if vel.size == len(names) else float("nan"))
+    if msgtype in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"):
+        return [Transform(stamp(t.header), t.header.frame_id.lstrip("/"),
+                          t.child_frame_id.lstrip("/"), _v3(t.transform.translation),
+                          _q(t.transform.rotation), static) for t in msg.transforms]
+    if msgtype == "geometry_msgs/msg/PoseStamped":
+        return GroundTruth(stamp(msg.header), msg.header.frame_id, _v3(msg.pose.position),
+                           _q(msg.pose.orientation))
+    if msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped":
+        return GroundTruth(stamp(msg.header), msg.header.frame_id, _v3(msg.pose.pose.position),
+                           _q(msg.pose.pose.orientation),
+                           np.asarray(msg.pose.covariance, np.float64).reshape(6, 6))
+    if msgtype == "sensor_msgs/msg/PointCloud2":
+        return PointCloud(stamp(msg.header), msg.header.frame_id, pointcloud2_points(msg))
+    return None

@@ -92,3 +92,76 @@ def clean_stamps(stamps_ns: np.ndarray, keys: np.ndarray | None = None,
     idx = np.nonzero(d > gap_ns)[0]
     gaps = [(int(st[i]), int(st[i + 1])) for i in idx]
     return StampCleanup(order.astype(np.int64), out_of_order, int(dup.sum()), gaps)
+
+
+#: message types accepted for each stream kind
+KIND_TYPES: dict[str, tuple[str, ...]] = {
+    "scan": ("sensor_msgs/msg/LaserScan",),
+    "pointcloud": ("sensor_msgs/msg/PointCloud2",),
+    "odometry": ("nav_msgs/msg/Odometry",),
+    "wheels": ("sensor_msgs/msg/JointState",),
+    "imu": ("sensor_msgs/msg/Imu",),
+    "ground_truth": ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
+                     "nav_msgs/msg/Odometry"),
+    "tf": ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"),
+}
+#: words in a topic name that break ties between topics of the right type
+HINTS: dict[str, tuple[str, ...]] = {
+    "scan": ("scan", "laser"), "pointcloud": ("points", "cloud", "velodyne", "lidar", "ouster"),
+    "odometry": ("odom",), "wheels": ("joint", "wheel"), "imu": ("imu",),
+    "ground_truth": ("ground_truth", "groundtruth", "truth", "gt", "mocap", "vicon"),
+}
+
+
+def _has_hint(topic: str, kind: str) -> bool:
+    import re
+
+    name = topic.lower()
+    tokens = set(re.split(r"[^a-z0-9]+", name))
+    return any((h in tokens) if len(h) <= 3 else (h in name) for h in HINTS.get(kind, ()))
+
+
+def topic_kind(topic: str, msgtype: str) -> str | None:
+    """The stream kind of a topic by type; Odometry named like ground truth is ground truth."""
+    if msgtype == "nav_msgs/msg/Odometry":
+        return "ground_truth" if _has_hint(topic, "ground_truth") else "odometry"
+    for kind, types in KIND_TYPES.items():
+        if kind != "ground_truth" and msgtype in types:
+            return kind
+    if msgtype in KIND_TYPES["ground_truth"]:
+        return "ground_truth"
+    return None
+
+
+def select_topics(topics: dict[str, tuple[str, int | None]], overrides: Topics
+                  ) -> tuple[dict[str, str], dict[str, str]]:
+    """Choose one topic per stream kind; return (kind -> topic, topic -> kind).
+
+    Rule: ``ingest.topics.<kind>`` if set (it must exist with an accepted type); else among
+    the topics whose type gives that kind, prefer those whose name carries the kind's hint
+    (``scan``, ``odom``, ``imu``, ``ground_truth``/``gt``, ...), then the most messages, then
+    the name. tf topics are all read (one merged tf stream).
+    """
+    from .errors import DataError
+
+    kinds = {t: topic_kind(t, mt) for t, (mt, _) in topics.items()}
+    selected: dict[str, str] = {}
+    for kind in ("scan", "pointcloud", "odometry", "wheels", "imu", "ground_truth"):
+        want = getattr(overrides, kind)
+        if want is not None:
+            if want not in topics or topics[want][0] not in KIND_TYPES[kind]:
+                right = [t for t, (mt, _) in topics.items() if mt in KIND_TYPES[kind]]
+                what = "does not exist" if want not in topics else \
+                    f"has type {topics[want][0]}"
+                raise DataError(f"ingest.topics.{kind}: topic {want!r} {what}; topics of type "
+                                f"{' or '.join(KIND_TYPES[kind])}: {', '.join(right) or 'none'}")
+            kinds[want] = kind
+            selected[kind] = want
+    for kind in ("scan", "pointcloud", "odometry", "wheels", "imu", "ground_truth"):
+        if kind in selected:
+            continue
+        cands = [t for t, k in kinds.items() if k == kind and t not in selected.values()]
+        if cands:
+            selected[kind] = max(cands, key=lambda t: (_has_hint(t, kind), topics[t][1] or 0,
+                                                       [-ord(ch) for ch in t]))
+    return selected, {t: k for t, k in kinds.items() if k is not None}

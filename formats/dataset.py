@@ -1,0 +1,425 @@
+"""Ingested datasets: `manifest.yaml` plus one uncompressed, memory-mappable `.npy` per array.
+
+Ingest streams every record's columns to disk as it reads (memory does not grow with the
+log), then sorts by stamp, drops exact duplicates and writes the final arrays block by block.
+Every later command accepts a raw log or such a folder (:func:`load_dataset`).
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+import yaml
+
+from loctool.pipeline.errors import DataError, FormatError
+from loctool.pipeline.ingest import clean_stamps, select_topics
+from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Scan, Transform,
+                                      WheelEncoders)
+from loctool.pipeline.streams import COLUMNS, RAGGED, Dataset, Stream, TfBuffer, record_row
+
+from .logs import Finding, ReadOptions, TopicInfo, open_log
+
+log = logging.getLogger("loctool")
+
+MANIFEST_VERSION = 1
+BLOCK = 1 << 16
+
+
+def _safe(topic: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", topic.strip("/")) or "root"
+
+
+class _ColumnWriter:
+    """Appends one stream's rows to part files; finish() writes sorted .npy arrays."""
+
+    def __init__(self, folder: Path, prefix: str, kind: str):
+        self.folder, self.prefix, self.kind = folder, prefix, kind
+        self.n = 0
+        self.frame_id: str | None = None
+        self.child_frame_id = ""
+        self.frame_changes = 0
+        self._fixed = COLUMNS[kind]
+        self._files: dict[str, Any] = {}
+        self._ragged_dtype: dict[str, np.dtype] = {}
+        for name in ("stamps", "log_stamps", "digest", *self._fixed, *(
+                f"{r}.len" for r in RAGGED.get(kind, ()))):
+            self._files[name] = open(self._part(name), "wb")
+        for r in RAGGED.get(kind, ()):
+            self._files[r] = open(self._part(r), "wb")
+
+    def _part(self, name: str) -> Path:
+        return self.folder / f".{self.prefix}.{name}.part"
+
+    def append(self, stamp: int, log_ns: int, row: dict[str, Any], frame: str | None,
+               child: str = "") -> None:
+        f = self._files
+        f["stamps"].write(np.int64(stamp).tobytes())
+        f["log_stamps"].write(np.int64(log_ns).tobytes())
+        f["digest"].write(np.int64(row["_digest"]).tobytes())
+        for name, (dt, shape) in self._fixed.items():
+            f[name].write(np.asarray(row[name], dtype=dt).reshape(shape).tobytes())
+        for r in RAGGED.get(self.kind, ()):
+            arr = np.ascontiguousarray(row[r])
+            dt = self._ragged_dtype.setdefault(r, arr.dtype)
+            if arr.dtype != dt:
+                if arr.dtype.names and dt.names and set(dt.names) <= set(arr.dtype.names):
+                    arr = np.ascontiguousarray(arr[list(dt.names)]).astype(dt)
+                else:
+                    raise FormatError(f"{self.prefix}: {r} changes type from {dt} to {arr.dtype}")
+            f[r].write(arr.tobytes())
+            f[f"{r}.len"].write(np.int64(arr.shape[0]).tobytes())
+        if frame is not None:
+            if self.frame_id is None:
+                self.frame_id = frame
+                self.child_frame_id = child
+            elif frame != self.frame_id:
+                self.frame_changes += 1
+        self.n += 1
+
+    def finish(self, gap_ns: int) -> tuple[dict[str, str], dict[str, Any]]:
+        """Write the sorted arrays; return (column -> file name, clean-up report)."""
+        for fh in self._files.values():
+            fh.close()
+        stamps = np.fromfile(self._part("stamps"), np.int64)
+        digest = np.fromfile(self._part("digest"), np.int64)
+        cleanup = clean_stamps(stamps, digest, gap_ns)
+        order = cleanup.order
+        identity = order.size == stamps.size and bool(np.all(order == np.arange(order.size)))
+        files: dict[str, str] = {}
+
+        def save_fixed(name: str, dt: str, shape: tuple[int, ...]) -> None:
+            src = np.memmap(self._part(name), dtype=dt, mode="r", shape=(self.n, *shape)) \
+                if self.n else np.zeros((0, *shape), dt)
+            out = f"{self.prefix}.{name}.npy"
+            dst = np.lib.format.open_memmap(self.folder / out, mode="w+", dtype=dt,
+                                            shape=(order.size, *shape))
+            for i in range(0, order.size, BLOCK):
+                j = min(i + BLOCK, order.size)
+                dst[i:j] = src[i:j] if identity else src[order[i:j]]
+            dst.flush()
+            del dst, src
+            files[name] = out
+
+        save_fixed("stamps", "i8", ())
+        save_fixed("log_stamps", "i8", ())
+        for name, (dt, shape) in self._fixed.items():
+            save_fixed(name, dt, shape)
+        for r in RAGGED.get(self.kind, ()):
+            lens = np.fromfile(self._part(f"{r}.len"), np.int64)
+            src_off = np.concatenate([[0], np.cumsum(lens)])
+            new_lens = lens[order]
+            offsets = np.concatenate([[0], np.cumsum(new_lens)]).astype(np.int64)
+            dt = self._ragged_dtype.get(r, np.dtype("f4"))
+            total = int(src_off[-1])
+            src = np.memmap(self._part(r), dtype=dt, mode="r", shape=(total,)) if total else \
+                np.zeros(0, dt)
+            out = f"{self.prefix}.{r}.npy"
+            dst = np.lib.format.open_memmap(self.folder / out, mode="w+", dtype=dt,
+                                            shape=(int(offsets[-1]),))
+            if identity:
+                for i in range(0, total, BLOCK * 16):
+                    dst[i:i + BLOCK * 16] = src[i:i + BLOCK * 16]
+            else:
+                for i in range(0, order.size, 4096):
+                    idx = order[i:i + 4096]
+                    starts, ln = src_off[idx], lens[idx]
+                    if ln.sum() == 0:
+                        continue
+                    # element positions of the chosen records, without a loop per record
+                    rep = np.repeat(starts - np.concatenate([[0], np.cumsum(ln)[:-1]]), ln)
+                    pos = rep + np.arange(int(ln.sum()))
+                    dst[offsets[i]:offsets[i] + pos.size] = src[pos]
+            dst.flush()
+            del dst, src
+            files[r] = out
+            if "offsets" not in files:
+                np.save(self.folder / f"{self.prefix}.offsets.npy", offsets)
+                files["offsets"] = f"{self.prefix}.offsets.npy"
+        for p in self.folder.glob(f".{self.prefix}.*.part"):
+            p.unlink()
+        report = {"records": int(self.n), "kept": int(order.size),
+                  "out_of_order": cleanup.out_of_order, "duplicates": cleanup.duplicates,
+                  "gaps": cleanup.gaps}
+        return files, report
+
+    def abort(self) -> None:
+        for fh in self._files.values():
+            fh.close()
+
+
+@dataclass
+class IngestResult:
+    """What ingest wrote and found."""
+
+    manifest: dict[str, Any]
+    findings: list[Finding] = field(default_factory=list)
+
+
+def ingest_log(path: Path, out: Path, opts: ReadOptions,
+               progress: Callable[[int], None] | None = None) -> IngestResult:
+    """Read the log at ``path`` into the dataset folder ``out`` (which must exist, empty)."""
+    reader = open_log(path, opts)
+    try:
+        return _ingest(reader, Path(path), out, opts, progress)
+    finally:
+        reader.close()
+
+
+def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
+            progress: Callable[[int], None] | None, all_topics: bool = False) -> IngestResult:
+    cfg = opts.ingest
+    topics: dict[str, TopicInfo] = reader.topics()
+    selected, kinds = select_topics({t: (i.msgtype, i.count) for t, i in topics.items()},
+                                    cfg.topics)
+    for kind, topic in selected.items():
+        log.info("%s stream: %s (%s)", kind, topic, topics[topic].msgtype)
+    writers: dict[str, _ColumnWriter] = {}
+    tf_writer = _ColumnWriter(out, "tf", "tf")
+    frames: dict[str, int] = {}
+    names: dict[str, str] = {}
+    read_topics = list(topics) if all_topics else [t for t in topics if t in kinds]
+    counted = 0
+    try:
+        for topic, log_ns, rec in reader.messages(read_topics):
+            counted += 1
+            if progress is not None and counted % 1000 == 0:
+                progress(1000)
+            if isinstance(rec, list):
+                for t in rec:
+                    tf_writer.append(t.stamp_ns, log_ns, record_row("tf", t, frames), None)
+                continue
+            kind = kinds.get(topic)
+            if kind is None:
+                continue
+            w = writers.get(topic)
+            if w is None:
+                prefix = _safe(topic)
+                while prefix in names.values() or prefix == "tf":
+                    prefix += "_"
+                names[topic] = prefix
+                w = writers[topic] = _ColumnWriter(out, prefix, kind)
+            frame = getattr(rec, "frame_id", None)
+            child = getattr(rec, "child_frame_id", "")
+            w.append(rec.stamp_ns, log_ns, record_row(kind, rec), frame, child)
+    except BaseException:
+        for w in (*writers.values(), tf_writer):
+            w.abort()
+        raise
+    gap_ns = int(cfg.gap_warning_s * 1e9)
+    findings: list[Finding] = list(reader.findings)
+    streams: dict[str, Any] = {}
+    for topic, w in writers.items():
+        files, rep = w.finish(gap_ns)
+        streams[topic] = {"kind": kinds[topic], "msgtype": topics[topic].msgtype,
+                          "count": rep["kept"], "frame_id": w.frame_id or "",
+                          "child_frame_id": w.child_frame_id, "files": files}
+        findings += _cleanup_findings(topic, rep, w)
+    tf_files, tf_rep = tf_writer.finish(2**62)
+    if tf_rep["records"]:
+        streams["tf"] = {"kind": "tf", "msgtype": "tf2_msgs/msg/TFMessage",
+                         "count": tf_rep["kept"], "frame_id": "", "child_frame_id": "",
+                         "files": tf_files}
+    else:
+        for p in tf_files.values():
+            (out / p).unlink()
+    for kind, topic in list(selected.items()):
+        if topic not in streams:  # e.g. a JointState without the wheel joints
+            del selected[kind]
+    frame_list = sorted(frames, key=frames.get)  # type: ignore[arg-type]
+    manifest = {
+        "format_version": MANIFEST_VERSION,
+        "source": {"path": str(path.resolve()), "kind": reader.kind},
+        "selected": dict(selected),
+        "frames": frame_list,
+        "streams": streams,
+        "topics": {t: {"msgtype": i.msgtype, "count": i.count} for t, i in topics.items()},
+        "skipped": _skipped(reader, topics, read_topics),
+        "undecodable": dict(getattr(reader, "undecodable", {})),
+    }
+    ds = read_dataset(out, manifest)
+    findings += validate(ds, opts)
+    manifest["static_transforms"] = _static_list(ds)
+    manifest["findings"] = [str(f) for f in findings]
+    (out / "manifest.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+    return IngestResult(manifest, findings)
+
+
+def _skipped(reader: Any, topics: dict[str, TopicInfo], read: list[str]) -> dict[str, int]:
+    """Messages not turned into records: types loctool does not use, joints not found."""
+    out = dict(getattr(reader, "skipped", {}))
+    for t, info in topics.items():
+        if t not in read and info.count:
+            out[t] = out.get(t, 0) + info.count
+    return out
+
+
+def _cleanup_findings(topic: str, rep: dict[str, Any], w: _ColumnWriter) -> list[Finding]:
+    out = []
+    if rep["out_of_order"]:
+        out.append(Finding("warning", topic, f"{rep['out_of_order']} time jump(s) backwards; "
+                           "records sorted by stamp"))
+    if rep["duplicates"]:
+        out.append(Finding("warning", topic, f"{rep['duplicates']} exact duplicate(s) dropped"))
+    if rep["gaps"]:
+        longest = max(b - a for a, b in rep["gaps"]) * 1e-9
+        out.append(Finding("warning", topic, f"{len(rep['gaps'])} gap(s) longer than the "
+                           f"warning threshold, longest {longest:.2f} s at stamp "
+                           f"{rep['gaps'][0][0]}"))
+    if w.frame_changes:
+        out.append(Finding("warning", topic, f"frame_id changes {w.frame_changes} time(s) "
+                           f"(first: {w.frame_id!r})"))
+    return out
+
+
+def validate(ds: Dataset, opts: ReadOptions) -> list[Finding]:
+    """Findings in the spirit of Cartographer's rosbag_validate."""
+    out: list[Finding] = []
+    for topic, s in ds.streams.items():
+        if s.kind == "tf" or s.log_stamps is None or len(s) == 0:
+            continue
+        d = np.abs(s.stamps - s.log_stamps) * 1e-9
+        if s.kind != "tf" and np.median(d) > 1.0:
+            out.append(Finding("warning", topic, f"header stamps differ from log time by "
+                               f"{np.median(d):.3f} s (median); use ingest.time_source: log if "
+                               "the headers are wrong"))
+        if s.kind == "imu":
+            g = np.linalg.norm(np.asarray(s["linear_acceleration"]), axis=1)
+            med = float(np.median(g))
+            if not 3.0 <= med <= 30.0:
+                out.append(Finding("warning", topic, f"IMU acceleration magnitude {med:.2f} m/s²"
+                                   " (median) is outside [3, 30]: not in m/s² or gravity "
+                                   "removed?"))
+    tf = TfBuffer(ds.streams.get("tf"), ds.frames)
+    base = opts.robot.base_frame
+    for topic, s in ds.streams.items():
+        if s.kind in ("scan", "pointcloud", "imu") and s.frame_id and s.frame_id != base:
+            if not tf.can_transform(base, s.frame_id):
+                out.append(Finding("note", topic, f"frame {s.frame_id!r} is not connected to "
+                                   f"{base!r} in tf; its mounting comes from the robot profile"))
+    return out
+
+
+def _static_list(ds: Dataset) -> list[dict[str, Any]]:
+    tf = TfBuffer(ds.streams.get("tf"), ds.frames)
+    return [{"parent": p, "child": c, "translation": [float(v) for v in t],
+             "rotation": [float(v) for v in r]} for (p, c), (t, r) in tf.static.items()]
+
+
+def read_dataset(folder: Path, manifest: dict[str, Any] | None = None) -> Dataset:
+    """A dataset folder as a Dataset whose arrays are memory-mapped."""
+    folder = Path(folder)
+    if manifest is None:
+        try:
+            manifest = yaml.safe_load((folder / "manifest.yaml").read_text())
+        except (OSError, yaml.YAMLError) as err:
+            raise FormatError(f"{folder}/manifest.yaml cannot be read: {err}") from err
+    if not isinstance(manifest, dict) or manifest.get("format_version") != MANIFEST_VERSION:
+        raise FormatError(f"{folder}/manifest.yaml is not a loctool dataset manifest "
+                          f"(format_version {MANIFEST_VERSION})")
+    streams = {}
+    for topic, meta in manifest["streams"].items():
+        cols = {}
+        for name, fname in meta["files"].items():
+            try:
+                cols[name] = np.load(folder / fname, mmap_mode="r", allow_pickle=False)
+            except (OSError, ValueError) as err:
+                raise FormatError(f"{folder}/{fname} cannot be read: {err}") from err
+        stamps = cols.pop("stamps")
+        log_stamps = cols.pop("log_stamps", None)
+        streams[topic] = Stream(meta["kind"], topic, meta["msgtype"], meta.get("frame_id", ""),
+                                meta.get("child_frame_id", ""), stamps, cols, log_stamps)
+    return Dataset(str(manifest["source"]["path"]), streams, dict(manifest["selected"]),
+                   tuple(manifest.get("frames", [])), manifest)
+
+
+_TEMP_DIRS: list[str] = []
+
+
+def _cleanup_temp() -> None:
+    for d in _TEMP_DIRS:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+atexit.register(_cleanup_temp)
+
+
+def load_dataset(path: Path | str, opts: ReadOptions | None = None,
+                 progress: Callable[[int], None] | None = None) -> Dataset:
+    """A raw log or an ingested dataset folder as a Dataset (a raw log is ingested to a
+    temporary folder first, so memory stays bounded)."""
+    path = Path(path)
+    opts = opts or ReadOptions()
+    if path.is_dir() and (path / "manifest.yaml").is_file():
+        return read_dataset(path)
+    tmp = tempfile.mkdtemp(prefix="loctool-ingest-")
+    _TEMP_DIRS.append(tmp)
+    ingest_log(path, Path(tmp), opts, progress)
+    return read_dataset(Path(tmp))
+
+
+class DatasetReader:
+    """An ingested dataset as a log reader (the same records as the raw log)."""
+
+    kind = "dataset"
+
+    def __init__(self, path: Path, opts: ReadOptions):
+        self.path = path
+        self.opts = opts
+        self.ds = read_dataset(path)
+        self.findings: list[Finding] = []
+
+    def topics(self) -> dict[str, TopicInfo]:
+        return {t: TopicInfo(t, s.msgtype, len(s)) for t, s in self.ds.streams.items()}
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
+        wanted = set(topics) if topics is not None else None
+        items = []
+        for topic, s in self.ds.streams.items():
+            if wanted is not None and topic not in wanted and not (topic == "tf" and (
+                    "/tf" in wanted or "/tf_static" in wanted)):
+                continue
+            items += [(int(st), topic, i) for i, st in enumerate(s.stamps)]
+        items.sort(key=lambda e: e[0])
+        for stamp, topic, i in items:
+            s = self.ds.streams[topic]
+            log_ns = int(s.log_stamps[i]) if s.log_stamps is not None else stamp
+            yield topic, log_ns, _record(s, i, self.ds.frames)
+
+    def close(self) -> None:
+        pass
+
+
+def _record(s: Stream, i: int, frames: tuple[str, ...]) -> Any:
+    c, st = s.columns, int(s.stamps[i])
+    if s.kind == "scan":
+        return s.scan(i)
+    if s.kind == "pointcloud":
+        return PointCloud(st, s.frame_id, np.asarray(s.ragged("points", i)))
+    if s.kind == "odometry":
+        return Odometry(st, s.frame_id, s.child_frame_id, *(np.asarray(c[k][i]) for k in (
+            "position", "orientation", "linear", "angular", "pose_covariance",
+            "twist_covariance")))
+    if s.kind == "wheels":
+        p, v = c["position"][i], c["velocity"][i]
+        return WheelEncoders(st, float(p[0]), float(p[1]), float(v[0]), float(v[1]))
+    if s.kind == "imu":
+        return Imu(st, s.frame_id, *(np.asarray(c[k][i]) for k in (
+            "orientation", "angular_velocity", "linear_acceleration", "orientation_covariance",
+            "angular_velocity_covariance", "linear_acceleration_covariance")))
+    if s.kind == "ground_truth":
+        cov = np.asarray(c["covariance"][i])
+        return GroundTruth(st, s.frame_id, np.asarray(c["position"][i]),
+                           np.asarray(c["orientation"][i]), None if np.isnan(cov).all() else cov)
+    if s.kind == "tf":
+        return [Transform(st, frames[c["parent"][i]], frames[c["child"][i]],
+                          np.asarray(c["translation"][i]), np.asarray(c["rotation"][i]),
+                          bool(c["static"][i]))]
+    raise FormatError(f"unknown stream kind {s.kind}")  # pragma: no cover

@@ -1,0 +1,375 @@
+"""Readers, ingest and info on logs written with the libraries' own writers."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from loctool.formats.config import load_config
+from loctool.formats.dataset import ingest_log, load_dataset, read_dataset
+from loctool.formats.logs import ReadOptions, open_log
+from loctool.formats.worldio import load_scenario
+from loctool.pipeline.errors import DataError, FormatError
+from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Scan, Transform,
+                                      WheelEncoders)
+from loctool.pipeline.simulate import sim_records, simulate_run
+from loctool.pipeline.stages import SimulateStage
+
+from .logs_helpers import SMALL, simulate, tiny_scenario, write_carmen
+
+FORMATS = ["mcap", "ros1", "ros2", "ros2-mcap"]
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("logs")
+    return {fmt: simulate(folder, fmt) for fmt in FORMATS} | {"folder": folder}
+
+
+def _expected(folder: Path):
+    sc = load_scenario(str(tiny_scenario(folder)))
+    overrides = [SMALL[i + 1] for i in range(0, len(SMALL), 2)]
+    cfg = load_config(SimulateStage, [], overrides)
+    run = simulate_run(sc.world, sc.runs[0], cfg.simulate, cfg.robot, np.random.default_rng([1, 0]))
+    return sim_records(run, cfg.simulate, cfg.robot)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_simulate_ingest_returns_streams_exactly(logs, fmt, tmp_path):
+    expected = _expected(logs["folder"])
+    ds = load_dataset(logs[fmt])
+    gt = [r for _, t, r, _ in expected if t == "/ground_truth"]
+    wheels = [r for _, t, r, _ in expected if t == "/joint_states"]
+    scans = [r for _, t, r, _ in expected if t == "/scan"]
+    g = ds.require("ground_truth")
+    assert np.array_equal(g.stamps, [r.stamp_ns for r in gt])
+    assert np.array_equal(g["position"], np.array([r.position for r in gt]))
+    assert np.array_equal(g["orientation"], np.array([r.orientation for r in gt]))
+    w = ds.require("wheels")
+    assert np.array_equal(w.stamps, [r.stamp_ns for r in wheels])
+    assert np.array_equal(w["position"], [[r.left_position, r.right_position] for r in wheels])
+    s = ds.require("scan")
+    assert len(s) == len(scans)
+    for i in (0, len(scans) // 2, len(scans) - 1):
+        got = s.scan(i)
+        assert got.stamp_ns == scans[i].stamp_ns
+        np.testing.assert_array_equal(got.ranges, scans[i].ranges)  # NaN and inf included
+        np.testing.assert_array_equal(got.intensities, scans[i].intensities)
+    assert np.isnan(s["ranges"]).any() and np.isinf(s["ranges"]).any()  # invalid beams kept
+    assert ds.selected == {"scan": "/scan", "odometry": "/odom", "wheels": "/joint_states",
+                           "imu": "/imu", "ground_truth": "/ground_truth"}
+
+
+ALLOWED = (Scan, PointCloud, Odometry, WheelEncoders, Imu, GroundTruth)
+
+
+def _reader_paths(logs, tmp_path: Path) -> dict[str, Path]:
+    carmen = tmp_path / "a.clf"
+    write_carmen(carmen)
+    split = tmp_path / "split"
+    split.mkdir()
+    shutil.copy(logs["mcap"], split / "part_0.mcap")
+    ingested = tmp_path / "ds"
+    ingested.mkdir()
+    ingest_log(logs["mcap"], ingested, ReadOptions())
+    return {**{f: logs[f] for f in FORMATS}, "carmen": carmen, "mcap-folder": split,
+            "dataset": ingested}
+
+
+def test_reader_contract(logs, tmp_path):
+    """Every reader yields (topic, int log time, frozen record) and says what it holds."""
+    for kind, path in _reader_paths(logs, tmp_path).items():
+        reader = open_log(path)
+        topics = reader.topics()
+        assert topics, kind
+        n = 0
+        seen = set()
+        for topic, log_ns, rec in reader.messages():
+            assert isinstance(topic, str) and isinstance(log_ns, int), kind
+            items = rec if isinstance(rec, list) else [rec]
+            for r in items:
+                assert isinstance(r, (*ALLOWED, Transform)), (kind, type(r))
+                assert isinstance(r.stamp_ns, int), kind
+                with pytest.raises(dataclasses.FrozenInstanceError):
+                    r.stamp_ns = 0  # type: ignore[misc]
+                seen.add(type(r))
+            n += 1
+        reader.close()
+        assert Scan in seen and Odometry in seen, kind
+        assert n > 10, kind
+
+
+def test_topics_counts_from_summary_match_messages(logs):
+    for fmt in FORMATS:
+        reader = open_log(logs[fmt])
+        counts = {t: i.count for t, i in reader.topics().items()}
+        got: dict[str, int] = {}
+        for topic, _, _ in reader.messages():
+            got[topic] = got.get(topic, 0) + 1
+        assert counts == got, fmt
+
+
+def test_sniff_by_content_not_extension(logs, tmp_path):
+    odd = tmp_path / "recording.dat"
+    shutil.copy(logs["ros1"], odd)
+    assert open_log(odd).kind == "ros1"
+    odd2 = tmp_path / "other.bag"
+    shutil.copy(logs["mcap"], odd2)
+    assert open_log(odd2).kind == "mcap"
+
+
+def test_missing_stream_lists_topics_of_right_type(logs):
+    from loctool.pipeline.ingest import IngestConfig, Topics
+
+    opts = ReadOptions(ingest=IngestConfig(topics=Topics(odometry="/nope")))
+    with pytest.raises(DataError, match=r"ingest.topics.odometry: topic '/nope' does not exist; "
+                                        r"topics of type nav_msgs/msg/Odometry: /odom"):
+        load_dataset(logs["mcap"], opts)
+    ds = load_dataset(logs["mcap"])
+    with pytest.raises(DataError, match="no pointcloud stream.*ingest.topics.pointcloud"):
+        ds.require("pointcloud")
+
+
+# ------------------------------------------------------------------------------------------
+# bad input: each one exits cleanly with one line, or warns and reads what is intact
+
+def test_zero_length_file(loctool, tmp_path):
+    f = tmp_path / "empty.mcap"
+    f.write_bytes(b"")
+    r = loctool("info", f)
+    assert r.code == 1 and r.err.strip() == f"loctool: error: {f} is empty (0 bytes)"
+
+
+def test_folder_that_is_not_a_bag(loctool, tmp_path):
+    (tmp_path / "notes.txt").write_text("hello")
+    r = loctool("info", tmp_path)
+    assert r.code == 1 and "is a folder but not a bag" in r.err
+    assert len(r.err.strip().splitlines()) == 1
+
+
+def test_unknown_format_file(loctool, tmp_path):
+    f = tmp_path / "x.bin"
+    f.write_bytes(b"\x00\x01garbage" * 10)
+    r = loctool("ingest", f, "-o", tmp_path / "out")
+    assert r.code == 1 and "unknown log format" in r.err
+    assert not (tmp_path / "out").exists()
+
+
+def test_truncated_mcap_reads_what_is_intact(loctool, logs, tmp_path):
+    src = logs["mcap"]
+    data = src.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    r = loctool("info", cut)
+    assert r.code == 0, r
+    assert "truncated or corrupt after byte" in r.out and "last intact message at log time" \
+        in r.out
+    full = open_log(src).topics()["/scan"].count
+    ds = load_dataset(cut)
+    assert 0 < len(ds.require("scan")) < full
+    r = loctool("info", cut, "--strict")
+    assert r.code == 1 and "--strict" in r.err and "Traceback" not in r.err
+
+
+def test_truncated_ros2_mcap_bag_counts_lost_messages(logs, tmp_path):
+    bag = tmp_path / "bag"
+    shutil.copytree(logs["ros2-mcap"], bag)
+    (f,) = bag.glob("*.mcap")
+    data = f.read_bytes()
+    f.write_bytes(data[: int(len(data) * 0.6)])
+    reader = open_log(bag)
+    n = sum(1 for _ in reader.messages())
+    assert n > 0
+    msg = " ".join(str(x) for x in reader.findings)
+    assert "message(s) lost of the metadata's count" in msg
+
+
+def _rewrite_mcap_without_summary(src: Path, dst: Path) -> None:
+    from mcap.reader import make_reader
+    from mcap.writer import IndexType, Writer
+
+    with open(src, "rb") as fi, open(dst, "wb") as fo:
+        r = make_reader(fi)
+        w = Writer(fo, index_types=IndexType.NONE, use_chunking=False, use_statistics=False,
+                   use_summary_offsets=False, repeat_channels=False, repeat_schemas=False)
+        w.start(profile="ros2")
+        schemas, channels = {}, {}
+        for schema, channel, message in r.iter_messages():
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas[schema.id])
+            w.add_message(channels[channel.id], message.log_time, message.data,
+                          message.publish_time)
+        w.finish()
+
+
+def test_mcap_without_summary_or_index(logs, tmp_path):
+    dst = tmp_path / "nosummary.mcap"
+    _rewrite_mcap_without_summary(logs["mcap"], dst)
+    want = {t: i.count for t, i in open_log(logs["mcap"]).topics().items()}
+    reader = open_log(dst)
+    assert {t: i.count for t, i in reader.topics().items()} == want
+    ds = load_dataset(dst)
+    assert len(ds.require("scan")) == want["/scan"]
+
+
+def test_ros1_bag_with_malformed_index_falls_back_to_chunks(logs, tmp_path):
+    data = bytearray(logs["ros1"].read_bytes())
+    i = data.index(b"index_pos=") + len(b"index_pos=")
+    data[i:i + 8] = struct.pack("<Q", len(data) - 7)  # index points into garbage
+    bad = tmp_path / "badindex.bag"
+    bad.write_bytes(bytes(data))
+    reader = open_log(bad)
+    assert any("read the chunks in file order" in str(f) for f in reader.findings)
+    good = load_dataset(logs["ros1"])
+    ds = load_dataset(bad)
+    for kind in ("scan", "odometry", "ground_truth", "wheels", "imu"):
+        assert np.array_equal(ds.require(kind).stamps, good.require(kind).stamps), kind
+    assert np.array_equal(ds.require("ground_truth")["position"],
+                          good.require("ground_truth")["position"])
+
+
+def _mcap_with(tmp_path: Path, topics: list[tuple[str, str, bytes]]) -> Path:
+    """An MCAP with the given (topic, msgtype, payload) messages, schemas from rosbags."""
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    path = tmp_path / "custom.mcap"
+    with open(path, "wb") as fo:
+        w = Writer(fo)
+        w.start(profile="ros2")
+        chans = {}
+        for i, (topic, msgtype, payload) in enumerate(topics):
+            if topic not in chans:
+                text, _ = ts.generate_msgdef(msgtype, ros_version=2)
+                sid = w.register_schema(msgtype, "ros2msg", text.encode())
+                chans[topic] = w.register_channel(topic, "cdr", sid)
+            w.add_message(chans[topic], 1_000_000_000 + i, payload, 1_000_000_000 + i)
+        w.finish()
+    return path
+
+
+def _scan_cdr(n: int = 8) -> bytes:
+    from rosbags.typesys import Stores, get_typestore
+
+    from loctool.formats.rosmsg import scan_msg
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    rec = Scan(5, "laser", -1.0, 0.1, 0.1, 10.0, np.arange(n, dtype=np.float32) + 1,
+               np.zeros(n, np.float32))
+    return bytes(ts.serialize_cdr(scan_msg(ts, rec), "sensor_msgs/msg/LaserScan"))
+
+
+def test_unknown_types_skipped_and_counted_undecodable_reported(tmp_path):
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    s = ts.types["std_msgs/msg/String"](data="hello")
+    hello = bytes(ts.serialize_cdr(s, "std_msgs/msg/String"))
+    good = _scan_cdr()
+    lying = bytearray(good)
+    # the ranges sequence length: find the uint32 8 followed by 1.0f and make it huge
+    k = lying.index(struct.pack("<I", 8) + struct.pack("<f", 1.0))
+    lying[k:k + 4] = struct.pack("<I", 10_000)
+    path = _mcap_with(tmp_path, [("/chatter", "std_msgs/msg/String", hello)] * 3 +
+                      [("/scan", "sensor_msgs/msg/LaserScan", good)] * 2 +
+                      [("/scan", "sensor_msgs/msg/LaserScan", bytes(lying))] +
+                      [("/scan", "sensor_msgs/msg/LaserScan", b"\x00\x01\x00\x00garbage")])
+    out = tmp_path / "ds"
+    out.mkdir()
+    res = ingest_log(path, out, ReadOptions())
+    assert res.manifest["skipped"] == {"/chatter": 3}
+    assert res.manifest["undecodable"] == {"/scan": 2}
+    assert res.manifest["streams"]["/scan"]["count"] == 1  # two identical scans: one kept
+    assert any("duplicate" in f for f in res.manifest["findings"])
+    assert any("cannot be decoded" in f for f in res.manifest["findings"])
+
+
+def test_ingest_command_writes_dataset_and_accepts_it_back(loctool, logs, tmp_path):
+    out = tmp_path / "ds"
+    r = loctool("ingest", logs["ros1"], "-o", out)
+    assert r.code == 0, r
+    m = yaml.safe_load((out / "manifest.yaml").read_text())
+    assert m["source"]["sha256"] and m["selected"]["scan"] == "/scan"
+    arr = np.load(out / m["streams"]["/scan"]["files"]["ranges"], mmap_mode="r")
+    assert isinstance(arr, np.memmap)  # uncompressed, memory-mappable, no pickle
+    again = load_dataset(out)
+    orig = load_dataset(logs["ros1"])
+    assert np.array_equal(again.require("imu")["angular_velocity"],
+                          orig.require("imu")["angular_velocity"])
+    r = loctool("info", out)
+    assert r.code == 0 and "/scan" in r.out
+
+
+def test_info_json(loctool, logs):
+    import json
+
+    r = loctool("info", logs["mcap"], "--json")
+    assert r.code == 0
+    rep = json.loads(r.out)
+    rows = {t["topic"]: t for t in rep["topics"]}
+    assert rows["/scan"]["rate_hz"] == pytest.approx(10.0, rel=0.02)
+    assert rows["/ground_truth"]["type"] == "geometry_msgs/msg/PoseStamped"
+    assert rep["selected"]["ground_truth"] == "/ground_truth"
+
+
+# ------------------------------------------------------------------------------------------
+# CARMEN
+
+def test_carmen_odom_lines_preferred_and_stamps(tmp_path):
+    f = tmp_path / "x.clf"
+    write_carmen(f)
+    ds = load_dataset(f)
+    assert len(ds.require("scan")) == 20
+    odo = ds.require("odometry")
+    assert odo.stamps[0] == 1000_100_000_000  # the ODOM lines' ipc stamps, exactly
+    scan = ds.require("scan").scan(0)
+    assert scan.angle_min == pytest.approx(-np.pi / 2)
+    assert scan.angle_increment == pytest.approx(np.pi / 180)
+    static = ds.info["static_transforms"] if "static_transforms" in ds.info else None
+    reader = open_log(f)
+    (mount,) = next(r for t, _, r in reader.messages() if t == "/tf_static")
+    assert mount.translation[0] == pytest.approx(0.1)
+
+
+def test_carmen_odometry_from_laser_lines_and_untimed_lines(tmp_path):
+    f = tmp_path / "x.log"
+    write_carmen(f, with_odom=False, timed=False)
+    reader = open_log(f)
+    assert any("without timestamps" in str(x) for x in reader.findings)
+    ds = load_dataset(f)
+    odo = ds.require("odometry")
+    assert len(odo) == 20
+    assert np.allclose(np.diff(odo.stamps), 1e8)  # nominal 10 Hz
+    assert odo["position"][5, 0] == pytest.approx(0.25)
+
+
+def test_carmen_bz2_and_gz(tmp_path):
+    import bz2
+    import gzip
+
+    f = tmp_path / "x.clf"
+    write_carmen(f)
+    (tmp_path / "x.clf.bz2").write_bytes(bz2.compress(f.read_bytes()))
+    (tmp_path / "x.clf.gz").write_bytes(gzip.compress(f.read_bytes()))
+    for name in ("x.clf.bz2", "x.clf.gz"):
+        assert len(load_dataset(tmp_path / name).require("scan")) == 20
+
+
+def test_carmen_malformed_line(tmp_path):
+    f = tmp_path / "x.clf"
+    write_carmen(f, n=5)
+    with open(f, "a") as fh:
+        fh.write("FLASER 180 1.0 2.0\n")
+    reader = open_log(f)
+    assert any("malformed line" in str(x) for x in reader.findings)
+    assert reader.topics()["/scan"].count == 5
