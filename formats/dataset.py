@@ -11,6 +11,8 @@ import atexit
 import logging
 import re
 import shutil
+import struct
+import zlib
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +51,7 @@ class _ColumnWriter:
         self._fixed = COLUMNS[kind]
         self._files: dict[str, Any] = {}
         self._ragged_dtype: dict[str, np.dtype] = {}
-        for name in ("stamps", "log_stamps", "digest", *self._fixed, *(
+        for name in ("stamps", "log_stamps", "digest", "seq", *self._fixed, *(
                 f"{r}.len" for r in RAGGED.get(kind, ()))):
             self._files[name] = open(self._part(name), "wb")
         for r in RAGGED.get(kind, ()):
@@ -58,12 +60,43 @@ class _ColumnWriter:
     def _part(self, name: str) -> Path:
         return self.folder / f".{self.prefix}.{name}.part"
 
+    def _frames(self, frame: str | None, child: str, n: int) -> None:
+        if frame is not None:
+            if self.frame_id is None:
+                self.frame_id = frame
+                self.child_frame_id = child
+            elif frame != self.frame_id:
+                self.frame_changes += n
+
+    def append_batch(self, stamps: np.ndarray, log_ns: np.ndarray, digests: np.ndarray,
+                     seq: np.ndarray, fixed: dict[str, np.ndarray],
+                     ragged: dict[str, np.ndarray], frame: str | None, child: str = "") -> None:
+        """Append B rows at once (ragged columns as (B, n) arrays)."""
+        f = self._files
+        f["stamps"].write(np.ascontiguousarray(stamps, np.int64).tobytes())
+        f["log_stamps"].write(np.ascontiguousarray(log_ns, np.int64).tobytes())
+        f["digest"].write(np.ascontiguousarray(digests, np.int64).tobytes())
+        f["seq"].write(np.ascontiguousarray(seq, np.int64).tobytes())
+        b = len(stamps)
+        for name, (dt, shape) in self._fixed.items():
+            f[name].write(np.ascontiguousarray(fixed[name], dtype=dt).reshape(
+                b, *shape).tobytes())
+        for r in RAGGED.get(self.kind, ()):
+            arr = np.ascontiguousarray(ragged[r])
+            dt = self._ragged_dtype.setdefault(r, arr.dtype)
+            f[r].write(arr.astype(dt, copy=False).tobytes())
+            f[f"{r}.len"].write(np.full(b, arr.shape[1] if arr.ndim > 1 else 0,
+                                        np.int64).tobytes())
+        self._frames(frame, child, b)
+        self.n += b
+
     def append(self, stamp: int, log_ns: int, row: dict[str, Any], frame: str | None,
-               child: str = "") -> None:
+               child: str = "", seq: int | None = None) -> None:
         f = self._files
         f["stamps"].write(np.int64(stamp).tobytes())
         f["log_stamps"].write(np.int64(log_ns).tobytes())
         f["digest"].write(np.int64(row["_digest"]).tobytes())
+        f["seq"].write(np.int64(self.n if seq is None else seq).tobytes())
         for name, (dt, shape) in self._fixed.items():
             f[name].write(np.asarray(row[name], dtype=dt).reshape(shape).tobytes())
         for r in RAGGED.get(self.kind, ()):
@@ -76,12 +109,7 @@ class _ColumnWriter:
                     raise FormatError(f"{self.prefix}: {r} changes type from {dt} to {arr.dtype}")
             f[r].write(arr.tobytes())
             f[f"{r}.len"].write(np.int64(arr.shape[0]).tobytes())
-        if frame is not None:
-            if self.frame_id is None:
-                self.frame_id = frame
-                self.child_frame_id = child
-            elif frame != self.frame_id:
-                self.frame_changes += 1
+        self._frames(frame, child, 1)
         self.n += 1
 
     def finish(self, gap_ns: int) -> tuple[dict[str, str], dict[str, Any]]:
@@ -90,22 +118,17 @@ class _ColumnWriter:
             fh.close()
         stamps = np.fromfile(self._part("stamps"), np.int64)
         digest = np.fromfile(self._part("digest"), np.int64)
-        cleanup = clean_stamps(stamps, digest, gap_ns)
+        seq = np.fromfile(self._part("seq"), np.int64)
+        # ties and backward jumps in file order, whatever order batches were written in
+        cleanup = clean_stamps(stamps, digest, gap_ns, seq)
         order = cleanup.order
         identity = order.size == stamps.size and bool(np.all(order == np.arange(order.size)))
         files: dict[str, str] = {}
 
         def save_fixed(name: str, dt: str, shape: tuple[int, ...]) -> None:
-            src = np.memmap(self._part(name), dtype=dt, mode="r", shape=(self.n, *shape)) \
-                if self.n else np.zeros((0, *shape), dt)
             out = f"{self.prefix}.{name}.npy"
-            dst = np.lib.format.open_memmap(self.folder / out, mode="w+", dtype=dt,
-                                            shape=(order.size, *shape))
-            for i in range(0, order.size, BLOCK):
-                j = min(i + BLOCK, order.size)
-                dst[i:j] = src[i:j] if identity else src[order[i:j]]
-            dst.flush()
-            del dst, src
+            _gather(self._part(name), np.dtype(dt), shape, order, identity,
+                    self.folder / out)
             files[name] = out
 
         save_fixed("stamps", "i8", ())
@@ -114,31 +137,13 @@ class _ColumnWriter:
             save_fixed(name, dt, shape)
         for r in RAGGED.get(self.kind, ()):
             lens = np.fromfile(self._part(f"{r}.len"), np.int64)
-            src_off = np.concatenate([[0], np.cumsum(lens)])
+            src_off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
             new_lens = lens[order]
             offsets = np.concatenate([[0], np.cumsum(new_lens)]).astype(np.int64)
             dt = self._ragged_dtype.get(r, np.dtype("f4"))
-            total = int(src_off[-1])
-            src = np.memmap(self._part(r), dtype=dt, mode="r", shape=(total,)) if total else \
-                np.zeros(0, dt)
             out = f"{self.prefix}.{r}.npy"
-            dst = np.lib.format.open_memmap(self.folder / out, mode="w+", dtype=dt,
-                                            shape=(int(offsets[-1]),))
-            if identity:
-                for i in range(0, total, BLOCK * 16):
-                    dst[i:i + BLOCK * 16] = src[i:i + BLOCK * 16]
-            else:
-                for i in range(0, order.size, 4096):
-                    idx = order[i:i + 4096]
-                    starts, ln = src_off[idx], lens[idx]
-                    if ln.sum() == 0:
-                        continue
-                    # element positions of the chosen records, without a loop per record
-                    rep = np.repeat(starts - np.concatenate([[0], np.cumsum(ln)[:-1]]), ln)
-                    pos = rep + np.arange(int(ln.sum()))
-                    dst[offsets[i]:offsets[i] + pos.size] = src[pos]
-            dst.flush()
-            del dst, src
+            _gather_ragged(self._part(r), dt, src_off, order, identity, self.folder / out,
+                           int(offsets[-1]))
             files[r] = out
             if "offsets" not in files:
                 np.save(self.folder / f"{self.prefix}.offsets.npy", offsets)
@@ -155,6 +160,59 @@ class _ColumnWriter:
             fh.close()
 
 
+def _npy_writer(path: Path, dtype: np.dtype, shape: tuple[int, ...]) -> Any:
+    """An open file positioned after a .npy header for an array of ``shape``."""
+    fh = open(path, "wb")
+    np.lib.format.write_array_header_1_0(
+        fh, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+             "shape": shape})
+    return fh
+
+
+def _read_rows(src: Path, dtype: np.dtype, row: int, start: int, stop: int) -> np.ndarray:
+    """Rows [start, stop) of a raw part file, read (not mapped: RSS stays bounded)."""
+    item = dtype.itemsize * row
+    with open(src, "rb") as fh:
+        fh.seek(start * item)
+        return np.fromfile(fh, dtype=dtype, count=(stop - start) * row)
+
+
+def _gather(src: Path, dtype: np.dtype, shape: tuple[int, ...], order: np.ndarray,
+            identity: bool, dst: Path) -> None:
+    """Write src's rows in ``order`` as a .npy, block by block."""
+    row = int(np.prod(shape)) if shape else 1
+    with _npy_writer(dst, dtype, (order.size, *shape)) as out:
+        for i in range(0, order.size, BLOCK):
+            idx = order[i:i + BLOCK]
+            if identity:
+                block = _read_rows(src, dtype, row, i, i + idx.size)
+            else:
+                lo, hi = int(idx.min()), int(idx.max()) + 1
+                block = _read_rows(src, dtype, row, lo, hi).reshape(hi - lo, row)[idx - lo]
+            out.write(np.ascontiguousarray(block).tobytes())
+
+
+def _gather_ragged(src: Path, dtype: np.dtype, src_off: np.ndarray, order: np.ndarray,
+                   identity: bool, dst: Path, total: int) -> None:
+    """Write the variable-length records of src in ``order`` as one flat .npy."""
+    with _npy_writer(dst, dtype, (total,)) as out:
+        if identity:
+            step = BLOCK * 16
+            for i in range(0, total, step):
+                out.write(_read_rows(src, dtype, 1, i, min(i + step, total)).tobytes())
+            return
+        for i in range(0, order.size, 4096):
+            idx = order[i:i + 4096]
+            starts, ln = src_off[idx], src_off[idx + 1] - src_off[idx]
+            if ln.sum() == 0:
+                continue
+            lo, hi = int(starts.min()), int((starts + ln).max())
+            chunk = _read_rows(src, dtype, 1, lo, hi)
+            # element positions of the chosen records, without a loop per record
+            rep = np.repeat(starts - lo - np.concatenate([[0], np.cumsum(ln)[:-1]]), ln)
+            out.write(chunk[rep + np.arange(int(ln.sum()))].tobytes())
+
+
 @dataclass
 class IngestResult:
     """What ingest wrote and found."""
@@ -164,17 +222,22 @@ class IngestResult:
 
 
 def ingest_log(path: Path, out: Path, opts: ReadOptions,
-               progress: Callable[[int], None] | None = None) -> IngestResult:
-    """Read the log at ``path`` into the dataset folder ``out`` (which must exist, empty)."""
+               progress: Callable[[int], None] | None = None, fast: bool = True) -> IngestResult:
+    """Read the log at ``path`` into the dataset folder ``out`` (which must exist, empty).
+
+    ``fast=False`` decodes every message with rosbags (the reference the fast path is
+    tested against).
+    """
     reader = open_log(path, opts)
     try:
-        return _ingest(reader, Path(path), out, opts, progress)
+        return _ingest(reader, Path(path), out, opts, progress, fast=fast)
     finally:
         reader.close()
 
 
 def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
-            progress: Callable[[int], None] | None, all_topics: bool = False) -> IngestResult:
+            progress: Callable[[int], None] | None, all_topics: bool = False,
+            fast: bool = True) -> IngestResult:
     cfg = opts.ingest
     topics: dict[str, TopicInfo] = reader.topics()
     selected, kinds = select_topics({t: (i.msgtype, i.count) for t, i in topics.items()},
@@ -186,29 +249,22 @@ def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
     frames: dict[str, int] = {}
     names: dict[str, str] = {}
     read_topics = list(topics) if all_topics else [t for t in topics if t in kinds]
-    counted = 0
+    def writer_for(topic: str) -> _ColumnWriter:
+        w = writers.get(topic)
+        if w is None:
+            prefix = _safe(topic)
+            while prefix in names.values() or prefix == "tf":
+                prefix += "_"
+            names[topic] = prefix
+            w = writers[topic] = _ColumnWriter(out, prefix, kinds[topic])
+        return w
+
     try:
-        for topic, log_ns, rec in reader.messages(read_topics):
-            counted += 1
-            if progress is not None and counted % 1000 == 0:
-                progress(1000)
-            if isinstance(rec, list):
-                for t in rec:
-                    tf_writer.append(t.stamp_ns, log_ns, record_row("tf", t, frames), None)
-                continue
-            kind = kinds.get(topic)
-            if kind is None:
-                continue
-            w = writers.get(topic)
-            if w is None:
-                prefix = _safe(topic)
-                while prefix in names.values() or prefix == "tf":
-                    prefix += "_"
-                names[topic] = prefix
-                w = writers[topic] = _ColumnWriter(out, prefix, kind)
-            frame = getattr(rec, "frame_id", None)
-            child = getattr(rec, "child_frame_id", "")
-            w.append(rec.stamp_ns, log_ns, record_row(kind, rec), frame, child)
+        if fast and hasattr(reader, "raw"):
+            _read_batched(reader, read_topics, kinds, writer_for, tf_writer, frames, opts,
+                          progress)
+        else:
+            _read_records(reader, read_topics, kinds, writer_for, tf_writer, frames, progress)
     except BaseException:
         for w in (*writers.values(), tf_writer):
             w.abort()
@@ -223,7 +279,15 @@ def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
                           "child_frame_id": w.child_frame_id, "files": files}
         findings += _cleanup_findings(topic, rep, w)
     tf_files, tf_rep = tf_writer.finish(2**62)
+    frame_list = sorted(frames)
     if tf_rep["records"]:
+        # frame indices in sorted-name order, the same whichever path met them first
+        remap = np.zeros(max(len(frames), 1), np.int32)
+        for name, i in frames.items():
+            remap[i] = frame_list.index(name)
+        for col in ("parent", "child"):
+            arr = np.load(out / tf_files[col])
+            np.save(out / tf_files[col], remap[arr])
         streams["tf"] = {"kind": "tf", "msgtype": "tf2_msgs/msg/TFMessage",
                          "count": tf_rep["kept"], "frame_id": "", "child_frame_id": "",
                          "files": tf_files}
@@ -233,7 +297,6 @@ def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
     for kind, topic in list(selected.items()):
         if topic not in streams:  # e.g. a JointState without the wheel joints
             del selected[kind]
-    frame_list = sorted(frames, key=frames.get)  # type: ignore[arg-type]
     manifest = {
         "format_version": MANIFEST_VERSION,
         "source": {"path": str(path.resolve()), "kind": reader.kind},
@@ -250,6 +313,163 @@ def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
     manifest["findings"] = [str(f) for f in findings]
     (out / "manifest.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
     return IngestResult(manifest, findings)
+
+
+def _read_records(reader: Any, read_topics: list[str], kinds: dict[str, str],
+                  writer_for: Callable[[str], _ColumnWriter], tf_writer: _ColumnWriter,
+                  frames: dict[str, int], progress: Callable[[int], None] | None) -> None:
+    """Generic path: one record at a time (CARMEN logs, datasets)."""
+    counted = 0
+    for topic, log_ns, rec in reader.messages(read_topics):
+        counted += 1
+        if progress is not None and counted % 1000 == 0:
+            progress(1000)
+        if isinstance(rec, list):
+            for t in rec:
+                tf_writer.append(t.stamp_ns, log_ns, record_row("tf", t, frames), None)
+            continue
+        if topic not in kinds:
+            continue
+        writer_for(topic).append(rec.stamp_ns, log_ns, record_row(kinds[topic], rec),
+                                 getattr(rec, "frame_id", None), getattr(rec, "child_frame_id", ""))
+
+
+class _Pending:
+    __slots__ = ("msgtype", "key", "payloads", "log_ns", "seq", "nbytes")
+
+    def __init__(self, msgtype: str, key: Any):
+        self.msgtype, self.key = msgtype, key
+        self.payloads: list[bytes] = []
+        self.log_ns: list[int] = []
+        self.seq: list[int] = []  # file-order index of each message in the whole log
+        self.nbytes = 0
+
+
+def _read_batched(reader: Any, read_topics: list[str], kinds: dict[str, str],
+                  writer_for: Callable[[str], _ColumnWriter], tf_writer: _ColumnWriter,
+                  frames: dict[str, int], opts: ReadOptions,
+                  progress: Callable[[int], None] | None) -> None:
+    """Fast path for ROS logs: raw payloads gathered per topic, decoded a batch at a time
+    through structured dtypes (cdrview); what does not fit goes through rosbags."""
+    from .cdrview import LayoutError, NotHot, columns_of, layout_of, view_batch
+    from .rosmsg import convert
+
+    use_log = opts.ingest.time_source == "log"
+    joints = (opts.robot.left_wheel_joint, opts.robot.right_wheel_joint)
+    pending: dict[str, _Pending] = {}
+    layouts: dict[tuple[str, int, int], Any] = {}
+
+    def slow(topic: str, p: _Pending, idx: list[int]) -> None:
+        kind = kinds[topic]
+        for i in idx:
+            data, log_ns = p.payloads[i], p.log_ns[i]
+            seq = p.seq[i]
+            try:
+                msg = reader.deserialize(p.key, p.msgtype, data)
+                rec = convert(p.msgtype, msg, log_ns, use_log, static=topic == "/tf_static",
+                              left_joint=joints[0], right_joint=joints[1])
+            except Exception as err:
+                reader.reject(topic, p.msgtype, log_ns, err)
+                continue
+            if rec is None:
+                continue
+            digest = zlib.crc32(data)
+            if isinstance(rec, list):
+                for j, t in enumerate(rec):
+                    row = record_row("tf", t, frames)
+                    row["_digest"] = digest * 64 + j
+                    tf_writer.append(t.stamp_ns, log_ns, row, None, seq=seq * 64 + j)
+                continue
+            row = record_row(kind, rec)
+            row["_digest"] = digest
+            writer_for(topic).append(rec.stamp_ns, log_ns, row, getattr(rec, "frame_id", None),
+                                     getattr(rec, "child_frame_id", ""), seq=seq)
+
+    def flush(topic: str) -> None:
+        p = pending[topic]
+        if not p.payloads:
+            return
+        kind = kinds[topic]
+        ts, cdr = reader.codec(p.key)
+        payloads = p.payloads
+        lens = np.fromiter(map(len, payloads), np.int64, len(payloads))
+        log_all = np.array(p.log_ns, np.int64)
+        seq_all = np.array(p.seq, np.int64)
+        for length in np.unique(lens):
+            idx = np.nonzero(lens == length)[0]
+            lk = (topic, id(p.key) if p.key is not None else 0, int(length))
+            lay = layouts.get(lk, False)
+            if lay is False:
+                try:
+                    lay = layout_of(ts, p.msgtype, payloads[idx[0]], cdr)
+                except (LayoutError, KeyError, struct.error):
+                    lay = None
+                layouts[lk] = lay
+            if lay is None:
+                slow(topic, p, idx.tolist())
+                continue
+            group = payloads if idx.size == len(payloads) else [payloads[i] for i in idx]
+            rows, ok = view_batch(lay, group)
+            good, bad = idx[ok], idx[~ok]
+            if good.size:
+                sel = rows if bad.size == 0 else rows[ok]
+                log_arr = log_all[good]
+                try:
+                    cols = columns_of(p.msgtype, kind, lay, sel, log_arr, use_log, joints)
+                except NotHot:
+                    bad, good = idx, idx[:0]
+            if good.size:
+                good_payloads = group if bad.size == 0 else [payloads[i] for i in good]
+                digests = np.fromiter(map(zlib.crc32, good_payloads), np.int64, good.size)
+                if kind == "tf":
+                    k = len(cols.tf_pairs)
+                    if k:
+                        par = np.array([frames.setdefault(a, len(frames))
+                                        for a, _ in cols.tf_pairs], np.int32)
+                        chi = np.array([frames.setdefault(b, len(frames))
+                                        for _, b in cols.tf_pairs], np.int32)
+                        n = good.size
+                        fixed = {**cols.fixed, "parent": np.tile(par, n),
+                                 "child": np.tile(chi, n),
+                                 "static": np.full(n * k, topic == "/tf_static")}
+                        # a message's transforms differ by slot, not only by payload
+                        slot = np.tile(np.arange(k, dtype=np.int64), n)
+                        seq = np.repeat(seq_all[good], k) * 64 + slot
+                        tf_writer.append_batch(cols.stamps, np.repeat(log_arr, k),
+                                               np.repeat(digests, k) * 64 + slot, seq, fixed,
+                                               {}, None)
+                else:
+                    writer_for(topic).append_batch(
+                        cols.stamps, log_arr, digests, seq_all[good], cols.fixed,
+                        cols.ragged, cols.frame_id, cols.child_frame_id)
+            if bad.size:
+                slow(topic, p, bad.tolist())
+        pending[topic] = _Pending(p.msgtype, p.key)
+
+    counted = 0
+    progress_done = [0]
+    for topic, msgtype, log_ns, data, key in reader.raw(read_topics):
+        p = pending.get(topic)
+        if p is None or p.key is not key:
+            if topic not in kinds:
+                reader.skipped[topic] = reader.skipped.get(topic, 0) + 1
+                reader.note_log_time(topic, log_ns)
+                continue
+            if p is not None:
+                flush(topic)
+            p = pending[topic] = _Pending(msgtype, key)
+        p.payloads.append(data)
+        p.log_ns.append(log_ns)
+        p.seq.append(counted)
+        counted += 1
+        p.nbytes += len(data)
+        if len(p.payloads) >= 4096 or p.nbytes > 32 << 20:
+            flush(topic)
+            if progress is not None:
+                progress(counted - progress_done[0])
+                progress_done[0] = counted
+    for topic in list(pending):
+        flush(topic)
 
 
 def _skipped(reader: Any, topics: dict[str, TopicInfo], read: list[str]) -> dict[str, int]:

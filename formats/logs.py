@@ -9,7 +9,6 @@ finding. Counts come from the file's summary or index where it has one.
 from __future__ import annotations
 
 import bz2
-import gzip
 import io
 import logging
 import struct
@@ -106,48 +105,65 @@ class _RosReader:
     def topics(self) -> dict[str, TopicInfo]:
         return self._topics()  # type: ignore[attr-defined]
 
-    def _deserialize(self, topic: str, msgtype: str, data: bytes) -> Any:
+    def codec(self, key: Any) -> tuple[Any, bool]:
+        """(typestore, is_cdr) for the raw messages carrying ``key``."""
         raise NotImplementedError
 
+    def deserialize(self, key: Any, msgtype: str, payload: Any) -> Any:
+        """One raw payload as a rosbags message object."""
+        ts, cdr = self.codec(key)
+        return ts.deserialize_cdr(payload, msgtype) if cdr else ts.deserialize_ros1(payload,
+                                                                                     msgtype)
+
+    def raw(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, int, Any, Any]]:
+        """(topic, msgtype, log_ns, payload, key) in file order, not decoded."""
+        return self._raw(set(topics) if topics is not None else None)  # type: ignore
+
+    def note_log_time(self, topic: str, log_ns: int) -> None:
+        """Keep count, first and last log time of a topic (for info's rates)."""
+        st = self.log_stats.get(topic)
+        if st is None:
+            self.log_stats[topic] = [1, log_ns, log_ns]
+        else:
+            st[0] += 1
+            if log_ns < st[1]:
+                st[1] = log_ns
+            if log_ns > st[2]:
+                st[2] = log_ns
+
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
-        wanted = set(topics) if topics is not None else None
         use_log = self.opts.ingest.time_source == "log"
         lj, rj = self.opts.robot.left_wheel_joint, self.opts.robot.right_wheel_joint
-        stats = self.log_stats
-        for topic, msgtype, log_ns, data in self._raw(wanted):  # type: ignore[attr-defined]
-            st = stats.get(topic)
-            if st is None:
-                stats[topic] = [1, log_ns, log_ns]
-            else:
-                st[0] += 1
-                st[1] = min(st[1], log_ns)
-                st[2] = max(st[2], log_ns)
+        for topic, msgtype, log_ns, data, key in self.raw(topics):
+            self.note_log_time(topic, log_ns)
             if msgtype not in STREAM_TYPES:
                 self.skipped[topic] = self.skipped.get(topic, 0) + 1
                 continue
             try:
-                msg = self._deserialize(topic, msgtype, data)
+                msg = self.deserialize(key, msgtype, data)
                 rec = convert(msgtype, msg, log_ns, use_log, static=topic == "/tf_static",
                               left_joint=lj, right_joint=rj)
-            except MissingJoints as err:
-                self.skipped[topic] = self.skipped.get(topic, 0) + 1
-                if topic not in self._bad_reported:
-                    self._bad_reported.add(topic)
-                    self.findings.append(Finding("note", topic, f"{err}: not read as wheel "
-                                                 "encoders (set robot.left_wheel_joint and "
-                                                 "robot.right_wheel_joint)"))
-                continue
-            except Exception as err:  # a lying schema, truncated payload
-                self.undecodable[topic] = self.undecodable.get(topic, 0) + 1
-                if topic not in self._bad_reported:
-                    self._bad_reported.add(topic)
-                    self.findings.append(Finding("warning", topic, f"message at log time "
-                                                 f"{log_ns} cannot be decoded as {msgtype} "
-                                                 f"({type(err).__name__}: {err}); such "
-                                                 "messages are skipped and counted"))
+            except Exception as err:  # a lying schema, truncated payload, missing joints
+                self.reject(topic, msgtype, log_ns, err)
                 continue
             if rec is not None:
                 yield topic, log_ns, rec
+
+    def reject(self, topic: str, msgtype: str, log_ns: int, err: Exception) -> None:
+        """Count a message that cannot become a record, with one finding per topic."""
+        if isinstance(err, MissingJoints):
+            self.skipped[topic] = self.skipped.get(topic, 0) + 1
+            text = (f"{err}: not read as wheel encoders (set robot.left_wheel_joint and "
+                    "robot.right_wheel_joint)")
+            severity = "note"
+        else:
+            self.undecodable[topic] = self.undecodable.get(topic, 0) + 1
+            text = (f"message at log time {log_ns} cannot be decoded as {msgtype} "
+                    f"({type(err).__name__}: {err}); such messages are skipped and counted")
+            severity = "warning"
+        if topic not in self._bad_reported:
+            self._bad_reported.add(topic)
+            self.findings.append(Finding(severity, topic, text))
 
     def close(self) -> None:
         pass
@@ -174,6 +190,7 @@ class McapReader(_RosReader):
         self.expected = expected  # per-topic counts from a metadata.yaml
         self.rebuilt = rebuilt
         self._typestores: dict[str, Any] = {}
+        self._keys: dict[tuple[str, int], tuple[tuple[Any, str], str]] = {}
         self._summaries = []
         self._types: dict[str, str] = {}
         self._enc: dict[str, str] = {}
@@ -213,7 +230,7 @@ class McapReader(_RosReader):
                     info.count = (info.count or 0) + counts.get(cid, 0)
             return out
         # no summary: the only way to know is to read every record once
-        for topic, mt, _, _ in self._raw(None, count_only=True):
+        for topic, mt, *_ in self._raw(None, count_only=True):
             info = out.setdefault(topic, TopicInfo(topic, mt, 0))
             info.count = (info.count or 0) + 1
         return out
@@ -246,24 +263,33 @@ class McapReader(_RosReader):
                     if wanted is not None and channel.topic not in wanted:
                         continue
                     n_read += 1
-                    mt = normalize_msgtype(schema.name) if schema else ""
-                    yield channel.topic, mt, message.log_time, (
-                        b"" if count_only else (schema, channel.message_encoding, message.data))
+                    key, mt = self._key(f, schema, channel)
+                    yield channel.topic, mt, message.log_time, message.data, key
                 if scan.error is not None and not count_only:
                     self._truncated(f, scan, n_read)
                 continue
+            keys = self._keys
+            fs = str(f)
             with open(f, "rb") as fh:
                 reader = make_reader(fh)
                 try:
                     for schema, channel, message in reader.iter_messages(
                             topics=list(wanted) if wanted else None, log_time_order=False):
-                        mt = normalize_msgtype(schema.name) if schema else ""
-                        n_read += 1
-                        yield channel.topic, mt, message.log_time, (
-                            b"" if count_only else (schema, channel.message_encoding,
-                                                    message.data))
+                        km = keys.get((fs, channel.id))
+                        if km is None:
+                            km = self._key(f, schema, channel)
+                        yield channel.topic, km[1], message.log_time, message.data, km[0]
                 except Exception as err:
                     raise FormatError(f"cannot read {f}: {type(err).__name__}: {err}") from err
+
+    def _key(self, f: Path, schema: Any, channel: Any) -> tuple[tuple[Any, str], str]:
+        """(key, msgtype), one key object per channel so batches compare keys by identity."""
+        k = (str(f), channel.id)
+        km = self._keys.get(k)
+        if km is None:
+            mt = normalize_msgtype(schema.name) if schema else ""
+            km = self._keys[k] = ((schema, channel.message_encoding), mt)
+        return km
 
     def _truncated(self, f: Path, scan: "_McapScan", n_read: int) -> None:
         lost = ""
@@ -277,14 +303,11 @@ class McapReader(_RosReader):
         self.findings.append(Finding("warning", None, msg))
         log.warning(msg)
 
-    def _deserialize(self, topic: str, msgtype: str, data: Any) -> Any:
-        schema, enc, payload = data
-        ts = self._typestore_for(schema, enc)
-        if enc == "ros1":
-            return ts.deserialize_ros1(payload, msgtype)
-        if enc != "cdr":
+    def codec(self, key: Any) -> tuple[Any, bool]:
+        schema, enc = key
+        if enc not in ("cdr", "ros1"):
             raise ValueError(f"message encoding {enc!r} is not ROS")
-        return ts.deserialize_cdr(payload, msgtype)
+        return self._typestore_for(schema, enc), enc == "cdr"
 
     def summary_is_missing(self) -> bool:
         return any(s is None for s in self._summaries)
@@ -418,7 +441,7 @@ class Ros1Reader(_RosReader):
                 info = out.setdefault(c.topic, TopicInfo(c.topic, c.msgtype, 0))
                 info.count = (info.count or 0) + c.msgcount
             return out
-        for topic, mt, _, _ in _scan_ros1_chunks(self.path):
+        for topic, mt, *_ in _scan_ros1_chunks(self.path):
             info = out.setdefault(topic, TopicInfo(topic, mt, 0))
             info.count = (info.count or 0) + 1
         return out
@@ -439,17 +462,18 @@ class Ros1Reader(_RosReader):
     def _raw(self, wanted: set[str] | None) -> Iterator[tuple[str, str, int, Any]]:
         if self._reader is not None:
             conns = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
+            keys = {id(c): (c.msgtype, c.msgdef.data if hasattr(c.msgdef, "data") else c.msgdef)
+                    for c in conns}
             for c, ts, raw in self._reader.messages(connections=conns):
-                yield c.topic, c.msgtype, ts, (c.msgtype, c.msgdef.data if hasattr(
-                    c.msgdef, "data") else c.msgdef, raw)
+                yield c.topic, c.msgtype, ts, raw, keys[id(c)]
             return
-        for topic, mt, ts, payload in _scan_ros1_chunks(self.path, with_defs=True):
+        keys2: dict[tuple[str, str], tuple[str, str]] = {}
+        for topic, mt, ts, (_, msgdef, raw) in _scan_ros1_chunks(self.path, with_defs=True):
             if wanted is None or topic in wanted:
-                yield topic, mt, ts, payload
+                yield topic, mt, ts, raw, keys2.setdefault((mt, msgdef), (mt, msgdef))
 
-    def _deserialize(self, topic: str, msgtype: str, data: Any) -> Any:
-        mt, msgdef, raw = data
-        return self._typestore(mt, msgdef).deserialize_ros1(raw, mt)
+    def codec(self, key: Any) -> tuple[Any, bool]:
+        return self._typestore(*key), False
 
     def close(self) -> None:
         if self._reader is not None:
@@ -561,10 +585,10 @@ class Ros2SqliteReader(_RosReader):
                         pass
             self._registered.add(c.msgtype)
         for c, ts, raw in self._reader.messages(connections=conns):
-            yield c.topic, c.msgtype, ts, raw
+            yield c.topic, c.msgtype, ts, raw, None
 
-    def _deserialize(self, topic: str, msgtype: str, data: Any) -> Any:
-        return self._ts.deserialize_cdr(data, msgtype)
+    def codec(self, key: Any) -> tuple[Any, bool]:
+        return self._ts, True
 
     def close(self) -> None:
         self._reader.close()

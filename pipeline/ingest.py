@@ -66,32 +66,37 @@ class StampCleanup:
 
 
 def clean_stamps(stamps_ns: np.ndarray, keys: np.ndarray | None = None,
-                 gap_ns: int = 1_000_000_000) -> StampCleanup:
-    """Stable sort by stamp; drop records equal in stamp and ``keys`` (exact duplicates).
+                 gap_ns: int = 1_000_000_000, seq: np.ndarray | None = None) -> StampCleanup:
+    """Stable sort by stamp (ties in file order ``seq``); drop exact duplicates.
 
-    ``keys`` is an optional per-record hash of the payload: two records are duplicates only
-    when both stamp and payload agree, so bursts of distinct scans at one stamp are kept.
+    ``keys`` is a per-record digest of the payload: two records are duplicates only when
+    both stamp and payload agree (the first in file order is kept), so bursts of distinct
+    scans at one stamp are kept.
     """
     stamps = np.asarray(stamps_ns, dtype=np.int64)
     n = stamps.size
     if n == 0:
         return StampCleanup(np.zeros(0, np.int64), 0, 0, [])
-    out_of_order = int(np.count_nonzero(np.diff(stamps) < 0))
-    if keys is None:
-        order = np.argsort(stamps, kind="stable")
-        dup = np.zeros(n, bool)
-    else:
+    seq = np.arange(n, dtype=np.int64) if seq is None else np.asarray(seq, np.int64)
+    file_order = np.argsort(seq, kind="stable")
+    out_of_order = int(np.count_nonzero(np.diff(stamps[file_order]) < 0))
+    order = np.lexsort((seq, stamps))
+    dup_count = 0
+    if keys is not None:
         k = np.asarray(keys)
-        order = np.lexsort((k, stamps))
-        s, kk = stamps[order], k[order]
+        by_key = np.lexsort((seq, k, stamps))
+        s, kk = stamps[by_key], k[by_key]
         dup = np.zeros(n, bool)
         dup[1:] = (s[1:] == s[:-1]) & (kk[1:] == kk[:-1])
-    order = order[~dup]
+        dup_count = int(dup.sum())
+        if dup_count:
+            is_dup = np.zeros(n, bool)
+            is_dup[by_key[dup]] = True
+            order = order[~is_dup[order]]
     st = stamps[order]
-    d = np.diff(st)
-    idx = np.nonzero(d > gap_ns)[0]
+    idx = np.nonzero(np.diff(st) > gap_ns)[0]
     gaps = [(int(st[i]), int(st[i + 1])) for i in idx]
-    return StampCleanup(order.astype(np.int64), out_of_order, int(dup.sum()), gaps)
+    return StampCleanup(order.astype(np.int64), out_of_order, dup_count, gaps)
 
 
 #: message types accepted for each stream kind

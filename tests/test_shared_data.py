@@ -35,7 +35,7 @@ def test_split_mcap_folder_read_as_one_bag(loctool, shared_data):
     folder = shared_data / "bags/ros2/mcap/reindex_test_bags/multiple_files"
     reader = open_log(folder)
     assert len(reader.files) == 3
-    n = sum(1 for _ in reader._raw(None))
+    n = sum(1 for _ in reader.raw())
     assert n == counts(folder)["/chatter"] == 3177
     r = loctool("info", folder)
     assert r.code == 0 and "metadata rebuilt" in r.out
