@@ -32,7 +32,9 @@ from .logs import Finding, ReadOptions, TopicInfo, open_log
 log = logging.getLogger("loctool")
 
 MANIFEST_VERSION = 1
-BLOCK = 1 << 16
+BLOCK_BYTES = 4 << 20  # rows are copied in blocks of about this size: RSS stays bounded
+BATCH = 1024           # raw messages decoded together, per topic ...
+BATCH_BYTES = 2 << 20  # ... or fewer when they are large (point clouds)
 
 
 def _safe(topic: str) -> str:
@@ -121,8 +123,22 @@ class _ColumnWriter:
         seq = np.fromfile(self._part("seq"), np.int64)
         # ties and backward jumps in file order, whatever order batches were written in
         cleanup = clean_stamps(stamps, digest, gap_ns, seq)
+        del digest, seq
         order = cleanup.order
-        identity = order.size == stamps.size and bool(np.all(order == np.arange(order.size)))
+        identity = order.size == stamps.size and bool(np.all(order[1:] > order[:-1])) and (
+            order.size == 0 or order[-1] == order.size - 1)
+        # validation figures while the stamps are in memory (the finished arrays are not
+        # read again: their pages would count in RSS)
+        stats: dict[str, float] = {}
+        if self.n:
+            log_ns = np.fromfile(self._part("log_stamps"), np.int64)
+            stats["header_log_offset_median_s"] = float(np.median(np.abs(stamps - log_ns))) * 1e-9
+            del log_ns
+            if self.kind == "imu":
+                acc = _read_rows(self._part("linear_acceleration"), np.dtype("f8"), 3, 0,
+                                 min(self.n, 20000)).reshape(-1, 3)
+                stats["imu_acceleration_median"] = float(np.median(np.linalg.norm(acc, axis=1)))
+        del stamps
         files: dict[str, str] = {}
 
         def save_fixed(name: str, dt: str, shape: tuple[int, ...]) -> None:
@@ -150,7 +166,7 @@ class _ColumnWriter:
                 files["offsets"] = f"{self.prefix}.offsets.npy"
         for p in self.folder.glob(f".{self.prefix}.*.part"):
             p.unlink()
-        report = {"records": int(self.n), "kept": int(order.size),
+        report = {"records": int(self.n), "kept": int(order.size), "stats": stats,
                   "out_of_order": cleanup.out_of_order, "duplicates": cleanup.duplicates,
                   "gaps": cleanup.gaps}
         return files, report
@@ -181,15 +197,16 @@ def _gather(src: Path, dtype: np.dtype, shape: tuple[int, ...], order: np.ndarra
             identity: bool, dst: Path) -> None:
     """Write src's rows in ``order`` as a .npy, block by block."""
     row = int(np.prod(shape)) if shape else 1
+    block = max(1, BLOCK_BYTES // (row * dtype.itemsize))
     with _npy_writer(dst, dtype, (order.size, *shape)) as out:
-        for i in range(0, order.size, BLOCK):
-            idx = order[i:i + BLOCK]
+        for i in range(0, order.size, block):
+            idx = order[i:i + block]
             if identity:
-                block = _read_rows(src, dtype, row, i, i + idx.size)
+                    rows = _read_rows(src, dtype, row, i, i + idx.size)
             else:
                 lo, hi = int(idx.min()), int(idx.max()) + 1
-                block = _read_rows(src, dtype, row, lo, hi).reshape(hi - lo, row)[idx - lo]
-            out.write(np.ascontiguousarray(block).tobytes())
+                rows = _read_rows(src, dtype, row, lo, hi).reshape(hi - lo, row)[idx - lo]
+            np.ascontiguousarray(rows).tofile(out)
 
 
 def _gather_ragged(src: Path, dtype: np.dtype, src_off: np.ndarray, order: np.ndarray,
@@ -197,12 +214,13 @@ def _gather_ragged(src: Path, dtype: np.dtype, src_off: np.ndarray, order: np.nd
     """Write the variable-length records of src in ``order`` as one flat .npy."""
     with _npy_writer(dst, dtype, (total,)) as out:
         if identity:
-            step = BLOCK * 16
+            step = max(1, BLOCK_BYTES // dtype.itemsize)
             for i in range(0, total, step):
-                out.write(_read_rows(src, dtype, 1, i, min(i + step, total)).tobytes())
+                _read_rows(src, dtype, 1, i, min(i + step, total)).tofile(out)
             return
-        for i in range(0, order.size, 4096):
-            idx = order[i:i + 4096]
+        per = max(1, int(BLOCK_BYTES // max(1, dtype.itemsize * max(1, total // max(1, order.size)))))
+        for i in range(0, order.size, per):
+            idx = order[i:i + per]
             starts, ln = src_off[idx], src_off[idx + 1] - src_off[idx]
             if ln.sum() == 0:
                 continue
@@ -210,7 +228,7 @@ def _gather_ragged(src: Path, dtype: np.dtype, src_off: np.ndarray, order: np.nd
             chunk = _read_rows(src, dtype, 1, lo, hi)
             # element positions of the chosen records, without a loop per record
             rep = np.repeat(starts - lo - np.concatenate([[0], np.cumsum(ln)[:-1]]), ln)
-            out.write(chunk[rep + np.arange(int(ln.sum()))].tobytes())
+            chunk[rep + np.arange(int(ln.sum()))].tofile(out)
 
 
 @dataclass
@@ -276,7 +294,8 @@ def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
         files, rep = w.finish(gap_ns)
         streams[topic] = {"kind": kinds[topic], "msgtype": topics[topic].msgtype,
                           "count": rep["kept"], "frame_id": w.frame_id or "",
-                          "child_frame_id": w.child_frame_id, "files": files}
+                          "child_frame_id": w.child_frame_id, "files": files,
+                          "stats": rep["stats"]}
         findings += _cleanup_findings(topic, rep, w)
     tf_files, tf_rep = tf_writer.finish(2**62)
     frame_list = sorted(frames)
@@ -463,7 +482,7 @@ def _read_batched(reader: Any, read_topics: list[str], kinds: dict[str, str],
         p.seq.append(counted)
         counted += 1
         p.nbytes += len(data)
-        if len(p.payloads) >= 4096 or p.nbytes > 32 << 20:
+        if len(p.payloads) >= BATCH or p.nbytes > BATCH_BYTES:
             flush(topic)
             if progress is not None:
                 progress(counted - progress_done[0])
@@ -502,21 +521,19 @@ def _cleanup_findings(topic: str, rep: dict[str, Any], w: _ColumnWriter) -> list
 def validate(ds: Dataset, opts: ReadOptions) -> list[Finding]:
     """Findings in the spirit of Cartographer's rosbag_validate."""
     out: list[Finding] = []
+    meta = ds.info.get("streams", {})
     for topic, s in ds.streams.items():
-        if s.kind == "tf" or s.log_stamps is None or len(s) == 0:
-            continue
-        d = np.abs(s.stamps - s.log_stamps) * 1e-9
-        if s.kind != "tf" and np.median(d) > 1.0:
+        st = meta.get(topic, {}).get("stats", {})
+        off = st.get("header_log_offset_median_s")
+        if s.kind != "tf" and off is not None and off > 1.0:
             out.append(Finding("warning", topic, f"header stamps differ from log time by "
-                               f"{np.median(d):.3f} s (median); use ingest.time_source: log if "
+                               f"{off:.3f} s (median); use ingest.time_source: log if "
                                "the headers are wrong"))
-        if s.kind == "imu":
-            g = np.linalg.norm(np.asarray(s["linear_acceleration"]), axis=1)
-            med = float(np.median(g))
-            if not 3.0 <= med <= 30.0:
-                out.append(Finding("warning", topic, f"IMU acceleration magnitude {med:.2f} m/s²"
-                                   " (median) is outside [3, 30]: not in m/s² or gravity "
-                                   "removed?"))
+        g = st.get("imu_acceleration_median")
+        if s.kind == "imu" and g is not None and not 3.0 <= g <= 30.0:
+            out.append(Finding("warning", topic, f"IMU acceleration magnitude {g:.2f} m/s²"
+                               " (median) is outside [3, 30]: not in m/s² or gravity "
+                               "removed?"))
     tf = TfBuffer(ds.streams.get("tf"), ds.frames)
     base = opts.robot.base_frame
     for topic, s in ds.streams.items():

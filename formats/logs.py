@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import bz2
 import io
+import os
 import logging
 import struct
 from dataclasses import dataclass, field
@@ -252,35 +253,24 @@ class McapReader(_RosReader):
         return ts
 
     def _raw(self, wanted: set[str] | None, count_only: bool = False
-             ) -> Iterator[tuple[str, str, int, Any]]:
-        from mcap.reader import make_reader
-
+             ) -> Iterator[tuple[str, str, int, Any, Any]]:
+        # every file is walked record by record: mcap's SeekingReader holds O(messages)
+        # memory, this holds one chunk; a truncated file yields what is intact
         n_read = 0
+        keys = self._keys
         for f, summary in zip(self.files, self._summaries):
-            if summary is None:
-                scan = _McapScan(f)
-                for schema, channel, message in scan.messages():
-                    if wanted is not None and channel.topic not in wanted:
-                        continue
-                    n_read += 1
-                    key, mt = self._key(f, schema, channel)
-                    yield channel.topic, mt, message.log_time, message.data, key
-                if scan.error is not None and not count_only:
-                    self._truncated(f, scan, n_read)
-                continue
-            keys = self._keys
+            scan = _McapScan(f)
             fs = str(f)
-            with open(f, "rb") as fh:
-                reader = make_reader(fh)
-                try:
-                    for schema, channel, message in reader.iter_messages(
-                            topics=list(wanted) if wanted else None, log_time_order=False):
-                        km = keys.get((fs, channel.id))
-                        if km is None:
-                            km = self._key(f, schema, channel)
-                        yield channel.topic, km[1], message.log_time, message.data, km[0]
-                except Exception as err:
-                    raise FormatError(f"cannot read {f}: {type(err).__name__}: {err}") from err
+            for schema, channel, message in scan.messages():
+                if wanted is not None and channel.topic not in wanted:
+                    continue
+                n_read += 1
+                km = keys.get((fs, channel.id))
+                if km is None:
+                    km = self._key(f, schema, channel)
+                yield channel.topic, km[1], message.log_time, message.data, km[0]
+            if scan.error is not None and not count_only:
+                self._truncated(f, scan, n_read)
 
     def _key(self, f: Path, schema: Any, channel: Any) -> tuple[tuple[Any, str], str]:
         """(key, msgtype), one key object per channel so batches compare keys by identity."""
@@ -328,8 +318,6 @@ class _McapScan:
         self.last_log_time: int | None = None
 
     def messages(self) -> Iterator[tuple[Any, Any, Any]]:
-        import mmap
-
         from mcap.records import Channel, Message, Schema
         from mcap.stream_reader import StreamReader
 
@@ -337,9 +325,9 @@ class _McapScan:
         channels: dict[int, Any] = {}
 
         def parse(buf: bytes) -> Iterator[tuple[Any, Any, Any]]:
+            bio = io.BytesIO(buf)
             try:
-                for rec in StreamReader(io.BytesIO(buf), skip_magic=True,
-                                        validate_crcs=False).records:
+                for rec in StreamReader(bio, skip_magic=True, validate_crcs=False).records:
                     if isinstance(rec, Schema):
                         schemas[rec.id] = rec
                     elif isinstance(rec, Channel):
@@ -348,53 +336,51 @@ class _McapScan:
                         ch = channels[rec.channel_id]
                         self.last_log_time = rec.log_time
                         yield schemas.get(ch.schema_id), ch, rec
-            except Exception as err:  # the end of a truncated chunk
-                if self.error is None:
+            except Exception as err:
+                if bio.tell() < len(buf) and self.error is None:  # a truncated chunk's end
                     self.error = f"{type(err).__name__} inside a record"
 
         with open(self.path, "rb") as fh:
-            data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-            try:
-                pos, end = len(MCAP_MAGIC), len(data)
-                while pos + 9 <= end:
-                    op = data[pos]
-                    (ln,) = struct.unpack_from("<Q", data, pos + 1)
-                    body_end = pos + 9 + ln
-                    truncated = body_end > end
-                    if op == 0x02 or op == 0x0F:  # footer, data end: done
+            end = os.fstat(fh.fileno()).st_size
+            pos = len(MCAP_MAGIC)
+            fh.seek(pos)
+            while pos + 9 <= end:
+                head = fh.read(9)
+                op = head[0]
+                (ln,) = struct.unpack_from("<Q", head, 1)
+                body_end = pos + 9 + ln
+                truncated = body_end > end
+                if op == 0x02 or op == 0x0F:  # footer, data end: done
+                    return
+                if op == 0x06:  # chunk: only one chunk is in memory at a time
+                    body = fh.read(min(ln, end - pos - 9))
+                    if len(body) < 32:
+                        self.error = "EndOfFile in a chunk header"
                         return
-                    if op == 0x06:  # chunk
-                        b = pos + 9
-                        if b + 28 > end:
-                            self.error = "EndOfFile in a chunk header"
-                            return
-                        (clen,) = struct.unpack_from("<I", data, b + 28)
-                        comp = bytes(data[b + 32:b + 32 + clen]).decode()
-                        rb = b + 32 + clen + 8
-                        inner = bytes(data[rb:min(body_end, end)])
-                        if comp:
-                            if truncated:
-                                self.error = f"EndOfFile in a {comp} chunk"
-                                return
-                            inner = _decompress(comp, inner)
-                        yield from parse(inner)
-                    elif op in (0x03, 0x04, 0x05):
+                    (clen,) = struct.unpack_from("<I", body, 28)
+                    comp = body[32:32 + clen].decode()
+                    inner = body[32 + clen + 8:]
+                    if comp:
                         if truncated:
-                            self.error = "EndOfFile in a record"
+                            self.error = f"EndOfFile in a {comp} chunk"
                             return
-                        yield from parse(bytes(data[pos:body_end]))
+                        inner = _decompress(comp, inner)
+                    yield from parse(inner)
+                elif op in (0x03, 0x04, 0x05):
+                    body = fh.read(min(ln, end - pos - 9))
                     if truncated:
-                        self.error = self.error or "EndOfFile in a chunk"
-                        self.intact_bytes = pos
+                        self.error = "EndOfFile in a record"
                         return
-                    pos = body_end
-                    self.intact_bytes = pos
-                if pos < end:
-                    self.error = "EndOfFile in a record header"
+                    yield from parse(head + body)
                 else:
-                    self.error = "EndOfFile: no footer"
-            finally:
-                data.close()
+                    fh.seek(min(body_end, end))
+                if truncated:
+                    self.error = self.error or "EndOfFile in a chunk"
+                    self.intact_bytes = pos
+                    return
+                pos = body_end
+                self.intact_bytes = pos
+            self.error = "EndOfFile in a record header" if pos < end else "EndOfFile: no footer"
 
 
 def _decompress(comp: str, buf: bytes) -> bytes:

@@ -78,21 +78,40 @@ def clean_stamps(stamps_ns: np.ndarray, keys: np.ndarray | None = None,
     if n == 0:
         return StampCleanup(np.zeros(0, np.int64), 0, 0, [])
     seq = np.arange(n, dtype=np.int64) if seq is None else np.asarray(seq, np.int64)
-    file_order = np.argsort(seq, kind="stable")
-    out_of_order = int(np.count_nonzero(np.diff(stamps[file_order]) < 0))
-    order = np.lexsort((seq, stamps))
+    file_order = None if np.all(seq[1:] > seq[:-1]) else np.argsort(seq, kind="stable")
+    in_file = stamps if file_order is None else stamps[file_order]
+    steps = np.diff(in_file)
+    out_of_order = int(np.count_nonzero(steps < 0))
     dup_count = 0
-    if keys is not None:
-        k = np.asarray(keys)
-        by_key = np.lexsort((seq, k, stamps))
-        s, kk = stamps[by_key], k[by_key]
-        dup = np.zeros(n, bool)
-        dup[1:] = (s[1:] == s[:-1]) & (kk[1:] == kk[:-1])
-        dup_count = int(dup.sum())
-        if dup_count:
-            is_dup = np.zeros(n, bool)
-            is_dup[by_key[dup]] = True
-            order = order[~is_dup[order]]
+    if out_of_order == 0:
+        # the common case, already in time order: no N-long sort, only equal-stamp runs
+        order = np.arange(n, dtype=np.int64) if file_order is None else file_order
+        tied = np.nonzero(steps == 0)[0]
+        if keys is not None and tied.size:
+            k = np.asarray(keys)[order]
+            cand = np.unique(np.concatenate([tied, tied + 1]))
+            sub = np.lexsort((cand, k[cand], in_file[cand]))
+            c = cand[sub]
+            dup = np.zeros(c.size, bool)
+            dup[1:] = (in_file[c[1:]] == in_file[c[:-1]]) & (k[c[1:]] == k[c[:-1]])
+            dup_count = int(dup.sum())
+            if dup_count:
+                keep = np.ones(n, bool)
+                keep[c[dup]] = False
+                order = order[keep]
+    else:
+        order = np.lexsort((seq, stamps))
+        if keys is not None:
+            k = np.asarray(keys)
+            by_key = np.lexsort((seq, k, stamps))
+            s, kk = stamps[by_key], k[by_key]
+            dup = np.zeros(n, bool)
+            dup[1:] = (s[1:] == s[:-1]) & (kk[1:] == kk[:-1])
+            dup_count = int(dup.sum())
+            if dup_count:
+                is_dup = np.zeros(n, bool)
+                is_dup[by_key[dup]] = True
+                order = order[~is_dup[order]]
     st = stamps[order]
     idx = np.nonzero(np.diff(st) > gap_ns)[0]
     gaps = [(int(st[i]), int(st[i + 1])) for i in idx]

@@ -205,26 +205,37 @@ class TfBuffer:
 
     def __init__(self, stream: Stream | None, frames: tuple[str, ...]):
         self.frames = frames
+        self.stream = stream
         self.static: dict[tuple[str, str], tuple[F64, F64]] = {}
-        self.dynamic: dict[tuple[str, str], tuple[np.ndarray, F64, F64]] = {}
+        self._dynamic: dict[tuple[str, str], tuple[int, int]] = {}
         if stream is None or len(stream) == 0:
             return
-        par, chi = stream["parent"], stream["child"]
-        st = stream["static"]
-        pairs = np.unique(np.stack([par, chi, st.astype(np.int32)], axis=1), axis=0)
-        for p, c, s in pairs:
-            m = (par == p) & (chi == c) & (st == bool(s))
+        par = np.asarray(stream["parent"], np.int64)
+        chi = np.asarray(stream["child"], np.int64)
+        st = np.asarray(stream["static"], np.int64)
+        code = (par * len(frames) + chi) * 2 + st
+        uniq, last = np.unique(code[::-1], return_index=True)
+        last = code.size - 1 - last
+        for u, i in zip(uniq, last):
+            p, c, s = int(u // 2 // len(frames)), int(u // 2 % len(frames)), int(u % 2)
             key = (frames[p], frames[c])
             if s:
-                i = np.nonzero(m)[0][-1]
-                self.static[key] = (stream["translation"][i], stream["rotation"][i])
+                self.static[key] = (np.asarray(stream["translation"][i]),
+                                    np.asarray(stream["rotation"][i]))
             else:
-                self.dynamic[key] = (stream.stamps[m], stream["translation"][m],
-                                     stream["rotation"][m])
+                self._dynamic[key] = (p, c)
+
+    def dynamic(self, parent: str, child: str) -> tuple[np.ndarray, F64, F64]:
+        """(stamps, translations, rotations) of one dynamic edge (sliced on demand)."""
+        p, c = self._dynamic[(parent, child)]
+        s = self.stream
+        assert s is not None
+        m = (s["parent"] == p) & (s["child"] == c) & ~np.asarray(s["static"], bool)
+        return s.stamps[m], np.asarray(s["translation"][m]), np.asarray(s["rotation"][m])
 
     def edges(self) -> list[tuple[str, str]]:
         """All (parent, child) pairs known."""
-        return list(self.static) + list(self.dynamic)
+        return list(self.static) + list(self._dynamic)
 
     def _path(self, target: str, source: str) -> list[tuple[str, str, bool]] | None:
         """Edges from target down to source as (parent, child, forward)."""

@@ -113,6 +113,7 @@ def test_topics_counts_from_summary_match_messages(logs):
         for topic, _, _ in reader.messages():
             got[topic] = got.get(topic, 0) + 1
         assert counts == got, fmt
+        assert reader.findings == [], (fmt, [str(f) for f in reader.findings])  # a clean log
 
 
 def test_sniff_by_content_not_extension(logs, tmp_path):
