@@ -17,8 +17,8 @@ from loctool.pipeline.stages import IngestStage
 from .common import echo, progress, resolve_config, run_folder, stage_options
 
 
-def _opts(cfg: IngestStage) -> ReadOptions:
-    return ReadOptions(ingest=cfg.ingest, robot=cfg.robot)
+def _opts(cfg: IngestStage, ground_truth: Path | None = None) -> ReadOptions:
+    return ReadOptions(ingest=cfg.ingest, robot=cfg.robot, ground_truth=ground_truth)
 
 
 def _total(path: Path, opts: ReadOptions) -> int:
@@ -110,13 +110,17 @@ def info(log_path: Path, as_json: bool, configs, overrides, strict: bool) -> Non
 @click.command()
 @click.argument("log_path", metavar="LOG", type=click.Path(path_type=Path))
 @click.option("--strict", is_flag=True, help="A truncated or partly unreadable log is an error.")
+@click.option("--ground-truth", "ground_truth", type=click.Path(exists=True, dir_okay=False,
+              path_type=Path), help="TUM trajectory file to use as the ground-truth stream.")
 @stage_options
-def ingest(log_path: Path, strict: bool, configs, overrides, out, seed, force) -> None:
+def ingest(log_path: Path, strict: bool, ground_truth: Path | None, configs, overrides, out,
+           seed, force) -> None:
     """Normalise LOG into a dataset folder of memory-mappable .npy streams."""
     cfg = resolve_config(IngestStage, configs, overrides + (("ingest.strict=true",) if strict
                                                              else ()))
-    opts = _opts(cfg)
-    with run_folder(out, "ingest", cfg, inputs=[log_path], seed=seed, force=force) as rf:
+    opts = _opts(cfg, ground_truth)
+    inputs = [log_path] + ([ground_truth] if ground_truth else [])
+    with run_folder(out, "ingest", cfg, inputs=inputs, seed=seed, force=force) as rf:
         total = _total(log_path, opts)
         with progress(total, "ingesting") as bar:
             res = ingest_log(log_path, rf.tmp, opts, bar)

@@ -297,6 +297,24 @@ def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
                           "child_frame_id": w.child_frame_id, "files": files,
                           "stats": rep["stats"]}
         findings += _cleanup_findings(topic, rep, w)
+    if opts.ground_truth is not None:
+        from .trajectory import read_tum
+
+        topic = f"tum:{Path(opts.ground_truth).name}"
+        st, pos, quat = read_tum(Path(opts.ground_truth))
+        kinds[topic] = "ground_truth"
+        w = writer_for(topic)
+        w.append_batch(st, st, np.arange(st.size), np.arange(st.size),
+                       {"position": pos, "orientation": quat,
+                        "covariance": np.full((st.size, 6, 6), np.nan)}, {}, "world")
+        topics[topic] = TopicInfo(topic, "tum", int(st.size))
+        files, rep = w.finish(gap_ns)
+        streams[topic] = {"kind": "ground_truth", "msgtype": "tum", "count": rep["kept"],
+                          "frame_id": "world", "child_frame_id": "", "files": files,
+                          "stats": rep["stats"]}
+        findings += _cleanup_findings(topic, rep, w)
+        selected["ground_truth"] = topic
+        log.info("ground truth from %s", opts.ground_truth)
     tf_files, tf_rep = tf_writer.finish(2**62)
     frame_list = sorted(frames)
     if tf_rep["records"]:

@@ -86,6 +86,7 @@ class ReadOptions:
 
     ingest: IngestConfig = field(default_factory=IngestConfig)
     robot: RobotProfile = field(default_factory=RobotProfile)
+    ground_truth: Path | None = None  # a TUM file that is the ground truth stream
 
 
 class _RosReader:

@@ -186,6 +186,6 @@ def select_topics(topics: dict[str, tuple[str, int | None]], overrides: Topics
             continue
         cands = [t for t, k in kinds.items() if k == kind and t not in selected.values()]
         if cands:
-            selected[kind] = max(cands, key=lambda t: (_has_hint(t, kind), topics[t][1] or 0,
-                                                       [-ord(ch) for ch in t]))
+            selected[kind] = min(cands, key=lambda t: (not _has_hint(t, kind),
+                                                       -(topics[t][1] or 0), t))
     return selected, {t: k for t, k in kinds.items() if k is not None}

@@ -287,3 +287,57 @@ class TfBuffer:
             t = t + r.apply(tt)
             r = r * R
         return t, r.as_quat()
+
+    def lookup(self, target: str, source: str, stamps_ns: np.ndarray,
+               max_gap_ns: int = 500_000_000) -> tuple[F64, F64, NDArray[np.bool_]]:
+        """Pose of ``source`` in ``target`` at each stamp, interpolating dynamic edges.
+
+        Returns (translations (Q, 3), quaternions (Q, 4), valid (Q,)); a stamp outside a
+        dynamic edge's range or across a gap is invalid, never extrapolated.
+        """
+        q = np.asarray(stamps_ns, np.int64)
+        t = np.zeros((q.size, 3))
+        r = Rotation.identity(q.size) if q.size else Rotation.identity(0)
+        valid = np.ones(q.size, bool)
+        if target == source:
+            return t, r.as_quat(), valid
+        path = self._path(target, source)
+        if path is None:
+            raise DataError(f"tf has no path from {target!r} to {source!r}; frames known: "
+                            f"{', '.join(sorted({f for e in self.edges() for f in e}))}")
+        for a, b, fwd in path:
+            key = (a, b) if fwd else (b, a)
+            if key in self.static:
+                tt = np.tile(self.static[key][0], (q.size, 1))
+                R = Rotation.from_quat(np.tile(self.static[key][1], (q.size, 1)))
+            else:
+                st, tr, rot = self.dynamic(*key)
+                assoc = interpolate_poses(st, tr, rot, q, max_gap_ns)
+                valid &= assoc.valid
+                tt, R = assoc.position, Rotation.from_quat(assoc.orientation)
+            if not fwd:
+                R = R.inv()
+                tt = -R.apply(tt)
+            t = t + r.apply(tt)
+            r = r * R
+        return t, r.as_quat(), valid
+
+
+@dataclass(frozen=True)
+class MountChoice:
+    """A sensor's pose in base_link and where it came from."""
+
+    translation: F64
+    rotation: F64
+    source: str  # "tf_static" | "robot profile"
+
+
+def sensor_mount(tf: TfBuffer, base: str, frame: str, profile_xyz: tuple[float, float, float],
+                 profile_quat: F64) -> MountChoice:
+    """/tf_static in the log wins, then the robot profile (the format's default, e.g. a CARMEN
+    laser offset, arrives as /tf_static)."""
+    found = tf.lookup_static(base, frame) if frame else None
+    if found is not None:
+        return MountChoice(found[0], found[1], "tf_static")
+    return MountChoice(np.array(profile_xyz, float), np.asarray(profile_quat, float),
+                       "robot profile")

@@ -374,3 +374,24 @@ def test_carmen_malformed_line(tmp_path):
     reader = open_log(f)
     assert any("malformed line" in str(x) for x in reader.findings)
     assert reader.topics()["/scan"].count == 5
+
+
+def test_ground_truth_from_a_tum_file(loctool, logs, tmp_path):
+    from loctool.formats.trajectory import read_tum, write_tum
+
+    tum = tmp_path / "gt.tum"
+    write_tum(tum, np.array([1_700_000_000_123456789, 1_700_000_001_000000000]),
+              np.array([[1.0, 2, 0], [1.5, 2, 0]]), np.array([[0, 0, 0, 1.0]] * 2))
+    st, pos, q = read_tum(tum)
+    assert st[0] == 1_700_000_000_123456789  # the stamp survives to the nanosecond
+    assert tum.read_text().split("\n")[0].split()[0] == "1700000000.123456789"
+    out = tmp_path / "ds"
+    r = loctool("ingest", logs["mcap"], "-o", out, "--ground-truth", tum)
+    assert r.code == 0, r
+    ds = load_dataset(out)
+    assert ds.selected["ground_truth"] == "tum:gt.tum"
+    np.testing.assert_array_equal(ds.require("ground_truth")["position"], pos)
+    bad = tmp_path / "bad.tum"
+    bad.write_text("1.0 2.0 3.0\n")
+    r = loctool("ingest", logs["mcap"], "-o", tmp_path / "x", "--ground-truth", bad)
+    assert r.code == 1 and "must have 8 entries per row" in r.err
