@@ -9,13 +9,14 @@ import numpy as np
 import yaml
 
 from loctool.formats.logwriter import LOG_NAMES, LogWriter
-from loctool.formats.rosmsg import (imu_msg, joint_state_msg, odometry_msg, pose_stamped_msg,
-                                    scan_msg, tf_msg)
+from loctool.formats.rosmsg import (imu_msg, joint_state_msg, odometry_msg, pointcloud2_msg,
+                                    pose_stamped_msg, scan_msg, tf_msg)
 from loctool.formats.worldio import load_scenario, write_world
-from loctool.pipeline.records import GroundTruth, Imu, Odometry, Scan, WheelEncoders
+from loctool.pipeline.records import GroundTruth, Imu, Odometry, PointCloud, Scan, WheelEncoders
 from loctool.pipeline.schema import to_plain
 from loctool.pipeline.simulate import TrueRobot, sim_records, simulate_run, truth_summary
 from loctool.pipeline.stages import SimulateStage
+from loctool.pipeline.worlds import BUILTIN_SCENARIOS
 
 from .common import echo, log, progress, resolve_config, run_folder, stage_options
 
@@ -27,7 +28,7 @@ from .common import echo, log, progress, resolve_config, run_folder, stage_optio
               help="Log format of each run (ros2: rosbag2 sqlite3; ros2-mcap: rosbag2 mcap).")
 @stage_options
 def simulate(scenario: str, fmt: str, configs, overrides, out, seed, force) -> None:
-    """Simulate SCENARIO (square-path, office, kidnap, or a scenario YAML) into OUT.
+    """Simulate SCENARIO (square-path, office, kidnap, lidar3d, or a scenario YAML) into OUT.
 
     OUT gets world.yaml and run_000/, run_001/, … each with its log and truth.yaml.
     """
@@ -36,7 +37,7 @@ def simulate(scenario: str, fmt: str, configs, overrides, out, seed, force) -> N
     plans = list(sc.runs)
     if cfg.simulate.runs:
         plans = [plans[i % len(plans)] for i in range(cfg.simulate.runs)]
-    inputs = [p for p in [scenario] if scenario not in ("square-path", "office", "kidnap")]
+    inputs = [p for p in [scenario] if scenario not in BUILTIN_SCENARIOS]
     with run_folder(out, "simulate", cfg, inputs=inputs, seed=seed, force=force) as rf:
         write_world(rf.path("world.yaml"), sc.world)
         total_s = 0.0
@@ -60,7 +61,7 @@ def simulate(scenario: str, fmt: str, configs, overrides, out, seed, force) -> N
 
 def _write_log(path, fmt, run, cfg) -> None:
     robot = cfg.robot
-    with LogWriter(path, fmt) as w:
+    with LogWriter(path, fmt, cfg.simulate.compression if fmt == "mcap" else "none") as w:
         ts = w.typestore
         for stamp, topic, rec, static in sim_records(run, cfg.simulate, robot):
             if isinstance(rec, list):
@@ -75,6 +76,8 @@ def _write_log(path, fmt, run, cfg) -> None:
                 msg = imu_msg(ts, rec)
             elif isinstance(rec, GroundTruth):
                 msg = pose_stamped_msg(ts, rec)
+            elif isinstance(rec, PointCloud):
+                msg = pointcloud2_msg(ts, rec)
             else:  # pragma: no cover
                 raise TypeError(type(rec))
             w.write(topic, stamp, msg, latching=static)

@@ -651,6 +651,12 @@ class DatasetReader:
     def close(self) -> None:
         pass
 
+    def __enter__(self) -> "DatasetReader":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
 
 def _record(s: Stream, i: int, frames: tuple[str, ...]) -> Any:
     c, st = s.columns, int(s.stamps[i])

@@ -27,9 +27,10 @@ class LogWriter:
     ``ros2-mcap``: a rosbag2 folder with mcap storage.
     """
 
-    def __init__(self, path: Path, fmt: LogFormat):
+    def __init__(self, path: Path, fmt: LogFormat, compression: str = "none"):
         self.path = Path(path)
         self.fmt = fmt
+        self.compression = compression
         self.ros1 = fmt == "ros1"
         self.typestore = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
         if "tf2_msgs/msg/TFMessage" not in self.typestore.types:  # absent from the noetic store
@@ -75,5 +76,33 @@ class LogWriter:
         if self._tmp is not None:
             if exc[0] is None:
                 (mcap,) = list((self._tmp / "bag").glob("*.mcap"))
-                shutil.move(str(mcap), self.path)
+                if self.compression == "none":
+                    shutil.move(str(mcap), self.path)
+                else:
+                    _repack(mcap, self.path, self.compression)
             shutil.rmtree(self._tmp, ignore_errors=True)
+
+
+def _repack(src: Path, dst: Path, compression: str) -> None:
+    """Rewrite an MCAP with compressed chunks (mcap's own writer), keeping every record."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
+    with open(src, "rb") as fi, open(dst, "wb") as fo:
+        reader = make_reader(fi)
+        header = reader.get_header()
+        w = Writer(fo, compression=comp)
+        w.start(profile=header.profile, library=header.library)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id],
+                    dict(channel.metadata))
+            w.add_message(channels[channel.id], message.log_time, message.data,
+                          message.publish_time, message.sequence)
+        w.finish()

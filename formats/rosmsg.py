@@ -96,6 +96,24 @@ def tf_msg(ts: Any, transforms: Sequence[Transform]) -> Any:
     return ts.types["tf2_msgs/msg/TFMessage"](transforms=items)
 
 
+_NP_TO_PF = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
+
+
+def pointcloud2_msg(ts: Any, r: PointCloud) -> Any:
+    """sensor_msgs/PointCloud2 (unorganised, little-endian) from a structured array."""
+    PF = ts.types["sensor_msgs/msg/PointField"]
+    pts = np.ascontiguousarray(r.points)
+    dt = pts.dtype
+    fields = [PF(name=name, offset=int(dt.fields[name][1]),
+                 datatype=_NP_TO_PF[dt.fields[name][0].str.lstrip("<>|=")], count=1)
+              for name in dt.names]
+    return ts.types["sensor_msgs/msg/PointCloud2"](
+        header=_header(ts, r.stamp_ns, r.frame_id), height=1, width=int(pts.size),
+        fields=fields, is_bigendian=False, point_step=int(dt.itemsize),
+        row_step=int(dt.itemsize * pts.size), data=pts.view(np.uint8).reshape(-1),
+        is_dense=True)
+
+
 def pose_stamped_msg(ts: Any, r: GroundTruth) -> Any:
     """geometry_msgs/PoseStamped."""
     return ts.types["geometry_msgs/msg/PoseStamped"](

@@ -23,6 +23,7 @@ def world_to_dict(world: World) -> dict[str, Any]:
         "segments": [[float(v) for v in s] for s in world.segments],
         "beacons": [{"x": float(b[0]), "y": float(b[1]), "radius": float(b[2])}
                     for b in world.beacons],
+        **({"wall_height": float(world.wall_height)} if world.wall_height > 0 else {}),
     }
 
 
@@ -36,10 +37,10 @@ def world_from_dict(data: Any, source: str) -> World:
     """Parse a world mapping (world.yaml or a scenario's `world:`)."""
     if not isinstance(data, dict) or "segments" not in data:
         raise ConfigError(f"{source}: a world needs a `segments` list of [x0, y0, x1, y1]")
-    unknown = set(data) - {"format_version", "frame_id", "segments", "beacons"}
+    unknown = set(data) - {"format_version", "frame_id", "segments", "beacons", "wall_height"}
     if unknown:
         raise ConfigError(f"unknown key `{sorted(unknown)[0]}` in {source}; valid keys: "
-                          "format_version, frame_id, segments, beacons")
+                          "format_version, frame_id, segments, beacons, wall_height")
     try:
         seg = np.array(data["segments"], dtype=float).reshape(-1, 4)
     except (TypeError, ValueError) as err:
@@ -50,7 +51,8 @@ def world_from_dict(data: Any, source: str) -> World:
             beacons.append([float(b["x"]), float(b["y"]), float(b.get("radius", 0.05))])
         except (TypeError, KeyError, ValueError) as err:
             raise ConfigError(f"`beacons[{i}]` in {source} must be {{x, y, radius}}") from err
-    return World(seg, np.array(beacons, float).reshape(-1, 3), str(data.get("frame_id", "world")))
+    return World(seg, np.array(beacons, float).reshape(-1, 3), str(data.get("frame_id", "world")),
+                 float(data.get("wall_height", 0.0)))
 
 
 def read_world(path: Path) -> World:
@@ -93,4 +95,5 @@ def load_scenario(name_or_path: str) -> Scenario:
             raise ConfigError(f"{where}: controller must be truth or odometry, start 3 values")
     if not runs:
         raise ConfigError(f"scenario file {path} has no runs")
-    return Scenario(path.stem, world, tuple(runs))
+    sensor = "lidar3d" if world.wall_height > 0 else "laser"
+    return Scenario(path.stem, world, tuple(runs), sensor=sensor)

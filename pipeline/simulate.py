@@ -55,6 +55,23 @@ class LaserSim:
 
 
 @dataclass(frozen=True)
+class Lidar3dSim:
+    """The simulated spinning LiDAR (lidar3d scenario): rings x azimuth steps per sweep."""
+
+    rings: int = param(16, "laser rings", min=1, max=128)
+    elevation_min: float = param(-0.2618, "lowest ring's elevation", unit="rad", min=-1.5,
+                                 max=1.5)
+    elevation_max: float = param(0.2618, "highest ring's elevation", unit="rad", min=-1.5,
+                                 max=1.5)
+    azimuth_steps: int = param(360, "columns per sweep", min=8, max=4096)
+    rate_hz: float = param(10.0, "sweep rate", unit="Hz", min=1.0, max=50.0)
+    height: float = param(0.8, "sensor height above the floor", unit="m", min=0.05)
+    range_max: float = param(40.0, "maximum range", unit="m", min=1.0)
+    sigma: float = param(0.02, "Gaussian range noise", unit="m", min=0.0)
+    frame_id: str = param("lidar", "frame id of the LiDAR")
+
+
+@dataclass(frozen=True)
 class ImuSim:
     """The simulated IMU (gyro about z, orientation integrated from it, accelerometer)."""
 
@@ -89,11 +106,14 @@ class SimulateConfig:
                                         max=1000.0)
     start_time_s: float = param(1_700_000_000.0, "stamp of the first message", unit="s",
                                 min=0.0)
+    compression: str = param("none", "chunk compression of MCAP logs (none, zstd, lz4)",
+                             choices=("none", "zstd", "lz4"))
     return_position_noise: float = param(
         0.003, "sigma of the tape measurement of the return position (square path)", unit="m",
         min=0.0)
     errors: TrueErrors = section(TrueErrors, "true systematic and non-systematic errors")
     laser: LaserSim = section(LaserSim, "planar laser")
+    lidar3d: Lidar3dSim = section(Lidar3dSim, "spinning 3D LiDAR (3D worlds)")
     imu: ImuSim = section(ImuSim, "IMU")
     motion: MotionSim = section(MotionSim, "controller limits")
     scan_topic: str = param("/scan", "LaserScan topic")
@@ -101,6 +121,7 @@ class SimulateConfig:
     joint_topic: str = param("/joint_states", "JointState topic")
     imu_topic: str = param("/imu", "Imu topic")
     ground_truth_topic: str = param("/ground_truth", "PoseStamped topic of the true pose")
+    points_topic: str = param("/points", "PointCloud2 topic (3D worlds)")
 
 
 @dataclass(frozen=True)
@@ -140,6 +161,8 @@ class SimRun:
     kidnap_index: Optional[int]     # physics index at which the robot was carried away
     angle_min: float
     angle_increment: float
+    clouds: Optional[list[np.ndarray]] = None  # 3D worlds: one structured cloud per sweep
+    cloud_idx: Optional[NDArray[np.int64]] = None
 
 
 def raycast(world: World, origins: F64, angles: F64, range_max: float) -> tuple[F64, NDArray]:
@@ -330,6 +353,9 @@ def simulate_run(world: World, plan: RunPlan, cfg: SimulateConfig, nominal: Robo
     t_ns = t0 + step_ns * np.arange(n, dtype=np.int64)
     true_pose = np.array(poses)
     true_twist = np.array(twists)
+    clouds, cloud_idx = None, None
+    if world.wall_height > 0:
+        clouds, cloud_idx = _lidar_sweeps(world, true_pose, cfg, rng)
     # laser
     lz = cfg.laser
     scan_every = max(1, int(round(cfg.physics_rate_hz / lz.rate_hz)))
@@ -384,7 +410,64 @@ def simulate_run(world: World, plan: RunPlan, cfg: SimulateConfig, nominal: Robo
         scan_idx=scan_idx, ranges=ranges, intensities=inten,
         imu_idx=imu_idx, gyro=gyro, accel=accel, imu_yaw=imu_yaw,
         kidnap_index=kidnap_index, angle_min=amin, angle_increment=inc,
+        clouds=clouds, cloud_idx=cloud_idx,
     )
+
+
+CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "ring"],
+                        "formats": ["<f4", "<f4", "<f4", "<f4", "<f4", "<u2"],
+                        "offsets": [0, 4, 8, 12, 16, 20], "itemsize": 24})
+
+
+def _lidar_sweeps(world: World, true_pose: F64, cfg: SimulateConfig,
+                  rng: np.random.Generator) -> tuple[list[np.ndarray], NDArray[np.int64]]:
+    """Sweeps of a spinning LiDAR; each column is measured at its own time and pose.
+
+    A 3D ray over vertical walls factors into the 2D ray of its azimuth: horizontal range
+    r_h to the wall, range r_h / cos(e), hit height z0 + r_h tan(e); rays that leave the
+    wall band hit the floor or the ceiling. Points are in the sensor frame of their own
+    instant, with ``t`` the offset from the sweep stamp (what deskewing needs).
+    """
+    lz = cfg.lidar3d
+    dt = 1.0 / cfg.physics_rate_hz
+    every = max(1, int(round(cfg.physics_rate_hz / lz.rate_hz)))
+    n = len(true_pose)
+    idx = np.arange(0, n - every, every, dtype=np.int64)
+    A, Rn = lz.azimuth_steps, lz.rings
+    az = -np.pi + 2 * np.pi * np.arange(A) / A
+    el = np.linspace(lz.elevation_min, lz.elevation_max, Rn)
+    col_t = np.arange(A) / A * (every * dt)          # time of each column in the sweep
+    clouds = []
+    H, z0 = world.wall_height, lz.height
+    for i in idx:
+        # true pose at each column's instant (linear between physics steps; yaw unwrapped)
+        f = i + col_t / dt
+        lo = np.minimum(f.astype(int), n - 2)
+        w = (f - lo)[:, None]
+        a, b = true_pose[lo], true_pose[lo + 1]
+        d = b - a
+        d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+        p = a + w * d
+        rh, _ = raycast(world, p[:, :2], (p[:, 2] + az)[:, None], 1e9)  # one ray per column
+        rh = rh[:, 0][None, :]                          # (1, A) horizontal range to walls
+        ce, se = np.cos(el)[:, None], np.sin(el)[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z_hit = z0 + rh * (se / ce)
+            r = np.where((z_hit >= 0) & (z_hit <= H), rh / ce,
+                         np.where(se < 0, -z0 / se, (H - z0) / se))
+        r = r + lz.sigma * rng.standard_normal(r.shape)
+        ok = np.isfinite(r) & (r > 0.1) & (r < lz.range_max)
+        pts = np.zeros(int(ok.sum()), CLOUD_DTYPE)
+        azg = np.broadcast_to(az[None, :], r.shape)[ok]
+        rr = r[ok]
+        pts["x"] = rr * np.broadcast_to(ce, r.shape)[ok] * np.cos(azg)
+        pts["y"] = rr * np.broadcast_to(ce, r.shape)[ok] * np.sin(azg)
+        pts["z"] = rr * np.broadcast_to(se, r.shape)[ok]
+        pts["intensity"] = 100.0
+        pts["t"] = np.broadcast_to(col_t[None, :], r.shape)[ok]
+        pts["ring"] = np.broadcast_to(np.arange(Rn)[:, None], r.shape)[ok]
+        clouds.append(pts)
+    return clouds, idx
 
 
 def sim_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list[tuple]:
@@ -394,7 +477,7 @@ def sim_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list
     is the pose of ``base_link`` in the world frame.
     """
     from .geometry import rpy_to_quat, yaw_to_quat
-    from .records import GroundTruth, Imu, Odometry, Scan, Transform, WheelEncoders
+    from .records import GroundTruth, Imu, Odometry, PointCloud, Scan, Transform, WheelEncoders
 
     out: list[tuple] = []
     base = nominal.base_frame
@@ -425,8 +508,16 @@ def sim_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list
         out.append((s, cfg.ground_truth_topic, GroundTruth(
             s, "world", np.array([run.true_pose[i, 0], run.true_pose[i, 1], 0.0]), q_true[i]),
             False))
+    if run.clouds is not None and run.cloud_idx is not None:
+        lz3 = cfg.lidar3d
+        out.append((int(t[0]), "/tf_static", [Transform(
+            int(t[0]), base, lz3.frame_id, np.array([0.0, 0.0, lz3.height]),
+            rpy_to_quat(0.0, 0.0, 0.0), static=True)], True))
+        for k, i in enumerate(run.cloud_idx):
+            s = int(t[i])
+            out.append((s, cfg.points_topic, PointCloud(s, lz3.frame_id, run.clouds[k]), False))
     lz = cfg.laser
-    for k, i in enumerate(run.scan_idx):
+    for k, i in enumerate(run.scan_idx if run.clouds is None else []):
         s = int(t[i])
         out.append((s, cfg.scan_topic, Scan(
             s, nominal.laser.frame_id, run.angle_min, run.angle_increment, lz.range_min,

@@ -19,6 +19,7 @@ class World:
     segments: F64
     beacons: F64 = field(default_factory=lambda: np.zeros((0, 3)))
     frame_id: str = "world"
+    wall_height: float = 0.0  # > 0: a 3D world of walls this high, with floor and ceiling
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,7 @@ class Scenario:
     name: str
     world: World
     runs: tuple[RunPlan, ...]
+    sensor: str = "laser"  # "laser": planar LaserScan; "lidar3d": spinning LiDAR PointCloud2
 
 
 def _box(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
@@ -114,4 +116,14 @@ def kidnap() -> Scenario:
     return Scenario("kidnap", w, (run,))
 
 
-BUILTIN_SCENARIOS = {"square-path": square_path, "office": office, "kidnap": kidnap}
+def lidar3d() -> Scenario:
+    """The office floor as a 3D world (walls 3 m high, floor, ceiling) seen by a spinning
+    LiDAR; one and a quarter loops of the ring corridor, so the run closes a loop."""
+    w = office_world()
+    world = World(w.segments, np.zeros((0, 3)), w.frame_id, wall_height=3.0)
+    run = RunPlan((1.5, 1.5, 0.0), _LOOP_CW + ((18.5, 1.5), (18.5, 6.0)), label="loop")
+    return Scenario("lidar3d", world, (run,), sensor="lidar3d")
+
+
+BUILTIN_SCENARIOS = {"square-path": square_path, "office": office, "kidnap": kidnap,
+                     "lidar3d": lidar3d}

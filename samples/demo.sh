@@ -3,13 +3,21 @@
 set -euo pipefail
 LOCTOOL=${1:-loctool}
 OUT=${2:-demo_out}
+SAMPLE=samples/office/run_000/log.mcap
 mkdir -p "$OUT"
-echo "== simulating Borenstein's square path (5 CW + 5 CCW runs) into $OUT/square"
+echo "== loctool info $SAMPLE"
+"$LOCTOOL" info "$SAMPLE"
+echo
+echo "== loctool ingest $SAMPLE -o $OUT/ingest"
+"$LOCTOOL" ingest "$SAMPLE" -o "$OUT/ingest" --force
+echo
+echo "== loctool simulate square-path -o $OUT/square (Borenstein's square, E_d=1.004, E_b=1.012)"
 "$LOCTOOL" simulate square-path -o "$OUT/square" --force \
-  --set simulate.errors.E_d=1.004 --set simulate.errors.E_b=1.012
+  --set simulate.errors.E_d=1.004 --set simulate.errors.E_b=1.012 \
+  --set simulate.laser.beams=32 --set simulate.compression=zstd
 echo
 echo "outputs:"
-echo "  $OUT/square/world.yaml           the world (wall segments)"
-echo "  $OUT/square/run_*/log.mcap       one MCAP log per run (encoders, odometry, scans, IMU, tf, ground truth)"
-echo "  $OUT/square/run_*/truth.yaml     true parameters and return-position errors of each run"
-echo "  $OUT/square/run.yaml             command line, resolved config, inputs, versions"
+echo "  $OUT/ingest/manifest.yaml      streams, counts, frames, static transforms, findings"
+echo "  $OUT/ingest/*.npy              one memory-mappable array per stream column"
+echo "  $OUT/square/run_*/log.mcap     10 square-path runs with ground truth"
+echo "  $OUT/*/run.yaml                command line, resolved config, inputs, versions"

@@ -395,3 +395,37 @@ def test_ground_truth_from_a_tum_file(loctool, logs, tmp_path):
     bad.write_text("1.0 2.0 3.0\n")
     r = loctool("ingest", logs["mcap"], "-o", tmp_path / "x", "--ground-truth", bad)
     assert r.code == 1 and "must have 8 entries per row" in r.err
+
+
+def test_lidar3d_pointclouds_round_trip(tmp_path):
+    """A 3D world gives PointCloud2 sweeps (x y z intensity t ring), and no LaserScan."""
+    from loctool.cli.main import run
+    from loctool.pipeline.simulate import CLOUD_DTYPE
+
+    sc = tmp_path / "box3d.yaml"
+    sc.write_text(yaml.safe_dump({"world": {"segments": [[-3, -3, 6, -3], [6, -3, 6, 3],
+                                                          [6, 3, -3, 3], [-3, 3, -3, -3]],
+                                            "wall_height": 2.5},
+                                  "runs": [{"start": [0, 0, 0], "waypoints": [[1.0, 0]]}]}))
+    out = tmp_path / "sim"
+    assert run(["-q", "simulate", str(sc), "-o", str(out), "--set",
+                "simulate.lidar3d.azimuth_steps=64", "--set", "simulate.lidar3d.rings=8",
+                "--set", "simulate.lidar3d.sigma=0.0"]) == 0
+    ds = load_dataset(out / "run_000" / "log.mcap")
+    assert ds.get("scan") is None
+    pc = ds.require("pointcloud")
+    assert len(pc) > 10
+    pts = np.asarray(pc.ragged("points", 0))
+    assert pts.dtype.names == CLOUD_DTYPE.names
+    # noise-free points lie on the walls, the floor (z = -0.8) or the ceiling (z = 1.7)
+    x, y, z = pts["x"], pts["y"], pts["z"]
+    on_floor = np.isclose(z, -0.8, atol=1e-3)
+    on_ceiling = np.isclose(z, 1.7, atol=1e-3)
+    # (the robot moves < 3 mm during the first sweep: points are in the frame of their instant)
+    on_wall = np.isclose(np.abs(y), 3.0, atol=5e-3) | np.isclose(x, 6.0, atol=5e-3) \
+        | np.isclose(x, -3.0, atol=5e-3)
+    assert np.all(on_floor | on_ceiling | on_wall)
+    assert set(np.unique(pts["ring"])) <= set(range(8))
+    assert 0.0 <= pts["t"].min() and pts["t"].max() < 0.1
+    mount = [m for m in ds.info["static_transforms"] if m["child"] == "lidar"]
+    assert mount and mount[0]["translation"][2] == pytest.approx(0.8)
