@@ -6,8 +6,8 @@ robot:
   wheel_diameter_right: 0.15  # right wheel diameter D_R [m]
   wheelbase: 0.34  # distance b between the wheel contact points [m]
   encoder_ticks_per_rev: 4096  # encoder resolution [ticks/rev]
-  k_r: 0.0001  # non-systematic error constant of the right wheel: var(ds_r) = k_r*|ds_r| [m]
-  k_l: 0.0001  # non-systematic error constant of the left wheel: var(ds_l) = k_l*|ds_l| [m]
+  k_r: 1.0e-05  # non-systematic error constant of the right wheel: var(ds_r) = k_r*|ds_r| [m]
+  k_l: 1.0e-05  # non-systematic error constant of the left wheel: var(ds_l) = k_l*|ds_l| [m]
   left_wheel_joint: wheel_left_joint  # JointState name of the left wheel
   right_wheel_joint: wheel_right_joint  # JointState name of the right wheel
   base_frame: base_link  # frame id of the robot body

@@ -6,6 +6,7 @@ simulate:
   odometry_rate_hz: 50.0  # rate of JointState, Odometry and /tf [Hz]
   ground_truth_rate_hz: 50.0  # rate of /ground_truth [Hz]
   start_time_s: 1700000000.0  # stamp of the first message [s]
+  compression: none  # chunk compression of MCAP logs (none, zstd, lz4)
   return_position_noise: 0.003  # sigma of the tape measurement of the return position (square path) [m]
   errors:  # true systematic and non-systematic errors
     E_d: 1.0  # true wheel-diameter ratio D_R/D_L
@@ -22,6 +23,16 @@ simulate:
     dropout: 0.0  # probability that a beam returns NaN
     wall_intensity: 100.0  # intensity of a wall return
     beacon_intensity: 1000.0  # intensity of a retro-reflective beacon
+  lidar3d:  # spinning 3D LiDAR (3D worlds)
+    rings: 16  # laser rings
+    elevation_min: -0.2618  # lowest ring's elevation [rad]
+    elevation_max: 0.2618  # highest ring's elevation [rad]
+    azimuth_steps: 360  # columns per sweep
+    rate_hz: 10.0  # sweep rate [Hz]
+    height: 0.8  # sensor height above the floor [m]
+    range_max: 40.0  # maximum range [m]
+    sigma: 0.02  # Gaussian range noise [m]
+    frame_id: lidar  # frame id of the LiDAR
   imu:  # IMU
     rate_hz: 100.0  # IMU rate [Hz]
     gyro_noise: 0.002  # gyro white noise per sample [rad/s]
@@ -37,3 +48,4 @@ simulate:
   joint_topic: /joint_states  # JointState topic
   imu_topic: /imu  # Imu topic
   ground_truth_topic: /ground_truth  # PoseStamped topic of the true pose
+  points_topic: /points  # PointCloud2 topic (3D worlds)

@@ -39,9 +39,9 @@ class RobotProfile:
     wheelbase: float = param(0.34, "distance b between the wheel contact points", unit="m",
                              min=0.0, min_exclusive=True)
     encoder_ticks_per_rev: int = param(4096, "encoder resolution", unit="ticks/rev", min=1)
-    k_r: float = param(1e-4, "non-systematic error constant of the right wheel: "
+    k_r: float = param(1e-5, "non-systematic error constant of the right wheel: "
                        "var(ds_r) = k_r*|ds_r|", unit="m", min=0.0)
-    k_l: float = param(1e-4, "non-systematic error constant of the left wheel: "
+    k_l: float = param(1e-5, "non-systematic error constant of the left wheel: "
                        "var(ds_l) = k_l*|ds_l|", unit="m", min=0.0)
     left_wheel_joint: str = param("wheel_left_joint", "JointState name of the left wheel")
     right_wheel_joint: str = param("wheel_right_joint", "JointState name of the right wheel")

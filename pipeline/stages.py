@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .ingest import IngestConfig
+from .odometry import OdometryConfig
 from .robot import RobotProfile
 from .schema import section
 from .simulate import SimulateConfig
@@ -26,10 +27,20 @@ class SimulateStage:
     simulate: SimulateConfig = section(SimulateConfig, "the simulated robot, sensors and errors")
 
 
+@dataclass(frozen=True)
+class OdometryStage:
+    """`loctool odometry`."""
+
+    robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
+    ingest: IngestConfig = section(IngestConfig, "reading logs")
+    odometry: OdometryConfig = section(OdometryConfig, "dead reckoning and its error model")
+
+
 #: stage name -> its root config class
 STAGES: dict[str, type] = {
     "ingest": IngestStage,
     "simulate": SimulateStage,
+    "odometry": OdometryStage,
 }
 
 #: top-level section name -> its class (a file given to `config validate` without --stage)
@@ -37,4 +48,5 @@ SECTIONS: dict[str, type] = {
     "robot": RobotProfile,
     "ingest": IngestConfig,
     "simulate": SimulateConfig,
+    "odometry": OdometryConfig,
 }

@@ -145,7 +145,9 @@ class Dataset:
         """The selected stream of a kind, or a DataError listing what the log has."""
         s = self.get(kind)
         if s is None:
-            have = ", ".join(f"{t} ({st.msgtype})" for t, st in self.streams.items()) or "none"
+            topics = self.info.get("topics") or {t: {"msgtype": st.msgtype}
+                                                 for t, st in self.streams.items()}
+            have = ", ".join(f"{t} ({v['msgtype']})" for t, v in topics.items()) or "none"
             raise DataError(f"{self.source} has no {kind} stream{what}; its topics: {have}; "
                             f"set ingest.topics.{kind} to choose one")
         return s
@@ -220,8 +222,8 @@ class TfBuffer:
             p, c, s = int(u // 2 // len(frames)), int(u // 2 % len(frames)), int(u % 2)
             key = (frames[p], frames[c])
             if s:
-                self.static[key] = (np.asarray(stream["translation"][i]),
-                                    np.asarray(stream["rotation"][i]))
+                self.static[key] = (np.array(stream["translation"][i], float),
+                                    np.array(stream["rotation"][i], float))
             else:
                 self._dynamic[key] = (p, c)
 

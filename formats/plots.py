@@ -1,0 +1,53 @@
+"""Figures people look at instead of reading numbers (matplotlib, written as PNG)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def ellipse_xy(mean: np.ndarray, cov: np.ndarray, sigma: float = 3.0, n: int = 64) -> np.ndarray:
+    """Points of the sigma-ellipse of a 2D Gaussian (for drawing)."""
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    w = np.sqrt(np.maximum(w, 0.0))
+    t = np.linspace(0, 2 * np.pi, n)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    return (v @ (sigma * w[:, None] * circle)).T + mean
+
+
+def plot_trajectory(path: Path, est_xy: np.ndarray, covs: np.ndarray | None,
+                    truth_xy: np.ndarray | None, every_m: float, title: str,
+                    label: str = "odometry") -> None:
+    """Trajectory against ground truth, with 3σ ellipses at regular distances."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 6), dpi=110)
+    if truth_xy is not None:
+        ax.plot(truth_xy[:, 0], truth_xy[:, 1], "k-", lw=1.2, label="ground truth")
+    ax.plot(est_xy[:, 0], est_xy[:, 1], "-", color="tab:blue", lw=1.2, label=label)
+    if covs is not None and len(est_xy) > 1:
+        dist = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(est_xy, axis=0), axis=1))])
+        marks = np.searchsorted(dist, np.arange(every_m, dist[-1] + 1e-9, every_m))
+        marks = marks[marks < len(est_xy)]
+        for i in marks:
+            e = ellipse_xy(est_xy[i], covs[i, :2, :2])
+            ax.plot(e[:, 0], e[:, 1], "-", color="tab:red", lw=0.8, alpha=0.8)
+        ax.plot([], [], "-", color="tab:red", lw=0.8, label=f"3σ every {every_m:g} m")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

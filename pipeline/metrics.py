@@ -1,0 +1,108 @@
+"""Metric definitions shared by every stage (the evaluation issue extends this module).
+
+- ``ate_rmse_m``: RMSE of the position error after time association, no alignment.
+- ``ate_aligned_rmse_m``: the same after an SE(2)/SE(3) Umeyama alignment.
+- NEES/NIS consistency as Bar-Shalom judges it: the mean over N independent runs of the
+  normalised error at each time, inside [chi2_{nN}(0.025)/N, chi2_{nN}(0.975)/N].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+F64 = NDArray[np.float64]
+
+
+def associate(est_ns: NDArray[np.int64], ref_ns: NDArray[np.int64], max_diff_ns: int,
+              offset_ns: int = 0) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Index pairs (i_est, i_ref) of nearest stamps within ``max_diff_ns`` (searchsorted).
+
+    Each reference stamp is used at most once (the nearest estimate wins).
+    """
+    est = np.asarray(est_ns, np.int64) + offset_ns
+    ref = np.asarray(ref_ns, np.int64)
+    if est.size == 0 or ref.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    j = np.searchsorted(ref, est)
+    lo = np.clip(j - 1, 0, ref.size - 1)
+    hi = np.clip(j, 0, ref.size - 1)
+    pick = np.where(np.abs(ref[lo] - est) <= np.abs(ref[hi] - est), lo, hi)
+    d = np.abs(ref[pick] - est)
+    ok = d <= max_diff_ns
+    i_est = np.nonzero(ok)[0]
+    i_ref = pick[ok]
+    # one estimate per reference stamp: keep the closest
+    order = np.lexsort((d[ok], i_ref))
+    first = np.ones(order.size, bool)
+    first[1:] = i_ref[order][1:] != i_ref[order][:-1]
+    keep = np.sort(order[first])
+    return i_est[keep], i_ref[keep]
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """x_ref ≈ s R x_est + t."""
+
+    rotation: F64
+    translation: F64
+    scale: float = 1.0
+
+    def apply(self, points: F64) -> F64:
+        """Points (N, d) mapped into the reference frame."""
+        return self.scale * points @ self.rotation.T + self.translation
+
+
+def umeyama(est: F64, ref: F64, with_scale: bool = False) -> Alignment:
+    """Least-squares similarity (Umeyama 1991) taking ``est`` (N, d) onto ``ref`` (N, d).
+
+    Eq. numbers are Umeyama's: means (34, 35), covariance (38), SVD, R (40), s (42), t (41).
+    """
+    est = np.asarray(est, float)
+    ref = np.asarray(ref, float)
+    n, d = est.shape
+    mu_e, mu_r = est.mean(axis=0), ref.mean(axis=0)                 # (34), (35)
+    de, dr = est - mu_e, ref - mu_r
+    var_e = (de ** 2).sum() / n                                     # (36)
+    cov = dr.T @ de / n                                             # (38)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(d)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:                    # (39)
+        S[-1, -1] = -1
+    R = U @ S @ Vt                                                  # (40)
+    s = float(np.trace(np.diag(D) @ S) / var_e) if with_scale else 1.0   # (42)
+    t = mu_r - s * R @ mu_e                                         # (41)
+    return Alignment(R, t, s)
+
+
+def rmse(err: F64) -> float:
+    """Root mean square of the norms of (N, d) errors."""
+    e = np.asarray(err, float)
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=-1)))) if e.size else float("nan")
+
+
+def nees(err: F64, cov: F64) -> F64:
+    """eᵀ P⁻¹ e for (N, n) errors and (N, n, n) covariances (solve, never inv)."""
+    e = np.asarray(err, float)
+    return np.einsum("ni,ni->n", e, np.linalg.solve(cov, e[..., None])[..., 0])
+
+
+def chi2_interval(dim: int, runs: int = 1, level: float = 0.95) -> tuple[float, float]:
+    """Two-sided interval of the run-averaged NEES: [chi2_{nN}(a/2)/N, chi2_{nN}(1-a/2)/N]."""
+    a = 1.0 - level
+    return (float(chi2.ppf(a / 2, dim * runs) / runs), float(chi2.ppf(1 - a / 2, dim * runs)
+                                                               / runs))
+
+
+def consistency(nees_runs: F64, dim: int, level: float = 0.95) -> dict[str, float]:
+    """Bar-Shalom's test on (N_runs, T) NEES values: share of times inside the interval."""
+    v = np.atleast_2d(np.asarray(nees_runs, float))
+    runs = v.shape[0]
+    lo, hi = chi2_interval(dim, runs, level)
+    avg = v.mean(axis=0)
+    inside = (avg >= lo) & (avg <= hi)
+    return {"nees_mean": float(avg.mean()), "nees_share_inside": float(inside.mean()),
+            "nees_bound_low": lo, "nees_bound_high": hi, "runs": runs}
