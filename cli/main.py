@@ -45,9 +45,10 @@ def cli(debug: bool, verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import config_cmd, logs_cmd, odometry_cmd, simulate_cmd
+    from . import calibrate_cmd, config_cmd, logs_cmd, odometry_cmd, simulate_cmd
 
     cli.add_command(config_cmd.config)
+    cli.add_command(calibrate_cmd.calibrate)
     for cmd in (logs_cmd.info, logs_cmd.ingest, simulate_cmd.simulate, odometry_cmd.odometry):
         cli.add_command(cmd)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 import types
 import typing
 from pathlib import Path
@@ -97,6 +98,8 @@ def _convert(tp: Any, value: Any, path: str, source: str, meta: Mapping[str, Any
             raise ConfigError(f"{_where(path, source)} must be an integer, got {value!r}")
         return _check_range(value, path, source, meta)
     if tp is float:
+        if isinstance(value, str) and _FLOAT_LITERAL.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e-7 (no dot) as a string
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{_where(path, source)} must be a number, got {value!r}")
         if not math.isfinite(value):
@@ -112,6 +115,9 @@ def _convert(tp: Any, value: Any, path: str, source: str, meta: Mapping[str, Any
             )
         return value
     raise TypeError(f"unsupported config type {tp!r} at {path}")  # a schema bug, not user error
+
+
+_FLOAT_LITERAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
 
 def _check_range(value: float, path: str, source: str, meta: Mapping[str, Any]) -> Any:

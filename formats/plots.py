@@ -51,3 +51,30 @@ def plot_trajectory(path: Path, est_xy: np.ndarray, covs: np.ndarray | None,
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_square_path(path: Path, cw: np.ndarray, ccw: np.ndarray, c_cw: np.ndarray | None,
+                     c_ccw: np.ndarray | None, title: str) -> None:
+    """Return positions of both directions with their centroids (Borenstein's figure)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=110)
+    if len(cw):
+        ax.plot(cw[:, 0] * 1000, cw[:, 1] * 1000, "o", color="tab:blue", mfc="none",
+                label="clockwise runs")
+    if len(ccw):
+        ax.plot(ccw[:, 0] * 1000, ccw[:, 1] * 1000, "s", color="tab:red", mfc="none",
+                label="counter-clockwise runs")
+    for c, col, name in ((c_cw, "tab:blue", "c.g. cw"), (c_ccw, "tab:red", "c.g. ccw")):
+        if c is not None:
+            ax.plot(c[0] * 1000, c[1] * 1000, "x", color=col, ms=12, mew=2, label=name)
+    ax.axhline(0, color="k", lw=0.5)
+    ax.axvline(0, color="k", lw=0.5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x error (absolute − odometric) [mm]")
+    ax.set_ylabel("y error [mm]")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .calibration import CalibrateConfig
 from .ingest import IngestConfig
 from .odometry import OdometryConfig
 from .robot import RobotProfile
@@ -36,11 +37,21 @@ class OdometryStage:
     odometry: OdometryConfig = section(OdometryConfig, "dead reckoning and its error model")
 
 
+@dataclass(frozen=True)
+class CalibrateStage:
+    """`loctool calibrate square-path|odometry`."""
+
+    robot: RobotProfile = section(RobotProfile, "nominal robot profile being calibrated")
+    ingest: IngestConfig = section(IngestConfig, "reading logs")
+    calibrate: CalibrateConfig = section(CalibrateConfig, "calibration settings")
+
+
 #: stage name -> its root config class
 STAGES: dict[str, type] = {
     "ingest": IngestStage,
     "simulate": SimulateStage,
     "odometry": OdometryStage,
+    "calibrate": CalibrateStage,
 }
 
 #: top-level section name -> its class (a file given to `config validate` without --stage)
@@ -49,4 +60,5 @@ SECTIONS: dict[str, type] = {
     "ingest": IngestConfig,
     "simulate": SimulateConfig,
     "odometry": OdometryConfig,
+    "calibrate": CalibrateConfig,
 }

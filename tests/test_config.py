@@ -111,3 +111,12 @@ def test_shipped_config_files_equal_the_defaults(name):
 def test_configs_ship_as_package_data():
     from importlib.resources import files
     assert files("loctool.configs").joinpath("robot.yaml").is_file()
+
+
+def test_exponent_without_dot_is_a_number(tmp_path):
+    """YAML 1.1 reads 1e-7 as a string; a float key takes it as the number it means."""
+    f = write(tmp_path, "k.yaml", "robot:\n  k_r: 1e-7\n")
+    cfg = load_config(SimulateStage, [f], ["simulate.errors.k_l=2e-7"])
+    assert cfg.robot.k_r == 1e-7 and cfg.simulate.errors.k_l == 2e-7
+    with pytest.raises(ConfigError, match="must be a number"):
+        load_config(SimulateStage, [], ["simulate.errors.k_l=1e-7x"])

@@ -1,0 +1,140 @@
+"""UMBmark and least-squares odometry calibration, checked with the simulator."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from loctool.pipeline.calibration import (CalibrationRun, calibrate_odometry, square_return,
+                                          umbmark)
+from loctool.pipeline.errors import DataError
+from loctool.pipeline.robot import RobotProfile
+from loctool.pipeline.simulate import LaserSim, SimulateConfig, TrueErrors, TrueRobot, simulate_run
+from loctool.pipeline.worlds import RunPlan, office_world
+
+E_D, E_B = 1.004, 1.012
+SQUARE = ["--set", f"simulate.errors.E_d={E_D}", "--set", "simulate.errors.k_r=1e-7",
+          "--set", "simulate.errors.k_l=1e-7", "--set", "simulate.laser.beams=4",
+          "--set", "simulate.imu.rate_hz=10"]
+
+
+def test_first_order_formulas_match_the_geometry():
+    """The issue's formulas invert the square's exact geometry to first order (sign check)."""
+    L, a, b = 4.0, 0.002, -0.001
+    cw, ccw = square_return(a, b, L, -1), square_return(a, b, L, 1)
+    ax, bx = (cw[0] + ccw[0]) / (-4 * L), (cw[0] - ccw[0]) / (-4 * L)
+    ay, by = (cw[1] - ccw[1]) / (-4 * L), (cw[1] + ccw[1]) / (-4 * L)
+    for v, want in ((ax, a), (ay, a), (bx, b), (by, b)):
+        assert v == pytest.approx(want, rel=0.05)
+
+
+def test_umbmark_needs_both_directions():
+    with pytest.raises(DataError, match="cannot separate"):
+        umbmark(4.0, 0.34, 0.15, np.zeros((0, 2)), np.ones((3, 2)))
+
+
+def _errors(folder):
+    cw, ccw = [], []
+    for t in sorted(folder.glob("run_*/truth.yaml")):
+        d = yaml.safe_load(t.read_text())
+        (cw if d["direction"] == "cw" else ccw).append(d["return_error_measured"])
+    return cw, ccw
+
+
+def test_umbmark_recovers_E_d_E_b_and_shrinks_the_error_10x(loctool, tmp_path):
+    sim = tmp_path / "square"
+    assert loctool("-q", "simulate", "square-path", "-o", sim, "--set",
+                   f"simulate.errors.E_b={E_B}", *SQUARE).code == 0
+    cw, ccw = _errors(sim)
+    assert len(cw) == len(ccw) == 5
+    meas = tmp_path / "tape.yaml"
+    meas.write_text(yaml.safe_dump({"square_side": 4.0, "wheelbase": 0.34,
+                                    "wheel_diameter": 0.15, "cw": cw, "ccw": ccw}))
+    out = tmp_path / "cal"
+    r = loctool("calibrate", "square-path", meas, "-o", out)
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert abs(m["E_d"] - E_D) <= 0.1 * abs(E_D - 1)
+    assert abs(m["E_b"] - E_B) <= 0.1 * abs(E_B - 1)
+    for k in ("E_d_x", "E_d_y", "E_b_x", "E_b_y", "E_d_formula", "r_cg_cw_m", "e_max_syst_m",
+              "e_max_syst_predicted_after_m", "centroid_cw_m"):
+        assert k in m
+    assert (out / "square_path.png").stat().st_size > 10_000
+    frag = yaml.safe_load((out / "calibration.yaml").read_text())
+    assert set(frag["robot"]) == {"wheel_diameter_left", "wheel_diameter_right", "wheelbase"}
+    # the same errors computed by loctool from the logs' ground truth
+    out_logs = tmp_path / "cal_logs"
+    assert loctool("calibrate", "square-path", sim, "-o", out_logs).code == 0
+    m2 = json.loads((out_logs / "metrics.json").read_text())
+    assert abs(m2["E_b"] - E_B) <= 0.1 * abs(E_B - 1)
+    # re-simulate with the corrected profile: E_b is relative to the profile, E_d absolute
+    resim = tmp_path / "square2"
+    e_b_now = E_B * 0.34 / frag["robot"]["wheelbase"]
+    assert loctool("-q", "simulate", "square-path", "-o", resim, "--config",
+                   out / "calibration.yaml", "--set", f"simulate.errors.E_b={e_b_now}",
+                   *SQUARE).code == 0
+    cw2, ccw2 = _errors(resim)
+    after = umbmark(4.0, frag["robot"]["wheelbase"], 0.15, np.array(cw2), np.array(ccw2))
+    assert m["e_max_syst_m"] / after.e_max_syst >= 10
+
+
+def test_unidirectional_experiment_warns(loctool, tmp_path):
+    meas = tmp_path / "cw_only.yaml"
+    meas.write_text(yaml.safe_dump({"square_side": 4.0, "cw": [[0.1, 0.2], [0.11, 0.19]],
+                                    "ccw": []}))
+    r = loctool("calibrate", "square-path", meas, "-o", tmp_path / "out")
+    assert r.code == 0
+    assert "cannot be told apart" in r.err
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["calibrated"] is False and m["r_cg_m"] == pytest.approx(np.hypot(0.105, 0.195))
+
+
+@pytest.mark.parametrize("text, match", [
+    ("square_side: 4\ncw: [[1, 2, 3]]\nccw: [[0, 0]]\n", "each error must be"),
+    ("square_sid: 4\ncw: [[1, 2]]\nccw: [[0, 0]]\n", "unknown key `square_sid`"),
+])
+def test_bad_measurement_files(loctool, tmp_path, text, match):
+    meas = tmp_path / "m.yaml"
+    meas.write_text(text)
+    r = loctool("calibrate", "square-path", meas, "-o", tmp_path / "out")
+    assert r.code == 2 and match in r.err
+
+
+def test_calibrate_odometry_on_ten_minutes_of_driving():
+    loop = [(18.5, 1.5), (18.5, 10.5), (1.5, 10.5), (1.5, 1.5)]
+    rev = [(1.5, 10.5), (18.5, 10.5), (18.5, 1.5), (1.5, 1.5)]
+    plan = RunPlan((1.5, 1.5, 0.0), tuple(loop + rev + loop + [(9.5, 1.5), (9.5, 3.5),
+                                                                (9.5, 1.5)] + rev))
+    cfg = SimulateConfig(errors=TrueErrors(E_d=1.006, E_b=1.015, k_r=2e-5, k_l=1e-5),
+                         laser=LaserSim(beams=2), physics_rate_hz=100.0)
+    nominal = RobotProfile()
+    run = simulate_run(office_world(), plan, cfg, nominal, np.random.default_rng(3))
+    assert (run.t_ns[-1] - run.t_ns[0]) * 1e-9 > 600
+    idx = np.arange(0, len(run.t_ns), 2)  # 50 Hz encoders
+    c = calibrate_odometry([CalibrationRun(run.t_ns[idx], run.wheel_angle[idx],
+                                           run.true_pose[idx])], nominal, 1.0)
+    true = TrueRobot.from_errors(nominal, cfg.errors)
+    assert abs(c.wheel_diameter_left / true.d_left - 1) < 1e-3
+    assert abs(c.wheel_diameter_right / true.d_right - 1) < 1e-3
+    assert abs(c.wheelbase / true.wheelbase - 1) < 1e-3
+    assert abs(c.k_r / 2e-5 - 1) < 0.2 and abs(c.k_l / 1e-5 - 1) < 0.2
+    assert all(v > 0 for v in c.std.values())
+
+
+def test_calibrate_odometry_command(loctool, tmp_path):
+    from .logs_helpers import simulate
+
+    log = simulate(tmp_path, "mcap", extra=("--set", "simulate.errors.E_b=1.02"))
+    out = tmp_path / "cal"
+    r = loctool("calibrate", "odometry", log, "-o", out, "--set", "calibrate.window_m=0.5")
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["wheelbase_m"] == pytest.approx(0.34 * 1.02, rel=0.01)
+    assert set(m["std"]) >= {"k_r_m", "wheelbase_m"}
+    frag = yaml.safe_load((out / "calibration.yaml").read_text())
+    assert {"k_r", "k_l", "wheelbase"} <= set(frag["robot"])
+    # the fragment is a valid robot profile for every stage
+    assert loctool("config", "validate", out / "calibration.yaml").code == 0
