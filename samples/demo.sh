@@ -11,13 +11,22 @@ echo
 echo "== loctool ingest $SAMPLE -o $OUT/ingest"
 "$LOCTOOL" ingest "$SAMPLE" -o "$OUT/ingest" --force
 echo
+echo "== loctool odometry $SAMPLE -o $OUT/odometry (wheel encoders, chapter's error model)"
+"$LOCTOOL" odometry "$SAMPLE" -o "$OUT/odometry" --force
+echo
 echo "== loctool simulate square-path -o $OUT/square (Borenstein's square, E_d=1.004, E_b=1.012)"
 "$LOCTOOL" simulate square-path -o "$OUT/square" --force \
   --set simulate.errors.E_d=1.004 --set simulate.errors.E_b=1.012 \
+  --set simulate.errors.k_r=1e-7 --set simulate.errors.k_l=1e-7 \
   --set simulate.laser.beams=32 --set simulate.compression=zstd
+echo
+echo "== loctool calibrate square-path $OUT/square -o $OUT/calibration (UMBmark)"
+"$LOCTOOL" calibrate square-path "$OUT/square" -o "$OUT/calibration" --force
 echo
 echo "outputs:"
 echo "  $OUT/ingest/manifest.yaml      streams, counts, frames, static transforms, findings"
 echo "  $OUT/ingest/*.npy              one memory-mappable array per stream column"
+echo "  $OUT/odometry/                  trajectory.tum, covariances.npy, odometry.png, metrics.json"
 echo "  $OUT/square/run_*/log.mcap     10 square-path runs with ground truth"
+echo "  $OUT/calibration/              calibration.yaml (apply with --config), square_path.png"
 echo "  $OUT/*/run.yaml                command line, resolved config, inputs, versions"
