@@ -14,7 +14,7 @@ from loctool.formats.config import read_yaml
 from loctool.formats.plots import plot_square_path
 from loctool.pipeline.calibration import (CalibrationRun, calibrate_odometry,
                                           square_path_error, umbmark, unidirectional)
-from loctool.pipeline.errors import ConfigError, DataError, UsageError
+from loctool.pipeline.errors import ConfigError, DataError
 from loctool.pipeline.geometry import wrap_angle
 from loctool.pipeline.odometry import integrate, wheel_increments
 from loctool.pipeline.stages import CalibrateStage

@@ -2,19 +2,16 @@
 
 from __future__ import annotations
 
-import dataclasses
 
 import click
 import numpy as np
 import yaml
 
 from loctool.formats.logwriter import LOG_NAMES, LogWriter
-from loctool.formats.rosmsg import (imu_msg, joint_state_msg, odometry_msg, pointcloud2_msg,
-                                    pose_stamped_msg, scan_msg, tf_msg)
+from loctool.formats.rosmsg import record_msg
 from loctool.formats.worldio import load_scenario, write_world
-from loctool.pipeline.records import GroundTruth, Imu, Odometry, PointCloud, Scan, WheelEncoders
 from loctool.pipeline.schema import to_plain
-from loctool.pipeline.simulate import TrueRobot, sim_records, simulate_run, truth_summary
+from loctool.pipeline.simulate import sim_records, simulate_run, truth_summary
 from loctool.pipeline.stages import SimulateStage
 from loctool.pipeline.worlds import BUILTIN_SCENARIOS
 
@@ -64,20 +61,5 @@ def _write_log(path, fmt, run, cfg) -> None:
     with LogWriter(path, fmt, cfg.simulate.compression if fmt == "mcap" else "none") as w:
         ts = w.typestore
         for stamp, topic, rec, static in sim_records(run, cfg.simulate, robot):
-            if isinstance(rec, list):
-                msg = tf_msg(ts, rec)
-            elif isinstance(rec, Scan):
-                msg = scan_msg(ts, rec)
-            elif isinstance(rec, Odometry):
-                msg = odometry_msg(ts, rec)
-            elif isinstance(rec, WheelEncoders):
-                msg = joint_state_msg(ts, rec, robot.left_wheel_joint, robot.right_wheel_joint)
-            elif isinstance(rec, Imu):
-                msg = imu_msg(ts, rec)
-            elif isinstance(rec, GroundTruth):
-                msg = pose_stamped_msg(ts, rec)
-            elif isinstance(rec, PointCloud):
-                msg = pointcloud2_msg(ts, rec)
-            else:  # pragma: no cover
-                raise TypeError(type(rec))
+            msg = record_msg(ts, rec, robot.left_wheel_joint, robot.right_wheel_joint)
             w.write(topic, stamp, msg, latching=static)

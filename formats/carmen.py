@@ -22,7 +22,7 @@ from loctool.pipeline.errors import FormatError
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.records import Odometry, Scan, Transform
 
-from .logs import Finding, ReadOptions, TopicInfo
+from .logs import Finding, ReaderBase, ReadOptions, TopicInfo
 
 SCAN_TOPIC = "/scan"
 ODOM_TOPIC = "/odom"
@@ -46,7 +46,7 @@ def _ns(text: str) -> int:
     return -ns if neg else ns
 
 
-class CarmenReader:
+class CarmenReader(ReaderBase):
     """A CARMEN log parsed once into records (the logs are small; lines are ~40k)."""
 
     kind = "carmen"
@@ -196,14 +196,6 @@ class CarmenReader:
             elif want_odom:
                 yield ODOM_TOPIC, self._odom_lines[i].stamp_ns, self._odom_lines[i]
 
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> "CarmenReader":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 def _odom(stamp: int | None, x: float, y: float, th: float, tv: float, rv: float) -> Odometry:

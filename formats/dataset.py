@@ -21,13 +21,13 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 import yaml
 
-from loctool.pipeline.errors import DataError, FormatError
+from loctool.pipeline.errors import FormatError
 from loctool.pipeline.ingest import clean_stamps, select_topics
-from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Scan, Transform,
+from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Transform,
                                       WheelEncoders)
 from loctool.pipeline.streams import COLUMNS, RAGGED, Dataset, Stream, TfBuffer, record_row
 
-from .logs import Finding, ReadOptions, TopicInfo, open_log
+from .logs import Finding, ReaderBase, ReadOptions, TopicInfo, open_log
 
 log = logging.getLogger("loctool")
 
@@ -620,7 +620,7 @@ def load_dataset(path: Path | str, opts: ReadOptions | None = None,
     return read_dataset(Path(tmp))
 
 
-class DatasetReader:
+class DatasetReader(ReaderBase):
     """An ingested dataset as a log reader (the same records as the raw log)."""
 
     kind = "dataset"
@@ -648,14 +648,6 @@ class DatasetReader:
             log_ns = int(s.log_stamps[i]) if s.log_stamps is not None else stamp
             yield topic, log_ns, _record(s, i, self.ds.frames)
 
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> "DatasetReader":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 def _record(s: Stream, i: int, frames: tuple[str, ...]) -> Any:

@@ -15,7 +15,7 @@ import logging
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Protocol
+from typing import Any, Iterable, Iterator, Protocol
 
 import yaml
 
@@ -89,7 +89,24 @@ class ReadOptions:
     ground_truth: Path | None = None  # a TUM file that is the ground truth stream
 
 
-class _RosReader:
+class ReaderBase:
+    """What every reader shares: findings, and use as a context manager."""
+
+    kind = "log"
+    path: Path
+    findings: list[Finding]
+
+    def close(self) -> None:
+        """Release the file (readers that hold none do nothing)."""
+
+    def __enter__(self) -> "ReaderBase":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+class _RosReader(ReaderBase):
     """Shared decoding for ROS-based logs: raw bytes → rosbags message → record."""
 
     kind = "ros"
@@ -166,15 +183,6 @@ class _RosReader:
         if topic not in self._bad_reported:
             self._bad_reported.add(topic)
             self.findings.append(Finding(severity, topic, text))
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> "_RosReader":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 # --------------------------------------------------------------------------------------------

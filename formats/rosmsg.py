@@ -96,6 +96,19 @@ def tf_msg(ts: Any, transforms: Sequence[Transform]) -> Any:
     return ts.types["tf2_msgs/msg/TFMessage"](transforms=items)
 
 
+def record_msg(ts: Any, rec: Any, left_joint: str = "wheel_left_joint",
+               right_joint: str = "wheel_right_joint") -> Any:
+    """Any record (or a list of Transforms) as its ROS message."""
+    if isinstance(rec, list):
+        return tf_msg(ts, rec)
+    if isinstance(rec, WheelEncoders):
+        return joint_state_msg(ts, rec, left_joint, right_joint)
+    for cls, fn in _WRITERS.items():
+        if isinstance(rec, cls):
+            return fn(ts, rec)
+    raise TypeError(f"no ROS message for {type(rec).__name__}")
+
+
 _NP_TO_PF = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
 
 
@@ -232,3 +245,7 @@ def convert(msgtype: str, msg: Any, log_ns: int, use_log_time: bool, static: boo
     if msgtype == "sensor_msgs/msg/PointCloud2":
         return PointCloud(stamp(msg.header), msg.header.frame_id, pointcloud2_points(msg))
     return None
+
+
+_WRITERS = {Scan: scan_msg, Odometry: odometry_msg, Imu: imu_msg, GroundTruth: pose_stamped_msg,
+            PointCloud: pointcloud2_msg}

@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from .errors import DataError
 from .records import GroundTruth, Imu, Odometry, PointCloud, Scan, Transform, WheelEncoders

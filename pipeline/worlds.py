@@ -111,7 +111,7 @@ def kidnap() -> Scenario:
     """The office loop, with the robot carried from the east corridor to the west one."""
     w = office_world()
     # after the kidnapping it keeps heading for the next waypoints from where it was put
-    run = RunPlan(run.start, ((18.5, 1.5), (18.5, 8.0), (1.5, 1.5), (18.5, 1.5)),
+    run = RunPlan((1.5, 1.5, 0.0), ((18.5, 1.5), (18.5, 8.0), (1.5, 1.5), (18.5, 1.5)),
                   kidnap=Kidnap(after_waypoint=1, to=(1.5, 6.0, -np.pi / 2)), label="kidnap")
     return Scenario("kidnap", w, (run,))
 

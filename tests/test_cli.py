@@ -189,3 +189,30 @@ def test_wheel_layout(tmp_path):
     assert "loctool/configs/robot.yaml" in names
     assert "loctool/cli/main.py" in names and "loctool/formats/config.py" in names
     assert not any(n.startswith("loctool/__init__") for n in names)  # implicit namespace
+
+
+@pytest.mark.parametrize("name", ["square-path", "office", "kidnap", "lidar3d"])
+def test_builtin_scenarios_run(name):
+    """Every built-in scenario drives its routes to the end (no wall blocks a route)."""
+    import numpy as np
+
+    from loctool.pipeline.robot import RobotProfile
+    from loctool.pipeline.simulate import Lidar3dSim, LaserSim, SimulateConfig, simulate_run
+    from loctool.pipeline.worlds import BUILTIN_SCENARIOS
+
+    sc = BUILTIN_SCENARIOS[name]()
+    cfg = SimulateConfig(laser=LaserSim(beams=4), physics_rate_hz=50.0,
+                         lidar3d=Lidar3dSim(azimuth_steps=16, rings=2, rate_hz=1.0))
+    for i, plan in enumerate(sc.runs[:2]):
+        run = simulate_run(sc.world, plan, cfg, RobotProfile(), np.random.default_rng(i))
+        goal = np.array(plan.waypoints[-1])
+        if plan.controller == "odometry":  # steered on its belief: odometry reaches the goal
+            c, s = np.cos(plan.start[2]), np.sin(plan.start[2])
+            d = goal - plan.start[:2]
+            assert np.hypot(*(run.odom_pose[-1, :2] - [c * d[0] + s * d[1],
+                                                       -s * d[0] + c * d[1]])) < 0.01
+        else:
+            assert np.hypot(*(run.true_pose[-1, :2] - goal)) < 0.05, (name, i)
+        if plan.kidnap is not None:
+            assert run.kidnap_index is not None
+            assert np.allclose(run.true_pose[run.kidnap_index], plan.kidnap.to)

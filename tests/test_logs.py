@@ -12,10 +12,10 @@ import pytest
 import yaml
 
 from loctool.formats.config import load_config
-from loctool.formats.dataset import ingest_log, load_dataset, read_dataset
+from loctool.formats.dataset import ingest_log, load_dataset
 from loctool.formats.logs import ReadOptions, open_log
 from loctool.formats.worldio import load_scenario
-from loctool.pipeline.errors import DataError, FormatError
+from loctool.pipeline.errors import DataError
 from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Scan, Transform,
                                       WheelEncoders)
 from loctool.pipeline.simulate import sim_records, simulate_run
@@ -336,7 +336,6 @@ def test_carmen_odom_lines_preferred_and_stamps(tmp_path):
     scan = ds.require("scan").scan(0)
     assert scan.angle_min == pytest.approx(-np.pi / 2)
     assert scan.angle_increment == pytest.approx(np.pi / 180)
-    static = ds.info["static_transforms"] if "static_transforms" in ds.info else None
     reader = open_log(f)
     (mount,) = next(r for t, _, r in reader.messages() if t == "/tf_static")
     assert mount.translation[0] == pytest.approx(0.1)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 
 from loctool.formats import load_dataset
 from loctool.pipeline.metrics import chi2_interval, consistency, nees

@@ -54,7 +54,6 @@ def test_clean_stamps_keeps_distinct_records_at_one_stamp():
 def _tf(edges):
     frames = sorted({f for e in edges for f in e[:2]})
     idx = {f: i for i, f in enumerate(frames)}
-    n = len(edges)
     cols = {"parent": np.array([idx[e[0]] for e in edges], np.int32),
             "child": np.array([idx[e[1]] for e in edges], np.int32),
             "translation": np.array([e[2] for e in edges], float),
