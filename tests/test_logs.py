@@ -428,3 +428,34 @@ def test_lidar3d_pointclouds_round_trip(tmp_path):
     assert 0.0 <= pts["t"].min() and pts["t"].max() < 0.1
     mount = [m for m in ds.info["static_transforms"] if m["child"] == "lidar"]
     assert mount and mount[0]["translation"][2] == pytest.approx(0.8)
+
+
+def test_mcap_with_ros1_encoding(tmp_path, logs):
+    """An MCAP whose messages are ROS 1 serialised (ros1msg schemas) reads like the bag."""
+    from mcap.writer import Writer
+    from rosbags.rosbag1 import Reader as Ros1BagReader
+
+    path = tmp_path / "ros1.mcap"
+    with Ros1BagReader(logs["ros1"]) as bag, open(path, "wb") as fo:
+        w = Writer(fo)
+        w.start(profile="ros1")
+        chans = {}
+        for conn, stamp, raw in bag.messages():
+            if conn.topic not in chans:
+                sid = w.register_schema(conn.msgtype.replace("/msg/", "/"), "ros1msg",
+                                        conn.msgdef.data.encode())
+                chans[conn.topic] = w.register_channel(conn.topic, "ros1", sid)
+            w.add_message(chans[conn.topic], stamp, raw, stamp)
+        w.finish()
+    a, b = load_dataset(path), load_dataset(logs["ros1"])
+    for kind in ("scan", "odometry", "wheels", "imu", "ground_truth"):
+        np.testing.assert_array_equal(a.require(kind).stamps, b.require(kind).stamps)
+    np.testing.assert_array_equal(a.require("scan")["ranges"], b.require("scan")["ranges"])
+
+
+def test_log_time_instead_of_header_time(logs):
+    from loctool.pipeline.ingest import IngestConfig
+
+    ds = load_dataset(logs["mcap"], ReadOptions(ingest=IngestConfig(time_source="log")))
+    s = ds.require("scan")
+    np.testing.assert_array_equal(s.stamps, s.log_stamps)

@@ -135,3 +135,17 @@ def test_husky_matches_robot_localization(loctool, shared_data, tmp_path):
     assert loctool("odometry", bag, "--config", cfg, "-o", out2).code == 0
     final2 = np.array(json.loads((out2 / "metrics.json").read_text())["final_position_m"])
     assert np.linalg.norm(final2 - target) > 10
+
+
+def test_pose_increments_reproduce_the_poses(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    from loctool.pipeline.odometry import pose_increments
+
+    ds = load_dataset(simulate(tmp_path, "mcap"))
+    o = ds.require("odometry")
+    yaw = Rotation.from_quat(np.array(o["orientation"])).as_euler("ZYX")[:, 0]
+    xy = np.array(o["position"])[:, :2]
+    dr = integrate(pose_increments(np.array(o.stamps), xy, yaw, RobotProfile()),
+                   start=np.array([xy[0, 0], xy[0, 1], yaw[0]]))
+    np.testing.assert_allclose(dr.poses[:, :2], xy, atol=0.01)
