@@ -78,3 +78,26 @@ def plot_square_path(path: Path, cw: np.ndarray, ccw: np.ndarray, c_cw: np.ndarr
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_lines(path: Path, scans: list[tuple[str, np.ndarray, np.ndarray]],
+               lines: list[np.ndarray]) -> None:
+    """A few scans (points) with their extracted line segments, laser frame."""
+    plt = _plt()
+    n = len(scans)
+    cols = min(2, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 5 * rows), dpi=100, squeeze=False)
+    for ax, (title, x, y), segs in zip(axes.flat, scans, lines):
+        ax.plot(x, y, ".", ms=2, color="0.5")
+        for x0, y0, x1, y1 in segs:
+            ax.plot([x0, x1], [y0, y1], "-", lw=2)
+        ax.plot(0, 0, "k^")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(title, fontsize=9)
+        ax.grid(True, alpha=0.3)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

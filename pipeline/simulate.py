@@ -165,10 +165,12 @@ class SimRun:
     cloud_idx: Optional[NDArray[np.int64]] = None
 
 
-def raycast(world: World, origins: F64, angles: F64, range_max: float) -> tuple[F64, NDArray]:
+def raycast(world: World, origins: F64, angles: F64, range_max: float,
+            return_ids: bool = False) -> tuple:
     """Ranges of rays from ``origins`` (S, 2) at world ``angles`` (S, B) to walls/beacons.
 
-    Returns (ranges (S, B) with +inf for no hit within range_max, hit_beacon (S, B) bool).
+    Returns (ranges (S, B) with +inf for no hit within range_max, hit_beacon (S, B) bool),
+    and with ``return_ids`` also the index of the wall segment hit (-1: none or a beacon).
     """
     dx, dy = np.cos(angles), np.sin(angles)
     ox, oy = origins[:, 0:1, None], origins[:, 1:2, None]
@@ -184,7 +186,11 @@ def raycast(world: World, origins: F64, angles: F64, range_max: float) -> tuple[
             s = (wx * ey - wy * ex) / denom
             t = (wx * ddy - wy * ddx) / denom
         ok = (np.abs(denom) > 1e-12) & (s > 1e-9) & (t >= 0.0) & (t <= 1.0)
-        rng = np.where(ok, s, np.inf).min(axis=-1)
+        all_s = np.where(ok, s, np.inf)
+        rng = all_s.min(axis=-1)
+        ids = np.where(np.isfinite(rng), all_s.argmin(axis=-1), -1)
+    else:
+        ids = np.full(angles.shape, -1)
     beacon = np.zeros(angles.shape, bool)
     if len(world.beacons):
         cx, cy, r = world.beacons[:, 0], world.beacons[:, 1], world.beacons[:, 2]
@@ -198,7 +204,10 @@ def raycast(world: World, origins: F64, angles: F64, range_max: float) -> tuple[
         s = np.where((disc >= 0) & (s > 1e-9), s, np.inf).min(axis=-1)
         beacon = s < rng
         rng = np.minimum(rng, s)
+        ids = np.where(beacon, -1, ids)
     rng = np.where(rng <= range_max, rng, np.inf)
+    if return_ids:
+        return rng, beacon, np.where(np.isfinite(rng), ids, -1)
     return rng, beacon
 
 

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from .calibration import CalibrateConfig
 from .ingest import IngestConfig
+from .lines import LinesConfig
 from .odometry import OdometryConfig
 from .robot import RobotProfile
 from .schema import section
@@ -46,12 +47,22 @@ class CalibrateStage:
     calibrate: CalibrateConfig = section(CalibrateConfig, "calibration settings")
 
 
+@dataclass(frozen=True)
+class LinesStage:
+    """`loctool lines`."""
+
+    robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
+    ingest: IngestConfig = section(IngestConfig, "reading logs")
+    lines: LinesConfig = section(LinesConfig, "line extraction")
+
+
 #: stage name -> its root config class
 STAGES: dict[str, type] = {
     "ingest": IngestStage,
     "simulate": SimulateStage,
     "odometry": OdometryStage,
     "calibrate": CalibrateStage,
+    "lines": LinesStage,
 }
 
 #: top-level section name -> its class (a file given to `config validate` without --stage)
@@ -61,4 +72,5 @@ SECTIONS: dict[str, type] = {
     "simulate": SimulateConfig,
     "odometry": OdometryConfig,
     "calibrate": CalibrateConfig,
+    "lines": LinesConfig,
 }

@@ -1,0 +1,135 @@
+"""Line extraction checked against the simulated office's walls, and on real CARMEN scans."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from loctool.pipeline.lines import LinesConfig, extract_lines, score_lines
+from loctool.pipeline.robot import RobotProfile
+from loctool.pipeline.simulate import SimulateConfig, raycast, simulate_run
+from loctool.pipeline.worlds import office
+
+
+def _visible_walls(world, sensor, beam, cfg_lines: LinesConfig, range_max: float):
+    """Walls a scan sees along enough consecutive, jump-free beams to expect a line."""
+    ang = sensor[:, 2:3] + beam[None, :]
+    r, _, ids = raycast(world, sensor[:, :2], ang, range_max, return_ids=True)
+    out = []
+    for k in range(len(sensor)):
+        vis = set()
+        rr, idk = r[k], ids[k]
+        jump = np.zeros(rr.size, bool)
+        with np.errstate(invalid="ignore"):
+            jump[1:] = np.abs(np.diff(rr)) > cfg_lines.discontinuity + 0.05 * np.fmin(rr[1:],
+                                                                                       rr[:-1])
+        for w in np.unique(idk[idk >= 0]):
+            on = idk == w
+            start = on & ~np.concatenate([[False], on[:-1] & ~jump[1:]])
+            run_id = np.cumsum(start) * on
+            if not on.any():
+                continue
+            counts = np.bincount(run_id[on])
+            best = int(np.argmax(counts))
+            beams = np.nonzero(run_id == best)[0]
+            if beams.size < cfg_lines.min_points + 2:
+                continue
+            a, b = beams[0], beams[-1]
+            pa = rr[a] * np.array([np.cos(beam[a]), np.sin(beam[a])])
+            pb = rr[b] * np.array([np.cos(beam[b]), np.sin(beam[b])])
+            if np.hypot(*(pb - pa)) >= cfg_lines.min_length + 0.1:
+                vis.add(int(w))
+        out.append(vis)
+    return out
+
+
+@pytest.fixture(scope="module")
+def office_scans():
+    sc = office()
+    cfg = SimulateConfig()  # 360 beams, sigma_rho = 1 cm
+    robot = RobotProfile()
+    run = simulate_run(sc.world, sc.runs[0], cfg, robot, np.random.default_rng(0))
+    p = run.true_pose[run.scan_idx]
+    m = robot.laser
+    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    sensor = np.stack([p[:, 0] + c * m.x - s * m.y, p[:, 1] + s * m.x + c * m.y,
+                       p[:, 2] + m.yaw], axis=1)
+    beam = run.angle_min + run.angle_increment * np.arange(run.ranges.shape[1])
+    return sc.world, run, sensor, beam, cfg.laser.range_max
+
+
+@pytest.mark.parametrize("extractor, min_pr", [("split_and_merge", 0.95), ("ransac", 0.95),
+                                               ("incremental", 0.95)])
+def test_lines_match_the_walls(office_scans, extractor, min_pr):
+    world, run, sensor, beam, rmax = office_scans
+    cfg = LinesConfig(extractor=extractor)
+    L = extract_lines(run.ranges, np.broadcast_to(beam, run.ranges.shape),
+                      np.full(len(sensor), rmax), cfg, np.random.default_rng(1))
+    score = score_lines(L, world.segments, sensor, _visible_walls(world, sensor, beam, cfg, rmax))
+    assert score.precision >= min_pr and score.recall >= min_pr, score
+    assert math.degrees(score.mean_abs_alpha_error_rad) < 0.5
+    assert score.mean_abs_r_error_m < 0.01
+    # consistent covariance: the matched lines' mean NEES inside the 95% chi2(2) interval,
+    # and close to its expectation 2
+    assert 0.0506 < score.nees.mean() < 7.38
+    assert 1.5 < score.nees.mean() < 2.6
+
+
+def test_covariance_matches_monte_carlo():
+    """The propagated (α, r) covariance equals the spread over noisy re-draws of one wall."""
+    cfg = LinesConfig(sigma_range=0.01, min_length=0.0)
+    ang = np.linspace(-0.6, 0.4, 60)
+    true_r = 3.0 / np.cos(ang - 0.2)        # a wall at alpha 0.2, r 3
+    rng = np.random.default_rng(4)
+    R = true_r[None, :] + 0.01 * rng.standard_normal((4000, ang.size))
+    L = extract_lines(R, np.broadcast_to(ang, R.shape), np.full(4000, 20.0), cfg)
+    # a 4-sigma point now and then splits the wall, and the 3-sigma trim drops an end point
+    single = np.bincount(L.scan, minlength=4000)[L.scan] == 1
+    whole = single & (L.n_points >= 55)
+    assert whole.sum() >= 0.97 * 4000
+    emp = np.cov(np.stack([L.alpha[whole], L.r[whole]]))
+    pred = L.cov[whole].mean(axis=0)
+    np.testing.assert_allclose(emp, pred, rtol=0.1, atol=1e-9)
+    assert np.mean(L.alpha[whole]) == pytest.approx(0.2, abs=1e-3)
+    assert np.mean(L.r[whole]) == pytest.approx(3.0, abs=1e-3)
+
+
+def test_canonical_form_and_invalid_beams():
+    cfg = LinesConfig(min_length=0.0)
+    ang = np.linspace(np.pi - 0.5, np.pi + 0.5, 50)
+    r = 2.0 / np.cos(ang - np.pi)           # a wall behind the laser: alpha = pi
+    r[10] = np.nan                          # invalid beams split, never join a fit
+    r[30] = np.inf
+    L = extract_lines(r[None, :], ang[None, :], np.array([10.0]), cfg)
+    assert np.all(L.r >= 0) and np.all((L.alpha > -np.pi) & (L.alpha <= np.pi))
+    assert np.allclose(np.abs(L.alpha), np.pi, atol=1e-6) and np.allclose(L.r, 2.0)
+    assert L.n_points.sum() <= 48
+
+
+@pytest.mark.parametrize("extractor", ["split_and_merge", "incremental", "ransac"])
+def test_intel_every_scan_every_extractor(loctool, shared_data, tmp_path, extractor):
+    import json
+
+    out = tmp_path / extractor
+    r = loctool("lines", shared_data / "carmen/intel.clf.bz2", "-o", out, "--set",
+                f"lines.extractor={extractor}", "--set", "lines.sigma_range=0.02")
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scans"] == 13631 and m["lines_per_scan"] > 2
+    header = (out / "lines.csv").read_text().splitlines()[0]
+    assert header == "stamp_ns,alpha,r,cov_aa,cov_ar,cov_rr,x0,y0,x1,y1,n_points"
+
+
+def test_lines_command_on_a_simulated_log(loctool, tmp_path):
+    import csv
+
+    from .logs_helpers import simulate
+
+    log = simulate(tmp_path, "mcap")
+    out = tmp_path / "lines"
+    assert loctool("lines", log, "-o", out).code == 0
+    rows = list(csv.DictReader(open(out / "lines.csv")))
+    assert rows and all(float(r["r"]) >= 0 for r in rows)
+    assert (out / "lines.png").stat().st_size > 10_000
