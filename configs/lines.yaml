@@ -10,6 +10,7 @@ lines:
   min_length: 0.3  # shortest line [m]
   max_range: 0.0  # ignore beams further than this (0: the scan's range_max) [m]
   merge_chi2: 0.99  # merge neighbours whose (alpha, r) difference is inside this chi2(2) quantile
+  merge_gap: 0.3  # ... and whose facing end points are closer than this (a door or an alcove between two collinear walls stays a gap) [m]
   incremental_rms: 0.02  # incremental: largest RMS distance of the points to the growing line [m]
   ransac_iterations: 60  # RANSAC: samples per line
   ransac_inlier: 0.03  # RANSAC: inlier distance [m]

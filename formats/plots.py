@@ -101,3 +101,33 @@ def plot_lines(path: Path, scans: list[tuple[str, np.ndarray, np.ndarray]],
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_line_map(path: Path, p0: np.ndarray, p1: np.ndarray, credibility: np.ndarray,
+                  trajectory_xy: np.ndarray | None, world_segments: np.ndarray | None = None
+                  ) -> None:
+    """The line map, each feature coloured by its credibility."""
+    plt = _plt()
+    from matplotlib import cm
+    from matplotlib.colors import Normalize
+
+    fig, ax = plt.subplots(figsize=(8, 6), dpi=110)
+    if world_segments is not None:
+        for x0, y0, x1, y1 in world_segments:
+            ax.plot([x0, x1], [y0, y1], "-", color="0.85", lw=4, zorder=0)
+    if trajectory_xy is not None:
+        ax.plot(trajectory_xy[:, 0], trajectory_xy[:, 1], "-", color="0.6", lw=0.8,
+                label="poses")
+    norm = Normalize(0, 1)
+    cmap = cm.viridis
+    for a, b, c in zip(p0, p1, credibility):
+        ax.plot([a[0], b[0]], [a[1], b[1]], "-", color=cmap(norm(c)), lw=2)
+    fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax, label="credibility")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"line map: {len(p0)} features")
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

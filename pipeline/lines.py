@@ -49,6 +49,9 @@ class LinesConfig:
                              unit="m", min=0.0)
     merge_chi2: float = param(0.99, "merge neighbours whose (alpha, r) difference is inside "
                               "this chi2(2) quantile", min=0.0, max=1.0)
+    merge_gap: float = param(0.3, "... and whose facing end points are closer than this (a "
+                             "door or an alcove between two collinear walls stays a gap)",
+                             unit="m", min=0.0)
     incremental_rms: float = param(0.02, "incremental: largest RMS distance of the points to "
                                    "the growing line", unit="m", min=0.0, min_exclusive=True)
     ransac_iterations: int = param(60, "RANSAC: samples per line", min=1)
@@ -298,8 +301,8 @@ def _trim(x: F64, y: F64, theta: F64, rho: F64, s: I64, e: I64, cfg: LinesConfig
     return s, e
 
 
-def _merge(alpha: F64, r: F64, cov: F64, seg_scan: I64, s: I64, e: I64, cfg: LinesConfig
-           ) -> tuple[I64, I64, I64]:
+def _merge(alpha: F64, r: F64, cov: F64, seg_scan: I64, s: I64, e: I64, cfg: LinesConfig,
+           x: F64, y: F64) -> tuple[I64, I64, I64]:
     """Merge neighbouring segments of one scan that are collinear by a χ² test on their
     (α, r) difference. Returns the segments sorted (s, e) and the line each belongs to; a
     merged line is fitted on its members' points only, never on the beams between them."""
@@ -311,7 +314,8 @@ def _merge(alpha: F64, r: F64, cov: F64, seg_scan: I64, s: I64, e: I64, cfg: Lin
     d = np.stack([wrap_angle(a[1:] - a[:-1]), rr[1:] - rr[:-1]], axis=1)
     S = P[1:] + P[:-1]
     m2 = np.einsum("ni,ni->n", d, np.linalg.solve(S, d[..., None])[..., 0])
-    join = (sc[1:] == sc[:-1]) & (m2 < chi2.ppf(cfg.merge_chi2, 2))
+    gap = np.hypot(x[s[1:]] - x[e[:-1] - 1], y[s[1:]] - y[e[:-1] - 1])
+    join = (sc[1:] == sc[:-1]) & (m2 < chi2.ppf(cfg.merge_chi2, 2)) & (gap < cfg.merge_gap)
     group = np.concatenate([[0], np.cumsum(~join)])
     return s, e, group
 
@@ -342,7 +346,7 @@ def extract_lines(ranges: F64, angles: F64, range_max: F64, cfg: LinesConfig,
     s, e = s[(e - s) >= cfg.min_points], e[(e - s) >= cfg.min_points]
     s, e = _trim(x, y, theta, rho, s, e, cfg)
     alpha, r, cov, _, _ = _fit(x, y, theta, rho, s, e, cfg)
-    s, e, group = _merge(alpha, r, cov, s // n, s, e, cfg)
+    s, e, group = _merge(alpha, r, cov, s // n, s, e, cfg, x, y)
     lens = e - s
     idx = np.arange(lens.sum()) - np.repeat(np.cumsum(lens) - lens, lens) + np.repeat(s, lens)
     sid = np.repeat(group, lens)
@@ -408,6 +412,11 @@ def score_lines(lines: Lines, segments: F64, sensor_poses: F64, visible: list[se
         for i in sel:
             da = np.abs(wrap_angle(lines.alpha[i] - wa))
             dr = np.abs(lines.r[i] - wr)
+            # near r = 0, (alpha, r) and (alpha + pi, -r) are the same line
+            da2 = np.abs(wrap_angle(lines.alpha[i] + np.pi - wa))
+            dr2 = np.abs(lines.r[i] + wr)
+            flip = (da2 < da) & (dr2 < r_tol)
+            da, dr = np.where(flip, da2, da), np.where(flip, dr2, dr)
             cand = np.nonzero((da < alpha_tol) & (dr < r_tol))[0]
             best = None
             for w in cand:
@@ -423,7 +432,9 @@ def score_lines(lines: Lines, segments: F64, sensor_poses: F64, visible: list[se
             if best is not None:
                 matched += 1
                 hit.add(int(best))
-                e = np.array([wrap_angle(lines.alpha[i] - wa[best]), lines.r[i] - wr[best]])
+                sgn = -1.0 if flip[best] else 1.0
+                e = np.array([wrap_angle(lines.alpha[i] + (np.pi if sgn < 0 else 0.0) - wa[best]),
+                              sgn * lines.r[i] - wr[best]])
                 ea.append(abs(e[0]))
                 er.append(abs(e[1]))
                 ne.append(float(e @ np.linalg.solve(lines.cov[i], e)))

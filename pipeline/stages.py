@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from .calibration import CalibrateConfig
 from .ingest import IngestConfig
+from .linemap import LineMapConfig
 from .lines import LinesConfig
 from .odometry import OdometryConfig
 from .robot import RobotProfile
@@ -56,6 +57,16 @@ class LinesStage:
     lines: LinesConfig = section(LinesConfig, "line extraction")
 
 
+@dataclass(frozen=True)
+class BuildMapStage:
+    """`loctool build-map`."""
+
+    robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
+    ingest: IngestConfig = section(IngestConfig, "reading logs")
+    lines: LinesConfig = section(LinesConfig, "line extraction")
+    linemap: LineMapConfig = section(LineMapConfig, "line-map fusion and credibility")
+
+
 #: stage name -> its root config class
 STAGES: dict[str, type] = {
     "ingest": IngestStage,
@@ -63,6 +74,7 @@ STAGES: dict[str, type] = {
     "odometry": OdometryStage,
     "calibrate": CalibrateStage,
     "lines": LinesStage,
+    "build-map": BuildMapStage,
 }
 
 #: top-level section name -> its class (a file given to `config validate` without --stage)
@@ -73,4 +85,5 @@ SECTIONS: dict[str, type] = {
     "odometry": OdometryConfig,
     "calibrate": CalibrateConfig,
     "lines": LinesConfig,
+    "linemap": LineMapConfig,
 }

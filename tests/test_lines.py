@@ -12,6 +12,10 @@ from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import SimulateConfig, raycast, simulate_run
 from loctool.pipeline.worlds import office
 
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
 
 def _visible_walls(world, sensor, beam, cfg_lines: LinesConfig, range_max: float):
     """Walls a scan sees along enough consecutive, jump-free beams to expect a line."""
@@ -133,3 +137,64 @@ def test_lines_command_on_a_simulated_log(loctool, tmp_path):
     rows = list(csv.DictReader(open(out / "lines.csv")))
     assert rows and all(float(r["r"]) >= 0 for r in rows)
     assert (out / "lines.png").stat().st_size > 10_000
+
+
+def test_line_map_from_ground_truth_matches_the_world(loctool, tmp_path):
+    """build-map --type lines on the bundled office sample reproduces the world's walls."""
+    import yaml
+
+    from loctool.formats.maps import read_line_map
+    from loctool.formats.worldio import read_world
+    from loctool.pipeline.lines import Lines
+
+    sample = REPO / "samples/office/run_000"
+    out = tmp_path / "map"
+    r = loctool("build-map", sample / "log.mcap", "--type", "lines", "-o", out)
+    assert r.code == 0, r
+    m, cred, frame = read_line_map(out / "map_lines.yaml")
+    assert frame == "map" and len(m) > 10 and np.all(cred >= 0.5)
+    doc = yaml.safe_load((out / "map_lines.yaml").read_text())
+    assert doc["format_version"] == 1 and {"alpha", "r", "p0", "p1", "cov", "credibility"} <= \
+        set(doc["lines"][0])
+    world = read_world(REPO / "samples/office/world.yaml")
+    # walls the run saw well enough (from the true poses of its scans)
+    truth = yaml.safe_load((sample / "truth.yaml").read_text())
+    from loctool.formats import load_dataset
+    from scipy.spatial.transform import Rotation
+
+    ds = load_dataset(sample / "log.mcap")
+    gt, scans = ds.require("ground_truth"), ds.require("scan")
+    idx = np.searchsorted(gt.stamps, scans.stamps).clip(0, len(gt) - 1)
+    pos = np.array(gt["position"])[idx]
+    yaw = Rotation.from_quat(np.array(gt["orientation"])[idx]).as_euler("ZYX")[:, 0]
+    sensor = np.stack([pos[:, 0] + 0.1 * np.cos(yaw), pos[:, 1] + 0.1 * np.sin(yaw), yaw], 1)
+    beam = scans.scan(0).angles
+    seen = set().union(*_visible_walls(world, sensor, beam, LinesConfig(),
+                                       truth["laser"]["range_max"]))
+    as_lines = Lines(np.zeros(len(m), np.int64), m.alpha, m.r, m.cov, m.p0, m.p1,
+                     np.zeros(len(m), np.int64))
+    score = score_lines(as_lines, world.segments, np.zeros((1, 3)), [seen])
+    assert score.precision >= 0.95 and score.recall >= 0.95, score
+    assert math.degrees(score.mean_abs_alpha_error_rad) < 0.5
+    assert score.mean_abs_r_error_m < 0.01
+
+
+def test_credibility_drops_features_that_disappear():
+    """A wall seen at first and then missed again and again loses its credibility."""
+    from loctool.pipeline.linemap import LineMapConfig, build_line_map
+    from loctool.pipeline.lines import Lines
+
+    cfg = LineMapConfig()
+    n = 12
+    # one wall at x = 3 (alpha 0, r 3), seen in the first 3 scans, absent afterwards
+    seen = np.arange(3)
+    L = Lines(seen, np.zeros(3), np.full(3, 3.0), np.tile(np.diag([1e-5, 1e-5]), (3, 1, 1)),
+              np.tile([3.0, -1.0], (3, 1)), np.tile([3.0, 1.0], (3, 1)), np.full(3, 20))
+    poses = np.zeros((n, 3))
+    ang = np.linspace(-1.0, 1.0, 101)
+    ranges = [(ang, np.full(ang.size, 10.0))] * n   # nothing in front of it: it should show
+    m, cred = build_line_map(L, poses, ranges, cfg)
+    assert len(m) == 1 and m.n_s[0] == 3 and m.n_u[0] == n - 3
+    assert cred[0] < cfg.min_credibility
+    m2, cred2 = build_line_map(L, poses[:3], ranges[:3], cfg)
+    assert cred2[0] > 0.7  # seen every time it could be

@@ -1,0 +1,58 @@
+"""Map files: line maps (`map_lines.yaml`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from loctool.pipeline.errors import FormatError
+from loctool.pipeline.linemap import LINE_MAP_FORMAT_VERSION, LineMap
+
+from .config import read_yaml
+
+
+def write_line_map(path: Path, m: LineMap, credibility: np.ndarray, frame_id: str = "map"
+                   ) -> None:
+    """map_lines.yaml: one entry per feature, readable and editable by hand."""
+    lines = []
+    for i in range(len(m)):
+        lines.append({
+            "alpha": round(float(m.alpha[i]), 9), "r": round(float(m.r[i]), 9),
+            "p0": [round(float(v), 6) for v in m.p0[i]],
+            "p1": [round(float(v), 6) for v in m.p1[i]],
+            "cov": [[float(m.cov[i, 0, 0]), float(m.cov[i, 0, 1])],
+                    [float(m.cov[i, 1, 0]), float(m.cov[i, 1, 1])]],
+            "credibility": round(float(credibility[i]), 6),
+            "seen": int(m.n_s[i]), "missed": int(m.n_u[i]),
+        })
+    doc = {"format_version": LINE_MAP_FORMAT_VERSION, "frame_id": frame_id, "lines": lines}
+    text = yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120)
+    path.write_text(text)
+
+
+def read_line_map(path: Path) -> tuple[LineMap, np.ndarray, str]:
+    """A map_lines.yaml (also a hand-written one: only alpha and r are required)."""
+    data = read_yaml(path)
+    if not isinstance(data, dict) or "lines" not in data:
+        raise FormatError(f"{path} is not a line map (needs a `lines` list)")
+    rows = data["lines"] or []
+    n = len(rows)
+    a, r = np.zeros(n), np.zeros(n)
+    cov = np.tile(np.diag([1e-4, 1e-4]), (n, 1, 1))
+    p0, p1 = np.full((n, 2), np.nan), np.full((n, 2), np.nan)
+    cred = np.ones(n)
+    for i, row in enumerate(rows):
+        try:
+            a[i], r[i] = float(row["alpha"]), float(row["r"])
+            if "cov" in row:
+                cov[i] = np.array(row["cov"], float).reshape(2, 2)
+            if "p0" in row and "p1" in row:
+                p0[i], p1[i] = np.array(row["p0"], float), np.array(row["p1"], float)
+            cred[i] = float(row.get("credibility", 1.0))
+        except (KeyError, TypeError, ValueError) as err:
+            raise FormatError(f"{path}: lines[{i}] needs alpha and r (and optionally p0, p1, "
+                              f"cov, credibility): {err}") from err
+    m = LineMap(a, r, cov, p0, p1, np.zeros(n, np.int64), np.zeros(n, np.int64))
+    return m, cred, str(data.get("frame_id", "map"))
