@@ -14,6 +14,12 @@ echo
 echo "== loctool odometry $SAMPLE -o $OUT/odometry (wheel encoders, chapter's error model)"
 "$LOCTOOL" odometry "$SAMPLE" -o "$OUT/odometry" --force
 echo
+echo "== loctool lines $SAMPLE -o $OUT/lines"
+"$LOCTOOL" lines "$SAMPLE" -o "$OUT/lines" --force
+echo
+echo "== loctool build-map $SAMPLE --type lines -o $OUT/map_lines (from the ground-truth poses)"
+"$LOCTOOL" build-map "$SAMPLE" --type lines -o "$OUT/map_lines" --force
+echo
 echo "== loctool simulate square-path -o $OUT/square (Borenstein's square, E_d=1.004, E_b=1.012)"
 "$LOCTOOL" simulate square-path -o "$OUT/square" --force \
   --set simulate.errors.E_d=1.004 --set simulate.errors.E_b=1.012 \
@@ -27,6 +33,8 @@ echo "outputs:"
 echo "  $OUT/ingest/manifest.yaml      streams, counts, frames, static transforms, findings"
 echo "  $OUT/ingest/*.npy              one memory-mappable array per stream column"
 echo "  $OUT/odometry/                  trajectory.tum, covariances.npy, odometry.png, metrics.json"
+echo "  $OUT/lines/lines.csv           line features (alpha, r, covariance, end points) of every scan"
+echo "  $OUT/map_lines/map_lines.yaml  the line map with credibility (map_lines.png)"
 echo "  $OUT/square/run_*/log.mcap     10 square-path runs with ground truth"
 echo "  $OUT/calibration/              calibration.yaml (apply with --config), square_path.png"
 echo "  $OUT/*/run.yaml                command line, resolved config, inputs, versions"
