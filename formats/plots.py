@@ -27,10 +27,14 @@ def ellipse_xy(mean: np.ndarray, cov: np.ndarray, sigma: float = 3.0, n: int = 6
 
 def plot_trajectory(path: Path, est_xy: np.ndarray, covs: np.ndarray | None,
                     truth_xy: np.ndarray | None, every_m: float, title: str,
-                    label: str = "odometry") -> None:
-    """Trajectory against ground truth, with 3σ ellipses at regular distances."""
+                    label: str = "odometry", map_segments: np.ndarray | None = None) -> None:
+    """Trajectory against ground truth, with 3σ ellipses at regular distances (and the map's
+    segments, (K, 4) as x0 y0 x1 y1, when given)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 6), dpi=110)
+    if map_segments is not None:
+        for x0, y0, x1, y1 in map_segments:
+            ax.plot([x0, x1], [y0, y1], "-", color="0.75", lw=2.5, zorder=0)
     if truth_xy is not None:
         ax.plot(truth_xy[:, 0], truth_xy[:, 1], "k-", lw=1.2, label="ground truth")
     ax.plot(est_xy[:, 0], est_xy[:, 1], "-", color="tab:blue", lw=1.2, label=label)

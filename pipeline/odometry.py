@@ -419,3 +419,34 @@ def compare_with_truth(res: OdometryResult, gt_stamps: NDArray[np.int64], gt_pos
                        nees_share_inside_95=float(((v >= lo) & (v <= hi)).mean()),
                        nees_bounds_95=[lo, hi])
     return out
+
+
+def relative_motion(inc: Increments, query_ns: NDArray[np.int64]) -> tuple[F64, F64]:
+    """Odometry motion between consecutive query stamps, in the frame of the earlier one.
+
+    Row k is the motion from query k−1 to k (row 0 zero), with its covariance from the
+    error model (the steps inside each interval propagated from zero)."""
+    dr = integrate(inc)
+    t = inc.stamps
+    q = np.clip(np.asarray(query_ns, np.int64), t[0], t[-1])
+    yaw = np.unwrap(dr.poses[:, 2])
+    x = np.interp(q, t, dr.poses[:, 0])
+    y = np.interp(q, t, dr.poses[:, 1])
+    th = np.interp(q, t, yaw)
+    deltas = np.zeros((q.size, 3))
+    c, s = np.cos(th[:-1]), np.sin(th[:-1])
+    dx, dy = x[1:] - x[:-1], y[1:] - y[:-1]
+    deltas[1:, 0] = c * dx + s * dy
+    deltas[1:, 1] = -s * dx + c * dy
+    deltas[1:, 2] = wrap_angle(th[1:] - th[:-1])
+    covs = np.zeros((q.size, 3, 3))
+    step = np.searchsorted(t, q, side="left")   # increments k cover (t[k], t[k+1]]
+    for k in range(1, q.size):
+        a, b = step[k - 1], step[k]
+        if b <= a:
+            continue
+        ds = inc.u[a:b, 0]
+        rel = np.concatenate([[0.0], np.cumsum(inc.u[a:b, 1])])
+        m = rel[:-1] + inc.u[a:b, 1] / 2
+        covs[k] = propagate(ds, np.cos(m), np.sin(m), inc.cov[a:b], np.zeros((3, 3)))[-1]
+    return deltas, covs

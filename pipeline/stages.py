@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .calibration import CalibrateConfig
+from .ekf import EkfConfig
 from .ingest import IngestConfig
 from .linemap import LineMapConfig
 from .lines import LinesConfig
@@ -67,6 +68,16 @@ class BuildMapStage:
     linemap: LineMapConfig = section(LineMapConfig, "line-map fusion and credibility")
 
 
+@dataclass(frozen=True)
+class LocalizeStage:
+    """`loctool localize`."""
+
+    robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
+    ingest: IngestConfig = section(IngestConfig, "reading logs")
+    lines: LinesConfig = section(LinesConfig, "line extraction")
+    ekf: EkfConfig = section(EkfConfig, "EKF localization on a line map")
+
+
 #: stage name -> its root config class
 STAGES: dict[str, type] = {
     "ingest": IngestStage,
@@ -75,6 +86,7 @@ STAGES: dict[str, type] = {
     "calibrate": CalibrateStage,
     "lines": LinesStage,
     "build-map": BuildMapStage,
+    "localize": LocalizeStage,
 }
 
 #: top-level section name -> its class (a file given to `config validate` without --stage)
@@ -86,4 +98,5 @@ SECTIONS: dict[str, type] = {
     "calibrate": CalibrateConfig,
     "lines": LinesConfig,
     "linemap": LineMapConfig,
+    "ekf": EkfConfig,
 }

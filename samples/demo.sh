@@ -20,6 +20,10 @@ echo
 echo "== loctool build-map $SAMPLE --type lines -o $OUT/map_lines (from the ground-truth poses)"
 "$LOCTOOL" build-map "$SAMPLE" --type lines -o "$OUT/map_lines" --force
 echo
+echo "== loctool localize samples/office/run_001/log.mcap --method ekf --map $OUT/map_lines/map_lines.yaml -o $OUT/localize_ekf"
+"$LOCTOOL" localize samples/office/run_001/log.mcap --method ekf \
+  --map "$OUT/map_lines/map_lines.yaml" -o "$OUT/localize_ekf" --force
+echo
 echo "== loctool simulate square-path -o $OUT/square (Borenstein's square, E_d=1.004, E_b=1.012)"
 "$LOCTOOL" simulate square-path -o "$OUT/square" --force \
   --set simulate.errors.E_d=1.004 --set simulate.errors.E_b=1.012 \
@@ -35,6 +39,7 @@ echo "  $OUT/ingest/*.npy              one memory-mappable array per stream colu
 echo "  $OUT/odometry/                  trajectory.tum, covariances.npy, odometry.png, metrics.json"
 echo "  $OUT/lines/lines.csv           line features (alpha, r, covariance, end points) of every scan"
 echo "  $OUT/map_lines/map_lines.yaml  the line map with credibility (map_lines.png)"
+echo "  $OUT/localize_ekf/            run 1 localized in run 0's line map: trajectory.tum, localize.png"
 echo "  $OUT/square/run_*/log.mcap     10 square-path runs with ground truth"
 echo "  $OUT/calibration/              calibration.yaml (apply with --config), square_path.png"
 echo "  $OUT/*/run.yaml                command line, resolved config, inputs, versions"

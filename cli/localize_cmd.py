@@ -1,0 +1,155 @@
+"""`loctool localize LOG --method ekf --map map_lines.yaml -o OUT`."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+from scipy.stats import chi2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from loctool.formats import ReadOptions, load_dataset
+from loctool.formats.maps import read_line_map
+from loctool.formats.plots import plot_trajectory
+from loctool.formats.trajectory import write_tum
+from loctool.pipeline.ekf import lost_intervals, run_ekf
+from loctool.pipeline.errors import UsageError
+from loctool.pipeline.geometry import yaw_to_quat
+from loctool.pipeline.lines import lines_of_scans
+from loctool.pipeline.metrics import associate, chi2_interval, nees, rmse
+from loctool.pipeline.odometry import (pose_increments, relative_motion, twist_increments,
+                                       wheel_increments)
+from loctool.pipeline.stages import LocalizeStage
+from loctool.pipeline.streams import interpolate_poses
+
+from .common import echo, log, resolve_config, run_folder, stage_options
+from .odometry_cmd import mount_of
+
+
+def _increments(ds, cfg):
+    w, o = ds.get("wheels"), ds.get("odometry")
+    if w is not None and len(w) > 1:
+        return wheel_increments(np.array(w.stamps), np.array(w["position"]), cfg.robot)
+    o = ds.require("odometry", " (nor wheel encoders) for the prediction")
+    if np.any(np.abs(np.array(o["linear"])[:, 0]) > 1e-9):
+        return twist_increments(np.array(o.stamps), np.array(o["linear"])[:, 0],
+                                np.array(o["angular"])[:, 2], cfg.robot)
+    yaw = Rotation.from_quat(np.array(o["orientation"])).as_euler("ZYX")[:, 0]
+    return pose_increments(np.array(o.stamps), np.array(o["position"])[:, :2], yaw, cfg.robot)
+
+
+def _parse_pose(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, th = (float(v) for v in text.split(","))
+    except ValueError as err:
+        raise UsageError(f"--initial-pose {text!r} must be x,y,theta (m, m, rad)") from err
+    return x, y, th
+
+
+@click.command()
+@click.argument("log_path", metavar="LOG", type=click.Path(path_type=Path))
+@click.option("--method", type=click.Choice(["ekf"]), required=True,
+              help="ekf: Kalman filter on a line map.")
+@click.option("--map", "map_path", required=True, type=click.Path(exists=True, dir_okay=False,
+              path_type=Path), help="The map (map_lines.yaml for ekf).")
+@click.option("--initial-pose", "initial_pose", default=None, metavar="X,Y,THETA",
+              help="Initial pose in the map frame (m, m, rad).")
+@stage_options
+def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs, overrides, out,
+             seed, force) -> None:
+    """Localize the robot of LOG in a map."""
+    cfg = resolve_config(LocalizeStage, configs, overrides)
+    ek = cfg.ekf
+    given_pose = _parse_pose(initial_pose) if initial_pose is not None else None
+    with run_folder(out, "localize", cfg, inputs=[log_path, map_path], seed=seed,
+                    force=force) as rf:
+        ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
+        lmap, cred, _ = read_line_map(map_path)
+        scans = ds.require("scan")
+        stamps = np.array(scans.stamps)
+        inc = _increments(ds, cfg)
+        inside = (stamps >= inc.stamps[0]) & (stamps <= inc.stamps[-1])
+        if (~inside).any():
+            log.warning("%d scan(s) outside the odometry's time range are not localized",
+                        int((~inside).sum()))
+        stamps = stamps[inside]
+        scan_idx = np.nonzero(inside)[0]
+        deltas, dcov = relative_motion(inc, stamps)
+        L = lines_of_scans(scans, cfg.lines, np.random.default_rng(seed))
+        remap = np.full(len(scans), -1)
+        remap[scan_idx] = np.arange(scan_idx.size)
+        from loctool.pipeline.lines import Lines
+
+        sel = remap[L.scan] >= 0
+        L = Lines(remap[L.scan[sel]], L.alpha[sel], L.r[sel], L.cov[sel], L.p0[sel],
+                  L.p1[sel], L.n_points[sel])
+        mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
+        m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
+        gt = ds.get("ground_truth")
+        if given_pose is not None:
+            x0 = np.array(given_pose)
+        elif ek.initial_pose is not None:
+            x0 = np.array(ek.initial_pose)
+        elif gt is not None:
+            a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
+                                  np.array(gt["orientation"]), stamps[:1], 10**9)
+            x0 = np.array([a.position[0, 0], a.position[0, 1],
+                           Rotation.from_quat(a.orientation[0]).as_euler("ZYX")[0]])
+            log.info("initial pose from the first ground-truth pose: %s", np.round(x0, 3))
+        else:
+            raise UsageError("give the initial pose: --initial-pose x,y,theta (or "
+                             "ekf.initial_pose); the log has no ground truth to take it from")
+        P0 = np.diag(np.square(ek.initial_sigma))
+        t0 = time.perf_counter()
+        res = run_ekf(stamps, deltas, dcov, L, lmap, cred,
+                      (float(mount.translation[0]), float(mount.translation[1]), m_yaw),
+                      x0, P0, ek)
+        dt = time.perf_counter() - t0
+        pos = np.column_stack([res.poses[:, :2], np.zeros(len(stamps))])
+        write_tum(rf.path("trajectory.tum"), stamps, pos, yaw_to_quat(res.poses[:, 2]))
+        np.save(rf.path("covariances.npy"), res.covariances)
+        upd = res.nis_dof > 0
+        share_nis = None
+        if upd.any():
+            lo = np.array([chi2.ppf(0.025, d) for d in res.nis_dof[upd]])
+            hi = np.array([chi2.ppf(0.975, d) for d in res.nis_dof[upd]])
+            share_nis = float(((res.nis[upd] >= lo) & (res.nis[upd] <= hi)).mean())
+        metrics = {
+            "method": method, "scans": int(stamps.size), "updates": int(upd.sum()),
+            "match_rate": float(res.matched.sum() / max(res.observed.sum(), 1)),
+            "rejected_matches": int(res.rejected.sum()),
+            "nis_mean_normalised": float(np.nanmean(res.nis[upd] / res.nis_dof[upd]))
+            if upd.any() else None,
+            "nis_share_inside_95": share_nis,
+            "lost_intervals_ns": lost_intervals(stamps, res.lost),
+            "steps_per_second": stamps.size / dt if dt > 0 else None,
+        }
+        truth_xy = None
+        if gt is not None and len(gt) > 1:
+            i_e, i_g = associate(stamps, np.array(gt.stamps), 50_000_000)
+            g = np.array(gt["position"])[i_g, :2]
+            gyaw = Rotation.from_quat(np.array(gt["orientation"])[i_g]).as_euler("ZYX")[:, 0]
+            e = np.column_stack([res.poses[i_e, :2] - g,
+                                 np.arctan2(np.sin(res.poses[i_e, 2] - gyaw),
+                                            np.cos(res.poses[i_e, 2] - gyaw))])
+            v = nees(e, res.covariances[i_e])
+            lo, hi = chi2_interval(3, 1)
+            metrics.update(ate_rmse_m=rmse(e[:, :2]), nees_mean=float(v.mean()),
+                           nees_share_inside_95=float(((v >= lo) & (v <= hi)).mean()),
+                           matched_poses=int(i_e.size))
+            truth_xy = np.array(gt["position"])[:, :2]
+        rf.metrics.update(metrics)
+        segs = np.column_stack([lmap.p0, lmap.p1])
+        segs = segs[np.all(np.isfinite(segs), axis=1)]
+        plot_trajectory(rf.path("localize.png"), res.poses[:, :2], res.covariances, truth_xy,
+                        2.0, f"EKF on {len(lmap)} map lines", label="EKF estimate",
+                        map_segments=segs)
+    line = f"localized {stamps.size} scans, match rate {metrics['match_rate']:.2f}"
+    if "ate_rmse_m" in metrics:
+        line += f", ATE {metrics['ate_rmse_m']:.3f} m"
+    echo(line + f"; {out}")
+
+
+

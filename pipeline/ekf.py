@@ -1,0 +1,216 @@
+"""EKF localization against a line map: the chapter's five steps.
+
+1. Prediction: x' = x ⊕ Δ with Δ the odometry's relative motion between two scans and Σ_Δ
+   its covariance from the error model; P' = F_x P F_xᵀ + F_Δ Σ_Δ F_Δᵀ.
+2. Observation: the scan's line features z_j = (α_j, r_j) with Σ_R,j.
+3. Measurement prediction: each map line in the sensor frame, ẑ_i = h_i(x) with the laser
+   mounting: α̂ = α_w − θ_s, r̂ = r_w − (x_s cos α_w + y_s sin α_w) (r̂ < 0 flips α̂ by π),
+   and its Jacobian ∇h_i (the chapter's [0 0 −1; −cos α_w −sin α_w 0] plus the lever arm).
+4. Matching: v_ij = z_j − ẑ_i, Σ_IN = ∇h P ∇hᵀ + Σ_R (+ the map line's covariance); pairs
+   with vᵀ Σ_IN⁻¹ v ≤ g² whose segments overlap; each observation takes its nearest line.
+5. Estimation: all matches stacked in one update, Joseph form.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from .errors import DataError
+from .geometry import wrap_angle
+from .linemap import LineMap
+from .lines import Lines
+from .schema import param
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    """`loctool localize --method ekf`."""
+
+    gate_chi2: float = param(0.99, "matching gate g^2 as a chi2(2) quantile", min=0.0, max=1.0)
+    initial_sigma: tuple[float, float, float] = param(
+        (0.1, 0.1, 0.05), "initial pose standard deviations (x, y, theta)", unit="m, m, rad")
+    initial_pose: tuple[float, float, float] | None = param(
+        None, "initial pose (x, y, theta) in the map frame; null: --initial-pose or the first "
+        "ground-truth pose", unit="m, m, rad")
+    overlap_margin: float = param(0.5, "an observed segment must come this close to the map "
+                                  "segment along the line", unit="m", min=0.0)
+    max_range: float = param(12.0, "map lines further than this are not predicted", unit="m",
+                             min=0.0, min_exclusive=True)
+    lost_no_match_s: float = param(1.5, "lost when no line has matched for this long",
+                                   unit="s", min=0.0, min_exclusive=True)
+    lost_nis_window_s: float = param(2.0, "... or when most updates in this window had a NIS "
+                                     "above its 99.9% bound", unit="s", min=0.0,
+                                     min_exclusive=True)
+    lost_reject_share: float = param(0.3, "... or when more than this share of the lines "
+                                     "observed in that window matched no map line", min=0.0,
+                                     max=1.0)
+    min_credibility: float = param(0.0, "map lines below this credibility are ignored")
+
+
+@dataclass(frozen=True)
+class EkfResult:
+    """A pose and covariance per scan, and what each update did."""
+
+    poses: F64          # (N, 3) base_link in map
+    covariances: F64    # (N, 3, 3)
+    matched: NDArray[np.int64]
+    observed: NDArray[np.int64]
+    rejected: NDArray[np.int64]
+    nis: F64            # NIS of each update (NaN without matches)
+    nis_dof: NDArray[np.int64]
+    lost: NDArray[np.bool_]
+
+
+def _compose(x: F64, d: F64) -> F64:
+    c, s = math.cos(x[2]), math.sin(x[2])
+    return np.array([x[0] + c * d[0] - s * d[1], x[1] + s * d[0] + c * d[1],
+                     float(wrap_angle(x[2] + d[2]))])
+
+
+def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Lines,
+            m: LineMap, credibility: F64, mount: tuple[float, float, float], x0: F64,
+            P0: F64, cfg: EkfConfig) -> EkfResult:
+    """Filter over N scans: ``deltas[k]``/``delta_covs[k]`` is the odometry motion from scan
+    k−1 to k in the robot frame of scan k−1 (row 0 unused); ``lines.scan`` indexes scans."""
+    keep = credibility >= cfg.min_credibility
+    A, R_, MC = m.alpha[keep], m.r[keep], m.cov[keep]
+    Q0, Q1 = m.p0[keep], m.p1[keep]
+    has_ends = np.all(np.isfinite(Q0), axis=1) & np.all(np.isfinite(Q1), axis=1)
+    if A.size == 0:
+        raise DataError("the line map has no lines (above ekf.min_credibility)")
+    n = stamps.size
+    gate = chi2.ppf(cfg.gate_chi2, 2)
+    mx, my, mth = mount
+    poses = np.zeros((n, 3))
+    covs = np.zeros((n, 3, 3))
+    matched = np.zeros(n, np.int64)
+    observed = np.zeros(n, np.int64)
+    rejected = np.zeros(n, np.int64)
+    nis = np.full(n, np.nan)
+    dof = np.zeros(n, np.int64)
+    lost = np.zeros(n, bool)
+    order = np.argsort(lines.scan, kind="stable")
+    bounds = np.searchsorted(lines.scan[order], np.arange(n + 1))
+    x, P = np.array(x0, float), np.array(P0, float)
+    last_match_ns = int(stamps[0])
+    nis_hist: list[tuple[int, bool]] = []
+    obs_hist: list[tuple[int, int, int]] = []  # (stamp, observed, rejected)
+    hi999 = {}
+    for k in range(n):
+        if k > 0:  # 1. prediction
+            d = deltas[k]
+            c, s = math.cos(x[2]), math.sin(x[2])
+            Fx = np.array([[1, 0, -s * d[0] - c * d[1]], [0, 1, c * d[0] - s * d[1]], [0, 0, 1]])
+            Fd = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+            x = _compose(x, d)
+            P = Fx @ P @ Fx.T + Fd @ delta_covs[k] @ Fd.T
+        sel = order[bounds[k]:bounds[k + 1]]          # 2. observation
+        observed[k] = sel.size
+        if sel.size:
+            # 3. measurement prediction (sensor pose from the robot pose and the mounting)
+            c, s = math.cos(x[2]), math.sin(x[2])
+            xs, ys, ths = x[0] + c * mx - s * my, x[1] + s * mx + c * my, x[2] + mth
+            dxs_dth, dys_dth = -s * mx - c * my, c * mx - s * my
+            ca, sa = np.cos(A), np.sin(A)
+            a_hat = wrap_angle(A - ths)
+            r_hat = R_ - (xs * ca + ys * sa)
+            flip = r_hat < 0
+            sign = np.where(flip, -1.0, 1.0)
+            a_hat = wrap_angle(np.where(flip, a_hat + np.pi, a_hat))
+            r_hat = np.abs(r_hat)
+            H = np.zeros((A.size, 2, 3))
+            H[:, 0, 2] = -1.0
+            H[:, 1, 0] = -ca * sign
+            H[:, 1, 1] = -sa * sign
+            H[:, 1, 2] = -(dxs_dth * ca + dys_dth * sa) * sign
+            # the map line's own covariance, carried into the sensor frame
+            G = np.zeros((A.size, 2, 2))
+            G[:, 0, 0] = 1.0
+            G[:, 1, 0] = (xs * sa - ys * ca) * sign
+            G[:, 1, 1] = sign
+            Mc = G @ MC @ np.transpose(G, (0, 2, 1))
+            dist_ok = np.ones(A.size, bool)
+            if has_ends.any():
+                mid = 0.5 * (Q0 + Q1)
+                dmin = np.minimum.reduce([np.hypot(Q0[:, 0] - xs, Q0[:, 1] - ys),
+                                          np.hypot(Q1[:, 0] - xs, Q1[:, 1] - ys),
+                                          np.hypot(mid[:, 0] - xs, mid[:, 1] - ys)])
+                dist_ok = ~has_ends | (dmin < cfg.max_range)
+            # 4. matching, vectorised over (observation, map line) pairs
+            z = np.stack([lines.alpha[sel], lines.r[sel]], axis=1)
+            Rz = lines.cov[sel]
+            v = np.stack([wrap_angle(z[:, None, 0] - a_hat[None, :]),
+                          z[:, None, 1] - r_hat[None, :]], axis=-1)       # (J, I, 2)
+            S = (H @ P @ np.transpose(H, (0, 2, 1)))[None] + Rz[:, None] + Mc[None]
+            det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] ** 2
+            d2 = (S[..., 1, 1] * v[..., 0] ** 2 - 2 * S[..., 0, 1] * v[..., 0] * v[..., 1]
+                  + S[..., 0, 0] * v[..., 1] ** 2) / det
+            ok = (d2 <= gate) & dist_ok[None, :]
+            if has_ends.any():
+                # overlap along the line, in the map frame
+                cth, sth = math.cos(ths), math.sin(ths)
+                p0 = lines.p0[sel] @ np.array([[cth, sth], [-sth, cth]]) + [xs, ys]
+                p1 = lines.p1[sel] @ np.array([[cth, sth], [-sth, cth]]) + [xs, ys]
+                dirs = np.stack([-sa, ca], axis=1)
+                f0, f1 = (Q0 * dirs).sum(1), (Q1 * dirs).sum(1)
+                o0, o1 = p0 @ dirs.T, p1 @ dirs.T
+                gap = np.maximum(np.minimum(o0, o1) - np.maximum(f0, f1)[None],
+                                 np.minimum(f0, f1)[None] - np.maximum(o0, o1))
+                ok &= (gap < cfg.overlap_margin) | ~has_ends[None, :]
+            d2 = np.where(ok, d2, np.inf)
+            best = np.argmin(d2, axis=1)
+            good = np.isfinite(d2[np.arange(sel.size), best])
+            rejected[k] = int((~good).sum())
+            if good.any():
+                j = np.nonzero(good)[0]
+                i = best[j]
+                vv = v[j, i].reshape(-1)
+                HH = H[i].reshape(-1, 3)
+                RR = np.zeros((2 * j.size, 2 * j.size))
+                for q, (jj, ii) in enumerate(zip(j, i)):
+                    RR[2 * q:2 * q + 2, 2 * q:2 * q + 2] = Rz[jj] + Mc[ii]
+                SS = HH @ P @ HH.T + RR                                   # 5. estimation
+                K = np.linalg.solve(SS, HH @ P).T
+                x = x + K @ vv
+                x[2] = float(wrap_angle(x[2]))
+                IKH = np.eye(3) - K @ HH
+                P = IKH @ P @ IKH.T + K @ RR @ K.T
+                P = 0.5 * (P + P.T)
+                nis[k] = float(vv @ np.linalg.solve(SS, vv))
+                dof[k] = vv.size
+                matched[k] = j.size
+                last_match_ns = int(stamps[k])
+        # lost-track detection
+        if dof[k]:
+            bound = hi999.setdefault(int(dof[k]), chi2.ppf(0.999, int(dof[k])))
+            nis_hist.append((int(stamps[k]), bool(nis[k] > bound)))
+        window = int(cfg.lost_nis_window_s * 1e9)
+        while nis_hist and nis_hist[0][0] < int(stamps[k]) - window:
+            nis_hist.pop(0)
+        high = sum(h for _, h in nis_hist)
+        obs_hist.append((int(stamps[k]), int(observed[k]), int(rejected[k])))
+        while obs_hist and obs_hist[0][0] < int(stamps[k]) - window:
+            obs_hist.pop(0)
+        n_obs = sum(o for _, o, _ in obs_hist)
+        n_rej = sum(r for _, _, r in obs_hist)
+        lost[k] = (int(stamps[k]) - last_match_ns > cfg.lost_no_match_s * 1e9) or (
+            len(nis_hist) >= 5 and high > 0.5 * len(nis_hist)) or (
+            n_obs >= 10 and n_rej > cfg.lost_reject_share * n_obs)
+        poses[k], covs[k] = x, P
+    return EkfResult(poses, covs, matched, observed, rejected, nis, dof, lost)
+
+
+def lost_intervals(stamps: NDArray[np.int64], lost: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """(first, last) stamps of each run of lost scans."""
+    out = []
+    edges = np.diff(np.concatenate([[0], lost.astype(np.int8), [0]]))
+    for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
+        out.append((int(stamps[a]), int(stamps[b - 1])))
+    return out
