@@ -15,7 +15,7 @@ from loctool.formats.maps import read_line_map
 from loctool.formats.plots import plot_trajectory
 from loctool.formats.trajectory import write_tum
 from loctool.pipeline.ekf import lost_intervals, run_ekf
-from loctool.pipeline.errors import UsageError
+from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.lines import lines_of_scans
 from loctool.pipeline.metrics import associate, chi2_interval, nees, rmse
@@ -50,10 +50,11 @@ def _parse_pose(text: str) -> tuple[float, float, float]:
 
 @click.command()
 @click.argument("log_path", metavar="LOG", type=click.Path(path_type=Path))
-@click.option("--method", type=click.Choice(["ekf"]), required=True,
-              help="ekf: Kalman filter on a line map.")
+@click.option("--method", type=click.Choice(["ekf", "triangulation"]), required=True,
+              help="ekf: Kalman filter on a line map; triangulation: three-beacon ToTal fixes.")
 @click.option("--map", "map_path", required=True, type=click.Path(exists=True, dir_okay=False,
-              path_type=Path), help="The map (map_lines.yaml for ekf).")
+              path_type=Path), help="The map (map_lines.yaml for ekf; a beacon map or "
+              "world.yaml with beacons for triangulation).")
 @click.option("--initial-pose", "initial_pose", default=None, metavar="X,Y,THETA",
               help="Initial pose in the map frame (m, m, rad).")
 @stage_options
@@ -65,8 +66,13 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs,
     given_pose = _parse_pose(initial_pose) if initial_pose is not None else None
     with run_folder(out, "localize", cfg, inputs=[log_path, map_path], seed=seed,
                     force=force) as rf:
+        if method == "triangulation":
+            from loctool.formats.maps import read_beacon_map
+
+            beacons = read_beacon_map(map_path)
+        else:
+            lmap, cred, _ = read_line_map(map_path)
         ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
-        lmap, cred, _ = read_line_map(map_path)
         scans = ds.require("scan")
         stamps = np.array(scans.stamps)
         inc = _increments(ds, cfg)
@@ -102,10 +108,12 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs,
             raise UsageError("give the initial pose: --initial-pose x,y,theta (or "
                              "ekf.initial_pose); the log has no ground truth to take it from")
         P0 = np.diag(np.square(ek.initial_sigma))
+        mnt = (float(mount.translation[0]), float(mount.translation[1]), m_yaw)
+        if method == "triangulation":
+            _triangulation(rf, ds, scans, scan_idx, stamps, deltas, beacons, mnt, x0, cfg)
+            return
         t0 = time.perf_counter()
-        res = run_ekf(stamps, deltas, dcov, L, lmap, cred,
-                      (float(mount.translation[0]), float(mount.translation[1]), m_yaw),
-                      x0, P0, ek)
+        res = run_ekf(stamps, deltas, dcov, L, lmap, cred, mnt, x0, P0, ek)
         dt = time.perf_counter() - t0
         pos = np.column_stack([res.poses[:, :2], np.zeros(len(stamps))])
         write_tum(rf.path("trajectory.tum"), stamps, pos, yaw_to_quat(res.poses[:, 2]))
@@ -153,3 +161,59 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs,
 
 
 
+
+
+def _triangulation(rf, ds, scans, scan_idx, stamps, deltas, beacons, mount, x0, cfg) -> None:
+    """--method triangulation: ToTal fixes from detected beacons, odometry in between."""
+    from loctool.pipeline.beacons import detect, triangulate_run
+
+    off = np.asarray(scans["offsets"])
+    nb = np.diff(off)
+    if np.unique(nb[scan_idx]).size != 1:
+        raise UsageError("triangulation needs scans of one beam count")
+    n = int(nb[scan_idx][0])
+    pos = off[scan_idx][:, None] + np.arange(n)[None, :]
+    R = np.asarray(scans["ranges"])[pos]
+    I = np.asarray(scans["intensities"])[pos]
+    if np.isnan(I).all():
+        raise DataError(f"{scans.topic} has no intensities: beacons cannot be detected")
+    A = (np.asarray(scans["angle_min"])[scan_idx, None]
+         + np.asarray(scans["angle_increment"])[scan_idx, None] * np.arange(n)[None, :])
+    det = detect(R, A, I, cfg.beacons)
+    # a bearing is quantised to the beam spacing: its noise is at least inc/sqrt(12)
+    inc = float(np.median(np.abs(np.asarray(scans["angle_increment"])[scan_idx])))
+    bcfg = cfg.beacons
+    if inc / np.sqrt(12) > bcfg.sigma_bearing:
+        import dataclasses
+
+        bcfg = dataclasses.replace(bcfg, sigma_bearing=inc / np.sqrt(12))
+        log.info("bearing noise %.4f rad from the beam spacing", bcfg.sigma_bearing)
+    poses, covs, fixed = triangulate_run(stamps, deltas, det, beacons[:, :2], mount, x0, bcfg)
+    pos3 = np.column_stack([poses[:, :2], np.zeros(len(stamps))])
+    write_tum(rf.path("trajectory.tum"), stamps, pos3, yaw_to_quat(poses[:, 2]))
+    np.save(rf.path("covariances.npy"), covs)
+    metrics = {"method": "triangulation", "scans": int(stamps.size),
+               "fixes": int(fixed.sum()), "fix_rate": float(fixed.mean()),
+               "detections": int(det.scan.size), "beacons_in_map": int(len(beacons))}
+    gt = ds.get("ground_truth")
+    truth_xy = None
+    if gt is not None and len(gt) > 1:
+        i_e, i_g = associate(stamps, np.array(gt.stamps), 50_000_000)
+        g = np.array(gt["position"])[i_g, :2]
+        gyaw = Rotation.from_quat(np.array(gt["orientation"])[i_g]).as_euler("ZYX")[:, 0]
+        e = np.column_stack([poses[i_e, :2] - g, np.arctan2(np.sin(poses[i_e, 2] - gyaw),
+                                                            np.cos(poses[i_e, 2] - gyaw))])
+        f = fixed[i_e]
+        metrics.update(ate_rmse_m=rmse(e[:, :2]))
+        if f.any():
+            v = nees(e[f], covs[i_e][f])
+            lo, hi = chi2_interval(3, 1)
+            metrics.update(ate_rmse_fixes_m=rmse(e[f, :2]), nees_mean=float(v.mean()),
+                           nees_share_inside_95=float(((v >= lo) & (v <= hi)).mean()))
+        truth_xy = np.array(gt["position"])[:, :2]
+    rf.metrics.update(metrics)
+    plot_trajectory(rf.path("localize.png"), poses[:, :2], None, truth_xy, 2.0,
+                    f"triangulation: {int(fixed.sum())} fixes from {len(beacons)} beacons",
+                    label="triangulation")
+    echo(f"triangulation: {int(fixed.sum())} fixes in {stamps.size} scans"
+         + (f", ATE {metrics['ate_rmse_m']:.3f} m" if "ate_rmse_m" in metrics else ""))

@@ -56,3 +56,17 @@ def read_line_map(path: Path) -> tuple[LineMap, np.ndarray, str]:
                               f"cov, credibility): {err}") from err
     m = LineMap(a, r, cov, p0, p1, np.zeros(n, np.int64), np.zeros(n, np.int64))
     return m, cred, str(data.get("frame_id", "map"))
+
+
+def read_beacon_map(path: Path) -> np.ndarray:
+    """Beacons (M, 3) as x, y, radius from a beacon map or a world file (`beacons:` list)."""
+    data = read_yaml(path)
+    if not isinstance(data, dict) or "beacons" not in data:
+        raise FormatError(f"{path} is not a beacon map (needs a `beacons` list of {{x, y}})")
+    out = []
+    for i, b in enumerate(data["beacons"] or []):
+        try:
+            out.append([float(b["x"]), float(b["y"]), float(b.get("radius", 0.05))])
+        except (KeyError, TypeError, ValueError) as err:
+            raise FormatError(f"{path}: beacons[{i}] needs x and y") from err
+    return np.array(out, float).reshape(-1, 3)

@@ -140,24 +140,7 @@ def build_line_map(lines: Lines, sensor_poses: F64, scan_ranges: list[tuple[F64,
                     nu = np.append(nu, 0)
                     matched_f = np.append(matched_f, True)
                     continue
-                # information-form fusion around the feature's angle
-                ci = cov[i].copy()
-                ai, ri = a[i], r[i]
-                if sign < 0:  # the same line written (alpha + pi, -r)
-                    ai, ri = ai + math.pi, -ri
-                    ci[0, 1] = ci[1, 0] = -ci[0, 1]
-                Pi_f, Pi_o = np.linalg.inv(P[j]), np.linalg.inv(ci)
-                Pn = np.linalg.inv(Pi_f + Pi_o)
-                xo = np.array([A[j] + wrap_angle(ai - A[j]), ri])
-                xn = Pn @ (Pi_f @ np.array([A[j], Rr[j]]) + Pi_o @ xo)
-                A[j], Rr[j], P[j] = wrap_angle(xn[0]), xn[1], Pn
-                # end points: the union of both extents on the fused line
-                pts = np.stack([Q0[j], Q1[j], p0[i], p1[i]])
-                d = np.array([-math.sin(A[j]), math.cos(A[j])])
-                nrm = np.array([math.cos(A[j]), math.sin(A[j])])
-                t = pts @ d
-                Q0[j] = nrm * Rr[j] + d * t.min()
-                Q1[j] = nrm * Rr[j] + d * t.max()
+                _fuse(A, Rr, P, Q0, Q1, j, a[i], r[i], cov[i], p0[i], p1[i], sign)
                 if not matched_f[j]:
                     if j < n_before:
                         ns[j] += 1
@@ -169,6 +152,28 @@ def build_line_map(lines: Lines, sensor_poses: F64, scan_ranges: list[tuple[F64,
                                      scan_ranges[k], cfg)
     m = _consolidate(LineMap(A, Rr, P, Q0, Q1, ns, nu), gate, cfg.overlap_margin)
     return m, m.credibility(cfg.credibility_a, cfg.credibility_b)
+
+
+def _fuse(A: F64, Rr: F64, P: F64, Q0: F64, Q1: F64, j: int, a: float, r: float, cov: F64,
+          p0: F64, p1: F64, sign: float) -> None:
+    """Fuse a line (α, r, cov, end points) into feature j in place: information form around
+    the feature's angle, end points joined on the fused line. ``sign`` −1: the line is the
+    same as (α + π, −r)."""
+    ci = np.array(cov, float)
+    if sign < 0:
+        a, r = a + math.pi, -r
+        ci[0, 1] = ci[1, 0] = -ci[0, 1]
+    Pi_f, Pi_o = np.linalg.inv(P[j]), np.linalg.inv(ci)
+    Pn = np.linalg.inv(Pi_f + Pi_o)
+    xo = np.array([A[j] + wrap_angle(a - A[j]), r])
+    xn = Pn @ (Pi_f @ np.array([A[j], Rr[j]]) + Pi_o @ xo)
+    A[j], Rr[j], P[j] = wrap_angle(xn[0]), xn[1], Pn
+    pts = np.stack([Q0[j], Q1[j], p0, p1])
+    d = np.array([-math.sin(A[j]), math.cos(A[j])])
+    nrm = np.array([math.cos(A[j]), math.sin(A[j])])
+    t = pts @ d
+    Q0[j] = nrm * Rr[j] + d * t.min()
+    Q1[j] = nrm * Rr[j] + d * t.max()
 
 
 def _consolidate(m: LineMap, gate: float, margin: float) -> LineMap:
@@ -191,20 +196,7 @@ def _consolidate(m: LineMap, gate: float, margin: float) -> LineMap:
             if j_local < 0:
                 continue
             j = int(others[j_local])
-            ai, ri, ci = A[i], Rr[i], P[i].copy()
-            if sign < 0:
-                ai, ri = ai + math.pi, -ri
-                ci[0, 1] = ci[1, 0] = -ci[0, 1]
-            Pi_j, Pi_i = np.linalg.inv(P[j]), np.linalg.inv(ci)
-            Pn = np.linalg.inv(Pi_j + Pi_i)
-            xn = Pn @ (Pi_j @ np.array([A[j], Rr[j]]) + Pi_i @ np.array(
-                [A[j] + wrap_angle(ai - A[j]), ri]))
-            A[j], Rr[j], P[j] = wrap_angle(xn[0]), xn[1], Pn
-            pts = np.stack([Q0[j], Q1[j], Q0[i], Q1[i]])
-            d = np.array([-math.sin(A[j]), math.cos(A[j])])
-            nrm = np.array([math.cos(A[j]), math.sin(A[j])])
-            t = pts @ d
-            Q0[j], Q1[j] = nrm * Rr[j] + d * t.min(), nrm * Rr[j] + d * t.max()
+            _fuse(A, Rr, P, Q0, Q1, j, A[i], Rr[i], P[i], Q0[i], Q1[i], sign)
             ns[j], nu[j] = max(ns[i], ns[j]), min(nu[i], nu[j])
             alive[i] = False
             changed = True

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .beacons import BeaconConfig
 from .calibration import CalibrateConfig
 from .ekf import EkfConfig
 from .ingest import IngestConfig
@@ -76,6 +77,7 @@ class LocalizeStage:
     ingest: IngestConfig = section(IngestConfig, "reading logs")
     lines: LinesConfig = section(LinesConfig, "line extraction")
     ekf: EkfConfig = section(EkfConfig, "EKF localization on a line map")
+    beacons: BeaconConfig = section(BeaconConfig, "beacon detection and triangulation")
 
 
 #: stage name -> its root config class
@@ -99,4 +101,5 @@ SECTIONS: dict[str, type] = {
     "lines": LinesConfig,
     "linemap": LineMapConfig,
     "ekf": EkfConfig,
+    "beacons": BeaconConfig,
 }

@@ -1,0 +1,134 @@
+"""Retro-reflective beacons: detection in laser scans, and localization by triangulation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import DataError
+from .geometry import wrap_angle
+from .schema import param
+from .triangulation import total_with_covariance
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BeaconConfig:
+    """Beacon detection and `loctool localize --method triangulation`."""
+
+    intensity_threshold: float = param(500.0, "a beam brighter than this hit a beacon", min=0.0)
+    radius: float = param(0.05, "beacon radius added to the surface range", unit="m", min=0.0)
+    sigma_bearing: float = param(0.005, "bearing noise of a detected beacon", unit="rad",
+                                 min=0.0, min_exclusive=True)
+    gate_bearing: float = param(0.15, "largest bearing difference to a predicted beacon",
+                                unit="rad", min=0.0, min_exclusive=True)
+    gate_range: float = param(0.5, "largest range difference to a predicted beacon", unit="m",
+                              min=0.0, min_exclusive=True)
+    max_jump: float = param(0.5, "a fix further than this from the odometry prediction, made "
+                            "less than 5 s after the last fix, is rejected as a mis-association",
+                            unit="m", min=0.0, min_exclusive=True)
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Beacons seen in scans: scan index, range (to the centre) and bearing (sensor frame)."""
+
+    scan: NDArray[np.int64]
+    range: F64
+    bearing: F64
+
+
+def detect(ranges: F64, angles: F64, intensities: F64, cfg: BeaconConfig) -> Detections:
+    """Runs of consecutive bright beams in (B, n) scans, each one beacon (vectorised)."""
+    bright = np.nan_to_num(intensities, nan=0.0) > cfg.intensity_threshold
+    bright &= np.isfinite(ranges)
+    B, n = bright.shape
+    pad = np.zeros((B, 1), bool)
+    edges = np.diff(np.concatenate([pad, bright, pad], axis=1).astype(np.int8), axis=1)
+    sb, sj = np.nonzero(edges == 1)
+    eb, ej = np.nonzero(edges == -1)
+    flat = ranges.reshape(-1)
+    ang = angles.reshape(-1)
+    start, stop = sb * n + sj, eb * n + ej
+    lens = stop - start
+    c = np.concatenate([[0.0], np.cumsum(np.where(np.isfinite(flat), flat, 0.0))])
+    ca = np.concatenate([[0.0], np.cumsum(ang)])
+    rng = (c[stop] - c[start]) / lens + cfg.radius
+    brg = (ca[stop] - ca[start]) / lens
+    return Detections(sb.astype(np.int64), rng, wrap_angle(brg))
+
+
+def triangulate_run(stamps: NDArray[np.int64], deltas: F64, det: Detections, beacons: F64,
+                    mount: tuple[float, float, float], x0: F64, cfg: BeaconConfig
+                    ) -> tuple[F64, F64, NDArray[np.bool_]]:
+    """A pose per scan: a ToTal fix from three associated beacons, else the odometry
+    prediction from the last pose. Returns (poses (N, 3), covariances (N, 3, 3), fixed)."""
+    if len(beacons) < 3:
+        raise DataError("triangulation needs a map with at least three beacons")
+    n = stamps.size
+    poses = np.zeros((n, 3))
+    covs = np.full((n, 3, 3), np.nan)
+    fixed = np.zeros(n, bool)
+    order = np.argsort(det.scan, kind="stable")
+    bounds = np.searchsorted(det.scan[order], np.arange(n + 1))
+    mx, my, mth = mount
+    x = np.array(x0, float)
+    last_fix_ns = int(stamps[0])
+    rejected = 0
+    for k in range(n):
+        if k > 0:
+            c, s = np.cos(x[2]), np.sin(x[2])
+            d = deltas[k]
+            x = np.array([x[0] + c * d[0] - s * d[1], x[1] + s * d[0] + c * d[1],
+                          float(wrap_angle(x[2] + d[2]))])
+        sel = order[bounds[k]:bounds[k + 1]]
+        if sel.size >= 3:
+            c, s = np.cos(x[2]), np.sin(x[2])
+            xs, ys, ths = x[0] + c * mx - s * my, x[1] + s * mx + c * my, x[2] + mth
+            pb = wrap_angle(np.arctan2(beacons[:, 1] - ys, beacons[:, 0] - xs) - ths)
+            pr = np.hypot(beacons[:, 0] - xs, beacons[:, 1] - ys)
+            db = np.abs(wrap_angle(det.bearing[sel][:, None] - pb[None, :]))
+            dr = np.abs(det.range[sel][:, None] - pr[None, :])
+            cost = np.where((db < cfg.gate_bearing) & (dr < cfg.gate_range), db, np.inf)
+            best = np.argmin(cost, axis=1)
+            ok = np.isfinite(cost[np.arange(sel.size), best])
+            pairs = {}
+            for j, i in zip(np.nonzero(ok)[0], best[ok]):
+                if i not in pairs or cost[j, i] < cost[pairs[i], i]:
+                    pairs[int(i)] = int(j)
+            if len(pairs) >= 3:
+                # the three with the widest spread of bearings (best conditioned)
+                ids = list(pairs)
+                trio = max(combinations(ids, 3), key=lambda t: _spread(
+                    det.bearing[sel][[pairs[i] for i in t]]))
+                brg = det.bearing[sel][[pairs[i] for i in trio]] + mth
+                try:
+                    fix, P = total_with_covariance(beacons[list(trio)], brg, cfg.sigma_bearing)
+                except DataError:
+                    fix = None
+                if fix is not None:
+                    # the fix is of the sensor; the robot sits behind the mounting
+                    c, s = np.cos(fix[2]), np.sin(fix[2])
+                    robot = np.array([fix[0] - (c * mx - s * my), fix[1] - (s * mx + c * my),
+                                      fix[2]])
+                    recent = int(stamps[k]) - last_fix_ns < 5_000_000_000
+                    if recent and np.hypot(*(robot[:2] - x[:2])) > cfg.max_jump:
+                        rejected += 1
+                    else:
+                        x = robot
+                        covs[k] = P
+                        fixed[k] = True
+                        last_fix_ns = int(stamps[k])
+        poses[k] = x
+    return poses, covs, fixed
+
+
+def _spread(b: F64) -> float:
+    """Smallest angular gap between sorted bearings: larger is better conditioned."""
+    s = np.sort(np.mod(b, 2 * np.pi))
+    gaps = np.diff(np.concatenate([s, [s[0] + 2 * np.pi]]))
+    return float(np.min(np.minimum(gaps, 2 * np.pi - gaps)))
