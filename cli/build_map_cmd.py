@@ -13,6 +13,7 @@ from loctool.formats.maps import write_line_map
 from loctool.formats.plots import plot_line_map
 from loctool.formats.trajectory import read_tum
 from loctool.pipeline.errors import DataError
+from loctool.pipeline.geometry import sensor_poses
 from loctool.pipeline.linemap import build_line_map
 from loctool.pipeline.lines import lines_of_scans
 from loctool.pipeline.stages import BuildMapStage
@@ -60,10 +61,8 @@ def build_map(log_path: Path, map_type: str, poses: str, configs, overrides, out
         mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
         yaw = Rotation.from_quat(a.orientation).as_euler("ZYX")[:, 0]
         m_yaw = Rotation.from_quat(mount.rotation).as_euler("ZYX")[0]
-        c, s = np.cos(yaw), np.sin(yaw)
-        sensor = np.stack([a.position[:, 0] + c * mount.translation[0] - s * mount.translation[1],
-                           a.position[:, 1] + s * mount.translation[0] + c * mount.translation[1],
-                           yaw + m_yaw], axis=1)
+        sensor = sensor_poses(np.column_stack([a.position[:, :2], yaw]),
+                              float(mount.translation[0]), float(mount.translation[1]), m_yaw)
         L = lines_of_scans(scans, cfg.lines, np.random.default_rng(seed))
         keep = a.valid[L.scan]
         from loctool.pipeline.lines import Lines

@@ -6,7 +6,6 @@ import time
 from pathlib import Path
 
 import click
-from scipy.stats import chi2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -18,7 +17,8 @@ from loctool.pipeline.ekf import lost_intervals, run_ekf
 from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.lines import lines_of_scans
-from loctool.pipeline.metrics import associate, chi2_interval, nees, rmse
+from loctool.pipeline.metrics import (localization_metrics, nis_share_inside, planar_errors,
+                                     rmse)
 from loctool.pipeline.odometry import (pose_increments, relative_motion, twist_increments,
                                        wheel_increments)
 from loctool.pipeline.stages import LocalizeStage
@@ -38,6 +38,12 @@ def _increments(ds, cfg):
                                 np.array(o["angular"])[:, 2], cfg.robot)
     yaw = Rotation.from_quat(np.array(o["orientation"])).as_euler("ZYX")[:, 0]
     return pose_increments(np.array(o.stamps), np.array(o["position"])[:, :2], yaw, cfg.robot)
+
+
+def _errors(stamps, poses, gt):
+    yaw = Rotation.from_quat(np.array(gt["orientation"])).as_euler("ZYX")[:, 0]
+    return planar_errors(stamps, poses, np.array(gt.stamps), np.array(gt["position"])[:, :2],
+                         yaw)
 
 
 def _parse_pose(text: str) -> tuple[float, float, float]:
@@ -119,34 +125,20 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs,
         write_tum(rf.path("trajectory.tum"), stamps, pos, yaw_to_quat(res.poses[:, 2]))
         np.save(rf.path("covariances.npy"), res.covariances)
         upd = res.nis_dof > 0
-        share_nis = None
-        if upd.any():
-            lo = np.array([chi2.ppf(0.025, d) for d in res.nis_dof[upd]])
-            hi = np.array([chi2.ppf(0.975, d) for d in res.nis_dof[upd]])
-            share_nis = float(((res.nis[upd] >= lo) & (res.nis[upd] <= hi)).mean())
         metrics = {
             "method": method, "scans": int(stamps.size), "updates": int(upd.sum()),
             "match_rate": float(res.matched.sum() / max(res.observed.sum(), 1)),
             "rejected_matches": int(res.rejected.sum()),
             "nis_mean_normalised": float(np.nanmean(res.nis[upd] / res.nis_dof[upd]))
             if upd.any() else None,
-            "nis_share_inside_95": share_nis,
+            "nis_share_inside_95": nis_share_inside(res.nis, res.nis_dof),
             "lost_intervals_ns": lost_intervals(stamps, res.lost),
             "steps_per_second": stamps.size / dt if dt > 0 else None,
         }
         truth_xy = None
         if gt is not None and len(gt) > 1:
-            i_e, i_g = associate(stamps, np.array(gt.stamps), 50_000_000)
-            g = np.array(gt["position"])[i_g, :2]
-            gyaw = Rotation.from_quat(np.array(gt["orientation"])[i_g]).as_euler("ZYX")[:, 0]
-            e = np.column_stack([res.poses[i_e, :2] - g,
-                                 np.arctan2(np.sin(res.poses[i_e, 2] - gyaw),
-                                            np.cos(res.poses[i_e, 2] - gyaw))])
-            v = nees(e, res.covariances[i_e])
-            lo, hi = chi2_interval(3, 1)
-            metrics.update(ate_rmse_m=rmse(e[:, :2]), nees_mean=float(v.mean()),
-                           nees_share_inside_95=float(((v >= lo) & (v <= hi)).mean()),
-                           matched_poses=int(i_e.size))
+            i_e, e = _errors(stamps, res.poses, gt)
+            metrics.update(localization_metrics(e, res.covariances[i_e]))
             truth_xy = np.array(gt["position"])[:, :2]
         rf.metrics.update(metrics)
         segs = np.column_stack([lmap.p0, lmap.p1])
@@ -198,18 +190,13 @@ def _triangulation(rf, ds, scans, scan_idx, stamps, deltas, beacons, mount, x0, 
     gt = ds.get("ground_truth")
     truth_xy = None
     if gt is not None and len(gt) > 1:
-        i_e, i_g = associate(stamps, np.array(gt.stamps), 50_000_000)
-        g = np.array(gt["position"])[i_g, :2]
-        gyaw = Rotation.from_quat(np.array(gt["orientation"])[i_g]).as_euler("ZYX")[:, 0]
-        e = np.column_stack([poses[i_e, :2] - g, np.arctan2(np.sin(poses[i_e, 2] - gyaw),
-                                                            np.cos(poses[i_e, 2] - gyaw))])
-        f = fixed[i_e]
+        i_e, e = _errors(stamps, poses, gt)
         metrics.update(ate_rmse_m=rmse(e[:, :2]))
+        f = fixed[i_e]
         if f.any():
-            v = nees(e[f], covs[i_e][f])
-            lo, hi = chi2_interval(3, 1)
-            metrics.update(ate_rmse_fixes_m=rmse(e[f, :2]), nees_mean=float(v.mean()),
-                           nees_share_inside_95=float(((v >= lo) & (v <= hi)).mean()))
+            fm = localization_metrics(e[f], covs[i_e][f])
+            metrics.update(ate_rmse_fixes_m=fm["ate_rmse_m"], nees_mean=fm.get("nees_mean"),
+                           nees_share_inside_95=fm.get("nees_share_inside_95"))
         truth_xy = np.array(gt["position"])[:, :2]
     rf.metrics.update(metrics)
     plot_trajectory(rf.path("localize.png"), poses[:, :2], None, truth_xy, 2.0,

@@ -53,3 +53,11 @@ def compose2(a: F64, b: F64) -> F64:
         a[..., 1] + s * b[..., 0] + c * b[..., 1],
         wrap_angle(a[..., 2] + b[..., 2]),
     ], axis=-1)
+
+
+def sensor_poses(base: F64, mount_x: float, mount_y: float, mount_yaw: float) -> F64:
+    """(N, 3) sensor poses from (N, 3) base poses and the sensor's planar mounting."""
+    b = np.asarray(base, dtype=np.float64)
+    c, s = np.cos(b[:, 2]), np.sin(b[:, 2])
+    return np.stack([b[:, 0] + c * mount_x - s * mount_y, b[:, 1] + s * mount_x + c * mount_y,
+                     b[:, 2] + mount_yaw], axis=1)

@@ -106,3 +106,36 @@ def consistency(nees_runs: F64, dim: int, level: float = 0.95) -> dict[str, floa
     inside = (avg >= lo) & (avg <= hi)
     return {"nees_mean": float(avg.mean()), "nees_share_inside": float(inside.mean()),
             "nees_bound_low": lo, "nees_bound_high": hi, "runs": runs}
+
+
+def planar_errors(est_ns: NDArray[np.int64], est_poses: F64, ref_ns: NDArray[np.int64],
+                  ref_xy: F64, ref_yaw: F64, max_diff_ns: int = 50_000_000
+                  ) -> tuple[NDArray[np.int64], F64]:
+    """(estimate indices, (M, 3) errors x, y, θ wrapped) after time association."""
+    i_e, i_r = associate(est_ns, ref_ns, max_diff_ns)
+    d = est_poses[i_e] - np.column_stack([ref_xy[i_r], ref_yaw[i_r]])
+    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+    return i_e, d
+
+
+def localization_metrics(err: F64, cov: F64) -> dict[str, float]:
+    """ate_rmse_m (no alignment), and the NEES of (x, y, θ) with the share inside its 95%
+    χ²(3) interval, over the poses whose covariance is known."""
+    out = {"ate_rmse_m": rmse(err[:, :2]), "matched_poses": int(err.shape[0])}
+    ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
+    if ok.any():
+        v = nees(err[ok], cov[ok])
+        lo, hi = chi2_interval(3, 1)
+        out.update(nees_mean=float(v.mean()),
+                   nees_share_inside_95=float(((v >= lo) & (v <= hi)).mean()))
+    return out
+
+
+def nis_share_inside(nis: F64, dof: NDArray[np.int64], level: float = 0.95) -> float | None:
+    """Share of updates whose NIS lies inside the two-sided interval of its χ²(dof)."""
+    upd = dof > 0
+    if not upd.any():
+        return None
+    a = (1 - level) / 2
+    lo, hi = chi2.ppf(a, dof[upd]), chi2.ppf(1 - a, dof[upd])
+    return float(((nis[upd] >= lo) & (nis[upd] <= hi)).mean())
