@@ -72,12 +72,19 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs,
     given_pose = _parse_pose(initial_pose) if initial_pose is not None else None
     with run_folder(out, "localize", cfg, inputs=[log_path, map_path], seed=seed,
                     force=force) as rf:
-        if method == "triangulation":
-            from loctool.formats.maps import read_beacon_map
+        from loctool.formats.maps import map_kind, read_beacon_map
 
+        kind = map_kind(map_path)
+        use_beacons = method == "triangulation" or kind in ("beacons", "world")
+        if use_beacons:
             beacons = read_beacon_map(map_path)
-        else:
+            if method == "ekf":
+                log.info("%s holds beacons: the range-bearing EKF", map_path)
+        elif kind == "lines":
             lmap, cred, _ = read_line_map(map_path)
+        else:
+            raise UsageError(f"--method {method} cannot use the {kind} map {map_path}; give "
+                             "a line map (map_lines.yaml) or a beacon map")
         ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
         scans = ds.require("scan")
         stamps = np.array(scans.stamps)
@@ -118,51 +125,60 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs,
         if method == "triangulation":
             _triangulation(rf, ds, scans, scan_idx, stamps, deltas, beacons, mnt, x0, cfg)
             return
+        if use_beacons:
+            _beacon_ekf(rf, ds, scans, scan_idx, stamps, deltas, dcov, beacons, mnt, x0, P0,
+                        cfg)
+            return
         t0 = time.perf_counter()
         res = run_ekf(stamps, deltas, dcov, L, lmap, cred, mnt, x0, P0, ek)
         dt = time.perf_counter() - t0
-        pos = np.column_stack([res.poses[:, :2], np.zeros(len(stamps))])
-        write_tum(rf.path("trajectory.tum"), stamps, pos, yaw_to_quat(res.poses[:, 2]))
-        np.save(rf.path("covariances.npy"), res.covariances)
-        upd = res.nis_dof > 0
-        metrics = {
-            "method": method, "scans": int(stamps.size), "updates": int(upd.sum()),
-            "match_rate": float(res.matched.sum() / max(res.observed.sum(), 1)),
-            "rejected_matches": int(res.rejected.sum()),
-            "nis_mean_normalised": float(np.nanmean(res.nis[upd] / res.nis_dof[upd]))
-            if upd.any() else None,
-            "nis_share_inside_95": nis_share_inside(res.nis, res.nis_dof),
-            "lost_intervals_ns": lost_intervals(stamps, res.lost),
-            "steps_per_second": stamps.size / dt if dt > 0 else None,
-        }
-        truth_xy = None
-        if gt is not None and len(gt) > 1:
-            i_e, e = _errors(stamps, res.poses, gt)
-            metrics.update(localization_metrics(e, res.covariances[i_e]))
-            truth_xy = np.array(gt["position"])[:, :2]
-        rf.metrics.update(metrics)
         segs = np.column_stack([lmap.p0, lmap.p1])
         segs = segs[np.all(np.isfinite(segs), axis=1)]
-        plot_trajectory(rf.path("localize.png"), res.poses[:, :2], res.covariances, truth_xy,
-                        2.0, f"EKF on {len(lmap)} map lines", label="EKF estimate",
-                        map_segments=segs)
+        _write_ekf(rf, ds, stamps, res, dt, method, segs, len(lmap))
+
+
+def _write_ekf(rf, ds, stamps, res, dt, method, segs, n_map) -> None:
+    """trajectory.tum, covariances.npy, metrics.json, localize.png of an EKF run."""
+    gt = ds.get("ground_truth")
+    pos = np.column_stack([res.poses[:, :2], np.zeros(len(stamps))])
+    write_tum(rf.path("trajectory.tum"), stamps, pos, yaw_to_quat(res.poses[:, 2]))
+    np.save(rf.path("covariances.npy"), res.covariances)
+    upd = res.nis_dof > 0
+    metrics = {
+        "method": method, "scans": int(stamps.size), "updates": int(upd.sum()),
+        "match_rate": float(res.matched.sum() / max(res.observed.sum(), 1)),
+        "rejected_matches": int(res.rejected.sum()),
+        "nis_mean_normalised": float(np.nanmean(res.nis[upd] / res.nis_dof[upd]))
+        if upd.any() else None,
+        "nis_share_inside_95": nis_share_inside(res.nis, res.nis_dof),
+        "lost_intervals_ns": lost_intervals(stamps, res.lost),
+        "steps_per_second": stamps.size / dt if dt > 0 else None,
+    }
+    truth_xy = None
+    if gt is not None and len(gt) > 1:
+        i_e, e = _errors(stamps, res.poses, gt)
+        metrics.update(localization_metrics(e, res.covariances[i_e]))
+        truth_xy = np.array(gt["position"])[:, :2]
+    rf.metrics.update(metrics)
+    plot_trajectory(rf.path("localize.png"), res.poses[:, :2], res.covariances, truth_xy,
+                    2.0, f"EKF on {n_map} map features", label="EKF estimate",
+                    map_segments=segs)
     line = f"localized {stamps.size} scans, match rate {metrics['match_rate']:.2f}"
     if "ate_rmse_m" in metrics:
         line += f", ATE {metrics['ate_rmse_m']:.3f} m"
-    echo(line + f"; {out}")
+    echo(line + f"; {rf.out}")
 
 
+def _detections(scans, scan_idx, cfg):
+    """Beacons in the scans (by intensity) and the bearing noise the beam spacing implies."""
+    import dataclasses
 
-
-
-def _triangulation(rf, ds, scans, scan_idx, stamps, deltas, beacons, mount, x0, cfg) -> None:
-    """--method triangulation: ToTal fixes from detected beacons, odometry in between."""
-    from loctool.pipeline.beacons import detect, triangulate_run
+    from loctool.pipeline.beacons import detect
 
     off = np.asarray(scans["offsets"])
     nb = np.diff(off)
     if np.unique(nb[scan_idx]).size != 1:
-        raise UsageError("triangulation needs scans of one beam count")
+        raise UsageError("beacon detection needs scans of one beam count")
     n = int(nb[scan_idx][0])
     pos = off[scan_idx][:, None] + np.arange(n)[None, :]
     R = np.asarray(scans["ranges"])[pos]
@@ -176,10 +192,30 @@ def _triangulation(rf, ds, scans, scan_idx, stamps, deltas, beacons, mount, x0, 
     inc = float(np.median(np.abs(np.asarray(scans["angle_increment"])[scan_idx])))
     bcfg = cfg.beacons
     if inc / np.sqrt(12) > bcfg.sigma_bearing:
-        import dataclasses
-
         bcfg = dataclasses.replace(bcfg, sigma_bearing=inc / np.sqrt(12))
         log.info("bearing noise %.4f rad from the beam spacing", bcfg.sigma_bearing)
+    return det, bcfg
+
+
+def _beacon_ekf(rf, ds, scans, scan_idx, stamps, deltas, dcov, beacons, mount, x0, P0,
+                cfg) -> None:
+    """--method ekf with a beacon map: range-bearing updates."""
+    from loctool.pipeline.ekf import run_beacon_ekf
+
+    det, bcfg = _detections(scans, scan_idx, cfg)
+    t0 = time.perf_counter()
+    res = run_beacon_ekf(stamps, deltas, dcov, det.scan, det.range, det.bearing,
+                         beacons[:, :2], mount, x0, P0, cfg.ekf, bcfg.sigma_range,
+                         bcfg.sigma_bearing)
+    dt = time.perf_counter() - t0
+    _write_ekf(rf, ds, stamps, res, dt, "ekf-beacons", None, len(beacons))
+
+
+def _triangulation(rf, ds, scans, scan_idx, stamps, deltas, beacons, mount, x0, cfg) -> None:
+    """--method triangulation: ToTal fixes from detected beacons, odometry in between."""
+    from loctool.pipeline.beacons import triangulate_run
+
+    det, bcfg = _detections(scans, scan_idx, cfg)
     poses, covs, fixed = triangulate_run(stamps, deltas, det, beacons[:, :2], mount, x0, bcfg)
     pos3 = np.column_stack([poses[:, :2], np.zeros(len(stamps))])
     write_tum(rf.path("trajectory.tum"), stamps, pos3, yaw_to_quat(poses[:, 2]))

@@ -6,7 +6,7 @@ ekf:
   initial_pose: null  # initial pose (x, y, theta) in the map frame; null: --initial-pose or the first ground-truth pose [m, m, rad]
   overlap_margin: 0.5  # an observed segment must come this close to the map segment along the line [m]
   max_range: 12.0  # map lines further than this are not predicted [m]
-  lost_no_match_s: 1.5  # lost when no line has matched for this long [s]
+  lost_no_match_s: 1.5  # lost when observations have kept arriving and none has matched for this long [s]
   lost_nis_window_s: 2.0  # ... or when most updates in this window had a NIS above its 99.9% bound [s]
   lost_reject_share: 0.3  # ... or when more than this share of the lines observed in that window matched no map line
   min_credibility: 0.0  # map lines below this credibility are ignored

@@ -70,3 +70,17 @@ def read_beacon_map(path: Path) -> np.ndarray:
         except (KeyError, TypeError, ValueError) as err:
             raise FormatError(f"{path}: beacons[{i}] needs x and y") from err
     return np.array(out, float).reshape(-1, 3)
+
+
+def map_kind(path: Path) -> str:
+    """The kind of a map file by its YAML keys: image → grid, lines → lines, nodes →
+    topological, beacons → beacons, segments → world (a world file may hold beacons too)."""
+    data = read_yaml(path)
+    if not isinstance(data, dict):
+        raise FormatError(f"{path} is not a map (a YAML mapping)")
+    for key, kind in (("image", "grid"), ("lines", "lines"), ("nodes", "topological"),
+                      ("segments", "world"), ("beacons", "beacons")):
+        if key in data:
+            return kind
+    raise FormatError(f"{path}: no map kind recognised (keys image, lines, nodes, beacons, "
+                      "segments)")

@@ -24,6 +24,9 @@ class BeaconConfig:
     radius: float = param(0.05, "beacon radius added to the surface range", unit="m", min=0.0)
     sigma_bearing: float = param(0.005, "bearing noise of a detected beacon", unit="rad",
                                  min=0.0, min_exclusive=True)
+    sigma_range: float = param(0.06, "range noise of a detected beacon (where the beam hits "
+                               "the pole varies by up to a radius)", unit="m", min=0.0,
+                               min_exclusive=True)
     gate_bearing: float = param(0.15, "largest bearing difference to a predicted beacon",
                                 unit="rad", min=0.0, min_exclusive=True)
     gate_range: float = param(0.5, "largest range difference to a predicted beacon", unit="m",

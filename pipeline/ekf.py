@@ -43,8 +43,9 @@ class EkfConfig:
                                   "segment along the line", unit="m", min=0.0)
     max_range: float = param(12.0, "map lines further than this are not predicted", unit="m",
                              min=0.0, min_exclusive=True)
-    lost_no_match_s: float = param(1.5, "lost when no line has matched for this long",
-                                   unit="s", min=0.0, min_exclusive=True)
+    lost_no_match_s: float = param(1.5, "lost when observations have kept arriving and none "
+                                   "has matched for this long", unit="s", min=0.0,
+                                   min_exclusive=True)
     lost_nis_window_s: float = param(2.0, "... or when most updates in this window had a NIS "
                                      "above its 99.9% bound", unit="s", min=0.0,
                                      min_exclusive=True)
@@ -66,6 +67,58 @@ class EkfResult:
     nis: F64            # NIS of each update (NaN without matches)
     nis_dof: NDArray[np.int64]
     lost: NDArray[np.bool_]
+
+
+def _predict(x: F64, P: F64, d: F64, Q: F64) -> tuple[F64, F64]:
+    """x ⊕ Δ and F_x P F_xᵀ + F_Δ Σ_Δ F_Δᵀ (step 1)."""
+    c, s = math.cos(x[2]), math.sin(x[2])
+    Fx = np.array([[1, 0, -s * d[0] - c * d[1]], [0, 1, c * d[0] - s * d[1]], [0, 0, 1]])
+    Fd = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return _compose(x, d), Fx @ P @ Fx.T + Fd @ Q @ Fd.T
+
+
+def _joseph(x: F64, P: F64, v: F64, H: F64, R: F64) -> tuple[F64, F64, float]:
+    """All matches stacked in one Joseph-form update (step 5); returns x, P and the NIS."""
+    S = H @ P @ H.T + R
+    K = np.linalg.solve(S, H @ P).T
+    x = x + K @ v
+    x[2] = float(wrap_angle(x[2]))
+    IKH = np.eye(3) - K @ H
+    P = IKH @ P @ IKH.T + K @ R @ K.T
+    return x, 0.5 * (P + P.T), float(v @ np.linalg.solve(S, v))
+
+
+class _LostMonitor:
+    """Lost when nothing matched for a while, when most NIS in a window were too high, or
+    when too many observations in that window matched nothing."""
+
+    def __init__(self, cfg: "EkfConfig", t0: int):
+        self.cfg = cfg
+        self.last_match = t0
+        self.nis: list[tuple[int, bool]] = []
+        self.obs: list[tuple[int, int, int]] = []
+        self.bounds: dict[int, float] = {}
+
+    def step(self, t: int, observed: int, rejected: int, nis: float, dof: int) -> bool:
+        cfg = self.cfg
+        if observed == 0:
+            self.last_match = t  # seeing nothing is no evidence of being lost
+        if dof:
+            self.last_match = t
+            b = self.bounds.setdefault(dof, chi2.ppf(0.999, dof))
+            self.nis.append((t, bool(nis > b)))
+        self.obs.append((t, observed, rejected))
+        w = int(cfg.lost_nis_window_s * 1e9)
+        while self.nis and self.nis[0][0] < t - w:
+            self.nis.pop(0)
+        while self.obs and self.obs[0][0] < t - w:
+            self.obs.pop(0)
+        high = sum(h for _, h in self.nis)
+        n_obs = sum(o for _, o, _ in self.obs)
+        n_rej = sum(r for _, _, r in self.obs)
+        return (t - self.last_match > cfg.lost_no_match_s * 1e9) or (
+            len(self.nis) >= 5 and high > 0.5 * len(self.nis)) or (
+            n_obs >= 10 and n_rej > cfg.lost_reject_share * n_obs)
 
 
 def _compose(x: F64, d: F64) -> F64:
@@ -99,18 +152,10 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
     order = np.argsort(lines.scan, kind="stable")
     bounds = np.searchsorted(lines.scan[order], np.arange(n + 1))
     x, P = np.array(x0, float), np.array(P0, float)
-    last_match_ns = int(stamps[0])
-    nis_hist: list[tuple[int, bool]] = []
-    obs_hist: list[tuple[int, int, int]] = []  # (stamp, observed, rejected)
-    hi999 = {}
+    monitor = _LostMonitor(cfg, int(stamps[0]))
     for k in range(n):
         if k > 0:  # 1. prediction
-            d = deltas[k]
-            c, s = math.cos(x[2]), math.sin(x[2])
-            Fx = np.array([[1, 0, -s * d[0] - c * d[1]], [0, 1, c * d[0] - s * d[1]], [0, 0, 1]])
-            Fd = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-            x = _compose(x, d)
-            P = Fx @ P @ Fx.T + Fd @ delta_covs[k] @ Fd.T
+            x, P = _predict(x, P, deltas[k], delta_covs[k])
         sel = order[bounds[k]:bounds[k + 1]]          # 2. observation
         observed[k] = sel.size
         if sel.size:
@@ -176,33 +221,11 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
                 RR = np.zeros((2 * j.size, 2 * j.size))
                 for q, (jj, ii) in enumerate(zip(j, i)):
                     RR[2 * q:2 * q + 2, 2 * q:2 * q + 2] = Rz[jj] + Mc[ii]
-                SS = HH @ P @ HH.T + RR                                   # 5. estimation
-                K = np.linalg.solve(SS, HH @ P).T
-                x = x + K @ vv
-                x[2] = float(wrap_angle(x[2]))
-                IKH = np.eye(3) - K @ HH
-                P = IKH @ P @ IKH.T + K @ RR @ K.T
-                P = 0.5 * (P + P.T)
-                nis[k] = float(vv @ np.linalg.solve(SS, vv))
+                x, P, nis[k] = _joseph(x, P, vv, HH, RR)                # 5. estimation
                 dof[k] = vv.size
                 matched[k] = j.size
-                last_match_ns = int(stamps[k])
-        # lost-track detection
-        if dof[k]:
-            bound = hi999.setdefault(int(dof[k]), chi2.ppf(0.999, int(dof[k])))
-            nis_hist.append((int(stamps[k]), bool(nis[k] > bound)))
-        window = int(cfg.lost_nis_window_s * 1e9)
-        while nis_hist and nis_hist[0][0] < int(stamps[k]) - window:
-            nis_hist.pop(0)
-        high = sum(h for _, h in nis_hist)
-        obs_hist.append((int(stamps[k]), int(observed[k]), int(rejected[k])))
-        while obs_hist and obs_hist[0][0] < int(stamps[k]) - window:
-            obs_hist.pop(0)
-        n_obs = sum(o for _, o, _ in obs_hist)
-        n_rej = sum(r for _, _, r in obs_hist)
-        lost[k] = (int(stamps[k]) - last_match_ns > cfg.lost_no_match_s * 1e9) or (
-            len(nis_hist) >= 5 and high > 0.5 * len(nis_hist)) or (
-            n_obs >= 10 and n_rej > cfg.lost_reject_share * n_obs)
+        lost[k] = monitor.step(int(stamps[k]), int(observed[k]), int(rejected[k]), nis[k],
+                               int(dof[k]))
         poses[k], covs[k] = x, P
     return EkfResult(poses, covs, matched, observed, rejected, nis, dof, lost)
 
@@ -214,3 +237,67 @@ def lost_intervals(stamps: NDArray[np.int64], lost: NDArray[np.bool_]) -> list[t
     for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
         out.append((int(stamps[a]), int(stamps[b - 1])))
     return out
+
+
+def run_beacon_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, scan: NDArray,
+                   rng_obs: F64, brg_obs: F64, beacons: F64, mount: tuple[float, float, float],
+                   x0: F64, P0: F64, cfg: EkfConfig, sigma_range: float,
+                   sigma_bearing: float) -> EkfResult:
+    """The same filter with point landmarks: range–bearing observations of beacons.
+
+    ẑ = (ρ, φ), ρ = |b − s|, φ = atan2(b_y − y_s, b_x − x_s) − θ_s for the sensor pose s;
+    ∇h by the chain rule through the mounting's lever arm.
+    """
+    n = stamps.size
+    gate = chi2.ppf(cfg.gate_chi2, 2)
+    mx, my, mth = mount
+    out = (np.zeros((n, 3)), np.zeros((n, 3, 3)), np.zeros(n, np.int64), np.zeros(n, np.int64),
+           np.zeros(n, np.int64), np.full(n, np.nan), np.zeros(n, np.int64), np.zeros(n, bool))
+    poses, covs, matched, observed, rejected, nis, dof, lost = out
+    order = np.argsort(scan, kind="stable")
+    bounds = np.searchsorted(scan[order], np.arange(n + 1))
+    R1 = np.diag([sigma_range ** 2, sigma_bearing ** 2])
+    x, P = np.array(x0, float), np.array(P0, float)
+    monitor = _LostMonitor(cfg, int(stamps[0]))
+    bx, by = beacons[:, 0], beacons[:, 1]
+    for k in range(n):
+        if k > 0:
+            x, P = _predict(x, P, deltas[k], delta_covs[k])
+        sel = order[bounds[k]:bounds[k + 1]]
+        observed[k] = sel.size
+        if sel.size:
+            c, s = math.cos(x[2]), math.sin(x[2])
+            xs, ys, ths = x[0] + c * mx - s * my, x[1] + s * mx + c * my, x[2] + mth
+            dxs, dys = -s * mx - c * my, c * mx - s * my
+            dx, dy = bx - xs, by - ys
+            rho = np.hypot(dx, dy)
+            rho = np.maximum(rho, 1e-6)
+            phi = wrap_angle(np.arctan2(dy, dx) - ths)
+            H = np.zeros((bx.size, 2, 3))
+            H[:, 0, 0], H[:, 0, 1] = -dx / rho, -dy / rho
+            H[:, 0, 2] = (-dx * dxs - dy * dys) / rho
+            H[:, 1, 0], H[:, 1, 1] = dy / rho ** 2, -dx / rho ** 2
+            H[:, 1, 2] = (dy * dxs - dx * dys) / rho ** 2 - 1.0
+            v = np.stack([rng_obs[sel][:, None] - rho[None, :],
+                          wrap_angle(brg_obs[sel][:, None] - phi[None, :])], axis=-1)
+            S = (H @ P @ np.transpose(H, (0, 2, 1)))[None] + R1
+            det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] ** 2
+            d2 = (S[..., 1, 1] * v[..., 0] ** 2 - 2 * S[..., 0, 1] * v[..., 0] * v[..., 1]
+                  + S[..., 0, 0] * v[..., 1] ** 2) / det
+            d2 = np.where(d2 <= gate, d2, np.inf)
+            best = np.argmin(d2, axis=1)
+            good = np.isfinite(d2[np.arange(sel.size), best])
+            rejected[k] = int((~good).sum())
+            if good.any():
+                j = np.nonzero(good)[0]
+                i = best[j]
+                vv = v[j, i].reshape(-1)
+                HH = H[i].reshape(-1, 3)
+                RR = np.kron(np.eye(j.size), R1)
+                x, P, nis[k] = _joseph(x, P, vv, HH, RR)
+                dof[k] = vv.size
+                matched[k] = j.size
+        lost[k] = monitor.step(int(stamps[k]), int(observed[k]), int(rejected[k]), nis[k],
+                               int(dof[k]))
+        poses[k], covs[k] = x, P
+    return EkfResult(poses, covs, matched, observed, rejected, nis, dof, lost)

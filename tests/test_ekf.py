@@ -101,10 +101,34 @@ def test_measurement_jacobian_matches_numerical():
 
 def test_wrong_map_kind_is_one_line(loctool, tmp_path):
     out = tmp_path / "loc"
-    r = loctool("localize", SAMPLE / "run_001/log.mcap", "--method", "ekf", "--map",
-                SAMPLE / "world.yaml", "-o", out)
-    assert r.code == 1 and "not a line map" in r.err and len(r.err.strip().splitlines()) == 1
-    assert not out.exists()
+    grid = tmp_path / "map.yaml"
+    grid.write_text("image: map.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    r = loctool("localize", SAMPLE / "run_001/log.mcap", "--method", "ekf", "--map", grid,
+                "-o", out)
+    assert r.code == 2 and "cannot use the grid map" in r.err
+    assert len(r.err.strip().splitlines()) == 1 and not out.exists()
+    odd = tmp_path / "odd.yaml"
+    odd.write_text("something: 1\n")
+    r = loctool("localize", SAMPLE / "run_001/log.mcap", "--method", "ekf", "--map", odd,
+                "-o", out)
+    assert r.code == 1 and "no map kind recognised" in r.err
     r = loctool("localize", SAMPLE / "run_001/log.mcap", "--method", "ekf", "--map",
                 SAMPLE / "world.yaml", "-o", out, "--initial-pose", "1,2")
     assert r.code == 2 and "x,y,theta" in r.err
+
+
+def test_beacon_ekf_range_bearing(loctool, tmp_path):
+    """--method ekf with a beacon map (the world file's beacons): range-bearing updates."""
+    from scipy.stats import chi2
+
+    sim = tmp_path / "sim"
+    assert loctool("-q", "simulate", "office", "-o", sim, "--set", "simulate.runs=1",
+                   "--set", "simulate.laser.beams=720", "--set", "simulate.imu.rate_hz=10").code == 0
+    out = tmp_path / "loc"
+    r = loctool("localize", sim / "run_000/log.mcap", "--method", "ekf", "--map",
+                sim / "world.yaml", "-o", out)
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["method"] == "ekf-beacons"
+    assert m["ate_rmse_m"] < 0.05 and m["match_rate"] > 0.9
+    assert chi2.ppf(0.025, 3) < m["nees_mean"] < chi2.ppf(0.975, 3)
