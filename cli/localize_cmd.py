@@ -62,14 +62,22 @@ def _parse_pose(text: str) -> tuple[float, float, float]:
               path_type=Path), help="The map (map_lines.yaml for ekf; a beacon map or "
               "world.yaml with beacons for triangulation).")
 @click.option("--initial-pose", "initial_pose", default=None, metavar="X,Y,THETA",
-              help="Initial pose in the map frame (m, m, rad).")
+              help="Initial pose in the map frame (m, m, rad), or `triangulation` (a "
+                   "three-beacon fix from --beacons seeds the filter).")
+@click.option("--beacons", "beacons_path", default=None, type=click.Path(
+              exists=True, dir_okay=False, path_type=Path),
+              help="Beacon map (or world file) for --initial-pose triangulation.")
 @stage_options
-def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs, overrides, out,
-             seed, force) -> None:
+def localize(log_path: Path, method: str, map_path: Path, initial_pose, beacons_path, configs,
+             overrides, out, seed, force) -> None:
     """Localize the robot of LOG in a map."""
     cfg = resolve_config(LocalizeStage, configs, overrides)
     ek = cfg.ekf
-    given_pose = _parse_pose(initial_pose) if initial_pose is not None else None
+    seed_fix = initial_pose == "triangulation"
+    if seed_fix and beacons_path is None:
+        raise UsageError("--initial-pose triangulation needs --beacons BEACONS.yaml")
+    given_pose = _parse_pose(initial_pose) if initial_pose not in (None, "triangulation") \
+        else None
     with run_folder(out, "localize", cfg, inputs=[log_path, map_path], seed=seed,
                     force=force) as rf:
         from loctool.formats.maps import map_kind, read_beacon_map
@@ -107,6 +115,32 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs,
         mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
         m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
         gt = ds.get("ground_truth")
+        mnt = (float(mount.translation[0]), float(mount.translation[1]), m_yaw)
+        if seed_fix:
+            from loctool.formats.maps import read_beacon_map
+            from loctool.pipeline.beacons import global_fix
+
+            det, bcfg = _detections(scans, scan_idx, cfg)
+            bmap = read_beacon_map(beacons_path)[:, :2]
+            k0, found = None, None
+            for k in np.unique(det.scan)[:200]:
+                m_ = det.scan == k
+                found = global_fix(det.range[m_], det.bearing[m_], bmap, mnt, bcfg)
+                if found is not None:
+                    k0 = int(k)
+                    break
+            if found is None:
+                raise DataError("no three-beacon fix in the first scans: give --initial-pose "
+                                "x,y,theta")
+            log.info("initial pose from a ToTal fix at scan %d: %s", k0, np.round(found[0], 3))
+            # start the filter at that scan
+            stamps, deltas, dcov = stamps[k0:], deltas[k0:], dcov[k0:]
+            deltas[0] = 0.0
+            keep = L.scan >= k0
+            L = Lines(L.scan[keep] - k0, L.alpha[keep], L.r[keep], L.cov[keep], L.p0[keep],
+                      L.p1[keep], L.n_points[keep])
+            scan_idx = scan_idx[k0:]
+            given_pose = found[0]
         if given_pose is not None:
             x0 = np.array(given_pose)
         elif ek.initial_pose is not None:
@@ -121,7 +155,8 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, configs,
             raise UsageError("give the initial pose: --initial-pose x,y,theta (or "
                              "ekf.initial_pose); the log has no ground truth to take it from")
         P0 = np.diag(np.square(ek.initial_sigma))
-        mnt = (float(mount.translation[0]), float(mount.translation[1]), m_yaw)
+        if seed_fix:
+            P0 = found[1] + np.diag([1e-6, 1e-6, 1e-6])
         if method == "triangulation":
             _triangulation(rf, ds, scans, scan_idx, stamps, deltas, beacons, mnt, x0, cfg)
             return

@@ -135,3 +135,46 @@ def _spread(b: F64) -> float:
     s = np.sort(np.mod(b, 2 * np.pi))
     gaps = np.diff(np.concatenate([s, [s[0] + 2 * np.pi]]))
     return float(np.min(np.minimum(gaps, 2 * np.pi - gaps)))
+
+
+def global_fix(rng: F64, brg: F64, beacons: F64, mount: tuple[float, float, float],
+               cfg: BeaconConfig) -> tuple[F64, F64] | None:
+    """A robot pose from one scan's detections without any prior: every ordered triple of
+    map beacons is tried for the three best-spread detections (ToTal), and the one whose
+    predicted ranges (and other detections' bearings) agree best wins. None if no triple is
+    consistent with the gates."""
+    from itertools import permutations
+
+    if rng.size < 3 or len(beacons) < 3:
+        return None
+    trio = max(combinations(range(rng.size), 3), key=lambda t: _spread(brg[list(t)]))
+    t = list(trio)
+    mx, my, mth = mount
+    best, best_cost = None, np.inf
+    for ids in permutations(range(len(beacons)), 3):
+        try:
+            fix, P = total_with_covariance(beacons[list(ids)], brg[t] + mth, cfg.sigma_bearing)
+        except DataError:
+            continue
+        pr = np.hypot(beacons[list(ids), 0] - fix[0], beacons[list(ids), 1] - fix[1])
+        dr = np.abs(pr - rng[t])
+        if np.any(dr > cfg.gate_range):
+            continue
+        cost = float(np.sum(dr ** 2))
+        # the remaining detections must point at some beacon too
+        rest = [k for k in range(rng.size) if k not in t]
+        if rest:
+            pb = wrap_angle(np.arctan2(beacons[:, 1] - fix[1], beacons[:, 0] - fix[0])
+                            - fix[2] - mth)
+            db = np.abs(wrap_angle(brg[rest][:, None] - pb[None, :])).min(axis=1)
+            if np.any(db > cfg.gate_bearing):
+                continue
+            cost += float(np.sum(db ** 2))
+        if cost < best_cost:
+            best_cost, best = cost, (fix, P)
+    if best is None:
+        return None
+    fix, P = best
+    c, s = np.cos(fix[2]), np.sin(fix[2])
+    robot = np.array([fix[0] - (c * mx - s * my), fix[1] - (s * mx + c * my), fix[2]])
+    return robot, P

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +35,9 @@ class EkfConfig:
     """`loctool localize --method ekf`."""
 
     gate_chi2: float = param(0.99, "matching gate g^2 as a chi2(2) quantile", min=0.0, max=1.0)
+    association: Literal["nearest", "jcbb"] = param(
+        "nearest", "one-to-many conflicts: nearest neighbour, or joint compatibility branch "
+        "and bound (Neira & Tardos 2001)")
     initial_sigma: tuple[float, float, float] = param(
         (0.1, 0.1, 0.05), "initial pose standard deviations (x, y, theta)", unit="m, m, rad")
     initial_pose: tuple[float, float, float] | None = param(
@@ -212,6 +216,8 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
             d2 = np.where(ok, d2, np.inf)
             best = np.argmin(d2, axis=1)
             good = np.isfinite(d2[np.arange(sel.size), best])
+            if cfg.association == "jcbb" and good.any():
+                best, good = _jcbb(d2, v, H, P, Rz, Mc, cfg.gate_chi2)
             rejected[k] = int((~good).sum())
             if good.any():
                 j = np.nonzero(good)[0]
@@ -228,6 +234,50 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
                                int(dof[k]))
         poses[k], covs[k] = x, P
     return EkfResult(poses, covs, matched, observed, rejected, nis, dof, lost)
+
+
+def _jcbb(d2: F64, v: F64, H: F64, P: F64, Rz: F64, Mc: F64, level: float
+          ) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """Joint compatibility branch and bound (Neira & Tardós 2001): the largest set of
+    pairings (observation j, map line i) whose stacked innovation passes the joint χ² test,
+    the smallest joint NIS among those. Returns (line of each observation, matched)."""
+    J = d2.shape[0]
+    cands = [list(np.nonzero(np.isfinite(d2[j]))[0][np.argsort(d2[j][np.isfinite(d2[j])])])
+             for j in range(J)]
+    best: dict[str, object] = {"n": 0, "nis": np.inf, "pairs": []}
+
+    def joint_nis(pairs: list[tuple[int, int]]) -> float:
+        vv = np.concatenate([v[j, i] for j, i in pairs])
+        HH = np.concatenate([H[i] for _, i in pairs])
+        RR = np.zeros((vv.size, vv.size))
+        for q, (j, i) in enumerate(pairs):
+            RR[2 * q:2 * q + 2, 2 * q:2 * q + 2] = Rz[j] + Mc[i]
+        S = HH @ P @ HH.T + RR
+        return float(vv @ np.linalg.solve(S, vv))
+
+    # several observations may pair with one map line (a wall seen in pieces): the joint
+    # test, not exclusivity, keeps the pairings honest
+    def visit(j: int, pairs: list[tuple[int, int]], nis: float) -> None:
+        if j == J:
+            n = len(pairs)
+            if n > best["n"] or (n == best["n"] and nis < best["nis"]):  # type: ignore
+                best.update(n=n, nis=nis, pairs=list(pairs))
+            return
+        if len(pairs) + (J - j) < best["n"]:  # type: ignore[operator]
+            return  # even pairing every remaining observation cannot win
+        for i in cands[j]:
+            trial = pairs + [(j, int(i))]
+            t = joint_nis(trial)
+            if t <= chi2.ppf(level, 2 * len(trial)):
+                visit(j + 1, trial, t)
+        visit(j + 1, pairs, nis)  # observation j left unpaired
+
+    visit(0, [], 0.0)
+    line = np.zeros(J, np.int64)
+    ok = np.zeros(J, bool)
+    for j, i in best["pairs"]:  # type: ignore[union-attr]
+        line[j], ok[j] = i, True
+    return line, ok
 
 
 def lost_intervals(stamps: NDArray[np.int64], lost: NDArray[np.bool_]) -> list[tuple[int, int]]:

@@ -132,3 +132,30 @@ def test_beacon_ekf_range_bearing(loctool, tmp_path):
     assert m["method"] == "ekf-beacons"
     assert m["ate_rmse_m"] < 0.05 and m["match_rate"] > 0.9
     assert chi2.ppf(0.025, 3) < m["nees_mean"] < chi2.ppf(0.975, 3)
+
+
+def test_joint_compatibility_option(loctool, line_map, tmp_path):
+    out = tmp_path / "jcbb"
+    r = loctool("localize", SAMPLE / "run_001/log.mcap", "--method", "ekf", "--map", line_map,
+                "-o", out, "--set", "ekf.association=jcbb")
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ate_rmse_m"] < 0.05 and m["match_rate"] > 0.9 and m["lost_intervals_ns"] == []
+
+
+def test_triangulation_seeds_the_ekf(loctool, line_map, tmp_path):
+    """No initial pose given: a ToTal fix from the beacons starts the filter."""
+    sim = tmp_path / "sim"
+    assert loctool("-q", "simulate", "office", "-o", sim, "--set", "simulate.runs=1",
+                   "--set", "simulate.laser.beams=720", "--set", "simulate.imu.rate_hz=10").code == 0
+    log = sim / "run_000/log.mcap"
+    out = tmp_path / "seeded"
+    r = loctool("-v", "localize", log, "--method", "ekf", "--map", line_map, "-o", out,
+                "--initial-pose", "triangulation", "--beacons", sim / "world.yaml")
+    assert r.code == 0, r
+    assert "ToTal fix" in r.err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ate_rmse_m"] < 0.05
+    r = loctool("localize", log, "--method", "ekf", "--map", line_map, "-o", tmp_path / "x",
+                "--initial-pose", "triangulation")
+    assert r.code == 2 and "--beacons" in r.err
