@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import DataError
-from .geometry import wrap_angle
+from .geometry import mount_pose, unmount, wrap_angle
 from .schema import param
 from .triangulation import total_with_covariance
 
@@ -78,7 +78,7 @@ def triangulate_run(stamps: NDArray[np.int64], deltas: F64, det: Detections, bea
     fixed = np.zeros(n, bool)
     order = np.argsort(det.scan, kind="stable")
     bounds = np.searchsorted(det.scan[order], np.arange(n + 1))
-    mx, my, mth = mount
+    mth = mount[2]
     x = np.array(x0, float)
     last_fix_ns = int(stamps[0])
     rejected = 0
@@ -90,8 +90,7 @@ def triangulate_run(stamps: NDArray[np.int64], deltas: F64, det: Detections, bea
                           float(wrap_angle(x[2] + d[2]))])
         sel = order[bounds[k]:bounds[k + 1]]
         if sel.size >= 3:
-            c, s = np.cos(x[2]), np.sin(x[2])
-            xs, ys, ths = x[0] + c * mx - s * my, x[1] + s * mx + c * my, x[2] + mth
+            xs, ys, ths, _, _ = mount_pose(x, mount)
             pb = wrap_angle(np.arctan2(beacons[:, 1] - ys, beacons[:, 0] - xs) - ths)
             pr = np.hypot(beacons[:, 0] - xs, beacons[:, 1] - ys)
             db = np.abs(wrap_angle(det.bearing[sel][:, None] - pb[None, :]))
@@ -114,10 +113,9 @@ def triangulate_run(stamps: NDArray[np.int64], deltas: F64, det: Detections, bea
                 except DataError:
                     fix = None
                 if fix is not None:
-                    # the fix is of the sensor; the robot sits behind the mounting
-                    c, s = np.cos(fix[2]), np.sin(fix[2])
-                    robot = np.array([fix[0] - (c * mx - s * my), fix[1] - (s * mx + c * my),
-                                      fix[2]])
+                    # the fix is the sensor's position with the robot's heading (the
+                    # bearings given to ToTal already include the mounting's yaw)
+                    robot = unmount(fix + [0.0, 0.0, mount[2]], mount)
                     recent = int(stamps[k]) - last_fix_ns < 5_000_000_000
                     if recent and np.hypot(*(robot[:2] - x[:2])) > cfg.max_jump:
                         rejected += 1
@@ -149,7 +147,7 @@ def global_fix(rng: F64, brg: F64, beacons: F64, mount: tuple[float, float, floa
         return None
     trio = max(combinations(range(rng.size), 3), key=lambda t: _spread(brg[list(t)]))
     t = list(trio)
-    mx, my, mth = mount
+    mth = mount[2]
     best, best_cost = None, np.inf
     for ids in permutations(range(len(beacons)), 3):
         try:
@@ -175,6 +173,4 @@ def global_fix(rng: F64, brg: F64, beacons: F64, mount: tuple[float, float, floa
     if best is None:
         return None
     fix, P = best
-    c, s = np.cos(fix[2]), np.sin(fix[2])
-    robot = np.array([fix[0] - (c * mx - s * my), fix[1] - (s * mx + c * my), fix[2]])
-    return robot, P
+    return unmount(fix + [0.0, 0.0, mount[2]], mount), P

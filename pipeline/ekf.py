@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from .errors import DataError
-from .geometry import wrap_angle
+from .geometry import mount_pose, wrap_angle
 from .linemap import LineMap
 from .lines import Lines
 from .schema import param
@@ -125,6 +125,19 @@ class _LostMonitor:
             n_obs >= 10 and n_rej > cfg.lost_reject_share * n_obs)
 
 
+def _mahalanobis2(v: F64, S: F64) -> F64:
+    """vᵀ S⁻¹ v for (..., 2) innovations and (..., 2, 2) covariances, written out."""
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] ** 2
+    return (S[..., 1, 1] * v[..., 0] ** 2 - 2 * S[..., 0, 1] * v[..., 0] * v[..., 1]
+            + S[..., 0, 0] * v[..., 1] ** 2) / det
+
+
+def _nearest(d2: F64) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """Each observation's nearest feature (row minimum) and whether it passed (finite)."""
+    best = np.argmin(d2, axis=1)
+    return best, np.isfinite(d2[np.arange(d2.shape[0]), best])
+
+
 def _compose(x: F64, d: F64) -> F64:
     c, s = math.cos(x[2]), math.sin(x[2])
     return np.array([x[0] + c * d[0] - s * d[1], x[1] + s * d[0] + c * d[1],
@@ -144,7 +157,6 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
         raise DataError("the line map has no lines (above ekf.min_credibility)")
     n = stamps.size
     gate = chi2.ppf(cfg.gate_chi2, 2)
-    mx, my, mth = mount
     poses = np.zeros((n, 3))
     covs = np.zeros((n, 3, 3))
     matched = np.zeros(n, np.int64)
@@ -164,9 +176,7 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
         observed[k] = sel.size
         if sel.size:
             # 3. measurement prediction (sensor pose from the robot pose and the mounting)
-            c, s = math.cos(x[2]), math.sin(x[2])
-            xs, ys, ths = x[0] + c * mx - s * my, x[1] + s * mx + c * my, x[2] + mth
-            dxs_dth, dys_dth = -s * mx - c * my, c * mx - s * my
+            xs, ys, ths, dxs_dth, dys_dth = mount_pose(x, mount)
             ca, sa = np.cos(A), np.sin(A)
             a_hat = wrap_angle(A - ths)
             r_hat = R_ - (xs * ca + ys * sa)
@@ -198,9 +208,7 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
             v = np.stack([wrap_angle(z[:, None, 0] - a_hat[None, :]),
                           z[:, None, 1] - r_hat[None, :]], axis=-1)       # (J, I, 2)
             S = (H @ P @ np.transpose(H, (0, 2, 1)))[None] + Rz[:, None] + Mc[None]
-            det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] ** 2
-            d2 = (S[..., 1, 1] * v[..., 0] ** 2 - 2 * S[..., 0, 1] * v[..., 0] * v[..., 1]
-                  + S[..., 0, 0] * v[..., 1] ** 2) / det
+            d2 = _mahalanobis2(v, S)
             ok = (d2 <= gate) & dist_ok[None, :]
             if has_ends.any():
                 # overlap along the line, in the map frame
@@ -213,11 +221,9 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
                 gap = np.maximum(np.minimum(o0, o1) - np.maximum(f0, f1)[None],
                                  np.minimum(f0, f1)[None] - np.maximum(o0, o1))
                 ok &= (gap < cfg.overlap_margin) | ~has_ends[None, :]
-            d2 = np.where(ok, d2, np.inf)
-            best = np.argmin(d2, axis=1)
-            good = np.isfinite(d2[np.arange(sel.size), best])
+            best, good = _nearest(np.where(ok, d2, np.inf))
             if cfg.association == "jcbb" and good.any():
-                best, good = _jcbb(d2, v, H, P, Rz, Mc, cfg.gate_chi2)
+                best, good = _jcbb(np.where(ok, d2, np.inf), v, H, P, Rz, Mc, cfg.gate_chi2)
             rejected[k] = int((~good).sum())
             if good.any():
                 j = np.nonzero(good)[0]
@@ -300,7 +306,6 @@ def run_beacon_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, scan
     """
     n = stamps.size
     gate = chi2.ppf(cfg.gate_chi2, 2)
-    mx, my, mth = mount
     out = (np.zeros((n, 3)), np.zeros((n, 3, 3)), np.zeros(n, np.int64), np.zeros(n, np.int64),
            np.zeros(n, np.int64), np.full(n, np.nan), np.zeros(n, np.int64), np.zeros(n, bool))
     poses, covs, matched, observed, rejected, nis, dof, lost = out
@@ -316,9 +321,7 @@ def run_beacon_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, scan
         sel = order[bounds[k]:bounds[k + 1]]
         observed[k] = sel.size
         if sel.size:
-            c, s = math.cos(x[2]), math.sin(x[2])
-            xs, ys, ths = x[0] + c * mx - s * my, x[1] + s * mx + c * my, x[2] + mth
-            dxs, dys = -s * mx - c * my, c * mx - s * my
+            xs, ys, ths, dxs, dys = mount_pose(x, mount)
             dx, dy = bx - xs, by - ys
             rho = np.hypot(dx, dy)
             rho = np.maximum(rho, 1e-6)
@@ -331,12 +334,8 @@ def run_beacon_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, scan
             v = np.stack([rng_obs[sel][:, None] - rho[None, :],
                           wrap_angle(brg_obs[sel][:, None] - phi[None, :])], axis=-1)
             S = (H @ P @ np.transpose(H, (0, 2, 1)))[None] + R1
-            det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] ** 2
-            d2 = (S[..., 1, 1] * v[..., 0] ** 2 - 2 * S[..., 0, 1] * v[..., 0] * v[..., 1]
-                  + S[..., 0, 0] * v[..., 1] ** 2) / det
-            d2 = np.where(d2 <= gate, d2, np.inf)
-            best = np.argmin(d2, axis=1)
-            good = np.isfinite(d2[np.arange(sel.size), best])
+            d2 = _mahalanobis2(v, S)
+            best, good = _nearest(np.where(d2 <= gate, d2, np.inf))
             rejected[k] = int((~good).sum())
             if good.any():
                 j = np.nonzero(good)[0]

@@ -61,3 +61,20 @@ def sensor_poses(base: F64, mount_x: float, mount_y: float, mount_yaw: float) ->
     c, s = np.cos(b[:, 2]), np.sin(b[:, 2])
     return np.stack([b[:, 0] + c * mount_x - s * mount_y, b[:, 1] + s * mount_x + c * mount_y,
                      b[:, 2] + mount_yaw], axis=1)
+
+
+def mount_pose(x: F64, mount: tuple[float, float, float]) -> tuple[float, float, float,
+                                                                    float, float]:
+    """Sensor pose (x_s, y_s, θ_s) of robot pose ``x`` and the derivatives ∂x_s/∂θ, ∂y_s/∂θ."""
+    mx, my, mth = mount
+    c, s = float(np.cos(x[2])), float(np.sin(x[2]))
+    return (x[0] + c * mx - s * my, x[1] + s * mx + c * my, x[2] + mth,
+            -s * mx - c * my, c * mx - s * my)
+
+
+def unmount(sensor: F64, mount: tuple[float, float, float]) -> F64:
+    """The robot pose whose sensor sits at ``sensor`` (x, y, θ): the mounting undone."""
+    mx, my, mth = mount
+    th = float(wrap_angle(sensor[2] - mth))
+    c, s = np.cos(th), np.sin(th)
+    return np.array([sensor[0] - (c * mx - s * my), sensor[1] - (s * mx + c * my), th])
