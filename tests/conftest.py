@@ -45,3 +45,14 @@ def shared_data() -> Path:
     if not path.is_dir():
         pytest.skip(f"LOCTOOL_DATA={env} is not a folder")
     return path
+
+
+@pytest.fixture(scope="session")
+def office720(tmp_path_factory) -> Path:
+    """One simulated office run with a 720-beam laser (beacons well resolved), shared by the
+    beacon tests: the folder holding world.yaml and run_000/log.mcap."""
+    sim = tmp_path_factory.mktemp("office720") / "sim"
+    code = run(["-q", "simulate", "office", "-o", str(sim), "--set", "simulate.runs=1",
+                "--set", "simulate.laser.beams=720", "--set", "simulate.imu.rate_hz=10"])
+    assert code == 0
+    return sim

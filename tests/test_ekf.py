@@ -117,13 +117,11 @@ def test_wrong_map_kind_is_one_line(loctool, tmp_path):
     assert r.code == 2 and "x,y,theta" in r.err
 
 
-def test_beacon_ekf_range_bearing(loctool, tmp_path):
+def test_beacon_ekf_range_bearing(loctool, tmp_path, office720):
     """--method ekf with a beacon map (the world file's beacons): range-bearing updates."""
     from scipy.stats import chi2
 
-    sim = tmp_path / "sim"
-    assert loctool("-q", "simulate", "office", "-o", sim, "--set", "simulate.runs=1",
-                   "--set", "simulate.laser.beams=720", "--set", "simulate.imu.rate_hz=10").code == 0
+    sim = office720
     out = tmp_path / "loc"
     r = loctool("localize", sim / "run_000/log.mcap", "--method", "ekf", "--map",
                 sim / "world.yaml", "-o", out)
@@ -143,11 +141,9 @@ def test_joint_compatibility_option(loctool, line_map, tmp_path):
     assert m["ate_rmse_m"] < 0.05 and m["match_rate"] > 0.9 and m["lost_intervals_ns"] == []
 
 
-def test_triangulation_seeds_the_ekf(loctool, line_map, tmp_path):
+def test_triangulation_seeds_the_ekf(loctool, line_map, tmp_path, office720):
     """No initial pose given: a ToTal fix from the beacons starts the filter."""
-    sim = tmp_path / "sim"
-    assert loctool("-q", "simulate", "office", "-o", sim, "--set", "simulate.runs=1",
-                   "--set", "simulate.laser.beams=720", "--set", "simulate.imu.rate_hz=10").code == 0
+    sim = office720
     log = sim / "run_000/log.mcap"
     out = tmp_path / "seeded"
     r = loctool("-v", "localize", log, "--method", "ekf", "--map", line_map, "-o", out,

@@ -59,13 +59,11 @@ def test_on_the_beacon_circle_there_is_no_fix():
         total(BEACONS, bearings_of(BEACONS, pose))
 
 
-def test_triangulation_command_on_the_office(loctool, tmp_path):
+def test_triangulation_command_on_the_office(loctool, tmp_path, office720):
     """Beacons detected by their intensities give ToTal fixes close to the truth."""
     import json
 
-    sim = tmp_path / "sim"
-    assert loctool("-q", "simulate", "office", "-o", sim, "--set", "simulate.runs=1",
-                   "--set", "simulate.laser.beams=720", "--set", "simulate.imu.rate_hz=10").code == 0
+    sim = office720
     out = tmp_path / "tri"
     r = loctool("localize", sim / "run_000/log.mcap", "--method", "triangulation", "--map",
                 sim / "world.yaml", "-o", out)
