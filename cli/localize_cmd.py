@@ -205,29 +205,11 @@ def _write_ekf(rf, ds, stamps, res, dt, method, segs, n_map) -> None:
 
 
 def _detections(scans, scan_idx, cfg):
-    """Beacons in the scans (by intensity) and the bearing noise the beam spacing implies."""
-    import dataclasses
+    """Beacons in the scans, and the beacon config with the bearing noise it implies."""
+    from loctool.pipeline.beacons import detect_in_scans
 
-    from loctool.pipeline.beacons import detect
-
-    off = np.asarray(scans["offsets"])
-    nb = np.diff(off)
-    if np.unique(nb[scan_idx]).size != 1:
-        raise UsageError("beacon detection needs scans of one beam count")
-    n = int(nb[scan_idx][0])
-    pos = off[scan_idx][:, None] + np.arange(n)[None, :]
-    R = np.asarray(scans["ranges"])[pos]
-    I = np.asarray(scans["intensities"])[pos]
-    if np.isnan(I).all():
-        raise DataError(f"{scans.topic} has no intensities: beacons cannot be detected")
-    A = (np.asarray(scans["angle_min"])[scan_idx, None]
-         + np.asarray(scans["angle_increment"])[scan_idx, None] * np.arange(n)[None, :])
-    det = detect(R, A, I, cfg.beacons)
-    # a bearing is quantised to the beam spacing: its noise is at least inc/sqrt(12)
-    inc = float(np.median(np.abs(np.asarray(scans["angle_increment"])[scan_idx])))
-    bcfg = cfg.beacons
-    if inc / np.sqrt(12) > bcfg.sigma_bearing:
-        bcfg = dataclasses.replace(bcfg, sigma_bearing=inc / np.sqrt(12))
+    det, bcfg = detect_in_scans(scans, scan_idx, cfg.beacons)
+    if bcfg.sigma_bearing != cfg.beacons.sigma_bearing:
         log.info("bearing noise %.4f rad from the beam spacing", bcfg.sigma_bearing)
     return det, bcfg
 

@@ -10,7 +10,7 @@ import numpy as np
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.plots import plot_trajectory
 from loctool.formats.trajectory import write_tum
-from loctool.pipeline.odometry import compare_with_truth, dead_reckon
+from loctool.pipeline.odometry import compare_with_truth, dead_reckon, truth_in_odometry_frame
 from loctool.pipeline.robot import Mount
 from loctool.pipeline.stages import OdometryStage
 from loctool.pipeline.streams import TfBuffer, sensor_mount
@@ -65,12 +65,8 @@ def odometry(log_path: Path, fuse, ground_truth, configs, overrides, out, seed, 
             m = compare_with_truth(res, np.array(gt.stamps), np.array(gt["position"]),
                                    np.array(gt["orientation"]))
             metrics.update(m)
-            from scipy.spatial.transform import Rotation
-
-            g0 = Rotation.from_quat(np.array(gt["orientation"][0]))
-            e0 = Rotation.from_quat(res.orientations[0])
-            rel = g0.inv().apply(np.array(gt["position"]) - np.array(gt["position"][0]))
-            truth_xy = (e0.apply(rel) + res.positions[0])[:, :2]
+            truth_xy = truth_in_odometry_frame(res, np.array(gt["position"]),
+                                               np.array(gt["orientation"]))[:, :2]
         rf.metrics.update(metrics)
         cov2 = res.covariances[:, :2, :2]
         plot_trajectory(rf.path("odometry.png"), res.positions[:, :2], cov2, truth_xy,

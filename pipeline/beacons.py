@@ -65,6 +65,34 @@ def detect(ranges: F64, angles: F64, intensities: F64, cfg: BeaconConfig) -> Det
     return Detections(sb.astype(np.int64), rng, wrap_angle(brg))
 
 
+def detect_in_scans(scans, scan_idx: NDArray[np.int64], cfg: BeaconConfig
+                    ) -> tuple[Detections, BeaconConfig]:
+    """Beacons in the scans ``scan_idx`` of a scan Stream (Detections index that selection),
+    and the config with the bearing noise raised to what the beam spacing implies: a
+    bearing is quantised to the spacing, so its noise is at least inc/√12."""
+    import dataclasses
+
+    from .errors import UsageError
+
+    off = np.asarray(scans["offsets"])
+    nb = np.diff(off)
+    if np.unique(nb[scan_idx]).size != 1:
+        raise UsageError("beacon detection needs scans of one beam count")
+    n = int(nb[scan_idx][0])
+    pos = off[scan_idx][:, None] + np.arange(n)[None, :]
+    R = np.asarray(scans["ranges"])[pos]
+    intensity = np.asarray(scans["intensities"])[pos]
+    if np.isnan(intensity).all():
+        raise DataError(f"{scans.topic} has no intensities: beacons cannot be detected")
+    inc_all = np.asarray(scans["angle_increment"])[scan_idx]
+    A = np.asarray(scans["angle_min"])[scan_idx, None] + inc_all[:, None] * np.arange(n)[None, :]
+    det = detect(R, A, intensity, cfg)
+    inc = float(np.median(np.abs(inc_all)))
+    if inc / np.sqrt(12) > cfg.sigma_bearing:
+        cfg = dataclasses.replace(cfg, sigma_bearing=inc / np.sqrt(12))
+    return det, cfg
+
+
 def triangulate_run(stamps: NDArray[np.int64], deltas: F64, det: Detections, beacons: F64,
                     mount: tuple[float, float, float], x0: F64, cfg: BeaconConfig
                     ) -> tuple[F64, F64, NDArray[np.bool_]]:

@@ -450,3 +450,11 @@ def relative_motion(inc: Increments, query_ns: NDArray[np.int64]) -> tuple[F64, 
         m = rel[:-1] + inc.u[a:b, 1] / 2
         covs[k] = propagate(ds, np.cos(m), np.sin(m), inc.cov[a:b], np.zeros((3, 3)))[-1]
     return deltas, covs
+
+
+def truth_in_odometry_frame(res: OdometryResult, gt_pos: F64, gt_quat: F64) -> F64:
+    """Ground-truth positions (N, 3) expressed in the odometry's frame: both trajectories
+    start at the same pose (the odometry's first), for drawing them together."""
+    g0 = Rotation.from_quat(gt_quat[0])
+    e0 = Rotation.from_quat(res.orientations[0])
+    return e0.apply(g0.inv().apply(gt_pos - gt_pos[0])) + res.positions[0]
