@@ -138,6 +138,15 @@ def _nearest(d2: F64) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
     return best, np.isfinite(d2[np.arange(d2.shape[0]), best])
 
 
+def _stack(v: F64, H: F64, best: NDArray[np.int64], good: NDArray[np.bool_]
+           ) -> tuple[NDArray[np.int64], NDArray[np.int64], F64, F64]:
+    """The matched (observation j, feature i) pairs with their innovations and Jacobians
+    stacked for one update."""
+    j = np.nonzero(good)[0]
+    i = best[j]
+    return j, i, v[j, i].reshape(-1), H[i].reshape(-1, 3)
+
+
 def _compose(x: F64, d: F64) -> F64:
     c, s = math.cos(x[2]), math.sin(x[2])
     return np.array([x[0] + c * d[0] - s * d[1], x[1] + s * d[0] + c * d[1],
@@ -226,10 +235,7 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
                 best, good = _jcbb(np.where(ok, d2, np.inf), v, H, P, Rz, Mc, cfg.gate_chi2)
             rejected[k] = int((~good).sum())
             if good.any():
-                j = np.nonzero(good)[0]
-                i = best[j]
-                vv = v[j, i].reshape(-1)
-                HH = H[i].reshape(-1, 3)
+                j, i, vv, HH = _stack(v, H, best, good)
                 RR = np.zeros((2 * j.size, 2 * j.size))
                 for q, (jj, ii) in enumerate(zip(j, i)):
                     RR[2 * q:2 * q + 2, 2 * q:2 * q + 2] = Rz[jj] + Mc[ii]
@@ -338,10 +344,7 @@ def run_beacon_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, scan
             best, good = _nearest(np.where(d2 <= gate, d2, np.inf))
             rejected[k] = int((~good).sum())
             if good.any():
-                j = np.nonzero(good)[0]
-                i = best[j]
-                vv = v[j, i].reshape(-1)
-                HH = H[i].reshape(-1, 3)
+                j, i, vv, HH = _stack(v, H, best, good)
                 RR = np.kron(np.eye(j.size), R1)
                 x, P, nis[k] = _joseph(x, P, vv, HH, RR)
                 dof[k] = vv.size
