@@ -56,21 +56,32 @@ def _parse_pose(text: str) -> tuple[float, float, float]:
 
 @click.command()
 @click.argument("log_path", metavar="LOG", type=click.Path(path_type=Path))
-@click.option("--method", type=click.Choice(["ekf", "triangulation"]), required=True,
-              help="ekf: Kalman filter on a line map; triangulation: three-beacon ToTal fixes.")
+@click.option("--method", type=click.Choice(["ekf", "triangulation", "grid", "mcl",
+                                            "topological"]), required=True,
+              help="ekf: Kalman filter on a line map; triangulation: three-beacon ToTal fixes; "
+                   "grid: Markov localization on an (x, y, θ) grid; mcl: particle filter; "
+                   "topological: Markov localization over a topological map's nodes.")
 @click.option("--map", "map_path", required=True, type=click.Path(exists=True, dir_okay=False,
-              path_type=Path), help="The map (map_lines.yaml for ekf; a beacon map or "
-              "world.yaml with beacons for triangulation).")
+              path_type=Path), help="The map: map_lines.yaml (ekf; grid and mcl rasterise "
+              "it), a beacon map or world.yaml (triangulation, ekf), a map_server map.yaml or "
+              "world.yaml (grid, mcl), a topological map (topological). The kind is "
+              "recognised from the file's keys.")
 @click.option("--initial-pose", "initial_pose", default=None, metavar="X,Y,THETA",
               help="Initial pose in the map frame (m, m, rad), or `triangulation` (a "
                    "three-beacon fix from --beacons seeds the filter).")
 @click.option("--beacons", "beacons_path", default=None, type=click.Path(
               exists=True, dir_okay=False, path_type=Path),
               help="Beacon map (or world file) for --initial-pose triangulation.")
+@click.option("--snapshots", default="0,5,20", metavar="T1,T2,...",
+              help="grid, mcl: belief_*.png at these times (s from the first scan).")
 @stage_options
-def localize(log_path: Path, method: str, map_path: Path, initial_pose, beacons_path, configs,
-             overrides, out, seed, force) -> None:
-    """Localize the robot of LOG in a map."""
+def localize(log_path: Path, method: str, map_path: Path, initial_pose, beacons_path,
+             snapshots, configs, overrides, out, seed, force) -> None:
+    """Localize the robot of LOG in a map.
+
+    ekf and triangulation start from a known pose (--initial-pose, the config, or the first
+    ground-truth pose); grid and mcl start from an unknown pose (global localization)
+    unless --initial-pose is given; topological starts uniform over the nodes."""
     cfg = resolve_config(LocalizeStage, configs, overrides)
     ek = cfg.ekf
     seed_fix = initial_pose == "triangulation"
@@ -83,6 +94,9 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, beacons_
         from loctool.formats.maps import map_kind, read_beacon_map
 
         kind = map_kind(map_path)
+        if method in ("grid", "mcl", "topological"):
+            _multi(rf, method, kind, log_path, map_path, given_pose, snapshots, cfg, seed)
+            return
         use_beacons = method == "triangulation" or kind in ("beacons", "world")
         if use_beacons:
             beacons = read_beacon_map(map_path)
@@ -170,6 +184,58 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, beacons_
         segs = np.column_stack([lmap.p0, lmap.p1])
         segs = segs[np.all(np.isfinite(segs), axis=1)]
         _write_ekf(rf, ds, stamps, res, dt, method, segs, len(lmap))
+
+
+def _snapshot_times(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError as err:
+        raise UsageError(f"--snapshots {text!r} must be comma-separated seconds") from err
+
+
+def _truth_fn(ds):
+    """stamps -> (S, 3) true planar poses, or None without ground truth."""
+    gt = ds.get("ground_truth")
+    if gt is None or len(gt) < 2:
+        return lambda stamps: None
+
+    def at(stamps):
+        a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
+                              np.array(gt["orientation"]), stamps, 10**9)
+        yaw = Rotation.from_quat(a.orientation).as_euler("ZYX")[:, 0]
+        return np.column_stack([a.position[:, :2], yaw])
+    return at
+
+
+def _multi(rf, method, kind, log_path, map_path, given_pose, snapshots, cfg, seed) -> None:
+    """grid, mcl and topological: the multi-hypothesis methods."""
+    snaps = _snapshot_times(snapshots)
+    if method == "topological":
+        from .localize_topo import run_topological
+
+        run_topological(rf, kind, log_path, map_path, cfg)
+        return
+    from .localize_grid import load_grid, run_multi
+
+    grid = load_grid(map_path, kind, method, cfg)
+    ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
+    scans = ds.require("scan")
+    stamps = np.array(scans.stamps)
+    inc = _increments(ds, cfg)
+    inside = (stamps >= inc.stamps[0]) & (stamps <= inc.stamps[-1])
+    if (~inside).any():
+        log.warning("%d scan(s) outside the odometry's time range are not localized",
+                    int((~inside).sum()))
+    scan_idx = np.nonzero(inside)[0]
+    stamps = stamps[inside]
+    if stamps.size < 2:
+        raise DataError(f"{log_path}: fewer than two scans inside the odometry's time range")
+    deltas, _ = relative_motion(inc, stamps)
+    mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
+    m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
+    mnt = (float(mount.translation[0]), float(mount.translation[1]), m_yaw)
+    run_multi(rf, method, ds, scans, scan_idx, stamps, deltas, grid, mnt, given_pose,
+              _truth_fn(ds), cfg, seed, snaps)
 
 
 def _write_ekf(rf, ds, stamps, res, dt, method, segs, n_map) -> None:

@@ -135,3 +135,39 @@ def plot_line_map(path: Path, p0: np.ndarray, p1: np.ndarray, credibility: np.nd
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_belief(path: Path, cells: np.ndarray, resolution: float, origin: tuple,
+                belief_xy: np.ndarray | None, particles: np.ndarray | None,
+                truth: np.ndarray | None, estimate: np.ndarray | None, title: str) -> None:
+    """A belief over the occupancy grid: a heat map of the x-y marginal (grid Markov) or
+    the particles (MCL), the true pose and the estimate marked."""
+    plt = _plt()
+    h, w = cells.shape
+    ext = (origin[0], origin[0] + w * resolution, origin[1], origin[1] + h * resolution)
+    fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
+    img = np.where(cells == 100, 0.0, np.where(cells == 0, 1.0, 0.8))
+    ax.imshow(img, origin="lower", extent=ext, cmap="gray", vmin=0, vmax=1,
+              interpolation="nearest")
+    if belief_xy is not None:
+        b = np.ma.masked_less_equal(belief_xy / max(belief_xy.max(), 1e-300), 1e-4)
+        ax.imshow(np.ma.log10(b), origin="lower", extent=ext, cmap="magma", alpha=0.75,
+                  vmin=-4, vmax=0, interpolation="nearest")
+    if particles is not None:
+        ax.plot(particles[:, 0], particles[:, 1], ",", color="tab:orange", alpha=0.6)
+    if truth is not None:
+        ax.plot(truth[0], truth[1], "o", mfc="none", mec="tab:green", ms=10, mew=2,
+                label="true pose")
+        ax.arrow(truth[0], truth[1], 0.6 * np.cos(truth[2]), 0.6 * np.sin(truth[2]),
+                 color="tab:green", width=0.04)
+    if estimate is not None:
+        ax.plot(estimate[0], estimate[1], "x", color="tab:cyan", ms=10, mew=2,
+                label="estimate")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    if truth is not None or estimate is not None:
+        ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -9,6 +9,8 @@ from .calibration import CalibrateConfig
 from .ekf import EkfConfig
 from .ingest import IngestConfig
 from .linemap import LineMapConfig
+from .markov import GridMarkovConfig
+from .mcl import MclConfig
 from .lines import LinesConfig
 from .odometry import OdometryConfig
 from .robot import RobotProfile
@@ -78,6 +80,8 @@ class LocalizeStage:
     lines: LinesConfig = section(LinesConfig, "line extraction")
     ekf: EkfConfig = section(EkfConfig, "EKF localization on a line map")
     beacons: BeaconConfig = section(BeaconConfig, "beacon detection and triangulation")
+    grid: GridMarkovConfig = section(GridMarkovConfig, "grid Markov localization")
+    mcl: MclConfig = section(MclConfig, "Monte Carlo localization")
 
 
 #: stage name -> its root config class
@@ -102,4 +106,6 @@ SECTIONS: dict[str, type] = {
     "linemap": LineMapConfig,
     "ekf": EkfConfig,
     "beacons": BeaconConfig,
+    "grid": GridMarkovConfig,
+    "mcl": MclConfig,
 }

@@ -1,0 +1,138 @@
+"""`loctool localize --method grid|mcl`: multi-hypothesis localization on an occupancy grid."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from loctool.formats.gridmap import grid_from_map_file, resample_grid
+from loctool.formats.plots import plot_belief, plot_trajectory
+from loctool.formats.trajectory import write_tum
+from loctool.pipeline.errors import UsageError
+from loctool.pipeline.geometry import wrap_angle, yaw_to_quat
+from loctool.pipeline.gridmap import select_beams
+from loctool.pipeline.metrics import localization_metrics
+
+from .common import echo, log
+
+GRID_KINDS = ("grid", "world", "lines")
+
+
+def load_grid(map_path: Path, kind: str, method: str, cfg):
+    """The occupancy grid the method runs on (rasterised from a world or line map)."""
+    if kind not in GRID_KINDS:
+        raise UsageError(f"--method {method} needs an occupancy grid (map.yaml), a world file "
+                         f"or a line map; {map_path} is a {kind} map")
+    res = cfg.grid.resolution if method == "grid" else 0.05
+    grid = grid_from_map_file(map_path, kind, res)
+    if method == "grid" and abs(grid.resolution - res) > 1e-9:
+        log.info("map resolution %.3f m resampled to the belief's %.3f m", grid.resolution,
+                 res)
+        grid = resample_grid(grid, res)
+    return grid
+
+
+def run_multi(rf, method: str, ds, scans, scan_idx, stamps, deltas, grid, mount, x0,
+              truth_fn, cfg, seed, snapshot_s: tuple[float, ...]) -> None:
+    """Run grid Markov or MCL and write trajectory.tum, status.csv, metrics.json and the
+    belief snapshots."""
+    sec = cfg.grid if method == "grid" else cfg.mcl
+    ang, rng_, rmax = select_beams(scans, scan_idx, sec.beams, mount[2])
+    rmax0 = float(np.nanmax(rmax))
+    t_rel = (stamps - stamps[0]) * 1e-9
+    snaps = tuple(sorted({int(np.searchsorted(t_rel, s)) for s in snapshot_s
+                          if 0 <= s <= t_rel[-1]}))
+    initial = None if x0 is None else (np.asarray(x0, float), np.asarray(sec.initial_sigma))
+    log.info("%s localization from %s over %d scans (%d beams each)", method,
+             "an unknown start" if x0 is None else f"pose {np.round(x0, 3).tolist()}",
+             stamps.size, sec.beams)
+    if method == "grid":
+        from loctool.pipeline.markov import run_grid
+
+        ok = np.isfinite(rng_)
+        ex = np.where(ok, mount[0] + rng_ * np.cos(ang), np.nan)
+        ey = np.where(ok, mount[1] + rng_ * np.sin(ang), np.nan)
+        res = run_grid(deltas, ex, ey, rmax0, grid, sec, initial, snaps)
+    else:
+        from loctool.pipeline.mcl import run_mcl
+
+        res = run_mcl(deltas, ang, rng_, rmax0, grid, sec, np.random.default_rng(seed),
+                      initial, (mount[0], mount[1]), snaps)
+    write_tum(rf.path("trajectory.tum"), stamps,
+              np.column_stack([res.poses[:, :2], np.zeros(len(stamps))]),
+              yaw_to_quat(res.poses[:, 2]))
+    truth = truth_fn(stamps)
+    err = None
+    if truth is not None:
+        err = np.column_stack([res.poses[:, :2] - truth[:, :2],
+                               wrap_angle(res.poses[:, 2] - truth[:, 2])])
+    unit = "cells" if method == "grid" else "particles"
+    with open(rf.path("status.csv"), "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["stamp_ns", "updated", "converged", "spread_m", "spread_rad", unit]
+                   + (["error_m", "error_rad"] if err is not None else []))
+        for k in range(stamps.size):
+            row = [int(stamps[k]), int(res.updated[k]), int(res.converged[k]),
+                   f"{res.spread[k, 0]:.4f}", f"{res.spread[k, 1]:.4f}", int(res.count[k])]
+            if err is not None:
+                row += [f"{np.hypot(*err[k, :2]):.4f}", f"{abs(err[k, 2]):.4f}"]
+            w.writerow(row)
+    dist = np.concatenate([[0.0], np.cumsum(np.hypot(deltas[1:, 0], deltas[1:, 1]))])
+    metrics = _metrics(method, res, stamps, dist, err, unit)
+    rf.metrics.update(metrics)
+    for k, snap in res.snapshots.items():
+        tr = truth[k] if truth is not None else None
+        name = rf.path(f"belief_{t_rel[k]:07.2f}s.png")
+        title = f"{method}: belief at {t_rel[k]:.1f} s"
+        if method == "grid":
+            plot_belief(name, grid.cells, grid.resolution, grid.origin, snap[0], None, tr,
+                        res.poses[k], title)
+        else:
+            plot_belief(name, grid.cells, grid.resolution, grid.origin, None, snap[0], tr,
+                        res.poses[k], title + f" ({len(snap[0])} particles)")
+    seg = None
+    plot_trajectory(rf.path("localize.png"), res.poses[:, :2], res.covariances,
+                    truth[:, :2] if truth is not None else None, 2.0,
+                    f"{method}: {metrics['recoveries']} recoveries", label=f"{method} estimate",
+                    map_segments=seg)
+    line = f"{method}: {stamps.size} scans"
+    if metrics.get("converged_at_s") is not None:
+        line += f", converged after {metrics['converged_at_s']:.1f} s / " \
+                f"{metrics['converged_after_m']:.1f} m"
+    else:
+        line += ", never converged"
+    if metrics.get("ate_rmse_m") is not None:
+        line += f", ATE after convergence {metrics['ate_rmse_m']:.3f} m"
+    echo(line + f"; {rf.out}")
+
+
+def _metrics(method, res, stamps, dist, err, unit) -> dict:
+    t = (stamps - stamps[0]) * 1e-9
+    conv = np.nonzero(res.converged)[0]
+    k0 = int(conv[0]) if conv.size else None
+    upd = res.updated
+    m = {
+        "method": method, "scans": int(stamps.size), "updates": int(upd.sum()),
+        "converged_at_s": float(t[k0]) if k0 is not None else None,
+        "converged_after_m": float(dist[k0]) if k0 is not None else None,
+        "converged_share": float(res.converged.mean()),
+        "recoveries": len(res.recoveries),
+        "recovery_stamps_ns": [int(stamps[k]) for k in res.recoveries],
+        f"{unit}_per_update_mean": float(res.count[upd].mean()) if upd.any() else 0.0,
+        f"{unit}_per_update_max": int(res.count[upd].max()) if upd.any() else 0,
+        "steps_per_second": float(stamps.size / res.work_s) if res.work_s > 0 else None,
+        "updates_per_second": float(upd.sum() / res.work_s) if res.work_s > 0 else None,
+    }
+    if err is not None:
+        ok = (np.hypot(err[:, 0], err[:, 1]) < 0.2) & (np.abs(err[:, 2]) < np.radians(5))
+        # within 20 cm and 5° of the truth from this scan on, at least for the next 10 s
+        k1 = next((k for k in np.nonzero(ok)[0]
+                   if ok[k:np.searchsorted(t, t[k] + 10.0)].mean() > 0.95), None)
+        m["within_20cm_5deg_at_s"] = float(t[k1]) if k1 is not None else None
+        m["within_20cm_5deg_after_m"] = float(dist[k1]) if k1 is not None else None
+        if k0 is not None:
+            m.update(localization_metrics(err[k0:], res.covariances[k0:]))
+        m["error_share_over_0.5m"] = float((np.hypot(err[:, 0], err[:, 1]) > 0.5).mean())
+    return m

@@ -1,0 +1,24 @@
+# `loctool localize --method grid`: Markov localization on an (x, y, θ) grid.
+# Units in brackets. `loctool config show STAGE` prints the same with every section.
+grid:
+  resolution: 0.15  # cell size in x and y [m]
+  angular_resolution: 1.0  # cell size in θ [deg]
+  beams: 60  # beams used per scan
+  sigma_hit: 0.2  # likelihood-field std (about a cell or more) [m]
+  z_hit: 0.9  # weight of the hit component
+  z_rand: 0.1  # weight of the uniform component
+  likelihood_power: 0.3  # exponent on the scan likelihood (the product over beams overstates their independence)
+  alpha: [0.1, 0.1, 0.1, 0.1]  # motion noise α1–α4 (as AMCL's)
+  min_blur: 0.4  # least blur of the action update's taps [cells]
+  update_min_d: 0.2  # translation between updates [m]
+  update_min_a: 0.15  # rotation between updates [rad]
+  prune: 1.0e-05  # cells below this share of the most likely cell's probability are dropped from the window
+  coarse_beams: 12  # beams of the coarse pass (0: no coarse-to-fine)
+  coarse_min_cells: 200000  # the coarse pass runs while the window holds more cells than this
+  coarse_margin: 12.0  # cells whose coarse log score is this far below the best are discarded
+  alpha_slow: 0.01  # recovery: slow average's rate (0: no recovery)
+  alpha_fast: 0.1  # recovery: fast average's rate
+  recovery_ratio: 0.7  # uniform belief is mixed in, a share max(0, 1 − w_fast / (ratio · w_slow)), once the fast average falls below this ratio of the slow one
+  initial_sigma: [0.2, 0.2, 0.1]  # std of the Gaussian prior around a given initial pose [m, m, rad]
+  converged_spread: 0.3  # converged when the belief's position spread is below this [m]
+  converged_heading: 0.15  # ... and its heading spread below this [rad]

@@ -1,0 +1,29 @@
+# `loctool localize --method mcl`: Monte Carlo localization (particle filter).
+# Units in brackets. `loctool config show STAGE` prints the same with every section.
+mcl:
+  model: likelihood_field  # sensor model: likelihood field (fast, default) or beam model
+  beams: 60  # beams used per scan (evenly spaced, AMCL's max_beams)
+  particles_min: 500  # KLD-sampling's lower bound on the particle count
+  particles_max: 100000  # KLD-sampling's upper bound (also the count of a global start)
+  particles_fixed: 0  # a fixed particle count instead of KLD-sampling; 0: KLD
+  kld_err: 0.05  # KLD-sampling's error bound epsilon
+  kld_z: 0.99  # KLD-sampling's quantile (1 − delta)
+  kld_bin: [0.5, 0.5, 0.1745]  # KLD histogram bin size (x, y, theta) [m, m, rad]
+  alpha: [0.1, 0.1, 0.1, 0.1]  # motion noise α1–α4 (rot from rot, rot from trans, trans from trans, trans from rot)
+  sigma_hit: 0.15  # likelihood field / beam model hit std [m]
+  z_hit: 0.9  # weight of the hit component
+  z_rand: 0.1  # weight of the uniform component
+  z_short: 0.05  # beam model: weight of unexpected short readings
+  z_max: 0.05  # beam model: weight of max-range readings
+  lambda_short: 0.1  # beam model: rate of the short-reading exponential [1/m]
+  likelihood_power: 0.2  # exponent on the scan likelihood (the product over beams overstates their independence)
+  min_ess: 0.1  # adaptive tempering: the likelihood's exponent is lowered below likelihood_power where needed to keep the effective sample size at this share of the particles (0: off)
+  update_min_d: 0.1  # translation between filter updates [m]
+  update_min_a: 0.1  # rotation between filter updates [rad]
+  alpha_slow: 0.01  # augmented MCL: slow average's rate (0: no recovery)
+  alpha_fast: 0.1  # augmented MCL: fast average's rate
+  recovery_ratio: 0.7  # augmented MCL's dead band: particles are injected, a share max(0, 1 − w_fast / (ratio · w_slow)), only once the fast average has fallen below this ratio of the slow one
+  reset_share: 0.3  # an injection share this large restarts global localization (all particles drawn anew)
+  initial_sigma: [0.2, 0.2, 0.1]  # spread around a given initial pose [m, m, rad]
+  converged_spread: 0.3  # converged when the particles' position spread (sqrt of the covariance's trace) is below this [m]
+  converged_heading: 0.15  # ... and their heading spread below this [rad]

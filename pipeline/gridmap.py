@@ -1,0 +1,169 @@
+"""Occupancy grids: the map that grid Markov localization and MCL read.
+
+Cells are indexed ``[row, col]`` with row 0 at the *lowest* y (the map frame's convention;
+the image files store the top row first, and `formats.gridmap` flips). ``origin`` is the
+map-frame pose of the lower-left corner of cell (0, 0), as in ROS map_server's map.yaml.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from .errors import DataError
+
+F64 = NDArray[np.float64]
+
+FREE, OCCUPIED, UNKNOWN = 0, 100, -1
+GRID_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class OccupancyGrid:
+    """``cells`` (H, W) int8: 0 free, 100 occupied, -1 unknown (nav_msgs/OccupancyGrid)."""
+
+    cells: NDArray[np.int8]
+    resolution: float
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.cells.shape  # type: ignore[return-value]
+
+    @property
+    def occupied(self) -> NDArray[np.bool_]:
+        return self.cells == OCCUPIED
+
+    @property
+    def free(self) -> NDArray[np.bool_]:
+        return self.cells == FREE
+
+    def centres(self) -> tuple[F64, F64]:
+        """x of each column's centre (W,), y of each row's centre (H,), map frame."""
+        if abs(self.origin[2]) > 1e-12:
+            raise DataError("occupancy grids with a rotated origin are not supported; "
+                            "set origin yaw to 0 in map.yaml")
+        h, w = self.shape
+        return (self.origin[0] + (np.arange(w) + 0.5) * self.resolution,
+                self.origin[1] + (np.arange(h) + 0.5) * self.resolution)
+
+    def to_cell(self, x: F64, y: F64) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Row and column of map-frame points (may fall outside the grid)."""
+        col = np.floor((np.asarray(x) - self.origin[0]) / self.resolution).astype(np.int64)
+        row = np.floor((np.asarray(y) - self.origin[1]) / self.resolution).astype(np.int64)
+        return row, col
+
+
+def rasterise_segments(segments: F64, resolution: float, margin: float = 1.0
+                       ) -> OccupancyGrid:
+    """A grid from wall segments (K, 4): walls occupied, the space they enclose free, and
+    what is reachable from the grid's border (outside the building) unknown."""
+    seg = np.asarray(segments, float).reshape(-1, 4)
+    if not len(seg):
+        raise DataError("the map has no wall segments to rasterise")
+    # walls on round coordinates fall on cell centres, not on cell borders
+    lo = np.minimum(seg[:, :2], seg[:, 2:]).min(axis=0) - margin - 0.5 * resolution
+    hi = np.maximum(seg[:, :2], seg[:, 2:]).max(axis=0) + margin
+    w, h = (np.ceil((hi - lo) / resolution).astype(int) + 1)
+    cells = np.zeros((h, w), np.int8)
+    for x0, y0, x1, y1 in seg:
+        n = max(int(np.hypot(x1 - x0, y1 - y0) / (0.25 * resolution)) + 2, 2)
+        t = np.linspace(0.0, 1.0, n)
+        c = np.floor((x0 + t * (x1 - x0) - lo[0]) / resolution).astype(int)
+        r = np.floor((y0 + t * (y1 - y0) - lo[1]) / resolution).astype(int)
+        cells[r, c] = OCCUPIED
+    # free space connected to the border is outside: unknown
+    labels, _ = ndimage.label(cells != OCCUPIED)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    outside = np.isin(labels, border[border > 0])
+    cells[outside] = UNKNOWN
+    return OccupancyGrid(cells, float(resolution), (float(lo[0]), float(lo[1]), 0.0))
+
+
+def distance_field(grid: OccupancyGrid, max_distance: float = np.inf) -> NDArray[np.float32]:
+    """Distance (m) from each cell centre to the nearest occupied cell centre (the
+    likelihood field's input), capped at ``max_distance``."""
+    occ = grid.occupied
+    if not occ.any():
+        raise DataError("the occupancy grid has no occupied cell: nothing to localize against")
+    d = ndimage.distance_transform_edt(~occ, sampling=grid.resolution)
+    return np.minimum(d, max_distance).astype(np.float32)
+
+
+def log_likelihood_field(grid: OccupancyGrid, sigma_hit: float, z_hit: float,
+                         z_rand: float, range_max: float) -> NDArray[np.float32]:
+    """log p(endpoint in a cell) of the likelihood-field model:
+    log(z_hit · exp(−d²/2σ²) + z_rand / range_max), d the distance to the nearest obstacle.
+    Unknown cells (outside the map) score as the farthest distance."""
+    d = distance_field(grid, 3.0 * sigma_hit + grid.resolution).astype(np.float64)
+    d[grid.cells == UNKNOWN] = 3.0 * sigma_hit + grid.resolution
+    ll = np.log(z_hit * np.exp(-0.5 * (d / sigma_hit) ** 2) + z_rand / range_max)
+    return ll.astype(np.float32)
+
+
+def beam_endpoints(ranges: F64, angles: F64, mount: tuple[float, float, float],
+                   range_max: float, n_beams: int) -> F64:
+    """Up to ``n_beams`` evenly spaced valid beams' end points (B, 2) in base_link, and the
+    beams (angle in base_link, range) they came from, as (B, 4): ex, ey, angle, range."""
+    ok = np.isfinite(ranges) & (ranges > 0) & (ranges < range_max)
+    idx = np.nonzero(ok)[0]
+    if idx.size > n_beams:
+        idx = idx[np.linspace(0, idx.size - 1, n_beams).round().astype(int)]
+    a = angles[idx] + mount[2]
+    r = ranges[idx]
+    ex = mount[0] + r * np.cos(a)
+    ey = mount[1] + r * np.sin(a)
+    return np.column_stack([ex, ey, a, r])
+
+
+def select_beams(stream, scan_idx: NDArray[np.int64], n_beams: int, mount_yaw: float
+                 ) -> tuple[F64, F64, F64]:
+    """``n_beams`` evenly spaced beams of each scan in ``scan_idx`` (AMCL's max_beams step).
+
+    Returns angles (S, B) in base_link (the mount's yaw added), ranges (S, B) with NaN for
+    no usable reading and +inf for a no-return (at or beyond range_max), and range_max (S,).
+    """
+    off = np.asarray(stream["offsets"])
+    nb_all = np.diff(off)
+    amin = np.asarray(stream["angle_min"], float)
+    inc = np.asarray(stream["angle_increment"], float)
+    rmin = np.asarray(stream["range_min"], float)
+    rmax = np.asarray(stream["range_max"], float)
+    ranges_all = stream["ranges"]
+    S = len(scan_idx)
+    A = np.full((S, n_beams), np.nan)
+    R = np.full((S, n_beams), np.nan)
+    for nb in np.unique(nb_all[scan_idx]):
+        rows = np.nonzero(nb_all[scan_idx] == nb)[0]
+        k = np.asarray(scan_idx)[rows]
+        b = min(int(nb), n_beams)
+        j = np.linspace(0, nb - 1, b).round().astype(np.int64)
+        r = np.asarray(ranges_all[(off[k][:, None] + j[None, :]).reshape(-1)],
+                       float).reshape(k.size, b)
+        with np.errstate(invalid="ignore"):
+            noreturn = np.isposinf(r) | (np.isfinite(r) & (r >= rmax[k, None]))
+            bad = ~np.isfinite(r) & ~noreturn | (r < rmin[k, None])
+        r = np.where(noreturn, np.inf, np.where(bad, np.nan, r))
+        A[rows, :b] = amin[k, None] + inc[k, None] * j[None, :] + mount_yaw
+        R[rows, :b] = r
+    return A, R, rmax[np.asarray(scan_idx)]
+
+
+def resample_grid(grid: OccupancyGrid, resolution: float) -> OccupancyGrid:
+    """The grid at another resolution: a new cell is occupied if any old cell whose centre
+    it holds is, else free if any is free, else unknown."""
+    h, w = grid.shape
+    scale = grid.resolution / resolution
+    W, H = int(np.ceil(w * scale)), int(np.ceil(h * scale))
+    r = np.minimum(((np.arange(h) + 0.5) * scale).astype(np.int64), H - 1)
+    c = np.minimum(((np.arange(w) + 0.5) * scale).astype(np.int64), W - 1)
+    flat = (r[:, None] * W + c[None, :]).ravel()
+    occ = np.bincount(flat, weights=(grid.cells == OCCUPIED).ravel(), minlength=H * W)
+    free = np.bincount(flat, weights=(grid.cells == FREE).ravel(), minlength=H * W)
+    cells = np.full(H * W, UNKNOWN, np.int8)
+    cells[free > 0] = FREE
+    cells[occ > 0] = OCCUPIED
+    return OccupancyGrid(cells.reshape(H, W), float(resolution), grid.origin)

@@ -1,0 +1,394 @@
+"""Grid Markov localization: a belief over (x, y, θ) cells (the chapter's 15 cm × 15 cm × 1°).
+
+Action update, p(l_t) = Σ p(l_t | l_{t−1}, o_t) p(l_{t−1}), as a convolution: for each θ slice
+the odometry motion shifts the slice by the motion rotated into that heading and blurs it
+by the motion noise (AMCL's α1–α4, as in `pipeline.mcl`), separably along x and y with
+sampled Gaussian taps; the slice is then scattered onto the θ slices it turns into (θ is
+periodic). Perception update, p(l | s) ∝ p(s | l) p(l), in log space with the likelihood
+field: per θ slice every beam's end point is a fixed cell offset, so the slice's
+log-likelihood is a sum of shifted log-likelihood-field images — no loop over cells.
+
+The chapter's complexity warning is met by pruning and coarse-to-fine updates: only a
+window (the θ slices and the x-y box holding all cells above ``prune`` × the maximum) is
+ever updated; while the window is large, a first pass with a few beams discards cells
+whose coarse score is hopeless before the remaining beams are evaluated on the rest.
+Recovery mirrors augmented MCL: when the fast average of the per-beam likelihood falls
+below ``recovery_ratio`` of the slow one, a share of uniform belief is mixed back in.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import DataError
+from .geometry import compose2, wrap_angle
+from .gridmap import OccupancyGrid, log_likelihood_field
+from .mcl import FilterResult, RecoveryMonitor, accumulate_updates, odometry_decomposition
+from .schema import param
+
+F64 = NDArray[np.float64]
+F32 = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class GridMarkovConfig:
+    """`loctool localize --method grid`."""
+
+    resolution: float = param(0.15, "cell size in x and y", unit="m", min=0.01)
+    angular_resolution: float = param(1.0, "cell size in θ", unit="deg", min=0.1, max=45.0)
+    beams: int = param(60, "beams used per scan", min=1, max=4096)
+    sigma_hit: float = param(0.2, "likelihood-field std (about a cell or more)", unit="m",
+                             min=0.0, min_exclusive=True)
+    z_hit: float = param(0.9, "weight of the hit component", min=0.0, max=1.0)
+    z_rand: float = param(0.1, "weight of the uniform component", min=0.0, max=1.0)
+    likelihood_power: float = param(0.3, "exponent on the scan likelihood (the product over "
+                                    "beams overstates their independence)", min=0.0,
+                                    min_exclusive=True, max=1.0)
+    alpha: tuple[float, float, float, float] = param(
+        (0.1, 0.1, 0.1, 0.1), "motion noise α1–α4 (as AMCL's)")
+    min_blur: float = param(0.4, "least blur of the action update's taps", unit="cells",
+                            min=0.1)
+    update_min_d: float = param(0.2, "translation between updates", unit="m", min=0.0)
+    update_min_a: float = param(0.15, "rotation between updates", unit="rad", min=0.0)
+    prune: float = param(1e-5, "cells below this share of the most likely cell's "
+                         "probability are dropped from the window", min=0.0, max=1.0)
+    coarse_beams: int = param(12, "beams of the coarse pass (0: no coarse-to-fine)", min=0)
+    coarse_min_cells: int = param(200_000, "the coarse pass runs while the window holds more "
+                                  "cells than this", min=0)
+    coarse_margin: float = param(12.0, "cells whose coarse log score is this far below the "
+                                 "best are discarded", min=0.0, min_exclusive=True)
+    alpha_slow: float = param(0.01, "recovery: slow average's rate (0: no recovery)", min=0.0,
+                              max=1.0)
+    alpha_fast: float = param(0.1, "recovery: fast average's rate", min=0.0, max=1.0)
+    recovery_ratio: float = param(0.7, "uniform belief is mixed in, a share max(0, 1 − "
+                                  "w_fast / (ratio · w_slow)), once the fast average falls "
+                                  "below this ratio of the slow one", min=0.0,
+                                  min_exclusive=True, max=1.0)
+    initial_sigma: tuple[float, float, float] = param(
+        (0.2, 0.2, 0.1), "std of the Gaussian prior around a given initial pose",
+        unit="m, m, rad")
+    converged_spread: float = param(0.3, "converged when the belief's position spread is "
+                                    "below this", unit="m", min=0.0, min_exclusive=True)
+    converged_heading: float = param(0.15, "... and its heading spread below this",
+                                     unit="rad", min=0.0, min_exclusive=True)
+
+
+def _taps(s: float, sigma: float) -> tuple[NDArray[np.int64], F32]:
+    """Integer offsets and weights of a Gaussian of mean ``s`` and std ``sigma`` (cells)
+    sampled at the integers: a fractional shift and a blur in one kernel."""
+    lo, hi = math.floor(s - 3.0 * sigma), math.ceil(s + 3.0 * sigma)
+    o = np.arange(lo, hi + 1)
+    w = np.exp(-0.5 * ((o - s) / sigma) ** 2)
+    keep = w > 1e-3 * w.max()
+    w = w[keep] / w[keep].sum()
+    return o[keep], w.astype(np.float32)
+
+
+def _add_shifted(dst: F32, src: F32, dy: int, dx: int, wgt: float) -> None:
+    """dst[dy + i, dx + j] += wgt · src[i, j] where both exist (2D, or 3D over the last two)."""
+    h, w = src.shape[-2:]
+    H, W = dst.shape[-2:]
+    y0, y1 = max(dy, 0), min(dy + h, H)
+    x0, x1 = max(dx, 0), min(dx + w, W)
+    if y0 >= y1 or x0 >= x1:
+        return
+    s = src[..., y0 - dy:y1 - dy, x0 - dx:x1 - dx]
+    if wgt == 1.0:
+        dst[..., y0:y1, x0:x1] += s
+    else:
+        dst[..., y0:y1, x0:x1] += np.float32(wgt) * s
+
+
+@dataclass
+class Window:
+    """The part of the belief that holds mass: θ slices t0 … t0+n−1 (mod T), rows r0 …,
+    columns c0 …; ``p`` (n, h, w)."""
+
+    p: F32
+    t0: int
+    r0: int
+    c0: int
+
+
+class GridMarkov:
+    """The belief and its two updates on one occupancy grid."""
+
+    def __init__(self, grid: OccupancyGrid, cfg: GridMarkovConfig, range_max: float):
+        if abs(grid.resolution - cfg.resolution) > 1e-9:
+            raise DataError(f"grid resolution {grid.resolution} m differs from the belief's "
+                            f"{cfg.resolution} m; rasterise the map at the belief's resolution")
+        self.grid, self.cfg = grid, cfg
+        self.H, self.W = grid.shape
+        self.T = int(round(360.0 / cfg.angular_resolution))
+        self.res, self.res_t = grid.resolution, 2 * np.pi / self.T
+        self.theta = -np.pi + (np.arange(self.T) + 0.5) * self.res_t
+        llf = log_likelihood_field(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)
+        self.pad = int(math.ceil(range_max / self.res)) + 2
+        self.ll_out = float(llf.min())
+        self.llpad = np.full((self.H + 2 * self.pad, self.W + 2 * self.pad), self.ll_out,
+                             np.float32)
+        self.llpad[self.pad:self.pad + self.H, self.pad:self.pad + self.W] = llf
+        self.free = grid.free
+        if not self.free.any():
+            raise DataError("the occupancy grid has no free cell to place the robot in")
+        self.cells_updated = 0
+
+    # -- priors --------------------------------------------------------------------------
+    def uniform(self) -> Window:
+        p = np.broadcast_to(self.free.astype(np.float32), (self.T, self.H, self.W)).copy()
+        p /= p.sum()
+        return Window(p, 0, 0, 0)
+
+    def gaussian(self, pose: F64, sigma: F64) -> Window:
+        xs, ys = self.grid.centres()
+        r = int(math.ceil(4 * max(sigma[0], sigma[1]) / self.res)) + 1
+        rr, cc = self.grid.to_cell(pose[0], pose[1])
+        r0, r1 = max(int(rr) - r, 0), min(int(rr) + r + 1, self.H)
+        c0, c1 = max(int(cc) - r, 0), min(int(cc) + r + 1, self.W)
+        nt = min(int(math.ceil(4 * sigma[2] / self.res_t)) * 2 + 1, self.T)
+        tc = int(np.floor((wrap_angle(pose[2]) + np.pi) / self.res_t)) % self.T
+        t0 = (tc - nt // 2) % self.T if nt < self.T else 0
+        th = self.theta[(t0 + np.arange(nt)) % self.T]
+        gx = np.exp(-0.5 * ((xs[c0:c1] - pose[0]) / sigma[0]) ** 2)
+        gy = np.exp(-0.5 * ((ys[r0:r1] - pose[1]) / sigma[1]) ** 2)
+        gt = np.exp(-0.5 * (wrap_angle(th - pose[2]) / sigma[2]) ** 2)
+        p = (gt[:, None, None] * gy[None, :, None] * gx[None, None, :]).astype(np.float32)
+        p *= self.free[r0:r1, c0:c1][None]
+        if p.sum() <= 0:
+            raise DataError(f"the initial pose {np.round(pose, 3).tolist()} is not in the "
+                            "map's free space")
+        p /= p.sum()
+        return Window(p, t0, r0, c0)
+
+    # -- action update -------------------------------------------------------------------
+    def predict(self, win: Window, delta: F64) -> Window:
+        """Shift, blur and turn the window's slices by the odometry motion ``delta``."""
+        a1, a2, a3, a4 = self.cfg.alpha
+        rot1, trans, rot2 = odometry_decomposition(delta)
+        s_along = math.sqrt(a3 * trans ** 2 + a4 * (rot1 ** 2 + rot2 ** 2))
+        s_lat = abs(trans) * math.sqrt(a1 * rot1 ** 2 + a2 * trans ** 2)
+        s_xy = max(max(s_along, s_lat) / self.res, self.cfg.min_blur)
+        s_t = max(math.sqrt(a1 * (rot1 ** 2 + rot2 ** 2) + 2 * a2 * trans ** 2) / self.res_t,
+                  self.cfg.min_blur)
+        n, h, w = win.p.shape
+        th = self.theta[(win.t0 + np.arange(n)) % self.T]
+        sx = trans * np.cos(th + rot1) / self.res
+        sy = trans * np.sin(th + rot1) / self.res
+        m = int(math.ceil(max(np.abs(sx).max(), np.abs(sy).max()) + 3 * s_xy)) + 1
+        r0, c0 = max(win.r0 - m, 0), max(win.c0 - m, 0)
+        r1, c1 = min(win.r0 + h + m, self.H), min(win.c0 + w + m, self.W)
+        t_off, t_w = _taps((rot1 + rot2) / self.res_t, s_t)
+        full = n == self.T or n + t_off.max() - t_off.min() >= self.T
+        nn = self.T if full else n + int(t_off.max() - t_off.min())
+        t0 = 0 if full else (win.t0 + int(t_off.min())) % self.T
+        out = np.zeros((nn, r1 - r0, c1 - c0), np.float32)
+        tmp_x = np.empty((h, c1 - c0), np.float32)
+        tmp_y = np.empty((r1 - r0, c1 - c0), np.float32)
+        for k in range(n):
+            src = win.p[k]
+            if not src.any():
+                continue
+            ox, wx = _taps(sx[k], s_xy)
+            oy, wy = _taps(sy[k], s_xy)
+            tmp_x.fill(0.0)
+            for o, wg in zip(ox, wx):
+                _add_shifted(tmp_x, src, 0, win.c0 + int(o) - c0, float(wg))
+            tmp_y.fill(0.0)
+            for o, wg in zip(oy, wy):
+                _add_shifted(tmp_y, tmp_x, win.r0 + int(o) - r0, 0, float(wg))
+            t_src = win.t0 + k
+            for o, wg in zip(t_off, t_w):
+                j = (t_src + int(o) - t0) % self.T
+                out[j] += np.float32(wg) * tmp_y
+        return Window(out, t0, r0, c0)
+
+    # -- perception update ---------------------------------------------------------------
+    def _offsets(self, th: F64, ex: F64, ey: F64) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+        ox = np.rint((c * ex - s * ey) / self.res).astype(np.int64)
+        oy = np.rint((s * ex + c * ey) / self.res).astype(np.int64)
+        return ox, oy
+
+    def _score(self, out: F32, t: int, r0: int, c0: int, ox, oy) -> None:
+        """out (h, w) += Σ_b log-likelihood-field[row + oy_b, col + ox_b]."""
+        h, w = out.shape
+        P = self.pad
+        for dx, dy in zip(ox, oy):
+            y, x = P + r0 + int(dy), P + c0 + int(dx)
+            out += self.llpad[y:y + h, x:x + w]
+
+    def perceive(self, win: Window, ex: F64, ey: F64) -> tuple[Window, float]:
+        """Weigh the window by the scan whose beam end points are (ex, ey) in base_link.
+        Returns the new window and the average per-beam likelihood Σ p(l) p(s|l)^(1/B)."""
+        cfg = self.cfg
+        n, h, w = win.p.shape
+        nb = ex.size
+        th = self.theta[(win.t0 + np.arange(n)) % self.T]
+        ox, oy = self._offsets(th, ex, ey)
+        ll = np.full(win.p.shape, -np.inf, np.float32)
+        active = win.p > 0
+        coarse = cfg.coarse_beams and n * h * w > cfg.coarse_min_cells and nb > cfg.coarse_beams
+        if coarse:
+            sel = np.linspace(0, nb - 1, cfg.coarse_beams).round().astype(np.int64)
+            rest = np.setdiff1d(np.arange(nb), sel)
+            llc = np.zeros(win.p.shape, np.float32)
+            for k in range(n):
+                if active[k].any():
+                    self._score(llc[k], k, win.r0, win.c0, ox[k, sel], oy[k, sel])
+            self.cells_updated += int(n * h * w)
+            with np.errstate(divide="ignore"):
+                post = np.log(win.p) + cfg.likelihood_power * llc * (nb / sel.size)
+            keep = post > post.max() - cfg.coarse_margin * nb / sel.size
+        else:
+            rest, llc, keep = np.arange(nb), None, active
+        for k in range(n):
+            rows = np.nonzero(keep[k].any(axis=1))[0]
+            if rows.size == 0:
+                continue
+            cols = np.nonzero(keep[k].any(axis=0))[0]
+            a, b, c, d = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+            acc = llc[k, a:b, c:d].copy() if llc is not None else np.zeros((b - a, d - c),
+                                                                           np.float32)
+            self._score(acc, k, win.r0 + a, win.c0 + c, ox[k, rest], oy[k, rest])
+            ll[k, a:b, c:d] = np.where(keep[k, a:b, c:d], acc, -np.inf)
+            self.cells_updated += int(acc.size)
+        prior = win.p / win.p.sum()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w_avg = float(np.sum(prior * np.exp(ll / nb)))
+            lp = np.log(prior) + cfg.likelihood_power * ll
+        top = lp.max()
+        if not np.isfinite(top):
+            raise DataError("the scan ruled out every cell of the belief")
+        p = np.exp(lp - top).astype(np.float32)
+        p /= p.sum()
+        return Window(p, win.t0, win.r0, win.c0), w_avg
+
+    def prune(self, win: Window) -> Window:
+        """Drop cells below ``prune`` × max and crop the window to what is left."""
+        p = win.p
+        keep = p >= self.cfg.prune * p.max()
+        p = np.where(keep, p, 0.0).astype(np.float32)
+        ts = np.nonzero(keep.any(axis=(1, 2)))[0]
+        rows = np.nonzero(keep.any(axis=(0, 2)))[0]
+        cols = np.nonzero(keep.any(axis=(0, 1)))[0]
+        n = p.shape[0]
+        # the shortest circular run of slices holding every kept one
+        if n == self.T and ts.size:
+            gaps = np.diff(np.concatenate([ts, [ts[0] + self.T]]))
+            g = int(np.argmax(gaps))
+            start = int(ts[(g + 1) % ts.size])
+            length = self.T - int(gaps[g]) + 1
+        else:
+            start, length = int(ts[0]), int(ts[-1] - ts[0] + 1)
+        idx = (start + np.arange(length)) % n
+        sub = p[idx][:, rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+        return Window(np.ascontiguousarray(sub / sub.sum()), (win.t0 + start) % self.T,
+                      win.r0 + int(rows[0]), win.c0 + int(cols[0]))
+
+    def mix_uniform(self, win: Window, share: float) -> Window:
+        full = self.uniform()
+        n, h, w = win.p.shape
+        full.p *= np.float32(share)
+        idx = (win.t0 + np.arange(n)) % self.T
+        full.p[idx, win.r0:win.r0 + h, win.c0:win.c0 + w] += np.float32(1 - share) * win.p
+        full.p /= full.p.sum()
+        return full
+
+    def estimate(self, win: Window) -> tuple[F64, F64, F64]:
+        """Pose (the mode refined by the mean of its 5 × 5 × 5 neighbourhood), a covariance
+        from the marginals, and the spread (position m, heading rad)."""
+        p = win.p
+        n, h, w = p.shape
+        xs, ys = self.grid.centres()
+        xs, ys = xs[win.c0:win.c0 + w], ys[win.r0:win.r0 + h]
+        th = self.theta[(win.t0 + np.arange(n)) % self.T]
+        k, i, j = np.unravel_index(int(np.argmax(p)), p.shape)
+        sl = (slice(max(k - 2, 0), k + 3), slice(max(i - 2, 0), i + 3),
+              slice(max(j - 2, 0), j + 3))
+        q = p[sl].astype(np.float64)
+        q /= q.sum()
+        mx = float((q.sum(axis=(0, 1)) * xs[sl[2]]).sum())
+        my = float((q.sum(axis=(0, 2)) * ys[sl[1]]).sum())
+        qt = q.sum(axis=(1, 2))
+        mt = float(np.arctan2((qt * np.sin(th[sl[0]])).sum(), (qt * np.cos(th[sl[0]])).sum()))
+        pxy = p.sum(axis=0, dtype=np.float64)
+        pxy /= pxy.sum()
+        px, py = pxy.sum(axis=0), pxy.sum(axis=1)
+        ex, ey = px @ xs, py @ ys
+        vx, vy = px @ (xs - ex) ** 2, py @ (ys - ey) ** 2
+        cxy = float(((ys - ey)[:, None] * (xs - ex)[None, :] * pxy).sum())
+        pt = p.sum(axis=(1, 2), dtype=np.float64)
+        pt /= pt.sum()
+        R = math.hypot(pt @ np.cos(th), pt @ np.sin(th))
+        st = math.sqrt(max(-2.0 * math.log(max(R, 1e-12)), 0.0))
+        q2 = self.res ** 2 / 12.0
+        cov = np.array([[vx + q2, cxy, 0.0], [cxy, vy + q2, 0.0],
+                        [0.0, 0.0, st ** 2 + self.res_t ** 2 / 12.0]])
+        return np.array([mx, my, mt]), cov, np.array([math.sqrt(vx + vy), st])
+
+    def window_cells(self, win: Window) -> int:
+        return int(win.p.size)
+
+
+def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGrid,
+             cfg: GridMarkovConfig, initial: tuple[F64, F64] | None = None,
+             snapshot_at: tuple[int, ...] = ()) -> FilterResult:
+    """Grid Markov localization over S scans: ``deltas`` (S, 3), beam end points ``ex``,
+    ``ey`` (S, B) in base_link (NaN: no end point). ``count`` is the cells updated per
+    scan."""
+    S = len(deltas)
+    gm = GridMarkov(grid, cfg, range_max)
+    win = gm.uniform() if initial is None else gm.gaussian(np.asarray(initial[0], float),
+                                                           np.asarray(initial[1], float))
+    upd = accumulate_updates(deltas, cfg.update_min_d, cfg.update_min_a)
+    res = FilterResult(np.zeros((S, 3)), np.zeros((S, 2)), np.zeros(S, np.int64), upd,
+                       np.zeros(S, bool), covariances=np.zeros((S, 3, 3)))
+    acc = np.zeros(3)
+    mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
+    est = cov = sp = None
+    pending = sorted(snapshot_at)
+    t0 = time.perf_counter()
+    for k in range(S):
+        acc = compose2(acc, deltas[k])
+        gm.cells_updated = 0
+        if upd[k]:
+            if k > 0:
+                win = gm.predict(win, acc)
+            acc = np.zeros(3)
+            ok = np.isfinite(ex[k]) & np.isfinite(ey[k])
+            if ok.any():
+                win, w_avg = gm.perceive(win, ex[k][ok], ey[k][ok])
+                mon.update(w_avg)
+            est, cov, sp = gm.estimate(win)
+            if pending and k >= pending[0]:
+                res.snapshots[k] = gm_snapshot(gm, win)
+                pending = [s for s in pending if s > k]
+            share = mon.share()
+            if share > 0:
+                win = gm.mix_uniform(win, share)
+                if not res.recoveries or k - res.recoveries[-1] > 20:
+                    res.recoveries.append(k)
+            else:
+                win = gm.prune(win)
+        elif est is not None:
+            est = compose2(est, deltas[k])
+        if est is None:
+            est, cov, sp = gm.estimate(win)
+        res.poses[k], res.covariances[k], res.spread[k] = est, cov, sp
+        res.count[k] = gm.cells_updated
+        res.converged[k] = sp[0] < cfg.converged_spread and sp[1] < cfg.converged_heading
+    res.work_s = time.perf_counter() - t0
+    return res
+
+
+def gm_snapshot(gm: GridMarkov, win: Window) -> tuple[F64, tuple[int, int]]:
+    """The belief's x-y marginal over the whole grid (H, W), for a heat map."""
+    out = np.zeros((gm.H, gm.W))
+    n, h, w = win.p.shape
+    out[win.r0:win.r0 + h, win.c0:win.c0 + w] = win.p.sum(axis=0)
+    return out, (gm.H, gm.W)

@@ -1,0 +1,466 @@
+"""Monte Carlo localization (particle filter) on an occupancy grid.
+
+- Motion: the odometry sample motion model (Thrun, Burgard & Fox, table 5.6), AMCL's
+  α1–α4: the relative motion between updates as δrot1, δtrans, δrot2, each perturbed with
+  variance α1 δrot1² + α2 δtrans², α3 δtrans² + α4 (δrot1² + δrot2²), α1 δrot2² + α2 δtrans².
+- Sensor: the likelihood field (default: log(z_hit N(d; 0, σ) + z_rand / z_max) looked up for
+  every particle's beam end points at once) or the beam model (expected ranges by sphere
+  tracing the distance field, the four-part mixture of z_hit, z_short, z_max, z_rand).
+  Beams' log-likelihoods are summed, then scaled by ``likelihood_power`` (< 1 tempers the
+  beams' assumed independence).
+- Resampling: low variance (systematic); the particle count by KLD-sampling (Fox 2003):
+  n = (k−1)/(2ε) · (1 − 2/(9(k−1)) + sqrt(2/(9(k−1))) z)³ for k occupied histogram bins.
+- Recovery: augmented MCL: w_slow, w_fast follow the average per-beam likelihood; a share
+  max(0, 1 − w_fast/w_slow) of the particles is drawn anew over the free space.
+Everything is vectorised over particles and beams; only the loop over scans is Python.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import norm
+
+from .errors import DataError
+from .geometry import wrap_angle
+from .gridmap import OccupancyGrid, distance_field, log_likelihood_field
+from .schema import param
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MclConfig:
+    """`loctool localize --method mcl`."""
+
+    model: Literal["likelihood_field", "beam"] = param(
+        "likelihood_field", "sensor model: likelihood field (fast, default) or beam model")
+    beams: int = param(60, "beams used per scan (evenly spaced, AMCL's max_beams)", min=1,
+                       max=4096)
+    particles_min: int = param(500, "KLD-sampling's lower bound on the particle count",
+                               min=10)
+    particles_max: int = param(100000, "KLD-sampling's upper bound (also the count of a "
+                               "global start)", min=10)
+    particles_fixed: int = param(0, "a fixed particle count instead of KLD-sampling; 0: KLD",
+                                 min=0)
+    kld_err: float = param(0.05, "KLD-sampling's error bound epsilon", min=0.0,
+                           min_exclusive=True)
+    kld_z: float = param(0.99, "KLD-sampling's quantile (1 − delta)", min=0.5, max=0.9999)
+    kld_bin: tuple[float, float, float] = param((0.5, 0.5, 0.1745), "KLD histogram bin size "
+                                                "(x, y, theta)", unit="m, m, rad")
+    alpha: tuple[float, float, float, float] = param(
+        (0.1, 0.1, 0.1, 0.1), "motion noise α1–α4 (rot from rot, rot from trans, trans from "
+        "trans, trans from rot)")
+    sigma_hit: float = param(0.15, "likelihood field / beam model hit std", unit="m", min=0.0,
+                             min_exclusive=True)
+    z_hit: float = param(0.9, "weight of the hit component", min=0.0, max=1.0)
+    z_rand: float = param(0.1, "weight of the uniform component", min=0.0, max=1.0)
+    z_short: float = param(0.05, "beam model: weight of unexpected short readings", min=0.0,
+                           max=1.0)
+    z_max: float = param(0.05, "beam model: weight of max-range readings", min=0.0, max=1.0)
+    lambda_short: float = param(0.1, "beam model: rate of the short-reading exponential",
+                                unit="1/m", min=0.0, min_exclusive=True)
+    likelihood_power: float = param(0.2, "exponent on the scan likelihood (the product over "
+                                    "beams overstates their independence)", min=0.0,
+                                    min_exclusive=True, max=1.0)
+    min_ess: float = param(0.1, "adaptive tempering: the likelihood's exponent is lowered "
+                           "below likelihood_power where needed to keep the effective sample "
+                           "size at this share of the particles (0: off)", min=0.0, max=1.0)
+    update_min_d: float = param(0.1, "translation between filter updates", unit="m",
+                                min=0.0)
+    update_min_a: float = param(0.1, "rotation between filter updates", unit="rad", min=0.0)
+    alpha_slow: float = param(0.01, "augmented MCL: slow average's rate (0: no recovery)",
+                              min=0.0, max=1.0)
+    alpha_fast: float = param(0.1, "augmented MCL: fast average's rate", min=0.0, max=1.0)
+    recovery_ratio: float = param(0.7, "augmented MCL's dead band: particles are injected, a "
+                                  "share max(0, 1 − w_fast / (ratio · w_slow)), only once the "
+                                  "fast average has fallen below this ratio of the slow one",
+                                  min=0.0, min_exclusive=True, max=1.0)
+    reset_share: float = param(0.3, "an injection share this large restarts global "
+                               "localization (all particles drawn anew)", min=0.0, max=1.0)
+    initial_sigma: tuple[float, float, float] = param(
+        (0.2, 0.2, 0.1), "spread around a given initial pose", unit="m, m, rad")
+    converged_spread: float = param(0.3, "converged when the particles' position spread "
+                                    "(sqrt of the covariance's trace) is below this",
+                                    unit="m", min=0.0, min_exclusive=True)
+    converged_heading: float = param(0.15, "... and their heading spread below this",
+                                     unit="rad", min=0.0, min_exclusive=True)
+
+
+@dataclass
+class FilterResult:
+    """Per scan: the estimate, its spread, what the filter did."""
+
+    poses: F64                      # (S, 3) estimate (mean of the heaviest cluster)
+    spread: F64                     # (S, 2) position spread (m), heading spread (rad)
+    count: NDArray[np.int64]        # (S,) particles (MCL) or cells updated (grid)
+    updated: NDArray[np.bool_]      # (S,) a sensor update ran at this scan
+    converged: NDArray[np.bool_]    # (S,)
+    recoveries: list[int] = field(default_factory=list)   # scans where recovery kicked in
+    covariances: F64 | None = None  # (S, 3, 3)
+    snapshots: dict[int, object] = field(default_factory=dict)
+    work_s: float = 0.0             # time in the filter, excluding set-up
+
+
+class SensorModel:
+    """Scan log-likelihoods for many poses at once, on one grid."""
+
+    def __init__(self, grid: OccupancyGrid, cfg: MclConfig, range_max: float,
+                 mount_xy: tuple[float, float] = (0.0, 0.0)):
+        self.grid, self.cfg, self.range_max = grid, cfg, float(range_max)
+        self.mount = (float(mount_xy[0]), float(mount_xy[1]))
+        self.llf = log_likelihood_field(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand,
+                                        range_max).ravel()
+        self.ll_out = float(self.llf.min())
+        self.h, self.w = grid.shape
+        self.inv_res = 1.0 / grid.resolution
+        if cfg.model == "beam":
+            self.df = distance_field(grid).ravel().astype(np.float32)
+
+    def loglik(self, poses: F64, ang: F64, rng: F64) -> tuple[F64, int]:
+        """Σ_b log p(z_b | pose) for poses (N, 3); beams ``ang``, ``rng`` (B,) in base_link.
+        Returns (N,) and the number of beams used."""
+        if self.mount != (0.0, 0.0):   # the sensor's origin: pose ⊕ (mx, my)
+            c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+            mx, my = self.mount
+            poses = np.column_stack([poses[:, 0] + c * mx - s * my,
+                                     poses[:, 1] + s * mx + c * my, poses[:, 2]])
+        if self.cfg.model == "beam":
+            return self._beam(poses, ang, rng)
+        ok = np.isfinite(rng)
+        a, r = ang[ok], rng[ok]
+        if a.size == 0:
+            return np.zeros(len(poses)), 0
+        ex = (r * np.cos(a)).astype(np.float32)
+        ey = (r * np.sin(a)).astype(np.float32)
+        c = np.cos(poses[:, 2]).astype(np.float32)[:, None]
+        s = np.sin(poses[:, 2]).astype(np.float32)[:, None]
+        gx = ((poses[:, 0] - self.grid.origin[0]) * self.inv_res).astype(np.float32)[:, None]
+        gy = ((poses[:, 1] - self.grid.origin[1]) * self.inv_res).astype(np.float32)[:, None]
+        col = np.floor(gx + (c * ex - s * ey) * self.inv_res).astype(np.int32)
+        row = np.floor(gy + (s * ex + c * ey) * self.inv_res).astype(np.int32)
+        return self._lookup(row, col).sum(axis=1, dtype=np.float64), int(a.size)
+
+    def _lookup(self, row, col):
+        inside = (row >= 0) & (row < self.h) & (col >= 0) & (col < self.w)
+        flat = np.where(inside, row * self.w + col, 0)
+        return np.where(inside, self.llf[flat], self.ll_out)
+
+    def expected_ranges(self, poses: F64, ang: F64, iters: int = 48) -> NDArray[np.float32]:
+        """Ranges (N, B) along each beam to the first occupied cell, by sphere tracing the
+        distance field (each step advances by the distance to the nearest obstacle)."""
+        res = self.grid.resolution
+        c = np.cos(poses[:, 2:3] + ang[None, :]).astype(np.float32)
+        s = np.sin(poses[:, 2:3] + ang[None, :]).astype(np.float32)
+        gx = ((poses[:, 0:1] - self.grid.origin[0]) * self.inv_res).astype(np.float32)
+        gy = ((poses[:, 1:2] - self.grid.origin[1]) * self.inv_res).astype(np.float32)
+        t = np.zeros(c.shape, np.float32)
+        live = np.ones(c.shape, bool)
+        tmax = self.range_max * self.inv_res
+        hit_d = np.float32(0.75)
+        for _ in range(iters):
+            idx = np.nonzero(live.ravel())[0]
+            if idx.size == 0:
+                break
+            tt = t.ravel()[idx]
+            col = np.floor(gx.repeat(c.shape[1], 1).ravel()[idx] + tt * c.ravel()[idx]
+                           ).astype(np.int32)
+            row = np.floor(gy.repeat(c.shape[1], 1).ravel()[idx] + tt * s.ravel()[idx]
+                           ).astype(np.int32)
+            inside = (row >= 0) & (row < self.h) & (col >= 0) & (col < self.w)
+            d = np.where(inside, self.df[np.where(inside, row * self.w + col, 0)] / res,
+                         np.float32(1e9))
+            done = (d <= hit_d) | (tt >= tmax)
+            step = np.maximum(d - np.float32(0.5), np.float32(0.5))
+            tt = np.where(done, tt, tt + step)
+            t.ravel()[idx] = tt
+            live.ravel()[idx[done | (tt >= tmax)]] = False
+        return np.minimum(t * np.float32(res), np.float32(self.range_max))
+
+    def _beam(self, poses: F64, ang: F64, rng: F64) -> tuple[F64, int]:
+        cfg = self.cfg
+        ok = ~np.isnan(rng)
+        a, z = ang[ok], np.where(np.isinf(rng[ok]), self.range_max, rng[ok])
+        if a.size == 0:
+            return np.zeros(len(poses)), 0
+        zs = self.expected_ranges(poses, a)
+        zz = z.astype(np.float32)[None, :]
+        p = cfg.z_hit * np.exp(-0.5 * ((zz - zs) / cfg.sigma_hit) ** 2) / (
+            cfg.sigma_hit * np.sqrt(2 * np.pi))
+        p = p + np.where(zz < zs, cfg.z_short * cfg.lambda_short
+                         * np.exp(-cfg.lambda_short * zz), 0.0)
+        p = p + np.where(zz >= self.range_max - 1e-6, cfg.z_max, 0.0)
+        p = p + cfg.z_rand / self.range_max
+        return np.log(p).sum(axis=1, dtype=np.float64), int(a.size)
+
+
+def tempered_weights(w: F64, ll: F64, power: float, min_ess: float) -> F64:
+    """w · p(z|x)^β normalised, β = ``power`` or the largest β below it for which the
+    effective sample size 1/Σw² stays ≥ ``min_ess`` · N (adaptive tempering, found by
+    bisection)."""
+    lw0 = np.log(np.maximum(w, 1e-300))
+    d = ll - ll.max()
+
+    def weights(beta: float) -> F64:
+        lw = lw0 + beta * d
+        e = np.exp(lw - lw.max())
+        return e / e.sum()
+
+    out = weights(power)
+    target = min_ess * len(w)
+    if min_ess <= 0 or 1.0 / np.sum(out ** 2) >= target:
+        return out
+    lo, hi = 0.0, power
+    for _ in range(25):
+        mid = 0.5 * (lo + hi)
+        if 1.0 / np.sum(weights(mid) ** 2) >= target:
+            lo = mid
+        else:
+            hi = mid
+    return weights(lo)
+
+
+class RecoveryMonitor:
+    """Augmented MCL's w_slow / w_fast over the average per-beam likelihood, with a dead
+    band; the slow average never stays below the fast one (a global start's low
+    likelihoods would otherwise hold it down for hundreds of updates, hiding a kidnapping
+    that follows soon after)."""
+
+    def __init__(self, alpha_slow: float, alpha_fast: float, ratio: float):
+        self.a_s, self.a_f, self.ratio = alpha_slow, alpha_fast, ratio
+        self.slow = self.fast = 0.0
+
+    def update(self, w_avg: float) -> None:
+        self.slow = w_avg if self.slow == 0 else self.slow + self.a_s * (w_avg - self.slow)
+        self.fast = w_avg if self.fast == 0 else self.fast + self.a_f * (w_avg - self.fast)
+        self.slow = max(self.slow, self.fast)
+
+    def share(self) -> float:
+        """The share of random particles (uniform belief) to add now."""
+        if self.a_s <= 0 or self.slow <= 0:
+            return 0.0
+        return max(0.0, 1.0 - self.fast / (self.ratio * self.slow))
+
+
+def kld_count(k: NDArray[np.int64] | int, err: float, z_quantile: float) -> NDArray[np.float64]:
+    """Fox's KLD bound on the number of samples for ``k`` occupied bins."""
+    k = np.maximum(np.asarray(k, float), 2.0)
+    zq = norm.ppf(z_quantile)
+    a = 2.0 / (9.0 * (k - 1.0))
+    return (k - 1.0) / (2.0 * err) * (1.0 - a + np.sqrt(a) * zq) ** 3
+
+
+def low_variance(weights: F64, n: int, rng: np.random.Generator) -> NDArray[np.int64]:
+    """Systematic resampling: n indices, one uniform draw (Thrun et al., table 4.4)."""
+    c = np.cumsum(weights)
+    c /= c[-1]
+    u = (rng.random() + np.arange(n)) / n
+    return np.minimum(np.searchsorted(c, u, side="right"), len(weights) - 1)
+
+
+def odometry_decomposition(delta: F64) -> tuple[float, float, float]:
+    """A relative motion (dx, dy, dθ) as δrot1, δtrans, δrot2 (backwards: δtrans < 0)."""
+    dx, dy, dth = delta
+    trans = float(np.hypot(dx, dy))
+    rot1 = float(np.arctan2(dy, dx)) if trans > 1e-6 else 0.0
+    if abs(wrap_angle(rot1)) > np.pi / 2 and trans > 1e-6:   # driving backwards
+        rot1 = float(wrap_angle(rot1 - np.pi))
+        trans = -trans
+    return rot1, trans, float(wrap_angle(dth - rot1))
+
+
+def sample_motion(p: F64, delta: F64, alpha: tuple[float, float, float, float],
+                  rng: np.random.Generator) -> F64:
+    """The odometry sample motion model for every particle at once."""
+    rot1, trans, rot2 = odometry_decomposition(delta)
+    a1, a2, a3, a4 = alpha
+    n = len(p)
+    s1 = np.sqrt(a1 * rot1 ** 2 + a2 * trans ** 2)
+    st = np.sqrt(a3 * trans ** 2 + a4 * (rot1 ** 2 + rot2 ** 2))
+    s2 = np.sqrt(a1 * rot2 ** 2 + a2 * trans ** 2)
+    r1 = rot1 + s1 * rng.standard_normal(n)
+    tr = trans + st * rng.standard_normal(n)
+    r2 = rot2 + s2 * rng.standard_normal(n)
+    out = np.empty_like(p)
+    h = p[:, 2] + r1
+    out[:, 0] = p[:, 0] + tr * np.cos(h)
+    out[:, 1] = p[:, 1] + tr * np.sin(h)
+    out[:, 2] = wrap_angle(h + r2)
+    return out
+
+
+class FreeSpace:
+    """Uniform poses over the grid's free cells."""
+
+    def __init__(self, grid: OccupancyGrid):
+        self.grid = grid
+        self.cells = np.flatnonzero(grid.free)
+        if self.cells.size == 0:
+            raise DataError("the occupancy grid has no free cell to place the robot in")
+
+    def sample(self, n: int, rng: np.random.Generator) -> F64:
+        k = self.cells[rng.integers(0, self.cells.size, n)]
+        row, col = np.divmod(k, self.grid.shape[1])
+        res, (ox, oy, _) = self.grid.resolution, self.grid.origin
+        return np.column_stack([ox + (col + rng.random(n)) * res,
+                                oy + (row + rng.random(n)) * res,
+                                rng.uniform(-np.pi, np.pi, n)])
+
+
+def weighted_estimate(p: F64, w: F64) -> tuple[F64, F64, F64]:
+    """Mean of the heaviest cluster (particles within 1 m and 0.5 rad of the heaviest
+    0.5 m × 0.5 m × 30° bin's mean), its covariance, and the overall spread."""
+    w = w / w.sum()
+    key = np.floor(p[:, 0] / 0.5).astype(np.int64) * 1_000_003 + np.floor(
+        p[:, 1] / 0.5).astype(np.int64) * 1009 + np.floor((p[:, 2] + np.pi) / 0.5236).astype(
+        np.int64)
+    uk, inv = np.unique(key, return_inverse=True)
+    best = np.argmax(np.bincount(inv, weights=w))
+    m = inv == best
+    seed = _mean(p[m], w[m])
+    d = np.hypot(p[:, 0] - seed[0], p[:, 1] - seed[1])
+    m = (d < 1.0) & (np.abs(wrap_angle(p[:, 2] - seed[2])) < 0.5)
+    mean = _mean(p[m], w[m])
+    cov = _cov(p[m], w[m], mean)
+    allm = _mean(p, w)
+    allc = _cov(p, w, allm)
+    spread = np.array([np.sqrt(allc[0, 0] + allc[1, 1]), np.sqrt(allc[2, 2])])
+    return mean, cov, spread
+
+
+def _mean(p: F64, w: F64) -> F64:
+    w = w / w.sum()
+    return np.array([w @ p[:, 0], w @ p[:, 1],
+                     np.arctan2(w @ np.sin(p[:, 2]), w @ np.cos(p[:, 2]))])
+
+
+def _cov(p: F64, w: F64, mean: F64) -> F64:
+    w = w / w.sum()
+    d = p - mean
+    d[:, 2] = wrap_angle(d[:, 2])
+    return (d * w[:, None]).T @ d
+
+
+def accumulate_updates(deltas: F64, min_d: float, min_a: float) -> NDArray[np.bool_]:
+    """Scans at which a filter update runs: the first, then whenever the motion since the
+    last update exceeds ``min_d`` or ``min_a`` (AMCL's update_min_d / update_min_a)."""
+    from .geometry import compose2
+
+    upd = np.zeros(len(deltas), bool)
+    upd[0] = True
+    acc = np.zeros(3)
+    for k in range(1, len(deltas)):
+        acc = compose2(acc, deltas[k])
+        if np.hypot(acc[0], acc[1]) >= min_d or abs(acc[2]) >= min_a:
+            upd[k] = True
+            acc = np.zeros(3)
+    return upd
+
+
+def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyGrid,
+            cfg: MclConfig, rng: np.random.Generator, initial: tuple[F64, F64] | None = None,
+            mount_xy: tuple[float, float] = (0.0, 0.0), snapshot_at: tuple[int, ...] = ()
+            ) -> FilterResult:
+    """MCL over S scans: ``deltas`` (S, 3) odometry between scans (row 0 zero), ``ang``,
+    ``rng_`` (S, B) the selected beams (angles in base_link, from the sensor at
+    ``mount_xy``). ``initial`` (pose, sigmas) or None: global localization."""
+    import time
+
+    from .geometry import compose2
+
+    S = len(deltas)
+    sensor = SensorModel(grid, cfg, range_max, mount_xy)
+    free = FreeSpace(grid)
+    if initial is None:
+        p = free.sample(cfg.particles_fixed or cfg.particles_max, rng)
+    else:
+        n0 = cfg.particles_fixed or max(cfg.particles_min, min(cfg.particles_max, 2000))
+        mu, sig = np.asarray(initial[0], float), np.asarray(initial[1], float)
+        p = mu + rng.standard_normal((n0, 3)) * sig
+        p[:, 2] = wrap_angle(p[:, 2])
+    w = np.full(len(p), 1.0 / len(p))
+    fresh = np.zeros(len(p), bool)
+    upd = accumulate_updates(deltas, cfg.update_min_d, cfg.update_min_a)
+    poses, spread = np.zeros((S, 3)), np.zeros((S, 2))
+    covs = np.zeros((S, 3, 3))
+    count = np.zeros(S, np.int64)
+    conv = np.zeros(S, bool)
+    res = FilterResult(poses, spread, count, upd, conv, covariances=covs)
+    acc = np.zeros(3)
+    mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
+    est = cov = sp = None
+    pending = sorted(snapshot_at)
+    t0 = time.perf_counter()
+    for k in range(S):
+        acc = compose2(acc, deltas[k])
+        if upd[k]:
+            p = sample_motion(p, acc, cfg.alpha, rng)
+            acc = np.zeros(3)
+            ll, nb = sensor.loglik(p, ang[k], rng_[k])
+            if nb:
+                # the average per-beam likelihood, weighted by the prior weights
+                # over the particles carried on from the last update: the freshly injected
+                # ones would hold the average down and keep the injection going
+                q = np.where(fresh, 0.0, w)
+                if q.sum() > 0:
+                    mon.update(float(np.exp(ll / nb) @ q) / float(q.sum()))
+                w = tempered_weights(w, ll, cfg.likelihood_power, cfg.min_ess)
+            est, cov, sp = weighted_estimate(p, w)
+            if pending and k >= pending[0]:
+                res.snapshots[k] = (p.copy(), w.copy())
+                pending = [s for s in pending if s > k]
+            # resample: count by KLD, share injected by augmented MCL
+            p_inject = mon.share()
+            n = _kld_size(p, w, cfg, rng) if not cfg.particles_fixed else cfg.particles_fixed
+            # augmented MCL's share of random particles, drawn at the density of a global
+            # start (a share of a tracking set's few hundred would rarely land near the truth)
+            n_new = int(round(p_inject * cfg.particles_max))
+            if p_inject >= cfg.reset_share:      # plainly lost: start over, globally
+                n, n_new = 0, cfg.particles_max
+                mon.slow = mon.fast = 0.0
+            idx = low_variance(w, n, rng)
+            p = p[idx]
+            fresh = np.zeros(n + n_new, bool)
+            fresh[n:] = True
+            if n_new:
+                p = np.concatenate([p, free.sample(n_new, rng)])
+                if not res.recoveries or k - res.recoveries[-1] > 20:
+                    res.recoveries.append(k)
+            w = np.full(len(p), 1.0 / len(p))
+        elif est is not None:
+            est = compose2(est, deltas[k])
+        if est is None:
+            est, cov, sp = weighted_estimate(p, w)
+        poses[k], covs[k], spread[k] = est, cov, sp
+        count[k] = len(p)
+        conv[k] = sp[0] < cfg.converged_spread and sp[1] < cfg.converged_heading
+    res.work_s = time.perf_counter() - t0
+    return res
+
+
+def _kld_size(p: F64, w: F64, cfg: MclConfig, rng: np.random.Generator) -> int:
+    """KLD-sampling's particle count: draw from the weighted set in random order, count the
+    histogram bins the first n draws occupy, stop at the first n ≥ bound(k(n))."""
+    for m in (min(cfg.particles_max, 8 * max(len(p), cfg.particles_min)), cfg.particles_max):
+        n = _kld_prefix(p, w, cfg, rng, m)
+        if n < m or m == cfg.particles_max:
+            return int(min(max(n, cfg.particles_min), cfg.particles_max))
+    return cfg.particles_max
+
+
+def _kld_prefix(p: F64, w: F64, cfg: MclConfig, rng: np.random.Generator, nmax: int) -> int:
+    """The KLD stopping point within ``nmax`` draws (``nmax`` if not reached)."""
+    draw = rng.choice(len(p), size=nmax, p=w)
+    q = p[draw]
+    b = np.floor(q / np.asarray(cfg.kld_bin)).astype(np.int64)
+    key = (b[:, 0] * 1_000_003 + b[:, 1]) * 1009 + b[:, 2]
+    _, first = np.unique(key, return_index=True)
+    is_first = np.zeros(nmax, bool)
+    is_first[first] = True
+    k_n = np.cumsum(is_first)
+    n = np.arange(1, nmax + 1)
+    ok = n >= kld_count(k_n, cfg.kld_err, cfg.kld_z)
+    return int(np.argmax(ok)) + 1 if ok.any() else nmax
