@@ -25,7 +25,7 @@ from .common import echo, log, progress, resolve_config, run_folder, stage_optio
               help="Log format of each run (ros2: rosbag2 sqlite3; ros2-mcap: rosbag2 mcap).")
 @stage_options
 def simulate(scenario: str, fmt: str, configs, overrides, out, seed, force) -> None:
-    """Simulate SCENARIO (square-path, office, kidnap, lidar3d, or a scenario YAML) into OUT.
+    """Simulate SCENARIO (square-path, office, kidnap, corridor, lidar3d, or a scenario YAML) into OUT.
 
     OUT gets world.yaml and run_000/, run_001/, … each with its log and truth.yaml.
     """
@@ -37,6 +37,8 @@ def simulate(scenario: str, fmt: str, configs, overrides, out, seed, force) -> N
     inputs = [p for p in [scenario] if scenario not in BUILTIN_SCENARIOS]
     with run_folder(out, "simulate", cfg, inputs=inputs, seed=seed, force=force) as rf:
         write_world(rf.path("world.yaml"), sc.world)
+        if sc.topology is not None:
+            rf.path("topological.yaml").write_text(yaml.safe_dump(sc.topology, sort_keys=False))
         total_s = 0.0
         with progress(len(plans), "simulating") as bar:
             for i, plan in enumerate(plans):

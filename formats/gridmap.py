@@ -82,7 +82,7 @@ def write_grid_map(yaml_path: Path, grid: OccupancyGrid, image_name: str = "map.
     Image.fromarray(np.ascontiguousarray(img[::-1])).save(yaml_path.parent / image_name)
     doc = {"image": image_name, "mode": "trinary", "resolution": float(grid.resolution),
            "origin": [float(v) for v in grid.origin], "negate": 0,
-           "occupied_thresh": 0.65, "free_thresh": 0.25, "format_version": GRID_FORMAT_VERSION}
+           "occupied_thresh": 0.65, "free_thresh": 0.196, "format_version": GRID_FORMAT_VERSION}
     yaml_path.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
 
 

@@ -84,3 +84,46 @@ def map_kind(path: Path) -> str:
             return kind
     raise FormatError(f"{path}: no map kind recognised (keys image, lines, nodes, beacons, "
                       "segments)")
+
+
+def read_topological_map(path: Path):
+    """A topological map: `nodes` (name, left, right as a type or {type: probability},
+    optional x, y, heading) and `edges` ({from, to, length, heading})."""
+    from loctool.pipeline.topological import TYPES, Node, TopoMap
+
+    data = read_yaml(path)
+    if not isinstance(data, dict) or "nodes" not in data:
+        raise FormatError(f"{path} is not a topological map (needs a `nodes` list)")
+    nodes, xy, hd, index = [], [], [], {}
+
+    def side(v, where):
+        d = {v: 1.0} if isinstance(v, str) else v
+        if not isinstance(d, dict) or not all(t in TYPES for t in d):
+            raise FormatError(f"{path}: {where} must be one of {', '.join(TYPES)} or a "
+                              f"mapping of them to probabilities, not {v!r}")
+        total = sum(float(p) for p in d.values())
+        if abs(total - 1.0) > 1e-6:
+            raise FormatError(f"{path}: {where} probabilities sum to {total:g}, not 1")
+        return {t: float(p) for t, p in d.items()}
+
+    for i, n in enumerate(data["nodes"] or []):
+        try:
+            name = str(n["name"])
+            nodes.append(Node(name, side(n.get("left", "wall"), f"nodes[{i}].left"),
+                              side(n.get("right", "wall"), f"nodes[{i}].right")))
+            xy.append([float(n.get("x", np.nan)), float(n.get("y", np.nan))])
+            hd.append(float(n.get("heading", 0.0)))
+        except (KeyError, TypeError, ValueError) as err:
+            raise FormatError(f"{path}: nodes[{i}] needs a name (and left, right): {err}"
+                              ) from err
+        index[name] = i
+    edges = []
+    for i, e in enumerate(data.get("edges") or []):
+        try:
+            edges.append((index[str(e["from"])], index[str(e["to"])], float(e["length"]),
+                          float(e.get("heading", 0.0))))
+        except KeyError as err:
+            raise FormatError(f"{path}: edges[{i}] names unknown node or lacks from/to/length: "
+                              f"{err}") from err
+    return TopoMap(tuple(nodes), np.array(xy, float).reshape(-1, 2), np.array(hd, float),
+                   tuple(edges))

@@ -171,3 +171,24 @@ def plot_belief(path: Path, cells: np.ndarray, resolution: float, origin: tuple,
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_topological(path: Path, beliefs: np.ndarray, names: list[str], t: np.ndarray,
+                     true_node: np.ndarray, labels: list[str]) -> None:
+    """Belief over the nodes (rows) after each percept event (columns), truth marked."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(6, 0.25 * len(t) + 2), max(3, 0.3 * len(names) + 1.5)),
+                           dpi=110)
+    ax.imshow(beliefs.T, aspect="auto", origin="lower", cmap="viridis", vmin=0, vmax=1,
+              interpolation="nearest")
+    ok = true_node >= 0
+    ax.plot(np.nonzero(ok)[0], true_node[ok], "o", mfc="none", mec="tab:red", ms=6,
+            label="true node")
+    ax.set_yticks(range(len(names)), names, fontsize=7)
+    ax.set_xticks(range(len(t)), [f"{v:.0f}" for v in t], fontsize=6, rotation=90)
+    ax.set_xlabel("percept event (time, s)")
+    ax.set_title("topological belief after each percept")
+    ax.legend(loc="upper left", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

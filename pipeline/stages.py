@@ -16,6 +16,7 @@ from .odometry import OdometryConfig
 from .robot import RobotProfile
 from .schema import section
 from .simulate import SimulateConfig
+from .topological import TopoConfig
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,7 @@ class LocalizeStage:
     beacons: BeaconConfig = section(BeaconConfig, "beacon detection and triangulation")
     grid: GridMarkovConfig = section(GridMarkovConfig, "grid Markov localization")
     mcl: MclConfig = section(MclConfig, "Monte Carlo localization")
+    topological: TopoConfig = section(TopoConfig, "Markov localization on a topological map")
 
 
 #: stage name -> its root config class
@@ -108,4 +110,5 @@ SECTIONS: dict[str, type] = {
     "beacons": BeaconConfig,
     "grid": GridMarkovConfig,
     "mcl": MclConfig,
+    "topological": TopoConfig,
 }

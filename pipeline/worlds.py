@@ -50,6 +50,7 @@ class Scenario:
     world: World
     runs: tuple[RunPlan, ...]
     sensor: str = "laser"  # "laser": planar LaserScan; "lidar3d": spinning LiDAR PointCloud2
+    topology: dict | None = None  # a topological map of the world (written by simulate)
 
 
 def _box(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
@@ -125,5 +126,60 @@ def lidar3d() -> Scenario:
     return Scenario("lidar3d", world, (run,), sensor="lidar3d")
 
 
-BUILTIN_SCENARIOS = {"square-path": square_path, "office": office, "kidnap": kidnap,
+#: the corridor's features: x of the centre, side, what the simulated world has there, and
+#: what the topological map believes (a distribution where the map is unsure)
+_CORRIDOR = (
+    (4.0, "left", "open_door", "open_door"),
+    (8.0, "right", "closed_door", {"closed_door": 0.6, "open_door": 0.4}),
+    (12.0, "left", "open_hallway", "open_hallway"),
+    (16.0, "left", "closed_door", "closed_door"), (16.0, "right", "open_door", "open_door"),
+    (20.0, "right", "open_hallway", "open_hallway"),
+    (24.0, "left", "open_door", {"open_door": 0.7, "closed_door": 0.3}),
+    (28.0, "left", "closed_door", "closed_door"), (28.0, "right", "closed_door", "closed_door"),
+    (32.0, "left", "open_hallway", "open_hallway"), (32.0, "right", "open_door", "open_door"),
+    (36.0, "right", "closed_door", "closed_door"),
+)
+
+
+def corridor() -> Scenario:
+    """Dervish's setting: a 40 m corridor, 2 m wide, with open and closed doors and open
+    hallways on both sides; the robot drives to the far end and back. The scenario carries
+    its topological map (a node per feature position, edges along the corridor)."""
+    half, door, hall, recess = 1.0, 0.9, 2.0, 0.15
+    seg: list[list[float]] = [[0.0, -half, 0.0, half], [40.0, -half, 40.0, half]]
+    for side in ("left", "right"):
+        sgn = 1.0 if side == "left" else -1.0
+        y = sgn * half
+        gaps = sorted((x, kind) for x, sd, kind, _ in _CORRIDOR if sd == side)
+        x0 = 0.0
+        for x, kind in gaps:
+            w = hall if kind == "open_hallway" else door
+            a, b = x - w / 2, x + w / 2
+            seg.append([x0, y, a, y])
+            x0 = b
+            if kind == "closed_door":       # a door set back in its frame
+                yr = y + sgn * recess
+                seg += [[a, y, a, yr], [a, yr, b, yr], [b, yr, b, y]]
+            elif kind == "open_door":       # a room 2.5 m deep behind it
+                yr = y + sgn * 2.5
+                seg += [[a, y, a - 1.0, y], [a - 1.0, y, a - 1.0, yr], [a - 1.0, yr, b + 1.0, yr],
+                        [b + 1.0, yr, b + 1.0, y], [b + 1.0, y, b, y]]
+            else:                           # a side corridor 6 m long
+                yr = y + sgn * 6.0
+                seg += [[a, y, a, yr], [a, yr, b, yr], [b, yr, b, y]]
+        seg.append([x0, y, 40.0, y])
+    xs = sorted({x for x, *_ in _CORRIDOR})
+    nodes = []
+    for i, x in enumerate(xs):
+        sides = {sd: belief for xx, sd, _, belief in _CORRIDOR if xx == x}
+        nodes.append({"name": f"n{i + 1}", "x": x, "y": 0.0, "heading": 0.0,
+                      "left": sides.get("left", "wall"), "right": sides.get("right", "wall")})
+    edges = [{"from": f"n{i + 1}", "to": f"n{i + 2}", "length": xs[i + 1] - xs[i],
+              "heading": 0.0} for i in range(len(xs) - 1)]
+    topo = {"format_version": 1, "frame_id": "world", "nodes": nodes, "edges": edges}
+    run = RunPlan((1.0, 0.0, 0.0), ((39.0, 0.0), (1.0, 0.0)), label="there and back")
+    return Scenario("corridor", World(np.array(seg, dtype=float)), (run,), topology=topo)
+
+
+BUILTIN_SCENARIOS = {"corridor": corridor, "square-path": square_path, "office": office, "kidnap": kidnap,
                      "lidar3d": lidar3d}

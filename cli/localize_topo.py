@@ -1,0 +1,90 @@
+"""`loctool localize --method topological`: the chapter's Dervish localization over nodes."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+
+from loctool.formats import ReadOptions, load_dataset
+from loctool.formats.maps import read_topological_map
+from loctool.formats.plots import plot_topological
+from loctool.pipeline.errors import DataError, UsageError
+from loctool.pipeline.gridmap import select_beams
+from loctool.pipeline.odometry import relative_motion
+from loctool.pipeline.topological import localize_topological, percept_events, scan_percepts
+
+from .common import echo, log
+
+
+def run_topological(rf, kind, log_path, map_path, cfg) -> None:
+    if kind != "topological":
+        raise UsageError(f"--method topological needs a topological map (a YAML with `nodes`);"
+                         f" {map_path} is a {kind} map")
+    from loctool.cli.localize_cmd import _increments, _truth_fn
+    from loctool.cli.odometry_cmd import mount_of
+    from scipy.spatial.transform import Rotation
+
+    tmap = read_topological_map(map_path)
+    if not tmap.nodes:
+        raise DataError(f"{map_path}: the topological map has no nodes")
+    tc = cfg.topological
+    ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
+    scans = ds.require("scan")
+    stamps = np.array(scans.stamps)
+    inc = _increments(ds, cfg)
+    inside = (stamps >= inc.stamps[0]) & (stamps <= inc.stamps[-1])
+    idx = np.nonzero(inside)[0]
+    stamps = stamps[inside]
+    deltas, _ = relative_motion(inc, stamps)
+    dist = np.concatenate([[0.0], np.cumsum(np.hypot(deltas[1:, 0], deltas[1:, 1]))])
+    yaw = np.cumsum(deltas[:, 2])
+    mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
+    m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
+    ang, rng_, _ = select_beams(scans, idx, 4096, m_yaw)
+    percepts = scan_percepts(rng_, ang, tc, (float(mount.translation[0]),
+                                             float(mount.translation[1])))
+    # percepts count while the robot drives; turning on the spot sweeps the sides around
+    moving = (np.hypot(deltas[:, 0], deltas[:, 1]) > 0.005) & (np.abs(deltas[:, 2]) < 0.02)
+    events = percept_events(percepts, dist, tc, moving)
+    if not events:
+        raise DataError(f"{log_path}: no percept (door or hallway) was detected in "
+                        f"{stamps.size} scans; check the topological config's thresholds")
+    log.info("%d percept events in %d scans", len(events), stamps.size)
+    beliefs, mode = localize_topological(tmap, events, dist, yaw, tc)
+    truth = _truth_fn(ds)(stamps)
+    names = [n.name for n in tmap.nodes]
+    ev_k = np.array([k for k, _ in events])
+    true_node = np.full(len(events), -1)
+    if truth is not None and np.isfinite(tmap.xy).all():
+        d = np.hypot(truth[ev_k, 0:1] - tmap.xy[None, :, 0], truth[ev_k, 1:2] - tmap.xy[None, :, 1])
+        near = np.argmin(d, axis=1)
+        true_node = np.where(d[np.arange(len(events)), near] < 1.5, near, -1)
+    with open(rf.path("events.csv"), "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["stamp_ns", "distance_m", "left", "right", "most_likely", "belief"]
+                   + (["true_node"] if truth is not None else []))
+        for e, (k, pair) in enumerate(events):
+            row = [int(stamps[k]), f"{dist[k]:.3f}", pair[0], pair[1], names[mode[e]],
+                   f"{beliefs[e, mode[e]]:.4f}"]
+            if truth is not None:
+                row.append(names[true_node[e]] if true_node[e] >= 0 else "")
+            w.writerow(row)
+    np.save(rf.path("beliefs.npy"), beliefs)
+    m = {"method": "topological", "scans": int(stamps.size), "events": len(events),
+         "nodes": len(names), "final_node": names[mode[-1]],
+         "final_belief": float(beliefs[-1, mode[-1]])}
+    if truth is not None and (true_node >= 0).any():
+        after = np.arange(len(events)) >= 3
+        ok = (true_node >= 0) & after
+        m["correct_share_after_3"] = float((mode[ok] == true_node[ok]).mean()) if ok.any() \
+            else None
+        m["correct_share"] = float((mode[true_node >= 0] == true_node[true_node >= 0]).mean())
+        m["events_at_a_node"] = int((true_node >= 0).sum())
+    rf.metrics.update(m)
+    plot_topological(rf.path("topological.png"), beliefs, names, (stamps[ev_k] - stamps[0]) * 1e-9,
+                     true_node, [f"{a[0][:1]}{b[0][:1]}" for _, (a, b) in events])
+    line = f"topological: {len(events)} events over {len(names)} nodes, now at {names[mode[-1]]}"
+    if m.get("correct_share_after_3") is not None:
+        line += f"; right node {100 * m['correct_share_after_3']:.0f}% after the first three"
+    echo(line + f"; {rf.out}")

@@ -1,0 +1,165 @@
+"""Grid Markov localization, MCL and topological localization: global localization,
+kidnap recovery, the corridor run, the map files they read."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from loctool.cli.main import run
+from loctool.formats.gridmap import read_grid_map, write_grid_map
+from loctool.formats.maps import map_kind
+from loctool.pipeline.gridmap import (FREE, OCCUPIED, UNKNOWN, OccupancyGrid,
+                                      rasterise_segments, resample_grid)
+from loctool.pipeline.mcl import kld_count, low_variance
+
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+SAMPLE = REPO / "samples" / "office"
+
+
+def _status(folder):
+    with open(folder / "status.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    t = np.array([int(r["stamp_ns"]) for r in rows]) * 1e-9
+    e = np.array([float(r["error_m"]) for r in rows])
+    a = np.array([float(r["error_rad"]) for r in rows])
+    return t - t[0], e, a
+
+
+def _travelled_when_within(folder, metrics):
+    return metrics["within_20cm_5deg_after_m"]
+
+
+@pytest.mark.parametrize("method", ["grid", "mcl"])
+def test_global_localization_in_the_office(loctool, tmp_path, method):
+    """Unknown start: within 20 cm and 5° before 10 m of travel, ATE after convergence
+    below 10 cm (the second sample run, through the world of the first)."""
+    out = tmp_path / method
+    r = loctool("localize", SAMPLE / "run_001" / "log.mcap", "--method", method, "--map",
+                SAMPLE / "world.yaml", "-o", out)
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["within_20cm_5deg_after_m"] is not None and m["within_20cm_5deg_after_m"] < 10.0
+    assert m["ate_rmse_m"] < 0.10
+    assert m["recoveries"] == 0
+    assert list(out.glob("belief_*.png")) and (out / "trajectory.tum").is_file()
+    t, e, a = _status(out)
+    assert e[t > 20].max() < 0.3          # and it stays there
+
+
+@pytest.fixture(scope="module")
+def kidnap_sim(tmp_path_factory):
+    sim = tmp_path_factory.mktemp("kidnap") / "sim"
+    assert run(["-q", "simulate", "kidnap", "-o", str(sim)]) == 0
+    truth = yaml.safe_load((sim / "run_000" / "truth.yaml").read_text())
+    stamp = next(e["stamp_ns"] for e in truth["events"] if e["type"] == "kidnap")
+    return sim, stamp
+
+
+@pytest.mark.parametrize("method", ["grid", "mcl"])
+def test_recovers_from_kidnapping_within_15_s(loctool, tmp_path, kidnap_sim, method):
+    sim, kidnap_ns = kidnap_sim
+    out = tmp_path / method
+    r = loctool("localize", sim / "run_000" / "log.mcap", "--method", method, "--map",
+                sim / "world.yaml", "-o", out, "--snapshots", "")
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["recoveries"] >= 1
+    with open(out / "status.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    t = np.array([int(x["stamp_ns"]) for x in rows])
+    bad = np.array([float(x["error_m"]) > 0.2 or float(x["error_rad"]) > np.radians(5)
+                    for x in rows])
+    after = t > kidnap_ns
+    assert bad[after][:5].all()            # the kidnapping did throw it off
+    last_bad = t[after][bad[after]].max()
+    assert (last_bad - kidnap_ns) * 1e-9 < 15.0
+    assert not bad[(t > t[0] + 20e9) & (t < kidnap_ns)].any()   # tracked until then
+
+
+def test_topological_corridor(loctool, tmp_path):
+    """Dervish's corridor there and back: the most likely node is the true one at ≥ 95% of
+    the percept events after the first three."""
+    sim = tmp_path / "sim"
+    assert loctool("-q", "simulate", "corridor", "-o", sim).code == 0
+    assert map_kind(sim / "topological.yaml") == "topological"
+    out = tmp_path / "topo"
+    r = loctool("localize", sim / "run_000" / "log.mcap", "--method", "topological", "--map",
+                sim / "topological.yaml", "-o", out)
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["events_at_a_node"] >= 16        # 9 nodes there, 9 back
+    assert m["correct_share_after_3"] >= 0.95
+    assert (out / "topological.png").is_file()
+
+
+def test_wrong_map_kind_is_a_usage_error(loctool, tmp_path):
+    sim = SAMPLE
+    r = loctool("localize", sim / "run_001" / "log.mcap", "--method", "topological", "--map",
+                sim / "world.yaml", "-o", tmp_path / "x")
+    assert r.code == 2 and "needs a topological map" in r.err
+    topo = tmp_path / "t.yaml"
+    topo.write_text("nodes:\n  - {name: a, left: wall, right: open_door}\n")
+    r = loctool("localize", sim / "run_001" / "log.mcap", "--method", "grid", "--map", topo,
+                "-o", tmp_path / "y")
+    assert r.code == 2 and "needs an occupancy grid" in r.err
+    assert not (tmp_path / "y").exists()
+
+
+def test_map_server_round_trip_and_conventions(tmp_path):
+    g = rasterise_segments(np.array([[0, 0, 4, 0], [4, 0, 4, 2], [4, 2, 0, 2], [0, 2, 0, 0.]]),
+                           0.1, margin=0.5)
+    write_grid_map(tmp_path / "map.yaml", g)
+    doc = yaml.safe_load((tmp_path / "map.yaml").read_text())
+    assert doc["image"] == "map.pgm" and doc["mode"] == "trinary"
+    back = read_grid_map(tmp_path / "map.yaml")
+    assert np.array_equal(back.cells, g.cells) and back.origin == g.origin
+    assert map_kind(tmp_path / "map.yaml") == "grid"
+    # the image's first row is the top of the map: a wall cell near y = 2 m
+    from PIL import Image
+    img = np.asarray(Image.open(tmp_path / "map.pgm"))
+    r, c = g.to_cell(2.0, 2.0)
+    assert img[g.shape[0] - 1 - r, c] == 0 and g.cells[r, c] == OCCUPIED
+    r, c = g.to_cell(2.0, 1.0)
+    assert g.cells[r, c] == FREE and g.cells[0, 0] == UNKNOWN
+    # negate and thresholds as map_server reads them
+    doc.update(negate=1)
+    (tmp_path / "neg.yaml").write_text(yaml.safe_dump(doc))
+    neg = read_grid_map(tmp_path / "neg.yaml")
+    assert (neg.cells[g.cells == FREE] == OCCUPIED).all()
+
+
+def test_bad_grid_map_files(loctool, tmp_path):
+    (tmp_path / "m.yaml").write_text("image: missing.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    r = loctool("localize", SAMPLE / "run_001" / "log.mcap", "--method", "mcl", "--map",
+                tmp_path / "m.yaml", "-o", tmp_path / "o")
+    assert r.code == 1 and "missing.pgm does not exist" in r.err
+    (tmp_path / "n.yaml").write_text("image: m.pgm\norigin: [0, 0, 0]\n")
+    r = loctool("localize", SAMPLE / "run_001" / "log.mcap", "--method", "mcl", "--map",
+                tmp_path / "n.yaml", "-o", tmp_path / "o")
+    assert r.code == 1 and "needs `resolution`" in r.err
+
+
+def test_resample_keeps_walls():
+    g = rasterise_segments(np.array([[0, 0, 3, 0.]]), 0.05, margin=0.3)
+    c = resample_grid(g, 0.15)
+    assert c.resolution == 0.15 and (c.cells == OCCUPIED).sum() >= 3 / 0.15 - 1
+
+
+def test_low_variance_and_kld():
+    rng = np.random.default_rng(0)
+    w = np.array([0.1, 0.2, 0.7])
+    idx = low_variance(w, 1000, rng)
+    assert np.allclose(np.bincount(idx, minlength=3) / 1000, w, atol=0.002)
+    # Fox's bound grows with the occupied bins, about (k-1)/(2 eps) chi-square quantile
+    from scipy.stats import chi2
+    for k in (10, 100, 1000):
+        assert kld_count(k, 0.05, 0.99) == pytest.approx(chi2.ppf(0.99, k - 1) / 0.1, rel=0.02)
+    assert OccupancyGrid(np.zeros((2, 2), np.int8), 0.1).shape == (2, 2)
