@@ -39,7 +39,7 @@ def dense(size_m: float, beams: int) -> tuple[float, float, int]:
     def update():
         w = gm.predict(win, np.array([0.2, 0.0, 0.05]))
         gm.perceive(w, ex, ey)
-    t = best_of(update, 3)
+    t = best_of(update, 5)
     p = win.p.copy()
     floor = best_of(lambda: np.multiply(p, np.float32(1.0001), out=p), 5)
     return t, floor, win.p.size

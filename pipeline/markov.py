@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
+from scipy.linalg.blas import saxpy as _saxpy
 
 from .errors import DataError
 from .geometry import compose2, wrap_angle
@@ -50,7 +52,8 @@ class GridMarkovConfig:
                                     "beams overstates their independence)", min=0.0,
                                     min_exclusive=True, max=1.0)
     alpha: tuple[float, float, float, float] = param(
-        (0.1, 0.1, 0.1, 0.1), "motion noise α1–α4 (as AMCL's)")
+        (0.05, 0.01, 0.05, 0.01), "motion noise α1–α4 (as AMCL's; the θ blur's cost grows "
+        "with α2)")
     min_blur: float = param(0.4, "least blur of the action update's taps", unit="cells",
                             min=0.1)
     update_min_d: float = param(0.2, "translation between updates", unit="m", min=0.0)
@@ -87,6 +90,14 @@ def _taps(s: float, sigma: float) -> tuple[NDArray[np.int64], F32]:
     keep = w > 1e-3 * w.max()
     w = w[keep] / w[keep].sum()
     return o[keep], w.astype(np.float32)
+
+
+def _kernel(offsets: NDArray[np.int64], weights: F32) -> F32:
+    """A convolution kernel that moves mass by each offset with its weight (centred)."""
+    M = int(np.abs(offsets).max())
+    k = np.zeros(2 * M + 1, np.float32)
+    k[M + offsets] = weights
+    return k
 
 
 def _add_shifted(dst: F32, src: F32, dy: int, dx: int, wgt: float) -> None:
@@ -133,10 +144,22 @@ class GridMarkov:
         self.llpad = np.full((self.H + 2 * self.pad, self.W + 2 * self.pad), self.ll_out,
                              np.float32)
         self.llpad[self.pad:self.pad + self.H, self.pad:self.pad + self.W] = llf
+        self._fixed_cache: dict = {}
+        self._buffers: dict = {}
         self.free = grid.free
         if not self.free.any():
             raise DataError("the occupancy grid has no free cell to place the robot in")
         self.cells_updated = 0
+
+    def _work(self, name: str, shape: tuple[int, ...], dtype) -> NDArray:
+        """A reused work array: a fresh 60 MB array costs more in page faults than the
+        arithmetic done in it. A window returned by predict or perceive lives in one of
+        these until the next call of the same method."""
+        size = int(np.prod(shape))
+        buf = self._buffers.get(name)
+        if buf is None or buf.size < size or buf.dtype != np.dtype(dtype):
+            buf = self._buffers[name] = np.empty(max(size, 1), dtype)
+        return buf[:size].reshape(shape)
 
     # -- priors --------------------------------------------------------------------------
     def uniform(self) -> Window:
@@ -167,7 +190,9 @@ class GridMarkov:
 
     # -- action update -------------------------------------------------------------------
     def predict(self, win: Window, delta: F64) -> Window:
-        """Shift, blur and turn the window's slices by the odometry motion ``delta``."""
+        """Shift, blur and turn the window's slices by the odometry motion ``delta``: per
+        slice one x and one y convolution (taps of the slice's own shift), then one
+        periodic convolution along θ over the whole window."""
         a1, a2, a3, a4 = self.cfg.alpha
         rot1, trans, rot2 = odometry_decomposition(delta)
         s_along = math.sqrt(a3 * trans ** 2 + a4 * (rot1 ** 2 + rot2 ** 2))
@@ -182,29 +207,37 @@ class GridMarkov:
         m = int(math.ceil(max(np.abs(sx).max(), np.abs(sy).max()) + 3 * s_xy)) + 1
         r0, c0 = max(win.r0 - m, 0), max(win.c0 - m, 0)
         r1, c1 = min(win.r0 + h + m, self.H), min(win.c0 + w + m, self.W)
-        t_off, t_w = _taps((rot1 + rot2) / self.res_t, s_t)
-        full = n == self.T or n + t_off.max() - t_off.min() >= self.T
-        nn = self.T if full else n + int(t_off.max() - t_off.min())
-        t0 = 0 if full else (win.t0 + int(t_off.min())) % self.T
-        out = np.zeros((nn, r1 - r0, c1 - c0), np.float32)
-        tmp_x = np.empty((h, c1 - c0), np.float32)
-        tmp_y = np.empty((r1 - r0, c1 - c0), np.float32)
+        # θ: the whole bins of the turn by where each slice is put, the rest by taps that
+        # scatter each shifted slice onto its neighbours (BLAS axpy: no temporaries)
+        s_turn = (rot1 + rot2) / self.res_t
+        t_int = int(round(s_turn))
+        t_off, t_w = _taps(s_turn - t_int, s_t)
+        lo, hi = int(t_off.min()), int(t_off.max())
+        full = n + hi - lo >= self.T
+        nn = self.T if full else n + hi - lo
+        t0 = 0 if full else (win.t0 + t_int + lo) % self.T
+        shape2 = (r1 - r0, c1 - c0)
+        out = self._work("predict_out", (nn,) + shape2, np.float32)
+        out.fill(0.0)
+        flat = out.reshape(nn, -1)
+        pad = np.zeros(shape2, np.float32)
+        tmp = np.empty(shape2, np.float32)
+        tmp2 = np.empty(shape2, np.float32)
+        dy, dx = win.r0 - r0, win.c0 - c0
         for k in range(n):
-            src = win.p[k]
-            if not src.any():
-                continue
-            ox, wx = _taps(sx[k], s_xy)
-            oy, wy = _taps(sy[k], s_xy)
-            tmp_x.fill(0.0)
-            for o, wg in zip(ox, wx):
-                _add_shifted(tmp_x, src, 0, win.c0 + int(o) - c0, float(wg))
-            tmp_y.fill(0.0)
-            for o, wg in zip(oy, wy):
-                _add_shifted(tmp_y, tmp_x, win.r0 + int(o) - r0, 0, float(wg))
-            t_src = win.t0 + k
-            for o, wg in zip(t_off, t_w):
-                j = (t_src + int(o) - t0) % self.T
-                out[j] += np.float32(wg) * tmp_y
+            # whole cells of the shift by placement, the fraction and the noise by taps
+            ix, iy = int(round(sx[k])), int(round(sy[k]))
+            pad.fill(0.0)
+            _add_shifted(pad, win.p[k], dy + iy, dx + ix, 1.0)   # clipped at the grid's edge
+            ndimage.convolve1d(pad, _kernel(*_taps(sx[k] - ix, s_xy)), axis=1, output=tmp,
+                               mode="constant")
+            ndimage.convolve1d(tmp, _kernel(*_taps(sy[k] - iy, s_xy)), axis=0, output=tmp2,
+                               mode="constant")
+            v = tmp2.reshape(-1)
+            base = (win.t0 + t_int + k) if full else (k - lo)
+            for o, wt in zip(t_off, t_w):
+                j = (base + int(o)) % self.T if full else base + int(o)
+                _saxpy(v, flat[j], a=float(wt))
         return Window(out, t0, r0, c0)
 
     # -- perception update ---------------------------------------------------------------
@@ -214,59 +247,91 @@ class GridMarkov:
         oy = np.rint((s * ex + c * ey) / self.res).astype(np.int64)
         return ox, oy
 
-    def _score(self, out: F32, t: int, r0: int, c0: int, ox, oy) -> None:
-        """out (h, w) += Σ_b log-likelihood-field[row + oy_b, col + ox_b]."""
+    def _fixed(self, nb: int) -> tuple[NDArray, float]:
+        """The padded log-likelihood field in fixed point for sums of ``nb`` beams: int16 as
+        fine as the sum allows (1/111 nat for 60 beams; 2.4× faster adds than float32)
+        while that is 1/4 nat or finer, else int32 at 1/64 nat."""
+        scale = min(1024.0, 32000.0 / (nb * max(-self.ll_out, 1e-6)))
+        dt = np.int16 if scale >= 4.0 else np.int32
+        if dt is np.int32:
+            scale = 64.0
+        key = (dt, scale)
+        if key not in self._fixed_cache:
+            self._fixed_cache[key] = np.rint(self.llpad * scale).astype(dt)
+        return self._fixed_cache[key], scale
+
+    def _score(self, out, r0: int, c0: int, ox, oy, table, assign: bool = False) -> None:
+        """out (h, w) += Σ_b table[row + oy_b, col + ox_b] (the padded field); with
+        ``assign`` the first beam overwrites instead."""
         h, w = out.shape
-        P = self.pad
-        for dx, dy in zip(ox, oy):
-            y, x = P + r0 + int(dy), P + c0 + int(dx)
-            out += self.llpad[y:y + h, x:x + w]
+        y0, x0 = self.pad + int(r0), self.pad + int(c0)
+        for i, (dx, dy) in enumerate(zip(ox.tolist(), oy.tolist())):
+            y, x = y0 + dy, x0 + dx
+            if assign and i == 0:
+                out[...] = table[y:y + h, x:x + w]
+            else:
+                out += table[y:y + h, x:x + w]
+        if assign and not len(ox):
+            out[...] = 0
 
     def perceive(self, win: Window, ex: F64, ey: F64) -> tuple[Window, float]:
         """Weigh the window by the scan whose beam end points are (ex, ey) in base_link.
-        Returns the new window and the average per-beam likelihood Σ p(l) p(s|l)^(1/B)."""
+        Returns the new window (not normalised) and the average per-beam likelihood
+        Σ p(l) p(s|l)^(1/B)."""
         cfg = self.cfg
         n, h, w = win.p.shape
         nb = ex.size
         th = self.theta[(win.t0 + np.arange(n)) % self.T]
         ox, oy = self._offsets(th, ex, ey)
-        ll = np.full(win.p.shape, -np.inf, np.float32)
-        active = win.p > 0
+        table, scale = self._fixed(nb)
+        # not zeroed: every cell with prior mass is written by its slice's first beam; the
+        # rest keep stale sums, clipped below and multiplied by their zero prior
+        acc = self._work("score", win.p.shape, table.dtype)
+        prior = win.p
         coarse = cfg.coarse_beams and n * h * w > cfg.coarse_min_cells and nb > cfg.coarse_beams
         if coarse:
             sel = np.linspace(0, nb - 1, cfg.coarse_beams).round().astype(np.int64)
             rest = np.setdiff1d(np.arange(nb), sel)
-            llc = np.zeros(win.p.shape, np.float32)
-            for k in range(n):
-                if active[k].any():
-                    self._score(llc[k], k, win.r0, win.c0, ox[k, sel], oy[k, sel])
-            self.cells_updated += int(n * h * w)
+            live = prior.reshape(n, -1).any(axis=1)
+            for k in np.nonzero(live)[0]:
+                self._score(acc[k], win.r0, win.c0, ox[k, sel], oy[k, sel], table, True)
+            self.cells_updated += int(live.sum()) * h * w
             with np.errstate(divide="ignore"):
-                post = np.log(win.p) + cfg.likelihood_power * llc * (nb / sel.size)
+                post = np.log(prior) + (cfg.likelihood_power * nb / sel.size / scale) * acc
             keep = post > post.max() - cfg.coarse_margin * nb / sel.size
+            prior = np.where(keep, prior, np.float32(0.0))
         else:
-            rest, llc, keep = np.arange(nb), None, active
+            rest = np.arange(nb)
+        nz = prior > 0
+        rows_any, cols_any = nz.any(axis=2), nz.any(axis=1)
         for k in range(n):
-            rows = np.nonzero(keep[k].any(axis=1))[0]
+            rows = np.nonzero(rows_any[k])[0]
             if rows.size == 0:
                 continue
-            cols = np.nonzero(keep[k].any(axis=0))[0]
-            a, b, c, d = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-            acc = llc[k, a:b, c:d].copy() if llc is not None else np.zeros((b - a, d - c),
-                                                                           np.float32)
-            self._score(acc, k, win.r0 + a, win.c0 + c, ox[k, rest], oy[k, rest])
-            ll[k, a:b, c:d] = np.where(keep[k, a:b, c:d], acc, -np.inf)
-            self.cells_updated += int(acc.size)
-        prior = win.p / win.p.sum()
-        with np.errstate(divide="ignore", invalid="ignore"):
-            w_avg = float(np.sum(prior * np.exp(ll / nb)))
-            lp = np.log(prior) + cfg.likelihood_power * ll
-        top = lp.max()
-        if not np.isfinite(top):
+            cols = np.nonzero(cols_any[k])[0]
+            a, b, c, d = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+            self._score(acc[k, a:b, c:d], win.r0 + a, win.c0 + c, ox[k, rest], oy[k, rest],
+                        table, not coarse)
+            self.cells_updated += int((b - a) * (d - c))
+        # posterior ∝ prior · exp(β ll), in place; cells without prior stay 0
+        if not nz.any():
             raise DataError("the scan ruled out every cell of the belief")
-        p = np.exp(lp - top).astype(np.float32)
-        p /= p.sum()
-        return Window(p, win.t0, win.r0, win.c0), w_avg
+        top = int(np.max(acc, where=nz, initial=np.iinfo(acc.dtype).min))
+        sub = (slice(None, None, 4), slice(None, None, 3), slice(None, None, 3)) \
+            if acc.size > 10**6 else (slice(None),) * 3     # a monitor: a sample will do
+        q = prior[sub]
+        w_avg = float(np.sum(q * np.exp(acc[sub] * np.float32(1.0 / (scale * nb))))
+                      / max(float(q.sum()), 1e-300))
+        # sums of log-likelihoods are ≤ 0, so acc − top cannot overflow; cells without
+        # prior may score above the top: clip them (they are multiplied by 0 anyway)
+        acc -= acc.dtype.type(top)
+        np.minimum(acc, 0, out=acc)
+        ll = self._work("posterior", acc.shape, np.float32)
+        ll[...] = acc                          # a plain cast: faster than a mixed-type ufunc
+        ll *= np.float32(cfg.likelihood_power / scale)
+        np.exp(ll, out=ll)
+        ll *= prior       # unnormalised: prune() and mix_uniform() normalise
+        return Window(ll, win.t0, win.r0, win.c0), w_avg
 
     def prune(self, win: Window) -> Window:
         """Drop cells below ``prune`` × max and crop the window to what is left."""
@@ -295,7 +360,8 @@ class GridMarkov:
         n, h, w = win.p.shape
         full.p *= np.float32(share)
         idx = (win.t0 + np.arange(n)) % self.T
-        full.p[idx, win.r0:win.r0 + h, win.c0:win.c0 + w] += np.float32(1 - share) * win.p
+        full.p[idx, win.r0:win.r0 + h, win.c0:win.c0 + w] += \
+            np.float32((1 - share) / win.p.sum(dtype=np.float64)) * win.p
         full.p /= full.p.sum()
         return full
 

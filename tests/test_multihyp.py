@@ -163,3 +163,75 @@ def test_low_variance_and_kld():
     for k in (10, 100, 1000):
         assert kld_count(k, 0.05, 0.99) == pytest.approx(chi2.ppf(0.99, k - 1) / 0.1, rel=0.02)
     assert OccupancyGrid(np.zeros((2, 2), np.int8), 0.1).shape == (2, 2)
+
+
+def _small_grid():
+    seg = np.array([[0, 0, 6, 0], [6, 0, 6, 4], [6, 4, 0, 4], [0, 4, 0, 0], [2, 1, 3, 1.5]])
+    return rasterise_segments(seg, 0.15, margin=0.3)
+
+
+def test_grid_perception_matches_a_float_reference():
+    """The fixed-point sums of shifted likelihood-field images give the posterior a direct
+    float evaluation of every cell's beam end points gives."""
+    from loctool.pipeline.gridmap import log_likelihood_field
+    from loctool.pipeline.markov import GridMarkov, GridMarkovConfig
+
+    g = _small_grid()
+    cfg = GridMarkovConfig(coarse_beams=0, prune=0.0)
+    gm = GridMarkov(g, cfg, 6.0)
+    win = gm.uniform()
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-np.pi, np.pi, 25)
+    r = rng.uniform(0.3, 3.0, 25)
+    ex, ey = 0.1 + r * np.cos(a), r * np.sin(a)
+    post, _ = gm.perceive(win, ex, ey)
+    p = post.p / post.p.sum()
+    # reference: every cell's end points, looked up in the float field
+    llf = log_likelihood_field(g, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, 6.0).astype(float)
+    H, W = g.shape
+    rows, cols = np.mgrid[0:H, 0:W]
+    ref = np.zeros(p.shape)
+    for k, th in enumerate(gm.theta):
+        ox = np.rint((np.cos(th) * ex - np.sin(th) * ey) / g.resolution).astype(int)
+        oy = np.rint((np.sin(th) * ex + np.cos(th) * ey) / g.resolution).astype(int)
+        for dx, dy in zip(ox, oy):
+            rr, cc = rows + dy, cols + dx
+            inside = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
+            ref[k] += np.where(inside, llf[np.clip(rr, 0, H - 1), np.clip(cc, 0, W - 1)],
+                               gm.ll_out)
+    lp = np.where(win.p > 0, cfg.likelihood_power * ref, -np.inf)
+    q = np.exp(lp - lp.max())
+    q /= q.sum()
+    # the fixed point rounds each beam by at most half a step: bound the log ratio
+    _, scale = gm._fixed(ex.size)
+    bound = 2 * cfg.likelihood_power * ex.size * 0.5 / scale + 1e-4
+    big = q > 1e-6 * q.max()
+    assert np.abs(np.log(p[big] / q[big])).max() <= bound
+    assert ((p > 0) == (q > 0)).all()
+    assert np.unravel_index(p.argmax(), p.shape) == np.unravel_index(q.argmax(), q.shape)
+
+
+def test_grid_action_update_moves_the_mass():
+    """A belief concentrated in one cell moves by the odometry motion turned into its
+    heading, keeps its mass, and spreads by the motion noise."""
+    from loctool.pipeline.markov import GridMarkov, GridMarkovConfig
+
+    g = _small_grid()
+    cfg = GridMarkovConfig(prune=0.0)
+    gm = GridMarkov(g, cfg, 6.0)
+    pose = np.array([2.0, 2.5, np.radians(30.5)])
+    win = gm.gaussian(pose, np.array([0.01, 0.01, 0.001]))
+    est0, _, _ = gm.estimate(win)
+    moved = gm.predict(win, np.array([0.9, 0.0, 0.2]))
+    assert moved.p.sum() == pytest.approx(1.0, abs=1e-5)
+    p = moved.p / moved.p.sum()
+    n, h, w = p.shape
+    xs, ys = g.centres()
+    xs, ys = xs[moved.c0:moved.c0 + w], ys[moved.r0:moved.r0 + h]
+    mx, my = (p.sum(axis=(0, 1)) * xs).sum(), (p.sum(axis=(0, 2)) * ys).sum()
+    th = gm.theta[(moved.t0 + np.arange(n)) % gm.T]
+    pt = p.sum(axis=(1, 2))
+    mt = np.arctan2(pt @ np.sin(th), pt @ np.cos(th))
+    assert mx == pytest.approx(est0[0] + 0.9 * np.cos(est0[2]), abs=0.03)
+    assert my == pytest.approx(est0[1] + 0.9 * np.sin(est0[2]), abs=0.03)
+    assert mt == pytest.approx(est0[2] + 0.2, abs=0.01)
