@@ -4,8 +4,9 @@
   α1–α4: the relative motion between updates as δrot1, δtrans, δrot2, each perturbed with
   variance α1 δrot1² + α2 δtrans², α3 δtrans² + α4 (δrot1² + δrot2²), α1 δrot2² + α2 δtrans².
 - Sensor: the likelihood field (default: log(z_hit N(d; 0, σ) + z_rand / z_max) looked up for
-  every particle's beam end points at once) or the beam model (expected ranges by sphere
-  tracing the distance field, the four-part mixture of z_hit, z_short, z_max, z_rand).
+  every particle's beam end points at once) or the beam model (expected ranges cast by
+  open3d's Embree ray casting against the occupied cells' faces, the four-part mixture of
+  z_hit, z_short, z_max, z_rand).
   Beams' log-likelihoods are summed, then scaled by ``likelihood_power`` (< 1 tempers the
   beams' assumed independence).
 - Resampling: low variance (systematic); the particle count by KLD-sampling (Fox 2003):
@@ -26,7 +27,7 @@ from scipy.stats import norm
 
 from .errors import DataError
 from .geometry import wrap_angle
-from .gridmap import OccupancyGrid, distance_field, log_likelihood_field
+from .gridmap import OccupancyGrid, log_likelihood_field
 from .schema import param
 
 F64 = NDArray[np.float64]
@@ -118,7 +119,7 @@ class SensorModel:
         self.h, self.w = grid.shape
         self.inv_res = 1.0 / grid.resolution
         if cfg.model == "beam":
-            self.df = distance_field(grid).ravel().astype(np.float32)
+            self.scene = self._build_scene()
 
     def loglik(self, poses: F64, ang: F64, rng: F64) -> tuple[F64, int]:
         """Σ_b log p(z_b | pose) for poses (N, 3); beams ``ang``, ``rng`` (B,) in base_link.
@@ -149,36 +150,55 @@ class SensorModel:
         flat = np.where(inside, row * self.w + col, 0)
         return np.where(inside, self.llf[flat], self.ll_out)
 
-    def expected_ranges(self, poses: F64, ang: F64, iters: int = 48) -> NDArray[np.float32]:
-        """Ranges (N, B) along each beam to the first occupied cell, by sphere tracing the
-        distance field (each step advances by the distance to the nearest obstacle)."""
-        res = self.grid.resolution
-        c = np.cos(poses[:, 2:3] + ang[None, :]).astype(np.float32)
-        s = np.sin(poses[:, 2:3] + ang[None, :]).astype(np.float32)
-        gx = ((poses[:, 0:1] - self.grid.origin[0]) * self.inv_res).astype(np.float32)
-        gy = ((poses[:, 1:2] - self.grid.origin[1]) * self.inv_res).astype(np.float32)
-        t = np.zeros(c.shape, np.float32)
-        live = np.ones(c.shape, bool)
-        tmax = self.range_max * self.inv_res
-        hit_d = np.float32(0.75)
-        for _ in range(iters):
-            idx = np.nonzero(live.ravel())[0]
-            if idx.size == 0:
-                break
-            tt = t.ravel()[idx]
-            col = np.floor(gx.repeat(c.shape[1], 1).ravel()[idx] + tt * c.ravel()[idx]
-                           ).astype(np.int32)
-            row = np.floor(gy.repeat(c.shape[1], 1).ravel()[idx] + tt * s.ravel()[idx]
-                           ).astype(np.int32)
-            inside = (row >= 0) & (row < self.h) & (col >= 0) & (col < self.w)
-            d = np.where(inside, self.df[np.where(inside, row * self.w + col, 0)] / res,
-                         np.float32(1e9))
-            done = (d <= hit_d) | (tt >= tmax)
-            step = np.maximum(d - np.float32(0.5), np.float32(0.5))
-            tt = np.where(done, tt, tt + step)
-            t.ravel()[idx] = tt
-            live.ravel()[idx[done | (tt >= tmax)]] = False
-        return np.minimum(t * np.float32(res), np.float32(self.range_max))
+    def _build_scene(self):
+        """The occupied cells' sides towards non-occupied ones as vertical quads in an
+        open3d (Embree) ray-casting scene: each beam's expected range is one ray cast."""
+        import open3d as o3d  # lazily: it needs libusb and takes a second to import
+
+        occ = self.grid.occupied
+        res, (x0, y0, _) = self.grid.resolution, self.grid.origin
+        pad = np.pad(occ, 1, constant_values=False)
+        quads = []
+        for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            nb = pad[1 + dr:1 + dr + occ.shape[0], 1 + dc:1 + dc + occ.shape[1]]
+            r, c = np.nonzero(occ & ~nb)
+            # the face through the cell's centre (where the surface is, on average, and
+            # where the likelihood field measures from), spanning the whole cell
+            if dc:
+                x = x0 + (c + 0.5) * res
+                a = np.column_stack([x, y0 + r * res])
+                b = np.column_stack([x, y0 + (r + 1) * res])
+            else:
+                y = y0 + (r + 0.5) * res
+                a = np.column_stack([x0 + c * res, y])
+                b = np.column_stack([x0 + (c + 1) * res, y])
+            quads.append(np.hstack([a, b]))
+        q = np.concatenate(quads).astype(np.float32)
+        n = len(q)
+        V = np.empty((4 * n, 3), np.float32)
+        V[0::4, :2], V[1::4, :2], V[2::4, :2], V[3::4, :2] = q[:, :2], q[:, 2:], q[:, 2:], q[:, :2]
+        V[0::4, 2] = V[1::4, 2] = -1.0
+        V[2::4, 2] = V[3::4, 2] = 1.0
+        base = 4 * np.arange(n, dtype=np.uint32)[:, None]
+        T = np.concatenate([base + np.array([0, 1, 2], np.uint32),
+                            base + np.array([0, 2, 3], np.uint32)])
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(T))
+        return scene, o3d
+
+    def expected_ranges(self, poses: F64, ang: F64) -> NDArray[np.float32]:
+        """Ranges (N, B) along each beam to the first occupied cell's face (open3d's
+        Embree ray casting), ``range_max`` where nothing is hit."""
+        scene, o3d = self.scene
+        N, B = len(poses), ang.size
+        a = (poses[:, 2:3] + ang[None, :]).ravel()
+        rays = np.zeros((N * B, 6), np.float32)
+        rays[:, 0] = np.repeat(poses[:, 0], B)
+        rays[:, 1] = np.repeat(poses[:, 1], B)
+        rays[:, 3] = np.cos(a)
+        rays[:, 4] = np.sin(a)
+        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        return np.minimum(t, np.float32(self.range_max)).reshape(N, B)
 
     def _beam(self, poses: F64, ang: F64, rng: F64) -> tuple[F64, int]:
         cfg = self.cfg

@@ -235,3 +235,38 @@ def test_grid_action_update_moves_the_mass():
     assert mx == pytest.approx(est0[0] + 0.9 * np.cos(est0[2]), abs=0.03)
     assert my == pytest.approx(est0[1] + 0.9 * np.sin(est0[2]), abs=0.03)
     assert mt == pytest.approx(est0[2] + 0.2, abs=0.01)
+
+
+def test_beam_model_ranges_match_exact_ray_casting():
+    """open3d's ray casting against the grid's occupied cells agrees with exact ray-segment
+    intersection on the world's walls; the rare misses graze a corner the rasterised
+    cells round off."""
+    from loctool.formats.worldio import read_world
+    from loctool.pipeline.mcl import MclConfig, SensorModel
+    from loctool.pipeline.simulate import raycast
+
+    world = read_world(SAMPLE / "world.yaml")
+    g = rasterise_segments(world.segments, 0.05)
+    sm = SensorModel(g, MclConfig(model="beam"), 12.0)
+    rng = np.random.default_rng(5)
+    poses = np.column_stack([rng.uniform(1, 2, 50), rng.uniform(1, 11, 50),
+                             rng.uniform(-np.pi, np.pi, 50)])       # the west corridor
+    ang = np.linspace(-np.pi, np.pi, 36, endpoint=False)
+    got = sm.expected_ranges(poses, ang)
+    ref, _ = raycast(type(world)(world.segments), poses[:, :2], poses[:, 2:3] + ang[None, :],
+                     12.0)
+    ref = np.where(np.isfinite(ref), ref, 12.0)
+    err = np.abs(got - ref)
+    assert np.median(err) < 1e-3 and np.percentile(err, 95) < 0.01
+    assert (err > 0.1).mean() < 0.03
+
+
+def test_mcl_beam_model_tracks_from_a_given_pose(loctool, tmp_path):
+    out = tmp_path / "beam"
+    r = loctool("localize", SAMPLE / "run_001" / "log.mcap", "--method", "mcl", "--map",
+                SAMPLE / "world.yaml", "-o", out, "--initial-pose", "18.5,10.5,3.14159",
+                "--set", "mcl.model=beam", "--set", "mcl.particles_fixed=1000",
+                "--snapshots", "")
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ate_rmse_m"] < 0.05 and m["converged_share"] > 0.95
