@@ -17,6 +17,25 @@ from loctool.pipeline.topological import localize_topological, percept_events, s
 from .common import echo, log
 
 
+def _topic_events(log_path, topic, inc, cfg):
+    """Percept events from a std_msgs/String topic: 'left,right' per message."""
+    from loctool.formats.dataset import read_string_topic
+    from loctool.pipeline.topological import PERCEPTS
+
+    msgs = read_string_topic(log_path, topic, ReadOptions(cfg.ingest, cfg.robot))
+    stamps, events = [], []
+    for t, text in sorted(msgs):                 # file order need not be time order
+        pair = tuple(p.strip() for p in text.split(","))
+        if len(pair) != 2 or not all(p in PERCEPTS for p in pair):
+            raise DataError(f"{log_path}: {topic} message at {t} ns says {text!r}; expected "
+                            f"'left,right' with each one of {', '.join(PERCEPTS)}")
+        if pair == ("nothing", "nothing") or not inc.stamps[0] <= t <= inc.stamps[-1]:
+            continue
+        events.append((len(stamps), pair))
+        stamps.append(t)
+    return np.array(stamps, np.int64), events
+
+
 def run_topological(rf, kind, log_path, map_path, cfg) -> None:
     if kind != "topological":
         raise UsageError(f"--method topological needs a topological map (a YAML with `nodes`);"
@@ -30,31 +49,39 @@ def run_topological(rf, kind, log_path, map_path, cfg) -> None:
         raise DataError(f"{map_path}: the topological map has no nodes")
     tc = cfg.topological
     ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
-    scans = ds.require("scan")
-    stamps = np.array(scans.stamps)
     inc = _increments(ds, cfg)
-    inside = (stamps >= inc.stamps[0]) & (stamps <= inc.stamps[-1])
-    idx = np.nonzero(inside)[0]
-    stamps = stamps[inside]
-    deltas, _ = relative_motion(inc, stamps)
-    dist = np.concatenate([[0.0], np.cumsum(np.hypot(deltas[1:, 0], deltas[1:, 1]))])
-    yaw = np.cumsum(deltas[:, 2])
-    mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
-    m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
-    ang, rng_, _ = select_beams(scans, idx, 4096, m_yaw)
-    percepts = scan_percepts(rng_, ang, tc, (float(mount.translation[0]),
-                                             float(mount.translation[1])))
-    # percepts count while the robot drives; turning on the spot sweeps the sides around
-    moving = (np.hypot(deltas[:, 0], deltas[:, 1]) > 0.005) & (np.abs(deltas[:, 2]) < 0.02)
-    events = percept_events(percepts, dist, tc, moving)
+    if tc.percept_topic:
+        stamps, events = _topic_events(log_path, tc.percept_topic, inc, cfg)
+    else:
+        scans = ds.require("scan", " (or set topological.percept_topic)")
+        stamps = np.array(scans.stamps)
+        inside = (stamps >= inc.stamps[0]) & (stamps <= inc.stamps[-1])
+        idx = np.nonzero(inside)[0]
+        stamps = stamps[inside]
+        deltas, _ = relative_motion(inc, stamps)
+        mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
+        m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
+        ang, rng_, _ = select_beams(scans, idx, 4096, m_yaw)
+        percepts = scan_percepts(rng_, ang, tc, (float(mount.translation[0]),
+                                                 float(mount.translation[1])))
+        # percepts count while the robot drives; turning on the spot sweeps the sides round
+        moving = (np.hypot(deltas[:, 0], deltas[:, 1]) > 0.005) & (np.abs(deltas[:, 2]) < 0.02)
+        events = percept_events(percepts, np.interp(stamps, inc.stamps, np.concatenate(
+            [[0.0], np.cumsum(np.abs(inc.u[:, 0]))])), tc, moving)
+    # distance along the path (odometry's own steps: a U-turn between events counts whole)
+    path = np.concatenate([[0.0], np.cumsum(np.abs(inc.u[:, 0]))])
+    dist = np.interp(stamps, inc.stamps, path)
+    heading = np.concatenate([[0.0], np.cumsum(inc.u[:, 1])])
+    yaw = np.interp(stamps, inc.stamps, heading)
     if not events:
         raise DataError(f"{log_path}: no percept (door or hallway) was detected in "
                         f"{stamps.size} scans; check the topological config's thresholds")
-    log.info("%d percept events in %d scans", len(events), stamps.size)
+    log.info("%d percept events", len(events))
     beliefs, mode = localize_topological(tmap, events, dist, yaw, tc)
     truth = _truth_fn(ds)(stamps)
     names = [n.name for n in tmap.nodes]
     ev_k = np.array([k for k, _ in events])
+    stamps = np.asarray(stamps)
     true_node = np.full(len(events), -1)
     if truth is not None and np.isfinite(tmap.xy).all():
         d = np.hypot(truth[ev_k, 0:1] - tmap.xy[None, :, 0], truth[ev_k, 1:2] - tmap.xy[None, :, 1])

@@ -8,7 +8,7 @@ grid:
   z_hit: 0.9  # weight of the hit component
   z_rand: 0.1  # weight of the uniform component
   likelihood_power: 0.3  # exponent on the scan likelihood (the product over beams overstates their independence)
-  alpha: [0.1, 0.1, 0.1, 0.1]  # motion noise α1–α4 (as AMCL's)
+  alpha: [0.05, 0.01, 0.05, 0.01]  # motion noise α1–α4 (as AMCL's; the θ blur's cost grows with α2)
   min_blur: 0.4  # least blur of the action update's taps [cells]
   update_min_d: 0.2  # translation between updates [m]
   update_min_a: 0.15  # rotation between updates [rad]

@@ -2,6 +2,7 @@
 # Units in brackets. `loctool config show STAGE` prints the same with every section.
 topological:
   perception_table: [[0.7, 0.4, 0.05, 0.001, 0.3], [0.3, 0.6, 0.0, 0.0, 0.05], [0.0, 0.0, 0.9, 0.1, 0.15], [0.0, 0.0, 0.001, 0.9, 0.5]]  # p(percept | type): rows nothing, closed_door, open_door, open_hallway; columns wall, closed_door, open_door, open_hallway, foyer (the chapter's table)
+  percept_topic: null  # read the percepts from this std_msgs/String topic ('left,right', e.g. 'open_door,nothing') instead of detecting them in the laser scans
   window: 0.45  # half length along the robot of the side strip a percept is read from [m]
   reference: [0.8, 3.0]  # the wall's lateral distance is the median over this range along the robot [m]
   recess_min: 0.05  # a side set back at least this much is a closed door [m]

@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 import yaml
 
-from loctool.pipeline.errors import FormatError
+from loctool.pipeline.errors import DataError, FormatError
 from loctool.pipeline.ingest import clean_stamps, select_topics
 from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Transform,
                                       WheelEncoders)
@@ -676,3 +676,18 @@ def _record(s: Stream, i: int, frames: tuple[str, ...]) -> Any:
                           np.asarray(c["translation"][i]), np.asarray(c["rotation"][i]),
                           bool(c["static"][i]))]
     raise FormatError(f"unknown stream kind {s.kind}")  # pragma: no cover
+
+
+def read_string_topic(path: Path, topic: str, opts: ReadOptions | None = None
+                      ) -> list[tuple[int, str]]:
+    """(log time ns, text) of every std_msgs/String message on ``topic``."""
+    out = []
+    with open_log(path, opts) as r:
+        info = r.topics().get(topic)
+        if info is None:
+            raise DataError(f"{path}: no topic {topic}; topics: {', '.join(sorted(r.topics()))}")
+        for _, msgtype, log_ns, data, key in r.raw([topic]):
+            if msgtype not in ("std_msgs/msg/String", "std_msgs/String"):
+                raise DataError(f"{path}: {topic} carries {msgtype}, not std_msgs/String")
+            out.append((int(log_ns), str(r.deserialize(key, msgtype, data).data)))
+    return out

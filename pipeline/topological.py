@@ -83,6 +83,9 @@ class TopoConfig:
         tuple(tuple(float(v) for v in row) for row in CHAPTER_TABLE),
         "p(percept | type): rows nothing, closed_door, open_door, open_hallway; columns "
         "wall, closed_door, open_door, open_hallway, foyer (the chapter's table)")
+    percept_topic: str | None = param(None, "read the percepts from this std_msgs/String "
+                                      "topic ('left,right', e.g. 'open_door,nothing') "
+                                      "instead of detecting them in the laser scans")
     window: float = param(0.45, "half length along the robot of the side strip a percept "
                           "is read from", unit="m", min=0.05)
     reference: tuple[float, float] = param((0.8, 3.0), "the wall's lateral distance is the "

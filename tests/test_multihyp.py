@@ -270,3 +270,54 @@ def test_mcl_beam_model_tracks_from_a_given_pose(loctool, tmp_path):
     assert r.code == 0, r
     m = json.loads((out / "metrics.json").read_text())
     assert m["ate_rmse_m"] < 0.05 and m["converged_share"] > 0.95
+
+
+def test_topological_from_a_percept_topic(loctool, tmp_path):
+    """Percepts read from a std_msgs/String topic instead of the laser: a log holding the
+    corridor run's odometry and what a door detector would have said at each node."""
+    from loctool.formats.logs import open_log
+    from loctool.formats.logwriter import LogWriter
+    from loctool.pipeline.worlds import _CORRIDOR
+
+    sim = tmp_path / "sim"
+    assert loctool("-q", "simulate", "corridor", "-o", sim).code == 0
+    src = sim / "run_000" / "log.mcap"
+    dst = tmp_path / "percepts.mcap"
+    truth_t, truth_x = [], []
+    with open_log(src) as r, LogWriter(dst, "mcap") as w:
+        String = w.typestore.types["std_msgs/msg/String"]
+        for topic, msgtype, log_ns, data, key in r.raw():
+            if topic == "/scan":
+                continue
+            msg = r.deserialize(key, msgtype, data)
+            w.write(topic, log_ns, msg)
+            if topic == "/ground_truth":
+                truth_t.append(log_ns)
+                truth_x.append(msg.pose.position.x)
+        t, x = np.array(truth_t), np.array(truth_x)
+        feats = {}
+        for fx, side, kind, _ in _CORRIDOR:
+            feats.setdefault(fx, {"left": "nothing", "right": "nothing"})[side] = kind
+        for fx, f in feats.items():
+            for k in np.nonzero(np.diff(np.sign(x - fx)) != 0)[0]:   # passing the node
+                east = x[k + 1] > x[k]
+                pair = (f["left"], f["right"]) if east else (f["right"], f["left"])
+                w.write("/percepts", int(t[k]), String(data=",".join(pair)))
+        w.write("/percepts", int(t[5]), String(data="nothing,nothing"))    # ignored
+    out = tmp_path / "topo"
+    r = loctool("localize", dst, "--method", "topological", "--map", sim / "topological.yaml",
+                "-o", out, "--set", "topological.percept_topic=/percepts")
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["events"] == 18 and m["correct_share_after_3"] >= 0.95
+    # a percept the model does not know is a data error naming the topic
+    bad = tmp_path / "bad.mcap"
+    with LogWriter(bad, "mcap") as w:
+        String = w.typestore.types["std_msgs/msg/String"]
+        with open_log(src) as r:
+            for topic, msgtype, log_ns, data, key in r.raw(["/odom"]):
+                w.write(topic, log_ns, r.deserialize(key, msgtype, data))
+        w.write("/percepts", int(t[100]), String(data="elevator,nothing"))
+    r = loctool("localize", bad, "--method", "topological", "--map", sim / "topological.yaml",
+                "-o", tmp_path / "b", "--set", "topological.percept_topic=/percepts")
+    assert r.code == 1 and "/percepts" in r.err and "elevator" in r.err
