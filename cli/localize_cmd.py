@@ -40,6 +40,21 @@ def _increments(ds, cfg):
     return pose_increments(np.array(o.stamps), np.array(o["position"])[:, :2], yaw, cfg.robot)
 
 
+def _scans_in_odometry(ds, cfg, log_path):
+    """The scan stream, the indices and stamps of its scans inside the odometry's time
+    range (the others cannot be predicted to), and the odometry increments."""
+    scans = ds.require("scan")
+    stamps = np.array(scans.stamps)
+    inc = _increments(ds, cfg)
+    inside = (stamps >= inc.stamps[0]) & (stamps <= inc.stamps[-1])
+    if (~inside).any():
+        log.warning("%d scan(s) outside the odometry's time range are not localized",
+                    int((~inside).sum()))
+    if inside.sum() < 2:
+        raise DataError(f"{log_path}: fewer than two scans inside the odometry's time range")
+    return scans, np.nonzero(inside)[0], stamps[inside], inc
+
+
 def _errors(stamps, poses, gt):
     yaw = Rotation.from_quat(np.array(gt["orientation"])).as_euler("ZYX")[:, 0]
     return planar_errors(stamps, poses, np.array(gt.stamps), np.array(gt["position"])[:, :2],
@@ -108,15 +123,7 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, beacons_
             raise UsageError(f"--method {method} cannot use the {kind} map {map_path}; give "
                              "a line map (map_lines.yaml) or a beacon map")
         ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
-        scans = ds.require("scan")
-        stamps = np.array(scans.stamps)
-        inc = _increments(ds, cfg)
-        inside = (stamps >= inc.stamps[0]) & (stamps <= inc.stamps[-1])
-        if (~inside).any():
-            log.warning("%d scan(s) outside the odometry's time range are not localized",
-                        int((~inside).sum()))
-        stamps = stamps[inside]
-        scan_idx = np.nonzero(inside)[0]
+        scans, scan_idx, stamps, inc = _scans_in_odometry(ds, cfg, log_path)
         deltas, dcov = relative_motion(inc, stamps)
         L = lines_of_scans(scans, cfg.lines, np.random.default_rng(seed))
         remap = np.full(len(scans), -1)
@@ -219,17 +226,7 @@ def _multi(rf, method, kind, log_path, map_path, given_pose, snapshots, cfg, see
 
     grid = load_grid(map_path, kind, method, cfg)
     ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
-    scans = ds.require("scan")
-    stamps = np.array(scans.stamps)
-    inc = _increments(ds, cfg)
-    inside = (stamps >= inc.stamps[0]) & (stamps <= inc.stamps[-1])
-    if (~inside).any():
-        log.warning("%d scan(s) outside the odometry's time range are not localized",
-                    int((~inside).sum()))
-    scan_idx = np.nonzero(inside)[0]
-    stamps = stamps[inside]
-    if stamps.size < 2:
-        raise DataError(f"{log_path}: fewer than two scans inside the odometry's time range")
+    scans, scan_idx, stamps, inc = _scans_in_odometry(ds, cfg, log_path)
     deltas, _ = relative_motion(inc, stamps)
     mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
     m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])

@@ -412,8 +412,7 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
     win = gm.uniform() if initial is None else gm.gaussian(np.asarray(initial[0], float),
                                                            np.asarray(initial[1], float))
     upd = accumulate_updates(deltas, cfg.update_min_d, cfg.update_min_a)
-    res = FilterResult(np.zeros((S, 3)), np.zeros((S, 2)), np.zeros(S, np.int64), upd,
-                       np.zeros(S, bool), covariances=np.zeros((S, 3, 3)))
+    res = FilterResult.blank(upd)
     acc = np.zeros(3)
     mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
     est = cov = sp = None

@@ -105,6 +105,12 @@ class FilterResult:
     snapshots: dict[int, object] = field(default_factory=dict)
     work_s: float = 0.0             # time in the filter, excluding set-up
 
+    @classmethod
+    def blank(cls, updated: NDArray[np.bool_]) -> "FilterResult":
+        S = len(updated)
+        return cls(np.zeros((S, 3)), np.zeros((S, 2)), np.zeros(S, np.int64), updated,
+                   np.zeros(S, bool), covariances=np.zeros((S, 3, 3)))
+
 
 class SensorModel:
     """Scan log-likelihoods for many poses at once, on one grid."""
@@ -404,11 +410,9 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
     w = np.full(len(p), 1.0 / len(p))
     fresh = np.zeros(len(p), bool)
     upd = accumulate_updates(deltas, cfg.update_min_d, cfg.update_min_a)
-    poses, spread = np.zeros((S, 3)), np.zeros((S, 2))
-    covs = np.zeros((S, 3, 3))
-    count = np.zeros(S, np.int64)
-    conv = np.zeros(S, bool)
-    res = FilterResult(poses, spread, count, upd, conv, covariances=covs)
+    res = FilterResult.blank(upd)
+    poses, spread, covs, count, conv = (res.poses, res.spread, res.covariances, res.count,
+                                        res.converged)
     acc = np.zeros(3)
     mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
     est = cov = sp = None
