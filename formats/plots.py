@@ -192,3 +192,26 @@ def plot_topological(path: Path, beliefs: np.ndarray, names: list[str], t: np.nd
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_pose_graph(path: Path, before: np.ndarray, after: np.ndarray, edges: np.ndarray,
+                    title: str) -> None:
+    """A pose graph's positions (top view) before and after optimisation; loop edges
+    (between non-consecutive poses) drawn thin."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5), dpi=110)
+    loops = edges[np.abs(edges[:, 1] - edges[:, 0]) > 1]
+    for ax, xy, name in ((axes[0], before, "initial"), (axes[1], after, "optimised")):
+        if len(loops):
+            seg = np.stack([xy[loops[:, 0]], xy[loops[:, 1]]], axis=1)
+            from matplotlib.collections import LineCollection
+            ax.add_collection(LineCollection(seg, colors="tab:orange", linewidths=0.3,
+                                             alpha=0.4))
+        ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=0.7)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(name)
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

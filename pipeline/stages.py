@@ -13,6 +13,7 @@ from .markov import GridMarkovConfig
 from .mcl import MclConfig
 from .lines import LinesConfig
 from .odometry import OdometryConfig
+from .posegraph import OptimizeConfig
 from .robot import RobotProfile
 from .schema import section
 from .simulate import SimulateConfig
@@ -86,6 +87,13 @@ class LocalizeStage:
     topological: TopoConfig = section(TopoConfig, "Markov localization on a topological map")
 
 
+@dataclass(frozen=True)
+class OptimizeStage:
+    """`loctool optimize`."""
+
+    optimize: OptimizeConfig = section(OptimizeConfig, "pose-graph optimisation")
+
+
 #: stage name -> its root config class
 STAGES: dict[str, type] = {
     "ingest": IngestStage,
@@ -95,6 +103,7 @@ STAGES: dict[str, type] = {
     "lines": LinesStage,
     "build-map": BuildMapStage,
     "localize": LocalizeStage,
+    "optimize": OptimizeStage,
 }
 
 #: top-level section name -> its class (a file given to `config validate` without --stage)
@@ -111,4 +120,5 @@ SECTIONS: dict[str, type] = {
     "grid": GridMarkovConfig,
     "mcl": MclConfig,
     "topological": TopoConfig,
+    "optimize": OptimizeConfig,
 }

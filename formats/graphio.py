@@ -1,0 +1,186 @@
+"""Pose-graph files: g2o (VERTEX_SE2 / EDGE_SE2, VERTEX_SE3:QUAT / EDGE_SE3:QUAT) and TORO
+(VERTEX2 / EDGE2, VERTEX3 / EDGE3, EQUIV), read the way GTSAM's readG2o / load2D read them.
+
+Information matrices: EDGE_SE2 lists the upper triangle row by row (I11 I12 I13 I22 I23
+I33) in x, y, θ; TORO's EDGE2 lists I11 I12 I22 I33 I13 I23. EDGE_SE3:QUAT and EDGE3 list
+the 6 × 6 upper triangle in g2o's translation-first order, which is swapped block-wise to
+GTSAM's rotation-first tangent. EQUIV i j merges pose j into pose i. A file without vertex
+lines starts from the poses composed along its consecutive edges from the origin. Written
+files use %.17g: every double survives the round trip.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from loctool.pipeline.errors import FormatError
+from loctool.pipeline.posegraph import PoseGraph, se2_compose
+
+_TRI6 = np.triu_indices(6)
+
+
+def _info_from_tri(vals, n: int) -> np.ndarray:
+    M = np.zeros((n, n))
+    M[np.triu_indices(n)] = vals
+    return M + np.triu(M, 1).T
+
+
+def _swap_blocks(M: np.ndarray) -> np.ndarray:
+    """g2o's (t, r) ordering to GTSAM's (r, t)."""
+    P = np.r_[3:6, 0:3]
+    return M[np.ix_(P, P)]
+
+
+def read_graph(path: Path) -> PoseGraph:
+    """A g2o or TORO file as a PoseGraph (2D or 3D by its lines)."""
+    verts: dict[int, list[float]] = {}
+    edges: list[tuple[int, int, list[float], np.ndarray]] = []
+    equiv: list[tuple[int, int]] = []
+    dim = None
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise FormatError(f"cannot read {path}: {err}") from err
+    for lineno, line in enumerate(text.splitlines(), 1):
+        tok = line.split()
+        if not tok or tok[0].startswith("#"):
+            continue
+        tag = tok[0]
+        try:
+            if tag in ("VERTEX_SE2", "VERTEX2"):
+                dim = _dim(dim, 2, path, lineno)
+                verts[int(tok[1])] = [float(v) for v in tok[2:5]]
+            elif tag in ("VERTEX_SE3:QUAT",):
+                dim = _dim(dim, 3, path, lineno)
+                verts[int(tok[1])] = [float(v) for v in tok[2:9]]
+            elif tag == "VERTEX3":
+                dim = _dim(dim, 3, path, lineno)
+                x, y, z, ro, pi, ya = (float(v) for v in tok[2:8])
+                q = Rotation.from_euler("ZYX", [ya, pi, ro]).as_quat()
+                verts[int(tok[1])] = [x, y, z, *q]
+            elif tag == "EDGE_SE2":
+                dim = _dim(dim, 2, path, lineno)
+                v = [float(x) for x in tok[3:12]]
+                edges.append((int(tok[1]), int(tok[2]), v[:3], _info_from_tri(v[3:9], 3)))
+            elif tag == "EDGE2":
+                dim = _dim(dim, 2, path, lineno)
+                v = [float(x) for x in tok[3:12]]
+                i11, i12, i22, i33, i13, i23 = v[3:9]
+                M = np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]])
+                edges.append((int(tok[1]), int(tok[2]), v[:3], M))
+            elif tag == "EDGE_SE3:QUAT":
+                dim = _dim(dim, 3, path, lineno)
+                v = [float(x) for x in tok[3:31]]
+                M = _swap_blocks(_info_from_tri(v[7:28], 6))
+                edges.append((int(tok[1]), int(tok[2]), v[:7], M))
+            elif tag == "EDGE3":
+                dim = _dim(dim, 3, path, lineno)
+                v = [float(x) for x in tok[3:30]]
+                x, y, z, ro, pi, ya = v[:6]
+                q = Rotation.from_euler("ZYX", [ya, pi, ro]).as_quat()
+                M = _swap_blocks(_info_from_tri(v[6:27], 6))
+                edges.append((int(tok[1]), int(tok[2]), [x, y, z, *q], M))
+            elif tag == "EQUIV":
+                equiv.append((int(tok[1]), int(tok[2])))
+            elif tag in ("FIX", "PARAMS_SE3OFFSET"):
+                continue
+            else:
+                continue        # landmarks and other types are not pose-graph edges
+        except (IndexError, ValueError) as err:
+            raise FormatError(f"{path} line {lineno}: malformed {tag} line ({err})") from err
+    if dim is None or not edges:
+        raise FormatError(f"{path}: no pose-graph edges (EDGE_SE2, EDGE_SE3:QUAT, EDGE2, "
+                          "EDGE3) found")
+    merge = {}
+    for a, b in equiv:
+        merge[b] = merge.get(a, a)
+    edges = [(merge.get(i, i), merge.get(j, j), z, M) for i, j, z, M in edges]
+    edges = [e for e in edges if e[0] != e[1]]
+    for b in merge:
+        verts.pop(b, None)
+    ids = sorted(set(verts) | {e[0] for e in edges} | {e[1] for e in edges})
+    index = {v: k for k, v in enumerate(ids)}
+    ii = np.array([index[e[0]] for e in edges], np.int64)
+    jj = np.array([index[e[1]] for e in edges], np.int64)
+    info = np.array([e[3] for e in edges], float)
+    g = PoseGraph(dim, np.array(ids, np.int64), i=ii, j=jj, info=info)
+    meas = np.array([e[2] for e in edges], float)
+    missing = [v for v in ids if v not in verts]
+    if dim == 2:
+        g.z = meas
+        g.z[:, 2] = (g.z[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        poses = np.array([verts.get(v, [np.nan] * 3) for v in ids], float)
+        if missing:
+            poses = _compose_2d(g, poses)
+        g.poses = poses
+    else:
+        g.zt = meas[:, :3]
+        g.zR = Rotation.from_quat(meas[:, 3:7]).as_matrix()
+        P = np.array([verts.get(v, [np.nan] * 3 + [0, 0, 0, 1]) for v in ids], float)
+        g.t, g.R = P[:, :3], Rotation.from_quat(P[:, 3:7]).as_matrix()
+        if missing:
+            _compose_3d(g)
+    return g
+
+
+def _dim(cur, new, path, lineno):
+    if cur is not None and cur != new:
+        raise FormatError(f"{path} line {lineno}: mixes 2D and 3D poses")
+    return new
+
+
+def _compose_2d(g: PoseGraph, poses: np.ndarray) -> np.ndarray:
+    """Poses without a vertex line from the consecutive edges (i → i+1), from the origin."""
+    out = poses.copy()
+    if not np.isfinite(out[0]).all():
+        out[0] = 0.0
+    step = {(int(a), int(b)): k for k, (a, b) in enumerate(zip(g.i, g.j)) if b == a + 1}
+    for k in range(1, g.n):
+        if np.isfinite(out[k]).all():
+            continue
+        e = step.get((k - 1, k))
+        out[k] = se2_compose(out[k - 1], g.z[e]) if e is not None else out[k - 1]
+    return out
+
+
+def _compose_3d(g: PoseGraph) -> None:
+    step = {(int(a), int(b)): k for k, (a, b) in enumerate(zip(g.i, g.j)) if b == a + 1}
+    if not np.isfinite(g.t[0]).all():
+        g.t[0], g.R[0] = 0.0, np.eye(3)
+    for k in range(1, g.n):
+        if np.isfinite(g.t[k]).all():
+            continue
+        e = step.get((k - 1, k))
+        if e is None:
+            g.t[k], g.R[k] = g.t[k - 1], g.R[k - 1]
+        else:
+            g.t[k] = g.t[k - 1] + g.R[k - 1] @ g.zt[e]
+            g.R[k] = g.R[k - 1] @ g.zR[e]
+
+
+def write_graph(path: Path, g: PoseGraph) -> None:
+    """The graph as g2o with full double precision (%.17g)."""
+    f = "%.17g"
+    lines = []
+    if g.dim == 2:
+        for v, p in zip(g.ids, g.poses):
+            lines.append("VERTEX_SE2 %d " % v + " ".join(f % x for x in p))
+        iu = np.triu_indices(3)
+        for a, b, z, M in zip(g.i, g.j, g.z, g.info):
+            lines.append(f"EDGE_SE2 {g.ids[a]} {g.ids[b]} " + " ".join(f % x for x in z) + " "
+                         + " ".join(f % x for x in M[iu]))
+    else:
+        q = Rotation.from_matrix(g.R).as_quat()
+        for v, t, qq in zip(g.ids, g.t, q):
+            lines.append("VERTEX_SE3:QUAT %d " % v + " ".join(f % x for x in (*t, *qq)))
+        zq = Rotation.from_matrix(g.zR).as_quat()
+        P = np.r_[3:6, 0:3]
+        for a, b, t, qq, M in zip(g.i, g.j, g.zt, zq, g.info):
+            Mg = M[np.ix_(P, P)]            # back to g2o's translation-first order
+            lines.append(f"EDGE_SE3:QUAT {g.ids[a]} {g.ids[b]} "
+                         + " ".join(f % x for x in (*t, *qq)) + " "
+                         + " ".join(f % x for x in Mg[_TRI6]))
+    Path(path).write_text("\n".join(lines) + "\n")

@@ -1,0 +1,157 @@
+"""Pose-graph back end: GTSAM's error definitions number for number, its final errors on
+the standard graphs, the file formats, `loctool optimize`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from loctool.formats.graphio import read_graph, write_graph
+from loctool.pipeline.posegraph import (OptimizeConfig, graph_error, optimize, se2_exp,
+                                        se2_log, se3_exp, se3_log)
+
+gtsam = pytest.importorskip("gtsam", reason="gtsam is in the test extra")
+
+angles = st.floats(-3.1, 3.1)
+coords = st.floats(-20, 20)
+
+
+@settings(max_examples=60, deadline=None)
+@given(coords, coords, angles)
+def test_pose2_logmap_and_expmap_are_gtsams(x, y, th):
+    ours = se2_log(np.array([x, y, th]))
+    # GTSAM's (c−1)/det form cancels for 0 < |θ| < 1e-6; ours (half-angle) does not
+    if th == 0 or abs(th) > 1e-6:
+        theirs = gtsam.Pose2.Logmap(gtsam.Pose2(x, y, th))
+        assert np.allclose(ours, theirs, atol=1e-9)
+    back = se2_exp(ours)
+    assert np.allclose(back[:2], [x, y], atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1.5, 1.5), min_size=3, max_size=3),
+       st.lists(coords, min_size=3, max_size=3))
+def test_pose3_logmap_and_expmap_are_gtsams(w, t):
+    w, t = np.array(w), np.array(t)
+    R, _ = se3_exp(np.concatenate([w, np.zeros(3)]))
+    ours = se3_log(R, t)
+    theirs = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R), t))
+    assert np.allclose(ours, theirs, atol=1e-8)
+    R2, t2 = se3_exp(ours)
+    assert np.allclose(R2, R, atol=1e-9) and np.allclose(t2, t, atol=1e-7)
+
+
+# GTSAM 4.3 LM from the file's initial values, first pose fixed (the data README)
+GTSAM_FINAL = {"intel.g2o": 22.50, "CSAIL.g2o": 20.28, "manhattan.g2o": 1774.5,
+               "kitti_00.g2o": 49.16, "sphere2500.g2o": 675.7}
+
+
+@pytest.mark.parametrize("name", sorted(GTSAM_FINAL) + ["MIT.g2o", "M3500.toro"])
+def test_initial_error_equals_gtsams(shared_data, name):
+    """Residuals and information conversions exactly as GTSAM's readers make them (a file
+    without vertices composes its consecutive edges, as readG2o does)."""
+    path = shared_data / "g2o" / name
+    g = read_graph(path)
+    if name.endswith(".toro"):
+        graph, initial = gtsam.load2D(str(path), None, 0, False, True,
+                                      gtsam.NoiseFormat.NoiseFormatTORO)
+    else:
+        graph, initial = gtsam.readG2o(str(path), g.dim == 3)
+    assert graph_error(g) == pytest.approx(graph.error(initial), rel=1e-9)
+
+
+@pytest.mark.parametrize("name", sorted(GTSAM_FINAL))
+def test_reaches_gtsams_final_error(shared_data, name):
+    res = optimize(read_graph(shared_data / "g2o" / name))
+    assert res.converged
+    # the README rounds GTSAM's figure: 0.1% plus that rounding
+    assert res.final_error <= GTSAM_FINAL[name] * 1.001 + 0.005
+
+
+def test_mit_goes_below_gtsams_local_minimum(shared_data):
+    g = read_graph(shared_data / "g2o" / "MIT.g2o")
+    from_file = optimize(g, OptimizeConfig(initialization="file"))
+    assert from_file.final_error == pytest.approx(385.1, rel=2e-3)     # GTSAM's minimum
+    assert optimize(g).final_error < 297.2                              # below g2o's too
+
+
+def test_g2o_round_trip_keeps_every_double(tmp_path, shared_data):
+    for name in ("intel.g2o", "sphere2500.g2o"):
+        g = read_graph(shared_data / "g2o" / name)
+        write_graph(tmp_path / "out.g2o", g)
+        back = read_graph(tmp_path / "out.g2o")
+        if g.dim == 2:      # every double as it was
+            assert np.array_equal(back.poses, g.poses) and graph_error(back) == graph_error(g)
+        else:               # quaternion ↔ matrix costs the last bit, no more
+            assert graph_error(back) == pytest.approx(graph_error(g), rel=1e-12)
+
+
+def _toro(tmp_path, body: str):
+    p = tmp_path / "g.toro"
+    p.write_text(body)
+    return p
+
+
+def test_toro_orderings_and_equiv(tmp_path):
+    """EDGE2's information is I11 I12 I22 I33 I13 I23; EQUIV merges two poses."""
+    p = _toro(tmp_path, "VERTEX2 0 0 0 0\nVERTEX2 1 1 0 0\nVERTEX2 2 2 0 0\n"
+                        "EDGE2 0 1 1 0 0 10 1 20 30 2 3\nEDGE2 1 2 1 0 0 10 0 10 10 0 0\n"
+                        "EQUIV 1 2\n")
+    g = read_graph(p)
+    assert g.n == 2 and len(g.i) == 1
+    assert np.array_equal(g.info[0], [[10, 1, 2], [1, 20, 3], [2, 3, 30]])
+    gg, v = gtsam.load2D(str(_toro(tmp_path, "VERTEX2 0 0 0 0\nVERTEX2 1 1.2 0.1 0.1\n"
+                                              "EDGE2 0 1 1 0 0 10 1 20 30 2 3\n")),
+                         None, 0, False, True, gtsam.NoiseFormat.NoiseFormatTORO)
+    assert graph_error(read_graph(tmp_path / "g.toro")) == pytest.approx(gg.error(v))
+
+
+def test_optimize_command(loctool, tmp_path, shared_data):
+    out = tmp_path / "o"
+    r = loctool("optimize", shared_data / "g2o" / "intel.g2o", "-o", out)
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["initial_error"] == pytest.approx(276.998, rel=1e-5)
+    assert m["final_error"] <= 22.50 * 1.001 and m["iterations"] >= 1
+    assert (out / "optimize.png").is_file()
+    assert graph_error(read_graph(out / "graph.g2o")) == pytest.approx(m["final_error"],
+                                                                       rel=1e-12)
+
+
+def test_bad_graph_files(loctool, tmp_path):
+    (tmp_path / "empty.g2o").write_text("# nothing\n")
+    r = loctool("optimize", tmp_path / "empty.g2o", "-o", tmp_path / "a")
+    assert r.code == 1 and "no pose-graph edges" in r.err and not (tmp_path / "a").exists()
+    (tmp_path / "bad.g2o").write_text("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 1 1 0\n")
+    r = loctool("optimize", tmp_path / "bad.g2o", "-o", tmp_path / "b")
+    assert r.code == 1 and "line 2" in r.err
+    (tmp_path / "mixed.g2o").write_text("VERTEX_SE2 0 0 0 0\nVERTEX_SE3:QUAT 1 0 0 0 0 0 0 1\n")
+    r = loctool("optimize", tmp_path / "mixed.g2o", "-o", tmp_path / "c")
+    assert r.code == 1 and "mixes 2D and 3D" in r.err
+
+
+def test_robust_kernel_resists_a_false_loop():
+    """A wrong loop edge drags the plain least-squares solution; Cauchy mostly ignores it."""
+    from loctool.pipeline.posegraph import PoseGraph
+
+    n = 20
+    truth = np.column_stack([np.arange(n, dtype=float), np.zeros(n), np.zeros(n)])
+    i = np.r_[np.arange(n - 1), 0]
+    j = np.r_[np.arange(1, n), n - 1]
+    z = np.tile([1.0, 0, 0], (n, 1))
+    z[-1] = [5.0, 3.0, 0.5]                         # the false loop: 0 → 19 claimed at (5, 3)
+    info = np.tile(np.diag([100.0, 100.0, 100.0]), (n, 1, 1))
+    g = PoseGraph(2, np.arange(n), poses=truth.copy(), i=i, j=j, z=z, info=info)
+    plain = optimize(g, OptimizeConfig(initialization="file")).graph.poses
+    robust = optimize(g, OptimizeConfig(initialization="file", robust="cauchy",
+                                        robust_width=1.0)).graph.poses
+    from loctool.pipeline.posegraph import se2_between
+
+    def odo_dev(p):     # how far the chain's steps are bent away from the odometry
+        return np.abs(se2_between(p[:-1], p[1:]) - [1.0, 0.0, 0.0]).max()
+    assert odo_dev(plain) > 0.1 and np.abs(plain - truth).max() > 1.0
+    assert odo_dev(robust) < 0.005
