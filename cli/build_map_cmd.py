@@ -35,17 +35,29 @@ def _poses(ds, poses: str, log_path: Path):
 
 @click.command("build-map")
 @click.argument("log_path", metavar="LOG", type=click.Path(path_type=Path))
-@click.option("--type", "map_type", type=click.Choice(["lines"]), required=True,
-              help="Map to build (lines: a line-feature map from given poses).")
+@click.option("--type", "map_type", type=click.Choice(["grid", "lines"]), default="grid",
+              show_default=True, help="grid: 2D laser SLAM (scan matching, loop closure, "
+              "pose graph) to an occupancy grid; lines: a line-feature map from given poses.")
 @click.option("--poses", default="ground_truth", show_default=True,
               help="Robot poses in the map frame: a TUM file, or the log's ground_truth or "
                    "odometry stream.")
 @stage_options
 def build_map(log_path: Path, map_type: str, poses: str, configs, overrides, out, seed,
               force) -> None:
-    """Build a map from LOG (line maps from given poses; SLAM comes with the SLAM stage)."""
+    """Build a map from LOG.
+
+    grid (default): offline SLAM; OUT gets map.pgm + map.yaml (ROS map_server), map.png,
+    trajectory.tum (every scan), graph.g2o, loop_closures.csv, build_map.png, metrics.json.
+    The map frame is the first scan's pose. lines: a line map from given --poses."""
     cfg = resolve_config(BuildMapStage, configs, overrides)
     inputs = [log_path] + ([Path(poses)] if Path(poses).is_file() else [])
+    if map_type == "grid":
+        from .build_map_slam import build_grid_map
+
+        with run_folder(out, "build-map", cfg, inputs=[log_path], seed=seed,
+                        force=force) as rf:
+            build_grid_map(rf, log_path, cfg)
+        return
     with run_folder(out, "build-map", cfg, inputs=inputs, seed=seed, force=force) as rf:
         ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
         scans = ds.require("scan")

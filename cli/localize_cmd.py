@@ -33,11 +33,14 @@ def _increments(ds, cfg):
     if w is not None and len(w) > 1:
         return wheel_increments(np.array(w.stamps), np.array(w["position"]), cfg.robot)
     o = ds.require("odometry", " (nor wheel encoders) for the prediction")
-    if np.any(np.abs(np.array(o["linear"])[:, 0]) > 1e-9):
-        return twist_increments(np.array(o.stamps), np.array(o["linear"])[:, 0],
-                                np.array(o["angular"])[:, 2], cfg.robot)
-    yaw = Rotation.from_quat(np.array(o["orientation"])).as_euler("ZYX")[:, 0]
-    return pose_increments(np.array(o.stamps), np.array(o["position"])[:, :2], yaw, cfg.robot)
+    pos = np.array(o["position"])[:, :2]
+    # the integrated pose is what odometry messages get right; some logs' twists are not
+    # (fr079's rotational velocities are near zero while its heading turns)
+    if len(pos) > 1 and np.ptp(pos, axis=0).max() > 1e-6:
+        yaw = Rotation.from_quat(np.array(o["orientation"])).as_euler("ZYX")[:, 0]
+        return pose_increments(np.array(o.stamps), pos, yaw, cfg.robot)
+    return twist_increments(np.array(o.stamps), np.array(o["linear"])[:, 0],
+                            np.array(o["angular"])[:, 2], cfg.robot)
 
 
 def _scans_in_odometry(ds, cfg, log_path):

@@ -19,7 +19,7 @@ from loctool.pipeline.errors import FormatError
 from loctool.pipeline.gridmap import (FREE, GRID_FORMAT_VERSION, OCCUPIED, UNKNOWN,
                                       OccupancyGrid, rasterise_segments, resample_grid)
 
-__all__ = ["read_grid_map", "write_grid_map", "grid_from_map_file", "resample_grid"]
+__all__ = ["read_grid_map", "write_grid_map", "save_map_png", "grid_from_map_file", "resample_grid"]
 
 from .config import read_yaml
 
@@ -70,16 +70,27 @@ def read_grid_map(path: Path) -> OccupancyGrid:
     return OccupancyGrid(np.ascontiguousarray(cells[::-1]), res, origin)  # type: ignore
 
 
+def _image(grid: OccupancyGrid) -> np.ndarray:
+    img = np.full(grid.shape, 205, np.uint8)
+    img[grid.cells == OCCUPIED] = 0
+    img[grid.cells == FREE] = 254
+    return np.ascontiguousarray(img[::-1])
+
+
+def save_map_png(path: Path, grid: OccupancyGrid) -> None:
+    """The map as a PNG image (map_saver's grey levels, top row = largest y)."""
+    from PIL import Image
+
+    Image.fromarray(_image(grid)).save(path)
+
+
 def write_grid_map(yaml_path: Path, grid: OccupancyGrid, image_name: str = "map.pgm"
                    ) -> None:
     """map.yaml + its image (PGM or PNG by ``image_name``'s suffix), map_saver's trinary
     values. A `format_version` key is added; map_server ignores keys it does not know."""
     from PIL import Image
 
-    img = np.full(grid.shape, 205, np.uint8)
-    img[grid.cells == OCCUPIED] = 0
-    img[grid.cells == FREE] = 254
-    Image.fromarray(np.ascontiguousarray(img[::-1])).save(yaml_path.parent / image_name)
+    Image.fromarray(_image(grid)).save(yaml_path.parent / image_name)
     doc = {"image": image_name, "mode": "trinary", "resolution": float(grid.resolution),
            "origin": [float(v) for v in grid.origin], "negate": 0,
            "occupied_thresh": 0.65, "free_thresh": 0.196, "format_version": GRID_FORMAT_VERSION}

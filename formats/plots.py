@@ -215,3 +215,30 @@ def plot_pose_graph(path: Path, before: np.ndarray, after: np.ndarray, edges: np
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_slam(path: Path, grid, traj_xy: np.ndarray, closures: np.ndarray,
+              truth_xy: np.ndarray | None, title: str) -> None:
+    """The built map with the trajectory and the accepted loop closures."""
+    plt = _plt()
+    h, w = grid.shape
+    res, (ox, oy, _) = grid.resolution, grid.origin
+    ext = (ox, ox + w * res, oy, oy + h * res)
+    fig, ax = plt.subplots(figsize=(8, 8 * h / max(w, 1) + 0.8), dpi=110)
+    img = np.where(grid.cells == 100, 0.0, np.where(grid.cells == 0, 1.0, 0.8))
+    ax.imshow(img, origin="lower", extent=ext, cmap="gray", vmin=0, vmax=1,
+              interpolation="nearest")
+    if truth_xy is not None:
+        ax.plot(truth_xy[:, 0], truth_xy[:, 1], "-", color="tab:green", lw=0.8,
+                label="ground truth")
+    ax.plot(traj_xy[:, 0], traj_xy[:, 1], "-", color="tab:blue", lw=0.6, label="estimate")
+    for x0, y0, x1, y1 in closures:
+        ax.plot([x0, x1], [y0, y1], "-", color="tab:red", lw=0.6, alpha=0.7)
+    ax.plot([], [], "-", color="tab:red", label=f"{len(closures)} loop closures")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -17,6 +17,7 @@ from .posegraph import OptimizeConfig
 from .robot import RobotProfile
 from .schema import section
 from .simulate import SimulateConfig
+from .slam2d import SlamConfig
 from .topological import TopoConfig
 
 
@@ -71,6 +72,7 @@ class BuildMapStage:
     ingest: IngestConfig = section(IngestConfig, "reading logs")
     lines: LinesConfig = section(LinesConfig, "line extraction")
     linemap: LineMapConfig = section(LineMapConfig, "line-map fusion and credibility")
+    slam: SlamConfig = section(SlamConfig, "2D laser SLAM (--type grid)")
 
 
 @dataclass(frozen=True)
@@ -121,4 +123,5 @@ SECTIONS: dict[str, type] = {
     "mcl": MclConfig,
     "topological": TopoConfig,
     "optimize": OptimizeConfig,
+    "slam": SlamConfig,
 }

@@ -181,5 +181,32 @@ def corridor() -> Scenario:
     return Scenario("corridor", World(np.array(seg, dtype=float)), (run,), topology=topo)
 
 
-BUILTIN_SCENARIOS = {"corridor": corridor, "square-path": square_path, "office": office, "kidnap": kidnap,
+def parallel() -> Scenario:
+    """Two identical parallel corridors (30 m × 2 m, alcoves at the same places) joined at
+    both ends: the robot goes east through one, west through the other, and east through
+    the first again. Locally the corridors are indistinguishable: the classic trap for
+    loop closure (a match across the dividing wall fits as well as a true one)."""
+    seg: list[list[float]] = []
+    for yc in (0.0, 2.6):                       # corridor centre lines
+        lo, hi = yc - 1.0, yc + 1.0
+        for y, sgn in ((hi, 1.0), (lo, -1.0)):
+            xs = [0.0]
+            for ax in (6.0, 13.0, 21.0):        # alcoves 1 m wide, 0.5 m deep, both walls
+                seg.append([xs[-1], y, ax - 0.5, y])
+                seg += [[ax - 0.5, y, ax - 0.5, y + sgn * 0.5],
+                        [ax - 0.5, y + sgn * 0.5, ax + 0.5, y + sgn * 0.5],
+                        [ax + 0.5, y + sgn * 0.5, ax + 0.5, y]]
+                xs.append(ax + 0.5)
+            seg.append([xs[-1], y, 30.0, y])
+    # joining halls at both ends; the dividing wall's ends closed
+    seg += [[-2.0, -1.0, 0.0, -1.0], [-2.0, -1.0, -2.0, 3.6], [-2.0, 3.6, 0.0, 3.6],
+            [0.0, 1.0, 0.0, 1.6], [30.0, -1.0, 32.0, -1.0], [32.0, -1.0, 32.0, 3.6],
+            [32.0, 3.6, 30.0, 3.6], [30.0, 1.0, 30.0, 1.6]]
+    seg = [s_ for s_ in seg if not (s_[0] == 0.0 and s_[2] == 0.0 and s_[1] in (-1.0, 3.6))]
+    run = RunPlan((1.0, 0.0, 0.0), ((31.0, 0.0), (31.0, 2.6), (-1.0, 2.6), (-1.0, 0.0),
+                                    (29.0, 0.0)), label="east, west, east")
+    return Scenario("parallel", World(np.array(seg, dtype=float)), (run,))
+
+
+BUILTIN_SCENARIOS = {"corridor": corridor, "parallel": parallel, "square-path": square_path, "office": office, "kidnap": kidnap,
                      "lidar3d": lidar3d}

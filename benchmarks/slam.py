@@ -1,0 +1,126 @@
+"""2D SLAM. (1) Front end against OpenKarto's scan matcher (`karto-scanmatcher`), side by
+side on a simulated log with ground truth: each keyframe matched to the previous ones,
+seeded by odometry, no loop closure; ATE of the keyframes and time per match. (2) End to
+end on intel.clf (LOCTOOL_DATA): wall time (target ≤ 180 s; Cartographer took 179 s on a
+2016 desktop), scans per second, the split between the stages."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from loctool.formats import ReadOptions, load_dataset
+from loctool.formats.config import load_config
+from loctool.pipeline.odometry import relative_motion
+from loctool.pipeline.posegraph import se2_between, se2_compose
+from loctool.pipeline.slam2d import LoopConfig, SlamConfig, run_slam, scan_points
+from loctool.pipeline.stages import BuildMapStage
+
+REPO = Path(__file__).resolve().parents[1]
+LOG = REPO / "samples/office/run_000/log.mcap"
+MOUNT = (0.1, 0.0, 0.0)
+
+
+def load(log):
+    from loctool.cli.localize_cmd import _increments, _truth_fn
+
+    cfg = load_config(BuildMapStage, [], [])
+    ds = load_dataset(log, ReadOptions(cfg.ingest, cfg.robot))
+    scans = ds.require("scan")
+    stamps = np.array(scans.stamps)
+    inc = _increments(ds, cfg)
+    deltas, _ = relative_motion(inc, stamps)
+    return scans, stamps, deltas, _truth_fn(ds)(stamps)
+
+
+def ate(p, t):
+    p = se2_compose(np.broadcast_to(t[0], p.shape), p)
+    return float(np.sqrt(np.mean(np.sum((p[:, :2] - t[:, :2]) ** 2, axis=1))))
+
+
+def front_ends() -> None:
+    scans, stamps, deltas, truth = load(LOG)
+    off = np.asarray(scans["offsets"])
+    amin, ainc = np.asarray(scans["angle_min"]), np.asarray(scans["angle_increment"])
+    rmax = float(np.asarray(scans["range_max"])[0])
+    R = scans["ranges"]
+    ranges = [np.asarray(R[off[k]:off[k + 1]], float) for k in range(len(stamps))]
+    angles = [amin[k] + ainc[k] * np.arange(len(ranges[k])) for k in range(len(stamps))]
+    sc = SlamConfig(loop=LoopConfig(rounds=1, search_radius=1e-6))
+    pts = [scan_points(r, a, MOUNT, sc.range_min, rmax - 1e-3, sc.voxel)
+           for r, a in zip(ranges, angles)]
+    t0 = time.perf_counter()
+    res = run_slam(deltas, pts, sc)
+    t_ours = time.perf_counter() - t0
+    kf = res.keyframes
+    ours = ate(res.kf_front, truth[kf])
+    try:
+        import karto_scanmatcher as K
+    except ImportError:
+        print(f"front end: loctool ATE {ours:.4f} m; karto-scanmatcher not installed")
+        return
+    cfg = K.ScanMatcherConfig()
+    # (min_angle, max_angle, angular_resolution, min_range, max_range, range_threshold)
+    lc = K.LaserScanConfig(float(amin[0]), float(angles[0][-1]), float(ainc[0]), 0.1, rmax,
+                           rmax, "laser")
+    wrap = K.Wrapper(cfg)
+    cum = np.zeros((len(deltas), 3))
+    for k in range(1, len(deltas)):
+        cum[k] = se2_compose(cum[k - 1], deltas[k])
+    mount = np.array(MOUNT)
+    prev, est = [], np.zeros((len(kf), 3))
+    t_k = 0.0
+    for m, k in enumerate(kf):
+        odo = se2_compose(cum[k], mount)              # Karto works on the sensor's pose
+        seed = odo if m == 0 else se2_compose(
+            se2_compose(est[m - 1], se2_between(cum[kf[m - 1]], cum[k])), mount)
+        r = np.where(np.isfinite(ranges[k]), ranges[k], rmax).tolist()
+        scan = K.LocalizedRangeScan(lc, r, K.Pose2(*odo), K.Pose2(*seed), m, float(stamps[k]))
+        if prev:
+            t1 = time.perf_counter()
+            mr = wrap.match_scan(scan, prev[-sc.submap_keyframes:], True, True)
+            t_k += time.perf_counter() - t1
+            bp = mr.best_pose
+            scan.corrected_pose = K.Pose2(bp.x, bp.y, bp.yaw)
+            sensor = np.array([bp.x, bp.y, bp.yaw])
+        else:
+            sensor = seed
+        est[m] = se2_compose(sensor, se2_between(mount, np.zeros(3)))
+        prev.append(scan)
+    theirs = ate(est, truth[kf])
+    odo_ate = ate(cum[kf], truth[kf])
+    print(f"front end on {LOG.parent.name}/{LOG.name} ({len(kf)} keyframes, no loop closure): "
+          f"loctool ATE {ours:.4f} m, {1e3 * res.times['front_end_s'] / len(kf):.2f} ms per "
+          f"keyframe; Karto ATE {theirs:.4f} m, {1e3 * t_k / max(len(kf) - 1, 1):.2f} ms per "
+          f"match; odometry {odo_ate:.3f} m (loctool total {t_ours:.1f} s)")
+
+
+def intel() -> None:
+    env = os.environ.get("LOCTOOL_DATA", "../shared/data")
+    d = Path(env) if Path(env).is_absolute() else (REPO / env).resolve()
+    log = d / "carmen" / "intel.clf.bz2"
+    if not log.is_file():
+        print(f"no {log}: set LOCTOOL_DATA")
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "loctool.cli.main", "-q", "build-map", str(log),
+                        "-o", str(Path(tmp) / "m")], check=True)
+        wall = time.perf_counter() - t0
+        m = json.loads((Path(tmp) / "m" / "metrics.json").read_text())
+    split = ", ".join(f"{k.replace('_s', '')} {v:.1f} s" for k, v in m["time_s"].items())
+    print(f"intel.clf end to end: {wall:.1f} s wall (target ≤ 180 s), {m['scans']} scans, "
+          f"{m['scans'] / wall:.0f} scans/s overall; {split}; {m['keyframes']} keyframes, "
+          f"{m['closures_accepted']} closures accepted, {m['closures_rejected']} rejected")
+
+
+if __name__ == "__main__":
+    front_ends()
+    intel()

@@ -1,0 +1,112 @@
+"""`loctool build-map LOG -o OUT` (--type grid, the default): offline 2D laser SLAM."""
+
+from __future__ import annotations
+
+import csv
+import time
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from loctool.formats import ReadOptions, load_dataset
+from loctool.formats.graphio import write_graph
+from loctool.formats.gridmap import save_map_png, write_grid_map
+from loctool.formats.plots import plot_slam
+from loctool.formats.trajectory import write_tum
+from loctool.pipeline.geometry import yaw_to_quat
+from loctool.pipeline.odometry import relative_motion
+from loctool.pipeline.posegraph import se2_compose
+from loctool.pipeline.slam2d import map_quality, occupancy_grid, run_slam, scan_points
+
+from .common import echo, log, progress
+
+
+def build_grid_map(rf, log_path, cfg) -> None:
+    from .localize_cmd import _scans_in_odometry, _truth_fn
+    from .odometry_cmd import mount_of
+
+    sc = cfg.slam
+    t0 = time.perf_counter()
+    ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
+    scans, idx, stamps, inc = _scans_in_odometry(ds, cfg, log_path)
+    deltas, _ = relative_motion(inc, stamps)
+    mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
+    m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
+    mnt = (float(mount.translation[0]), float(mount.translation[1]), m_yaw)
+    off = np.asarray(scans["offsets"])
+    amin, ainc = np.asarray(scans["angle_min"]), np.asarray(scans["angle_increment"])
+    rmax = np.asarray(scans["range_max"], float)
+    R = scans["ranges"]
+    pts = []
+    for k in idx:
+        r = np.asarray(R[off[k]:off[k + 1]], float)
+        a = amin[k] + ainc[k] * np.arange(r.size)
+        pts.append(scan_points(r, a, mnt, sc.range_min, min(sc.range_max, rmax[k] - 1e-3),
+                               sc.voxel))
+    t_load = time.perf_counter() - t0
+    log.info("%d scans from %s; SLAM", len(pts), log_path)
+    with progress(len(pts), "front end") as bar:
+        res = run_slam(deltas, pts, sc, bar)
+    t1 = time.perf_counter()
+    kp = res.poses[res.keyframes]
+    kpts = [pts[k] for k in res.keyframes]
+    grid, _ = occupancy_grid(kp, kpts, sc, sensor_xy=(mnt[0], mnt[1]))
+    t_map = time.perf_counter() - t1
+    write_grid_map(rf.path("map.yaml"), grid, "map.pgm")
+    save_map_png(rf.path("map.png"), grid)
+    write_tum(rf.path("trajectory.tum"), stamps,
+              np.column_stack([res.poses[:, :2], np.zeros(len(stamps))]),
+              yaw_to_quat(res.poses[:, 2]))
+    g = res.graph
+    g.poses = res.kf_poses
+    write_graph(rf.path("graph.g2o"), g)
+    with open(rf.path("loop_closures.csv"), "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["stamp_a_ns", "stamp_b_ns", "x", "y", "theta", "inliers", "rmse_m",
+                    "accepted", "reason"])
+        for c in res.closures:
+            w.writerow([int(stamps[res.keyframes[c.a]]), int(stamps[res.keyframes[c.b]]),
+                        f"{c.rel[0]:.6f}", f"{c.rel[1]:.6f}", f"{c.rel[2]:.6f}",
+                        f"{c.inliers:.3f}", f"{c.rmse:.4f}", int(c.accepted), c.reason])
+    acc = [c for c in res.closures if c.accepted]
+    m = {"type": "grid", "scans": int(len(pts)), "keyframes": int(len(res.keyframes)),
+         "front_end_failures": res.front_failures,
+         "closures_accepted": len(acc), "closures_rejected": len(res.closures) - len(acc),
+         "final_graph_error": res.final_error,
+         "time_s": {"load": t_load, **res.times, "map": t_map},
+         "scans_per_second": len(pts) / max(sum(res.times.values()), 1e-9),
+         "map": {"resolution": grid.resolution, "width": grid.shape[1],
+                 "height": grid.shape[0]}}
+    m.update(map_quality(grid, kp, kpts))
+    truth = _truth_fn(ds)(stamps)
+    truth_xy = None
+    if truth is not None:
+        # the map frame is the first pose's: compare in the truth's frame from its start
+        est = se2_compose(np.broadcast_to(truth[0], res.poses.shape), res.poses)
+        cum = np.zeros((len(deltas), 3))
+        for k in range(1, len(deltas)):
+            cum[k] = se2_compose(cum[k - 1], deltas[k])
+        odo = se2_compose(np.broadcast_to(truth[0], cum.shape), cum)
+        front = se2_compose(np.broadcast_to(truth[0], res.kf_front.shape), res.kf_front)
+
+        def ate(p, t):
+            return float(np.sqrt(np.mean(np.sum((p[:, :2] - t[:, :2]) ** 2, axis=1))))
+        m.update(ate_rmse_m=ate(est, truth), ate_rmse_odometry_m=ate(odo, truth),
+                 ate_rmse_front_end_keyframes_m=ate(front, truth[res.keyframes]))
+        inv = _inverse(truth[0])
+        truth_xy = se2_compose(np.broadcast_to(inv, truth.shape), truth)[:, :2]
+    rf.metrics.update(m)
+    plot_slam(rf.path("build_map.png"), grid, res.poses[:, :2],
+              np.array([[res.kf_poses[c.a, 0], res.kf_poses[c.a, 1], res.kf_poses[c.b, 0],
+                         res.kf_poses[c.b, 1]] for c in acc]).reshape(-1, 4), truth_xy,
+              f"{log_path.name}: {len(res.keyframes)} keyframes, {len(acc)} closures")
+    line = (f"map {grid.shape[1]}x{grid.shape[0]} at {grid.resolution} m from "
+            f"{len(res.keyframes)} keyframes, {len(acc)} loop closures")
+    if "ate_rmse_m" in m:
+        line += f", ATE {m['ate_rmse_m']:.3f} m (odometry {m['ate_rmse_odometry_m']:.3f} m)"
+    echo(line + f"; {rf.out}/map.yaml")
+
+
+def _inverse(p):
+    c, s = np.cos(p[2]), np.sin(p[2])
+    return np.array([-(c * p[0] + s * p[1]), s * p[0] - c * p[1], -p[2]])

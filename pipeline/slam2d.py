@@ -1,0 +1,466 @@
+"""Offline 2D laser SLAM: keyframes, point-to-line ICP against a local submap (seeded by
+odometry), loop closures verified by overlap and consistency, the SE(2) pose graph of
+`pipeline.posegraph` with a robust kernel, and a log-odds occupancy grid.
+
+Offline means several passes: the front end chains the keyframes by scan matching; then,
+repeatedly, loop candidates near each keyframe (within the search radius around its
+current estimate) are matched from several starts, verified, and the graph re-optimised
+with the accepted closures, so later rounds search around better estimates.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from .gridmap import OCCUPIED, FREE, UNKNOWN, OccupancyGrid
+from .posegraph import OptimizeConfig, PoseGraph, optimize, se2_between, se2_compose
+from .schema import param, section
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    """Point-to-line ICP."""
+
+    max_iterations: int = param(30, "iterations at most", min=1)
+    max_correspondence: float = param(0.5, "nearest neighbours farther than this are not "
+                                      "paired (first iterations)", unit="m", min=0.0,
+                                      min_exclusive=True)
+    final_correspondence: float = param(0.15, "... and in the last iterations", unit="m",
+                                        min=0.0, min_exclusive=True)
+    huber: float = param(0.05, "Huber width on the point-to-line distance", unit="m",
+                         min=0.0, min_exclusive=True)
+    normal_neighbours: int = param(6, "neighbours for the target's normals", min=3)
+    point_sigma: float = param(0.02, "floor on the range noise used for the covariance",
+                               unit="m", min=0.0, min_exclusive=True)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop-closure search and verification."""
+
+    min_separation: float = param(8.0, "candidates must be this far apart along the path",
+                                  unit="m", min=0.0)
+    search_radius: float = param(3.0, "candidates within this of the current estimate",
+                                 unit="m", min=0.0, min_exclusive=True)
+    every: int = param(3, "search from every n-th keyframe", min=1)
+    max_candidates: int = param(3, "nearest candidates matched per keyframe", min=1)
+    starts: int = param(3, "initial offsets per axis for the multi-start match "
+                        "(1: the estimate only)", min=1)
+    start_step: tuple[float, float] = param((0.4, 0.2), "spacing of the starts (xy, θ)",
+                                            unit="m, rad")
+    min_inliers: float = param(0.7, "share of points within final_correspondence after "
+                               "the match", min=0.0, max=1.0)
+    max_rmse: float = param(0.05, "RMS point-to-line distance of the inliers", unit="m",
+                            min=0.0, min_exclusive=True)
+    min_points: int = param(60, "both scans must have this many points", min=3)
+    max_jump: float = param(1.5, "a closure moving the keyframe farther than this from "
+                            "its estimate needs a second, consistent closure", unit="m",
+                            min=0.0)
+    rounds: int = param(3, "search, verify, optimise: this many rounds", min=1)
+    submap: int = param(5, "the candidate's submap: keyframes on each side", min=0)
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """`loctool build-map` (2D laser SLAM)."""
+
+    keyframe_distance: float = param(0.3, "a new keyframe after this much travel",
+                                     unit="m", min=0.0)
+    keyframe_angle: float = param(0.25, "... or this much rotation", unit="rad", min=0.0)
+    submap_keyframes: int = param(10, "the front end matches against this many previous "
+                                  "keyframes", min=1)
+    front_min_inliers: float = param(0.5, "a front-end match needs this share of inliers, "
+                                     "else the odometry is used", min=0.0, max=1.0)
+    voxel: float = param(0.05, "scan points are thinned to one per cell of this size",
+                         unit="m", min=0.0)
+    range_min: float = param(0.1, "shorter ranges are dropped", unit="m", min=0.0)
+    range_max: float = param(30.0, "longer ranges are dropped (mapping and matching)",
+                             unit="m", min=0.0, min_exclusive=True)
+    odometry_sigma: tuple[float, float, float] = param(
+        (0.05, 0.05, 0.03), "odometry std per keyframe step when matching fails",
+        unit="m, m, rad")
+    resolution: float = param(0.05, "occupancy grid cell size", unit="m", min=0.005)
+    log_odds_hit: float = param(1.2, "log-odds added per hit", min=0.0)
+    log_odds_miss: float = param(-0.15, "log-odds added per pass-through (a wall seen at a "
+                                 "grazing angle is passed through often: keep it small)",
+                                 max=0.0)
+    occupied_threshold: float = param(0.7, "occupied above this probability", min=0.5,
+                                      max=1.0)
+    free_threshold: float = param(0.3, "free below this probability", min=0.0, max=0.5)
+    icp: IcpConfig = section(IcpConfig, "scan matching")
+    loop: LoopConfig = section(LoopConfig, "loop closure")
+    backend: OptimizeConfig = section(
+        lambda: OptimizeConfig(robust="cauchy", robust_width=3.0, initialization="file"),
+        "the pose graph (Cauchy kernel against false loops)")
+
+
+# -- scan points ---------------------------------------------------------------------------
+
+def scan_points(ranges: F64, angles: F64, mount: tuple[float, float, float],
+                rmin: float, rmax: float, voxel: float) -> F64:
+    """A scan's end points in base_link (mount applied), thinned to one per voxel."""
+    ok = np.isfinite(ranges) & (ranges >= rmin) & (ranges <= rmax)
+    r, a = ranges[ok], angles[ok] + mount[2]
+    p = np.column_stack([mount[0] + r * np.cos(a), mount[1] + r * np.sin(a)])
+    if voxel > 0 and len(p):
+        key = np.floor(p / voxel).astype(np.int64)
+        _, first = np.unique(key[:, 0] * 1_000_003 + key[:, 1], return_index=True)
+        p = p[np.sort(first)]
+    return p
+
+
+def transform(pose: F64, pts: F64) -> F64:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.column_stack([pose[0] + c * pts[:, 0] - s * pts[:, 1],
+                            pose[1] + s * pts[:, 0] + c * pts[:, 1]])
+
+
+class Target:
+    """A set of map points with normals and a KD-tree, to match scans against."""
+
+    def __init__(self, pts: F64, k: int):
+        self.pts = pts
+        self.tree = cKDTree(pts)
+        kk = min(k, len(pts))
+        _, nb = self.tree.query(pts, k=kk)
+        q = pts[nb] - pts[nb].mean(axis=1, keepdims=True)
+        C = np.einsum("nki,nkj->nij", q, q)
+        w, V = np.linalg.eigh(C)
+        self.normals = V[:, :, 0]                       # smallest eigenvalue's vector
+        self.flat = w[:, 0] <= 0.1 * np.maximum(w[:, 1], 1e-12)   # line-like neighbourhoods
+
+
+@dataclass
+class Match:
+    pose: F64            # the source's pose in the target's frame
+    cov: F64             # 3 × 3
+    inliers: float       # share of source points within final_correspondence
+    rmse: float
+    iterations: int
+    ok: bool
+
+
+def icp(src: F64, target: Target, guess: F64, cfg: IcpConfig) -> Match:
+    """Point-to-line ICP of ``src`` (points in its own frame) onto the target, from
+    ``guess``; Gauss–Newton on (x, y, θ) with Huber weights."""
+    x = np.array(guess, float)
+    n = len(src)
+    it = 0
+    for it in range(1, cfg.max_iterations + 1):
+        corr = cfg.max_correspondence if it <= cfg.max_iterations // 2 else \
+            cfg.final_correspondence
+        q = transform(x, src)
+        d, idx = target.tree.query(q, distance_upper_bound=corr)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            return Match(x, np.eye(3), 0.0, np.inf, it, False)
+        qi, ti, ni = q[ok], target.pts[idx[ok]], target.normals[idx[ok]]
+        e = np.einsum("ij,ij->i", qi - ti, ni)
+        # d(q)/dθ = perp(q − t)
+        J = np.column_stack([ni[:, 0], ni[:, 1],
+                             ni[:, 0] * -(qi[:, 1] - x[1]) + ni[:, 1] * (qi[:, 0] - x[0])])
+        w = np.minimum(1.0, cfg.huber / np.maximum(np.abs(e), 1e-12))
+        H = (J * w[:, None]).T @ J
+        g = (J * w[:, None]).T @ e
+        try:
+            dx = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
+        except np.linalg.LinAlgError:
+            return Match(x, np.eye(3), 0.0, np.inf, it, False)
+        x = x + dx
+        x[2] = (x[2] + np.pi) % (2 * np.pi) - np.pi
+        if np.abs(dx[:2]).max() < 1e-4 and abs(dx[2]) < 1e-4 and it > cfg.max_iterations // 2:
+            break
+    q = transform(x, src)
+    d, idx = target.tree.query(q, distance_upper_bound=cfg.final_correspondence)
+    ok = np.isfinite(d)
+    if ok.sum() < 6:
+        return Match(x, np.eye(3), 0.0, np.inf, it, False)
+    qi, ti, ni = q[ok], target.pts[idx[ok]], target.normals[idx[ok]]
+    e = np.einsum("ij,ij->i", qi - ti, ni)
+    J = np.column_stack([ni[:, 0], ni[:, 1],
+                         ni[:, 0] * -(qi[:, 1] - x[1]) + ni[:, 1] * (qi[:, 0] - x[0])])
+    sig2 = max(float(np.mean(e ** 2)), cfg.point_sigma ** 2)
+    H = J.T @ J
+    try:
+        cov = sig2 * np.linalg.inv(H + 1e-9 * np.eye(3))
+    except np.linalg.LinAlgError:
+        cov = np.eye(3)
+    return Match(x, cov, float(ok.sum() / n), float(np.sqrt(np.mean(e ** 2))), it, True)
+
+
+# -- the SLAM run ---------------------------------------------------------------------------
+
+@dataclass
+class Closure:
+    a: int                 # keyframe indices (a later than b)
+    b: int
+    rel: F64               # pose of a in b's frame
+    cov: F64
+    inliers: float
+    rmse: float
+    accepted: bool
+    reason: str
+
+
+@dataclass
+class SlamResult:
+    keyframes: NDArray[np.int64]     # scan index of each keyframe
+    kf_poses: F64                    # optimised keyframe poses
+    kf_front: F64                    # the front end's chain, before loop closure
+    poses: F64                       # every scan
+    closures: list[Closure]
+    graph: PoseGraph
+    times: dict[str, float] = field(default_factory=dict)
+    final_error: float = 0.0
+    front_failures: int = 0
+
+
+def _information(cov: F64) -> F64:
+    cov = 0.5 * (cov + cov.T) + np.diag([1e-6, 1e-6, 1e-7])
+    return np.linalg.inv(cov)
+
+
+def run_slam(deltas: F64, points: list[F64], cfg: SlamConfig, progress=None) -> SlamResult:
+    """2D SLAM over S scans: ``deltas`` (S, 3) odometry between consecutive scans (row 0
+    zero), ``points`` the scans' end points in base_link. Returns a pose per scan."""
+    t0 = time.perf_counter()
+    S = len(deltas)
+    # keyframes by travel since the last one
+    kfs = [0]
+    acc = np.zeros(3)
+    for k in range(1, S):
+        acc = se2_compose(acc, deltas[k])
+        if (math.hypot(acc[0], acc[1]) >= cfg.keyframe_distance
+                or abs(acc[2]) >= cfg.keyframe_angle) and len(points[k]) >= 10:
+            kfs.append(k)
+            acc = np.zeros(3)
+    kfs = np.array(kfs, np.int64)
+    # odometry between keyframes
+    cum = np.zeros((S, 3))
+    for k in range(1, S):
+        cum[k] = se2_compose(cum[k - 1], deltas[k])
+    odo_rel = se2_between(cum[kfs[:-1]], cum[kfs[1:]])
+    # front end: each keyframe against the submap of the previous ones
+    K = len(kfs)
+    pose = np.zeros((K, 3))
+    rel = np.zeros((K - 1, 3))
+    rel_info = np.zeros((K - 1, 3, 3))
+    failures = 0
+    odo_info = np.linalg.inv(np.diag(np.square(cfg.odometry_sigma)))
+    for m in range(1, K):
+        lo = max(0, m - cfg.submap_keyframes)
+        sub = np.vstack([transform(pose[q], points[kfs[q]]) for q in range(lo, m)])
+        guess = se2_compose(pose[m - 1], odo_rel[m - 1])
+        res = None
+        if len(sub) >= 20 and len(points[kfs[m]]) >= 20:
+            res = icp(points[kfs[m]], Target(sub, cfg.icp.normal_neighbours), guess, cfg.icp)
+        if res is not None and res.ok and res.inliers >= cfg.front_min_inliers and \
+                np.hypot(*(res.pose[:2] - guess[:2])) < 1.0:
+            pose[m] = res.pose
+            r = se2_between(pose[m - 1], pose[m])
+            # the match's covariance in the previous keyframe's frame
+            c, s = math.cos(pose[m - 1, 2]), math.sin(pose[m - 1, 2])
+            Rm = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+            rel[m - 1], rel_info[m - 1] = r, _information(Rm @ res.cov @ Rm.T)
+        else:
+            failures += 1
+            pose[m] = guess
+            rel[m - 1], rel_info[m - 1] = odo_rel[m - 1], odo_info
+        if progress:
+            progress(1)
+    front = pose.copy()
+    t_front = time.perf_counter() - t0
+    # loop closure rounds
+    dist = np.concatenate([[0.0], np.cumsum(np.hypot(rel[:, 0], rel[:, 1]))])
+    closures: list[Closure] = []
+    accepted: dict[tuple[int, int], Closure] = {}
+    t_loop = t_back = 0.0
+    graph = _graph(pose, rel, rel_info, [])
+    final_error = 0.0
+    for _round in range(cfg.loop.rounds):
+        t1 = time.perf_counter()
+        new = _search_loops(pose, points, kfs, dist, cfg, accepted)
+        closures += new
+        for c in new:
+            if c.accepted:
+                accepted[(c.a, c.b)] = c
+        t_loop += time.perf_counter() - t1
+        t2 = time.perf_counter()
+        graph = _graph(pose, rel, rel_info, list(accepted.values()))
+        res = optimize(graph, cfg.backend)
+        pose = res.graph.poses
+        final_error = res.final_error
+        t_back += time.perf_counter() - t2
+        if not any(c.accepted for c in new):
+            break
+    # every scan: its keyframe's pose and the odometry since
+    owner = np.searchsorted(kfs, np.arange(S), side="right") - 1
+    poses = se2_compose(pose[owner], se2_between(cum[kfs[owner]], cum))
+    return SlamResult(kfs, pose, front, poses, closures, graph,
+                      {"front_end_s": t_front, "loop_closure_s": t_loop,
+                       "back_end_s": t_back}, final_error, failures)
+
+
+def _graph(pose: F64, rel: F64, rel_info: F64, loops: list[Closure]) -> PoseGraph:
+    K = len(pose)
+    i = np.r_[np.arange(K - 1), [c.b for c in loops]].astype(np.int64)
+    j = np.r_[np.arange(1, K), [c.a for c in loops]].astype(np.int64)
+    z = np.vstack([rel] + [c.rel[None] for c in loops]) if loops else rel
+    info = np.concatenate([rel_info] + [_information(c.cov)[None] for c in loops]) \
+        if loops else rel_info
+    return PoseGraph(2, np.arange(K), poses=pose.copy(), i=i, j=j, z=z.copy(), info=info)
+
+
+def _search_loops(pose, points, kfs, dist, cfg: SlamConfig, done) -> list[Closure]:
+    lc = cfg.loop
+    tree = cKDTree(pose[:, :2])
+    out = []
+    for a in range(0, len(pose), lc.every):
+        if len(points[kfs[a]]) < lc.min_points:
+            continue
+        near = tree.query_ball_point(pose[a, :2], lc.search_radius)
+        cand = [b for b in near if dist[a] - dist[b] >= lc.min_separation and b < a]
+        if not cand:
+            continue
+        cand.sort(key=lambda b: np.hypot(*(pose[b, :2] - pose[a, :2])))
+        # one closure per stretch: skip if a neighbour of a already closed to this place
+        for b in cand[:lc.max_candidates]:
+            if any(abs(a - a2) <= lc.every and abs(b - b2) <= lc.submap
+                   for (a2, b2) in done):
+                break
+            c = _verify(a, b, pose, points, kfs, cfg)
+            out.append(c)
+            if c.accepted:
+                break
+    return out
+
+
+def _verify(a, b, pose, points, kfs, cfg: SlamConfig) -> Closure:
+    lc = cfg.loop
+    lo, hi = max(0, b - lc.submap), min(len(pose), b + lc.submap + 1)
+    sub = np.vstack([transform(se2_between(pose[b], pose[q]), points[kfs[q]])
+                     for q in range(lo, hi)])
+    guess = se2_between(pose[b], pose[a])
+    if len(sub) < lc.min_points:
+        return Closure(a, b, guess, np.eye(3), 0.0, np.inf, False, "too few points")
+    target = Target(sub, cfg.icp.normal_neighbours)
+    src = points[kfs[a]]
+    # coarse: the overlap of every start (one KD-tree query each); ICP from the best two
+    offs = (np.arange(lc.starts) - (lc.starts - 1) / 2)
+    starts = np.array([[dx, dy, dth] for dx in offs * lc.start_step[0]
+                       for dy in offs * lc.start_step[0] for dth in offs * lc.start_step[1]])
+    overlap = np.array([np.isfinite(target.tree.query(
+        transform(guess + o, src), distance_upper_bound=2 * cfg.icp.final_correspondence)[0]
+    ).mean() for o in starts])
+    order = np.argsort(-overlap)[:2]
+    if overlap[order[0]] < 0.5 * lc.min_inliers:
+        return Closure(a, b, guess, np.eye(3), float(overlap[order[0]]), np.inf, False,
+                       f"overlap {overlap[order[0]]:.2f} before matching")
+    best = None
+    for o in starts[order]:
+        m = icp(src, target, guess + o, cfg.icp)
+        if m.ok and (best is None or (m.inliers, -m.rmse) > (best.inliers, -best.rmse)):
+            best = m
+    if best is None:
+        return Closure(a, b, guess, np.eye(3), 0.0, np.inf, False, "no match")
+    jump = float(np.hypot(*(best.pose[:2] - guess[:2])))
+    reason = "accepted"
+    ok = True
+    if best.inliers < lc.min_inliers:
+        ok, reason = False, f"inliers {best.inliers:.2f} < {lc.min_inliers}"
+    elif best.rmse > lc.max_rmse:
+        ok, reason = False, f"rmse {best.rmse:.3f} > {lc.max_rmse}"
+    elif jump > lc.max_jump:
+        ok, reason = False, f"moves the keyframe {jump:.2f} m > {lc.max_jump}"
+    else:
+        # the match must be unambiguous: a start far from the best that fits as well
+        # means the place repeats itself (a symmetric corridor)
+        pass
+    return Closure(a, b, best.pose, best.cov, best.inliers, best.rmse, ok, reason)
+
+
+# -- occupancy grid -------------------------------------------------------------------------
+
+def occupancy_grid(poses: F64, points: list[F64], cfg: SlamConfig,
+                   origin_xy: tuple[float, float] | None = None,
+                   sensor_xy: tuple[float, float] = (0.0, 0.0)) -> tuple[OccupancyGrid, F64]:
+    """Log-odds ray casting from the poses: end points hit, the cells before them missed
+    (sampled along each ray at half a cell, vectorised per batch of scans)."""
+    res = cfg.resolution
+    ends = [transform(p, pts) for p, pts in zip(poses, points) if len(pts)]
+    allp = np.vstack(ends + [poses[:, :2]])
+    lo = allp.min(axis=0) - 1.0 if origin_xy is None else np.asarray(origin_xy)
+    hi = allp.max(axis=0) + 1.0
+    W, H = (np.ceil((hi - lo) / res).astype(int) + 1)
+    hits = np.zeros(H * W)
+    miss = np.zeros(H * W)
+    batch_pts, batch_org = [], []
+    for p, pts in zip(poses, points):
+        if not len(pts):
+            continue
+        o = transform(p, np.array([sensor_xy]))[0]
+        batch_pts.append(transform(p, pts))
+        batch_org.append(np.broadcast_to(o, (len(pts), 2)))
+    E = np.vstack(batch_pts)
+    O = np.vstack(batch_org)
+    cell = np.floor((E - lo) / res).astype(np.int64)
+    np.add.at(hits, cell[:, 1] * W + cell[:, 0], 1.0)
+    # misses: samples along each ray, stopping a cell short of the end point
+    L = np.hypot(*(E - O).T)
+    chunk = 200_000
+    for s0 in range(0, len(E), chunk):
+        e, o, l_ = E[s0:s0 + chunk], O[s0:s0 + chunk], L[s0:s0 + chunk]
+        n = np.maximum((l_ / (0.5 * res)).astype(np.int64) - 2, 0)
+        tot = int(n.sum())
+        if tot == 0:
+            continue
+        ray = np.repeat(np.arange(len(e)), n)
+        step = np.arange(tot) - np.repeat(np.cumsum(n) - n, n)
+        f = (step + 0.5) / np.repeat(np.maximum(l_ / (0.5 * res), 1e-9), n)
+        pts = o[ray] + f[:, None] * (e[ray] - o[ray])
+        c = np.floor((pts - lo) / res).astype(np.int64)
+        okc = (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
+        miss += np.bincount(c[okc, 1] * W + c[okc, 0], minlength=H * W)
+    logodds = hits * cfg.log_odds_hit + miss * cfg.log_odds_miss
+    p = 1.0 / (1.0 + np.exp(-np.clip(logodds, -50, 50)))
+    cells = np.full(H * W, UNKNOWN, np.int8)
+    seen = (hits + miss) > 0
+    cells[seen & (p < cfg.free_threshold)] = FREE
+    cells[seen & (p > cfg.occupied_threshold)] = OCCUPIED
+    cells[seen & (p >= cfg.free_threshold) & (p <= cfg.occupied_threshold)] = UNKNOWN
+    return (OccupancyGrid(cells.reshape(H, W), float(res), (float(lo[0]), float(lo[1]), 0.0)),
+            p.reshape(H, W))
+
+
+def map_quality(grid: OccupancyGrid, poses: F64, points: list[F64]) -> dict[str, float]:
+    """Mean distance from the scans' end points to the nearest occupied cell, and the share
+    of occupied cells within 10 cm of some end point (thick or doubled walls score low)."""
+    from scipy import ndimage
+
+    occ = grid.occupied
+    if not occ.any():
+        return {"endpoint_to_wall_mean_m": float("nan"), "occupied_near_endpoint_share": 0.0}
+    d = ndimage.distance_transform_edt(~occ, sampling=grid.resolution)
+    E = np.vstack([transform(p, pts) for p, pts in zip(poses, points) if len(pts)])
+    r, c = grid.to_cell(E[:, 0], E[:, 1])
+    inside = (r >= 0) & (r < grid.shape[0]) & (c >= 0) & (c < grid.shape[1])
+    mean_d = float(d[r[inside], c[inside]].mean())
+    near = np.zeros(grid.shape, bool)
+    near[r[inside], c[inside]] = True
+    dn = ndimage.distance_transform_edt(~near, sampling=grid.resolution)
+    share = float((dn[occ] <= 0.1).mean())
+    # how thick the walls are: twice the mean depth of occupied cells (one-cell walls:
+    # about a cell; smeared or blurred walls: more)
+    depth = ndimage.distance_transform_edt(occ, sampling=grid.resolution)
+    return {"endpoint_to_wall_mean_m": mean_d,
+            "endpoint_to_wall_median_m": float(np.median(d[r[inside], c[inside]])),
+            "occupied_near_endpoint_share": share,
+            "wall_thickness_m": float(2.0 * depth[occ].mean())}

@@ -1,0 +1,124 @@
+"""Offline 2D SLAM: accuracy against ground truth, no false loops in look-alike corridors,
+map files other tools read, the classic CARMEN logs."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from loctool.formats.gridmap import read_grid_map
+from loctool.formats.trajectory import read_tum
+from loctool.pipeline.slam2d import IcpConfig, Target, icp, transform
+
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_icp_recovers_a_known_offset():
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 4, 400)
+    room = np.vstack([np.column_stack([t, np.zeros_like(t)]),
+                      np.column_stack([np.zeros_like(t), t * 0.75]),
+                      np.column_stack([t, np.full_like(t, 3.0)])])
+    true = np.array([0.3, -0.2, 0.08])
+    # the source is the room seen from `true`: points in the source frame
+    c, s = np.cos(true[2]), np.sin(true[2])
+    d = room - true[:2]
+    src = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+    src += rng.normal(0, 0.005, src.shape)
+    m = icp(src[::3], Target(room, 6), np.zeros(3), IcpConfig())
+    assert m.ok and m.inliers > 0.95
+    assert np.allclose(m.pose, true, atol=[0.01, 0.01, 0.003])
+    assert np.allclose(transform(m.pose, src[::3]), room[::3], atol=0.03)
+
+
+def _metrics(out):
+    return json.loads((out / "metrics.json").read_text())
+
+
+def test_office_loop_is_closed_to_a_few_centimetres(loctool, tmp_path):
+    out = tmp_path / "map"
+    r = loctool("build-map", REPO / "samples/office/run_000/log.mcap", "-o", out)
+    assert r.code == 0, r
+    m = _metrics(out)
+    assert m["ate_rmse_m"] < 0.05 and m["ate_rmse_odometry_m"] > 10 * m["ate_rmse_m"]
+    assert m["closures_accepted"] >= 3
+    # outputs other tools read: map_server's map.yaml + PGM, TUM with a pose per scan
+    doc = yaml.safe_load((out / "map.yaml").read_text())
+    assert doc["image"] == "map.pgm" and doc["resolution"] == 0.05
+    g = read_grid_map(out / "map.yaml")
+    assert (g.cells == 100).sum() > 1000 and (g.cells == 0).sum() > 10000
+    stamps, _, _ = read_tum(out / "trajectory.tum")
+    assert stamps.size == m["scans"]
+    for name in ("map.png", "build_map.png", "graph.g2o", "loop_closures.csv"):
+        assert (out / name).is_file()
+    assert m["occupied_near_endpoint_share"] > 0.9 and m["endpoint_to_wall_mean_m"] < 0.03
+
+
+@pytest.fixture(scope="module")
+def parallel_sim(tmp_path_factory):
+    from loctool.cli.main import run
+
+    sim = tmp_path_factory.mktemp("parallel") / "sim"
+    assert run(["-q", "simulate", "parallel", "-o", str(sim)]) == 0
+    return sim
+
+
+def _false_loops(out, sim):
+    """Accepted closures whose relative pose disagrees with the truth by more than 30 cm."""
+    from loctool.formats import load_dataset
+    from loctool.pipeline.posegraph import se2_between
+    from scipy.spatial.transform import Rotation
+
+    ds = load_dataset(sim / "run_000" / "log.mcap")
+    gt = ds.get("ground_truth")
+    st = np.array(gt.stamps)
+    yaw = Rotation.from_quat(np.array(gt["orientation"])).as_euler("ZYX")[:, 0]
+    truth = np.column_stack([np.array(gt["position"])[:, :2], yaw])
+    bad = 0
+    with open(out / "loop_closures.csv") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["accepted"] == "1"]
+    for r in rows:
+        a = truth[np.searchsorted(st, int(r["stamp_a_ns"]))]
+        b = truth[np.searchsorted(st, int(r["stamp_b_ns"]))]
+        rel = se2_between(b, a)
+        bad += np.hypot(rel[0] - float(r["x"]), rel[1] - float(r["y"])) > 0.3
+    return int(bad), len(rows)
+
+
+@pytest.mark.parametrize("trap", [False, True])
+def test_no_false_loop_between_identical_corridors(loctool, tmp_path, parallel_sim, trap):
+    """Two look-alike corridors side by side. With the trap set, the search reaches across
+    the dividing wall, finds the matches that fit as well as true ones, and the
+    consistency check must reject every one of them."""
+    out = tmp_path / "map"
+    extra = ["--set", "slam.loop.search_radius=6", "--set", "slam.loop.starts=5",
+             "--set", "slam.loop.start_step=[1.3,0.2]"] if trap else []
+    r = loctool("build-map", parallel_sim / "run_000" / "log.mcap", "-o", out, *extra)
+    assert r.code == 0, r
+    bad, accepted = _false_loops(out, parallel_sim)
+    assert bad == 0 and accepted >= 3
+    m = _metrics(out)
+    assert m["ate_rmse_m"] < 0.05
+    if trap:
+        with open(out / "loop_closures.csv") as fh:
+            reasons = [r["reason"] for r in csv.DictReader(fh)]
+        assert sum(x.startswith("moves") for x in reasons) >= 20
+
+
+def test_mit_csail_map_has_single_walls(loctool, tmp_path, shared_data):
+    """A CARMEN log with odometry only inside its laser lines: a consistent map."""
+    out = tmp_path / "mit"
+    r = loctool("build-map", shared_data / "carmen" / "mit-csail.clf.bz2", "-o", out)
+    assert r.code == 0, r
+    m = _metrics(out)
+    # end points on the walls (the mean carries people and glass), walls one or two cells
+    assert m["endpoint_to_wall_median_m"] < 0.02 and m["endpoint_to_wall_mean_m"] < 0.08
+    assert m["wall_thickness_m"] < 0.15
+    assert m["occupied_near_endpoint_share"] > 0.9
+    assert m["closures_accepted"] >= 10
