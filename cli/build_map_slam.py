@@ -6,7 +6,6 @@ import csv
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.graphio import write_graph
@@ -23,16 +22,14 @@ from .common import echo, log, progress
 
 def build_grid_map(rf, log_path, cfg) -> None:
     from .localize_cmd import _scans_in_odometry, _truth_fn
-    from .odometry_cmd import mount_of
+    from .odometry_cmd import planar_mount
 
     sc = cfg.slam
     t0 = time.perf_counter()
     ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
     scans, idx, stamps, inc = _scans_in_odometry(ds, cfg, log_path)
     deltas, _ = relative_motion(inc, stamps)
-    mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
-    m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
-    mnt = (float(mount.translation[0]), float(mount.translation[1]), m_yaw)
+    mnt = planar_mount(ds, cfg.robot, scans)
     off = np.asarray(scans["offsets"])
     amin, ainc = np.asarray(scans["angle_min"]), np.asarray(scans["angle_increment"])
     rmax = np.asarray(scans["range_max"], float)

@@ -25,7 +25,7 @@ from loctool.pipeline.stages import LocalizeStage
 from loctool.pipeline.streams import interpolate_poses
 
 from .common import echo, log, resolve_config, run_folder, stage_options
-from .odometry_cmd import mount_of
+from .odometry_cmd import planar_mount
 
 
 def _increments(ds, cfg):
@@ -136,10 +136,8 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, beacons_
         sel = remap[L.scan] >= 0
         L = Lines(remap[L.scan[sel]], L.alpha[sel], L.r[sel], L.cov[sel], L.p0[sel],
                   L.p1[sel], L.n_points[sel])
-        mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
-        m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
+        mnt = planar_mount(ds, cfg.robot, scans)
         gt = ds.get("ground_truth")
-        mnt = (float(mount.translation[0]), float(mount.translation[1]), m_yaw)
         if seed_fix:
             from loctool.formats.maps import read_beacon_map
             from loctool.pipeline.beacons import global_fix
@@ -231,9 +229,7 @@ def _multi(rf, method, kind, log_path, map_path, given_pose, snapshots, cfg, see
     ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
     scans, scan_idx, stamps, inc = _scans_in_odometry(ds, cfg, log_path)
     deltas, _ = relative_motion(inc, stamps)
-    mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
-    m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
-    mnt = (float(mount.translation[0]), float(mount.translation[1]), m_yaw)
+    mnt = planar_mount(ds, cfg.robot, scans)
     run_multi(rf, method, ds, scans, scan_idx, stamps, deltas, grid, mnt, given_pose,
               _truth_fn(ds), cfg, seed, snaps)
 

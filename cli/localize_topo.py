@@ -41,8 +41,7 @@ def run_topological(rf, kind, log_path, map_path, cfg) -> None:
         raise UsageError(f"--method topological needs a topological map (a YAML with `nodes`);"
                          f" {map_path} is a {kind} map")
     from loctool.cli.localize_cmd import _increments, _truth_fn
-    from loctool.cli.odometry_cmd import mount_of
-    from scipy.spatial.transform import Rotation
+    from loctool.cli.odometry_cmd import planar_mount
 
     tmap = read_topological_map(map_path)
     if not tmap.nodes:
@@ -59,11 +58,9 @@ def run_topological(rf, kind, log_path, map_path, cfg) -> None:
         idx = np.nonzero(inside)[0]
         stamps = stamps[inside]
         deltas, _ = relative_motion(inc, stamps)
-        mount = mount_of(ds, cfg.robot, cfg.robot.laser, scans.frame_id)
-        m_yaw = float(Rotation.from_quat(mount.rotation).as_euler("ZYX")[0])
+        mx, my, m_yaw = planar_mount(ds, cfg.robot, scans)
         ang, rng_, _ = select_beams(scans, idx, 4096, m_yaw)
-        percepts = scan_percepts(rng_, ang, tc, (float(mount.translation[0]),
-                                                 float(mount.translation[1])))
+        percepts = scan_percepts(rng_, ang, tc, (mx, my))
         # percepts count while the robot drives; turning on the spot sweeps the sides round
         moving = (np.hypot(deltas[:, 0], deltas[:, 1]) > 0.005) & (np.abs(deltas[:, 2]) < 0.02)
         events = percept_events(percepts, np.interp(stamps, inc.stamps, np.concatenate(

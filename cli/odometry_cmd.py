@@ -30,6 +30,15 @@ def mount_of(ds, robot, mount: Mount, frame: str):
     return m
 
 
+def planar_mount(ds, robot, scans) -> tuple[float, float, float]:
+    """The laser's planar mounting (x, y, yaw) in base_link."""
+    from scipy.spatial.transform import Rotation
+
+    m = mount_of(ds, robot, robot.laser, scans.frame_id)
+    return (float(m.translation[0]), float(m.translation[1]),
+            float(Rotation.from_quat(m.rotation).as_euler("ZYX")[0]))
+
+
 @click.command()
 @click.argument("log_path", metavar="LOG", type=click.Path(path_type=Path))
 @click.option("--fuse", type=click.Choice(["none", "imu"]), default=None,

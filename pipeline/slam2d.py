@@ -157,16 +157,10 @@ def icp(src: F64, target: Target, guess: F64, cfg: IcpConfig) -> Match:
     for it in range(1, cfg.max_iterations + 1):
         corr = cfg.max_correspondence if it <= cfg.max_iterations // 2 else \
             cfg.final_correspondence
-        q = transform(x, src)
-        d, idx = target.tree.query(q, distance_upper_bound=corr)
-        ok = np.isfinite(d)
-        if ok.sum() < 6:
+        lin = _linearise(x, src, target, corr)
+        if lin is None:
             return Match(x, np.eye(3), 0.0, np.inf, it, False)
-        qi, ti, ni = q[ok], target.pts[idx[ok]], target.normals[idx[ok]]
-        e = np.einsum("ij,ij->i", qi - ti, ni)
-        # d(q)/dθ = perp(q − t)
-        J = np.column_stack([ni[:, 0], ni[:, 1],
-                             ni[:, 0] * -(qi[:, 1] - x[1]) + ni[:, 1] * (qi[:, 0] - x[0])])
+        e, J, _ = lin
         w = np.minimum(1.0, cfg.huber / np.maximum(np.abs(e), 1e-12))
         H = (J * w[:, None]).T @ J
         g = (J * w[:, None]).T @ e
@@ -178,22 +172,32 @@ def icp(src: F64, target: Target, guess: F64, cfg: IcpConfig) -> Match:
         x[2] = (x[2] + np.pi) % (2 * np.pi) - np.pi
         if np.abs(dx[:2]).max() < 1e-4 and abs(dx[2]) < 1e-4 and it > cfg.max_iterations // 2:
             break
-    q = transform(x, src)
-    d, idx = target.tree.query(q, distance_upper_bound=cfg.final_correspondence)
-    ok = np.isfinite(d)
-    if ok.sum() < 6:
+    lin = _linearise(x, src, target, cfg.final_correspondence)
+    if lin is None:
         return Match(x, np.eye(3), 0.0, np.inf, it, False)
-    qi, ti, ni = q[ok], target.pts[idx[ok]], target.normals[idx[ok]]
-    e = np.einsum("ij,ij->i", qi - ti, ni)
-    J = np.column_stack([ni[:, 0], ni[:, 1],
-                         ni[:, 0] * -(qi[:, 1] - x[1]) + ni[:, 1] * (qi[:, 0] - x[0])])
+    e, J, n_ok = lin
     sig2 = max(float(np.mean(e ** 2)), cfg.point_sigma ** 2)
     H = J.T @ J
     try:
         cov = sig2 * np.linalg.inv(H + 1e-9 * np.eye(3))
     except np.linalg.LinAlgError:
         cov = np.eye(3)
-    return Match(x, cov, float(ok.sum() / n), float(np.sqrt(np.mean(e ** 2))), it, True)
+    return Match(x, cov, float(n_ok / n), float(np.sqrt(np.mean(e ** 2))), it, True)
+
+
+def _linearise(x: F64, src: F64, target: Target, corr: float):
+    """Point-to-line residuals of the pairs closer than ``corr`` and their Jacobian with
+    respect to (x, y, θ) (d q / dθ = perp(q − t)); None with fewer than six pairs."""
+    q = transform(x, src)
+    d, idx = target.tree.query(q, distance_upper_bound=corr)
+    ok = np.isfinite(d)
+    if ok.sum() < 6:
+        return None
+    qi, ti, ni = q[ok], target.pts[idx[ok]], target.normals[idx[ok]]
+    e = np.einsum("ij,ij->i", qi - ti, ni)
+    J = np.column_stack([ni[:, 0], ni[:, 1],
+                         ni[:, 0] * -(qi[:, 1] - x[1]) + ni[:, 1] * (qi[:, 0] - x[0])])
+    return e, J, int(ok.sum())
 
 
 # -- the SLAM run ---------------------------------------------------------------------------
