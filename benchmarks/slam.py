@@ -18,6 +18,7 @@ import numpy as np
 
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.config import load_config
+from loctool.pipeline.geometry import chain2
 from loctool.pipeline.odometry import relative_motion
 from loctool.pipeline.posegraph import se2_between, se2_compose
 from loctool.pipeline.slam2d import LoopConfig, SlamConfig, run_slam, scan_points
@@ -71,9 +72,7 @@ def front_ends() -> None:
     lc = K.LaserScanConfig(float(amin[0]), float(angles[0][-1]), float(ainc[0]), 0.1, rmax,
                            rmax, "laser")
     wrap = K.Wrapper(cfg)
-    cum = np.zeros((len(deltas), 3))
-    for k in range(1, len(deltas)):
-        cum[k] = se2_compose(cum[k - 1], deltas[k])
+    cum = chain2(deltas)
     mount = np.array(MOUNT)
     prev, est = [], np.zeros((len(kf), 3))
     t_k = 0.0

@@ -14,8 +14,9 @@ from loctool.formats.plots import plot_slam
 from loctool.formats.trajectory import write_tum
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.odometry import relative_motion
-from loctool.pipeline.posegraph import se2_compose
-from loctool.pipeline.slam2d import map_quality, occupancy_grid, run_slam, scan_points
+from loctool.pipeline.posegraph import se2_between
+from loctool.pipeline.slam2d import (map_quality, occupancy_grid, run_slam, scan_points,
+                                    slam_truth_metrics)
 
 from .common import echo, log, progress
 
@@ -79,19 +80,8 @@ def build_grid_map(rf, log_path, cfg) -> None:
     truth_xy = None
     if truth is not None:
         # the map frame is the first pose's: compare in the truth's frame from its start
-        est = se2_compose(np.broadcast_to(truth[0], res.poses.shape), res.poses)
-        cum = np.zeros((len(deltas), 3))
-        for k in range(1, len(deltas)):
-            cum[k] = se2_compose(cum[k - 1], deltas[k])
-        odo = se2_compose(np.broadcast_to(truth[0], cum.shape), cum)
-        front = se2_compose(np.broadcast_to(truth[0], res.kf_front.shape), res.kf_front)
-
-        def ate(p, t):
-            return float(np.sqrt(np.mean(np.sum((p[:, :2] - t[:, :2]) ** 2, axis=1))))
-        m.update(ate_rmse_m=ate(est, truth), ate_rmse_odometry_m=ate(odo, truth),
-                 ate_rmse_front_end_keyframes_m=ate(front, truth[res.keyframes]))
-        inv = _inverse(truth[0])
-        truth_xy = se2_compose(np.broadcast_to(inv, truth.shape), truth)[:, :2]
+        m.update(slam_truth_metrics(res, deltas, truth))
+        truth_xy = se2_between(truth[0], truth)[:, :2]
     rf.metrics.update(m)
     plot_slam(rf.path("build_map.png"), grid, res.poses[:, :2],
               np.array([[res.kf_poses[c.a, 0], res.kf_poses[c.a, 1], res.kf_poses[c.b, 0],
@@ -104,6 +94,3 @@ def build_grid_map(rf, log_path, cfg) -> None:
     echo(line + f"; {rf.out}/map.yaml")
 
 
-def _inverse(p):
-    c, s = np.cos(p[2]), np.sin(p[2])
-    return np.array([-(c * p[0] + s * p[1]), s * p[0] - c * p[1], -p[2]])

@@ -78,3 +78,16 @@ def unmount(sensor: F64, mount: tuple[float, float, float]) -> F64:
     th = float(wrap_angle(sensor[2] - mth))
     c, s = np.cos(th), np.sin(th)
     return np.array([sensor[0] - (c * mx - s * my), sensor[1] - (s * mx + c * my), th])
+
+
+def chain2(deltas: F64) -> F64:
+    """The poses reached by composing (S, 3) relative motions from the origin: pose k =
+    delta_0 ⊕ … ⊕ delta_k, vectorised (headings by cumulative sum, positions by the
+    cumulative sum of each step rotated into the heading before it)."""
+    d = np.asarray(deltas, float)
+    th = np.cumsum(d[:, 2])
+    prev = np.concatenate([[0.0], th[:-1]])
+    c, s = np.cos(prev), np.sin(prev)
+    x = np.cumsum(c * d[:, 0] - s * d[:, 1])
+    y = np.cumsum(s * d[:, 0] + c * d[:, 1])
+    return np.column_stack([x, y, wrap_angle(th)])

@@ -18,7 +18,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .gridmap import OCCUPIED, FREE, UNKNOWN, OccupancyGrid
+from .geometry import chain2
+from .gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from .mcl import accumulate_updates
 from .posegraph import OptimizeConfig, PoseGraph, optimize, se2_between, se2_compose
 from .schema import param, section
 
@@ -237,20 +239,13 @@ def run_slam(deltas: F64, points: list[F64], cfg: SlamConfig, progress=None) -> 
     zero), ``points`` the scans' end points in base_link. Returns a pose per scan."""
     t0 = time.perf_counter()
     S = len(deltas)
-    # keyframes by travel since the last one
-    kfs = [0]
-    acc = np.zeros(3)
-    for k in range(1, S):
-        acc = se2_compose(acc, deltas[k])
-        if (math.hypot(acc[0], acc[1]) >= cfg.keyframe_distance
-                or abs(acc[2]) >= cfg.keyframe_angle) and len(points[k]) >= 10:
-            kfs.append(k)
-            acc = np.zeros(3)
-    kfs = np.array(kfs, np.int64)
+    # keyframes by travel since the last one (as a filter's updates), scans with points
+    sel = accumulate_updates(deltas, cfg.keyframe_distance, cfg.keyframe_angle)
+    sel &= np.array([len(p) >= 10 for p in points])
+    sel[0] = True
+    kfs = np.nonzero(sel)[0].astype(np.int64)
     # odometry between keyframes
-    cum = np.zeros((S, 3))
-    for k in range(1, S):
-        cum[k] = se2_compose(cum[k - 1], deltas[k])
+    cum = chain2(deltas)
     odo_rel = se2_between(cum[kfs[:-1]], cum[kfs[1:]])
     # front end: each keyframe against the submap of the previous ones
     K = len(kfs)
@@ -468,3 +463,16 @@ def map_quality(grid: OccupancyGrid, poses: F64, points: list[F64]) -> dict[str,
             "endpoint_to_wall_median_m": float(np.median(d[r[inside], c[inside]])),
             "occupied_near_endpoint_share": share,
             "wall_thickness_m": float(2.0 * depth[occ].mean())}
+
+
+def slam_truth_metrics(res: SlamResult, deltas: F64, truth: F64) -> dict[str, float]:
+    """ATE of the SLAM poses, of the odometry alone and of the front end's keyframes, all
+    in the truth's frame anchored at the first pose (the map frame is the first scan's)."""
+    from .geometry import compose2
+    from .metrics import rmse
+
+    t0 = truth[0]
+    return {"ate_rmse_m": rmse(compose2(t0, res.poses)[:, :2] - truth[:, :2]),
+            "ate_rmse_odometry_m": rmse(compose2(t0, chain2(deltas))[:, :2] - truth[:, :2]),
+            "ate_rmse_front_end_keyframes_m": rmse(
+                compose2(t0, res.kf_front)[:, :2] - truth[res.keyframes, :2])}

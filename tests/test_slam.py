@@ -122,3 +122,15 @@ def test_mit_csail_map_has_single_walls(loctool, tmp_path, shared_data):
     assert m["wall_thickness_m"] < 0.15
     assert m["occupied_near_endpoint_share"] > 0.9
     assert m["closures_accepted"] >= 10
+
+
+def test_chain_equals_composing_one_step_at_a_time():
+    from loctool.pipeline.geometry import chain2, compose2
+
+    rng = np.random.default_rng(1)
+    d = rng.normal(0, 0.4, (300, 3))
+    step = np.zeros((300, 3))
+    step[0] = d[0]
+    for k in range(1, 300):
+        step[k] = compose2(step[k - 1], d[k])
+    assert np.allclose(chain2(d), step, atol=1e-12)
