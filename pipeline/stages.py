@@ -14,6 +14,7 @@ from .mcl import MclConfig
 from .lines import LinesConfig
 from .odometry import OdometryConfig
 from .posegraph import OptimizeConfig
+from .register3d import RegisterConfig
 from .robot import RobotProfile
 from .schema import section
 from .simulate import SimulateConfig
@@ -96,6 +97,13 @@ class OptimizeStage:
     optimize: OptimizeConfig = section(OptimizeConfig, "pose-graph optimisation")
 
 
+@dataclass(frozen=True)
+class RegisterStage:
+    """`loctool register`."""
+
+    register: RegisterConfig = section(RegisterConfig, "two-cloud registration")
+
+
 #: stage name -> its root config class
 STAGES: dict[str, type] = {
     "ingest": IngestStage,
@@ -106,6 +114,7 @@ STAGES: dict[str, type] = {
     "build-map": BuildMapStage,
     "localize": LocalizeStage,
     "optimize": OptimizeStage,
+    "register": RegisterStage,
 }
 
 #: top-level section name -> its class (a file given to `config validate` without --stage)
@@ -124,4 +133,5 @@ SECTIONS: dict[str, type] = {
     "topological": TopoConfig,
     "optimize": OptimizeConfig,
     "slam": SlamConfig,
+    "register": RegisterConfig,
 }

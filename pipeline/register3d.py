@@ -1,0 +1,95 @@
+"""Two-cloud registration: coarse-to-fine generalized ICP (open3d), T_target_source.
+
+T_target_source maps the source's points into the target's frame (PCL's and fast_gicp's
+convention): p_target = T · p_source. Each level voxel-downsamples both clouds and runs
+open3d's GICP (or point-to-plane ICP) from the previous level's result.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import DataError
+from .schema import param
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    """`loctool register`."""
+
+    method: Literal["gicp", "point_to_plane"] = param(
+        "gicp", "generalized ICP (plane-to-plane) or point-to-plane ICP")
+    voxels: tuple[float, ...] = param((0.5, 0.25, 0.1), "voxel size of each level, coarse "
+                                      "to fine", unit="m")
+    max_correspondence: tuple[float, ...] = param((2.0, 1.0, 0.5), "pairing distance of "
+                                                  "each level", unit="m")
+    max_iterations: int = param(64, "iterations per level", min=1)
+    normal_radius_factor: float = param(4.0, "point-to-plane: normals from neighbours "
+                                        "within this many voxels", min=1.0)
+
+
+@dataclass
+class Registration:
+    T: F64                      # 4 × 4, T_target_source
+    fitness: float              # share of source points with a partner (last level)
+    inlier_rmse: float          # m
+    correspondences: int
+    levels: list[dict]
+    time_s: float
+
+
+def register(source: F64, target: F64, cfg: RegisterConfig = RegisterConfig(),
+             init: F64 | None = None) -> Registration:
+    """Register ``source`` (N, 3) onto ``target`` (M, 3)."""
+    import open3d as o3d  # lazily: it needs libusb and takes a second to import
+
+    if len(cfg.voxels) != len(cfg.max_correspondence):
+        raise DataError("register: voxels and max_correspondence need one value per level")
+    reg = o3d.pipelines.registration
+    clouds = []
+    for name, pts in (("source", source), ("target", target)):
+        pts = np.asarray(pts, float)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if len(pts) < 10:
+            raise DataError(f"the {name} cloud has {len(pts)} finite points; registration "
+                            "needs at least 10")
+        pc = o3d.geometry.PointCloud()
+        pc.points = o3d.utility.Vector3dVector(pts)
+        clouds.append(pc)
+    T = np.eye(4) if init is None else np.asarray(init, float)
+    levels = []
+    t0 = time.perf_counter()
+    r = None
+    for v, d in zip(cfg.voxels, cfg.max_correspondence):
+        s, t = (c.voxel_down_sample(v) if v > 0 else c for c in clouds)
+        crit = reg.ICPConvergenceCriteria(max_iteration=cfg.max_iterations)
+        if cfg.method == "gicp":
+            r = reg.registration_generalized_icp(
+                s, t, d, T, reg.TransformationEstimationForGeneralizedICP(), crit)
+        else:
+            for c in (s, t):
+                c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+                    radius=cfg.normal_radius_factor * max(v, 0.05), max_nn=30))
+            r = reg.registration_icp(s, t, d, T, reg.TransformationEstimationPointToPlane(),
+                                     crit)
+        T = np.asarray(r.transformation)
+        levels.append({"voxel_m": v, "max_correspondence_m": d, "fitness": float(r.fitness),
+                       "inlier_rmse_m": float(r.inlier_rmse), "source_points": len(s.points),
+                       "target_points": len(t.points)})
+    return Registration(T, float(r.fitness), float(r.inlier_rmse),
+                        int(len(np.asarray(r.correspondence_set))), levels,
+                        time.perf_counter() - t0)
+
+
+def transform_error(T: F64, ref: F64) -> tuple[float, float]:
+    """Translation (m) and rotation (deg) of ref⁻¹ · T."""
+    D = np.linalg.inv(ref) @ T
+    ang = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0)))
+    return float(np.linalg.norm(D[:3, 3])), float(ang)
