@@ -92,11 +92,10 @@ def run_multi(rf, method: str, ds, scans, scan_idx, stamps, deltas, grid, mount,
         else:
             plot_belief(name, grid.cells, grid.resolution, grid.origin, None, snap[0], tr,
                         res.poses[k], title + f" ({len(snap[0])} particles)")
-    seg = None
     plot_trajectory(rf.path("localize.png"), res.poses[:, :2], res.covariances,
                     truth[:, :2] if truth is not None else None, 2.0,
                     f"{method}: {metrics['recoveries']} recoveries", label=f"{method} estimate",
-                    map_segments=seg)
+                    map_segments=None)
     line = f"{method}: {stamps.size} scans"
     if metrics.get("converged_at_s") is not None:
         line += f", converged after {metrics['converged_at_s']:.1f} s / " \

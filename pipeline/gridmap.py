@@ -104,21 +104,6 @@ def log_likelihood_field(grid: OccupancyGrid, sigma_hit: float, z_hit: float,
     return ll.astype(np.float32)
 
 
-def beam_endpoints(ranges: F64, angles: F64, mount: tuple[float, float, float],
-                   range_max: float, n_beams: int) -> F64:
-    """Up to ``n_beams`` evenly spaced valid beams' end points (B, 2) in base_link, and the
-    beams (angle in base_link, range) they came from, as (B, 4): ex, ey, angle, range."""
-    ok = np.isfinite(ranges) & (ranges > 0) & (ranges < range_max)
-    idx = np.nonzero(ok)[0]
-    if idx.size > n_beams:
-        idx = idx[np.linspace(0, idx.size - 1, n_beams).round().astype(int)]
-    a = angles[idx] + mount[2]
-    r = ranges[idx]
-    ex = mount[0] + r * np.cos(a)
-    ey = mount[1] + r * np.sin(a)
-    return np.column_stack([ex, ey, a, r])
-
-
 def select_beams(stream, scan_idx: NDArray[np.int64], n_beams: int, mount_yaw: float
                  ) -> tuple[F64, F64, F64]:
     """``n_beams`` evenly spaced beams of each scan in ``scan_idx`` (AMCL's max_beams step).

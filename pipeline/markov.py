@@ -397,9 +397,6 @@ class GridMarkov:
                         [0.0, 0.0, st ** 2 + self.res_t ** 2 / 12.0]])
         return np.array([mx, my, mt]), cov, np.array([math.sqrt(vx + vy), st])
 
-    def window_cells(self, win: Window) -> int:
-        return int(win.p.size)
-
 
 def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGrid,
              cfg: GridMarkovConfig, initial: tuple[F64, F64] | None = None,

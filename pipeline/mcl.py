@@ -343,7 +343,7 @@ def weighted_estimate(p: F64, w: F64) -> tuple[F64, F64, F64]:
     key = np.floor(p[:, 0] / 0.5).astype(np.int64) * 1_000_003 + np.floor(
         p[:, 1] / 0.5).astype(np.int64) * 1009 + np.floor((p[:, 2] + np.pi) / 0.5236).astype(
         np.int64)
-    uk, inv = np.unique(key, return_inverse=True)
+    _, inv = np.unique(key, return_inverse=True)
     best = np.argmax(np.bincount(inv, weights=w))
     m = inv == best
     seed = _mean(p[m], w[m])

@@ -379,10 +379,6 @@ def _verify(a, b, pose, points, kfs, cfg: SlamConfig) -> Closure:
         ok, reason = False, f"rmse {best.rmse:.3f} > {lc.max_rmse}"
     elif jump > lc.max_jump:
         ok, reason = False, f"moves the keyframe {jump:.2f} m > {lc.max_jump}"
-    else:
-        # the match must be unambiguous: a start far from the best that fits as well
-        # means the place repeats itself (a symmetric corridor)
-        pass
     return Closure(a, b, best.pose, best.cov, best.inliers, best.rmse, ok, reason)
 
 
