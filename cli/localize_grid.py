@@ -11,9 +11,9 @@ from loctool.formats.gridmap import grid_from_map_file, resample_grid
 from loctool.formats.plots import plot_belief, plot_trajectory
 from loctool.formats.trajectory import write_tum
 from loctool.pipeline.errors import UsageError
-from loctool.pipeline.geometry import wrap_angle, yaw_to_quat
+from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.gridmap import select_beams
-from loctool.pipeline.metrics import localization_metrics
+from loctool.pipeline.metrics import filter_metrics, pose_errors
 
 from .common import echo, log
 
@@ -64,10 +64,7 @@ def run_multi(rf, method: str, ds, scans, scan_idx, stamps, deltas, grid, mount,
               np.column_stack([res.poses[:, :2], np.zeros(len(stamps))]),
               yaw_to_quat(res.poses[:, 2]))
     truth = truth_fn(stamps)
-    err = None
-    if truth is not None:
-        err = np.column_stack([res.poses[:, :2] - truth[:, :2],
-                               wrap_angle(res.poses[:, 2] - truth[:, 2])])
+    err = pose_errors(res.poses, truth) if truth is not None else None
     unit = "cells" if method == "grid" else "particles"
     with open(rf.path("status.csv"), "w", newline="") as fh:
         w = csv.writer(fh)
@@ -80,7 +77,7 @@ def run_multi(rf, method: str, ds, scans, scan_idx, stamps, deltas, grid, mount,
                 row += [f"{np.hypot(*err[k, :2]):.4f}", f"{abs(err[k, 2]):.4f}"]
             w.writerow(row)
     dist = np.concatenate([[0.0], np.cumsum(np.hypot(deltas[1:, 0], deltas[1:, 1]))])
-    metrics = _metrics(method, res, stamps, dist, err, unit)
+    metrics = filter_metrics(method, res, stamps, dist, err, unit)
     rf.metrics.update(metrics)
     for k, snap in res.snapshots.items():
         tr = truth[k] if truth is not None else None
@@ -105,33 +102,3 @@ def run_multi(rf, method: str, ds, scans, scan_idx, stamps, deltas, grid, mount,
     if metrics.get("ate_rmse_m") is not None:
         line += f", ATE after convergence {metrics['ate_rmse_m']:.3f} m"
     echo(line + f"; {rf.out}")
-
-
-def _metrics(method, res, stamps, dist, err, unit) -> dict:
-    t = (stamps - stamps[0]) * 1e-9
-    conv = np.nonzero(res.converged)[0]
-    k0 = int(conv[0]) if conv.size else None
-    upd = res.updated
-    m = {
-        "method": method, "scans": int(stamps.size), "updates": int(upd.sum()),
-        "converged_at_s": float(t[k0]) if k0 is not None else None,
-        "converged_after_m": float(dist[k0]) if k0 is not None else None,
-        "converged_share": float(res.converged.mean()),
-        "recoveries": len(res.recoveries),
-        "recovery_stamps_ns": [int(stamps[k]) for k in res.recoveries],
-        f"{unit}_per_update_mean": float(res.count[upd].mean()) if upd.any() else 0.0,
-        f"{unit}_per_update_max": int(res.count[upd].max()) if upd.any() else 0,
-        "steps_per_second": float(stamps.size / res.work_s) if res.work_s > 0 else None,
-        "updates_per_second": float(upd.sum() / res.work_s) if res.work_s > 0 else None,
-    }
-    if err is not None:
-        ok = (np.hypot(err[:, 0], err[:, 1]) < 0.2) & (np.abs(err[:, 2]) < np.radians(5))
-        # within 20 cm and 5° of the truth from this scan on, at least for the next 10 s
-        k1 = next((k for k in np.nonzero(ok)[0]
-                   if ok[k:np.searchsorted(t, t[k] + 10.0)].mean() > 0.95), None)
-        m["within_20cm_5deg_at_s"] = float(t[k1]) if k1 is not None else None
-        m["within_20cm_5deg_after_m"] = float(dist[k1]) if k1 is not None else None
-        if k0 is not None:
-            m.update(localization_metrics(err[k0:], res.covariances[k0:]))
-        m["error_share_over_0.5m"] = float((np.hypot(err[:, 0], err[:, 1]) > 0.5).mean())
-    return m

@@ -12,7 +12,8 @@ from loctool.formats.plots import plot_topological
 from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.gridmap import select_beams
 from loctool.pipeline.odometry import relative_motion
-from loctool.pipeline.topological import localize_topological, percept_events, scan_percepts
+from loctool.pipeline.topological import (localize_topological, node_accuracy, percept_events,
+                                          scan_percepts, true_nodes)
 
 from .common import echo, log
 
@@ -79,11 +80,8 @@ def run_topological(rf, kind, log_path, map_path, cfg) -> None:
     names = [n.name for n in tmap.nodes]
     ev_k = np.array([k for k, _ in events])
     stamps = np.asarray(stamps)
-    true_node = np.full(len(events), -1)
-    if truth is not None and np.isfinite(tmap.xy).all():
-        d = np.hypot(truth[ev_k, 0:1] - tmap.xy[None, :, 0], truth[ev_k, 1:2] - tmap.xy[None, :, 1])
-        near = np.argmin(d, axis=1)
-        true_node = np.where(d[np.arange(len(events)), near] < 1.5, near, -1)
+    true_node = true_nodes(tmap, truth[ev_k, :2]) if truth is not None else \
+        np.full(len(events), -1)
     with open(rf.path("events.csv"), "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["stamp_ns", "distance_m", "left", "right", "most_likely", "belief"]
@@ -98,13 +96,8 @@ def run_topological(rf, kind, log_path, map_path, cfg) -> None:
     m = {"method": "topological", "scans": int(stamps.size), "events": len(events),
          "nodes": len(names), "final_node": names[mode[-1]],
          "final_belief": float(beliefs[-1, mode[-1]])}
-    if truth is not None and (true_node >= 0).any():
-        after = np.arange(len(events)) >= 3
-        ok = (true_node >= 0) & after
-        m["correct_share_after_3"] = float((mode[ok] == true_node[ok]).mean()) if ok.any() \
-            else None
-        m["correct_share"] = float((mode[true_node >= 0] == true_node[true_node >= 0]).mean())
-        m["events_at_a_node"] = int((true_node >= 0).sum())
+    if truth is not None:
+        m.update(node_accuracy(mode, true_node))
     rf.metrics.update(m)
     plot_topological(rf.path("topological.png"), beliefs, names, (stamps[ev_k] - stamps[0]) * 1e-9,
                      true_node, [f"{a[0][:1]}{b[0][:1]}" for _, (a, b) in events])

@@ -139,3 +139,43 @@ def nis_share_inside(nis: F64, dof: NDArray[np.int64], level: float = 0.95) -> f
     a = (1 - level) / 2
     lo, hi = chi2.ppf(a, dof[upd]), chi2.ppf(1 - a, dof[upd])
     return float(((nis[upd] >= lo) & (nis[upd] <= hi)).mean())
+
+
+def pose_errors(poses: F64, truth: F64) -> F64:
+    """(S, 3) estimate − truth: x, y and the wrapped heading."""
+    from .geometry import wrap_angle
+
+    return np.column_stack([poses[:, :2] - truth[:, :2], wrap_angle(poses[:, 2] - truth[:, 2])])
+
+
+def filter_metrics(method: str, res, stamps, dist: F64, err: F64 | None, unit: str) -> dict:
+    """metrics.json of a grid or MCL run (a FilterResult): convergence in time and
+    distance, recoveries, work per update, rates; with errors against the truth, the first
+    scan from which the estimate stays within 20 cm and 5°, and the ATE after convergence."""
+    t = (stamps - stamps[0]) * 1e-9
+    conv = np.nonzero(res.converged)[0]
+    k0 = int(conv[0]) if conv.size else None
+    upd = res.updated
+    m = {
+        "method": method, "scans": int(stamps.size), "updates": int(upd.sum()),
+        "converged_at_s": float(t[k0]) if k0 is not None else None,
+        "converged_after_m": float(dist[k0]) if k0 is not None else None,
+        "converged_share": float(res.converged.mean()),
+        "recoveries": len(res.recoveries),
+        "recovery_stamps_ns": [int(stamps[k]) for k in res.recoveries],
+        f"{unit}_per_update_mean": float(res.count[upd].mean()) if upd.any() else 0.0,
+        f"{unit}_per_update_max": int(res.count[upd].max()) if upd.any() else 0,
+        "steps_per_second": float(stamps.size / res.work_s) if res.work_s > 0 else None,
+        "updates_per_second": float(upd.sum() / res.work_s) if res.work_s > 0 else None,
+    }
+    if err is not None:
+        ok = (np.hypot(err[:, 0], err[:, 1]) < 0.2) & (np.abs(err[:, 2]) < np.radians(5))
+        # within 20 cm and 5° of the truth from this scan on, at least for the next 10 s
+        k1 = next((k for k in np.nonzero(ok)[0]
+                   if ok[k:np.searchsorted(t, t[k] + 10.0)].mean() > 0.95), None)
+        m["within_20cm_5deg_at_s"] = float(t[k1]) if k1 is not None else None
+        m["within_20cm_5deg_after_m"] = float(dist[k1]) if k1 is not None else None
+        if k0 is not None:
+            m.update(localization_metrics(err[k0:], res.covariances[k0:]))
+        m["error_share_over_0.5m"] = float((np.hypot(err[:, 0], err[:, 1]) > 0.5).mean())
+    return m

@@ -282,3 +282,27 @@ def localize_topological(tmap: TopoMap, events: list[tuple[int, tuple[str, str]]
         beliefs.append(bel.sum(axis=1))
         mode.append(int(np.argmax(bel.sum(axis=1))))
     return np.array(beliefs).reshape(-1, N), np.array(mode, np.int64)
+
+
+def true_nodes(tmap: TopoMap, xy: F64, within: float = 1.5) -> NDArray[np.int64]:
+    """The node nearest each true position (E, 2), −1 when none lies within ``within`` m
+    (or the map's nodes have no positions)."""
+    if not np.isfinite(tmap.xy).all() or not len(xy):
+        return np.full(len(xy), -1)
+    d = np.hypot(xy[:, 0:1] - tmap.xy[None, :, 0], xy[:, 1:2] - tmap.xy[None, :, 1])
+    near = np.argmin(d, axis=1)
+    return np.where(d[np.arange(len(xy)), near] < within, near, -1)
+
+
+def node_accuracy(mode: NDArray[np.int64], true_node: NDArray[np.int64],
+                  skip: int = 3) -> dict:
+    """How often the most likely node is the true one, overall and after the first
+    ``skip`` events, over the events at a node."""
+    at = true_node >= 0
+    if not at.any():
+        return {}
+    ok = at & (np.arange(len(mode)) >= skip)
+    return {"correct_share_after_3": float((mode[ok] == true_node[ok]).mean()) if ok.any()
+            else None,
+            "correct_share": float((mode[at] == true_node[at]).mean()),
+            "events_at_a_node": int(at.sum())}
