@@ -35,3 +35,23 @@ def side_by_side(a: Callable[[], object], b: Callable[[], object], repeat: int =
         tb.append(y)
         ratios.append(x / y)
     return statistics.median(ta), statistics.median(tb), statistics.median(ratios)
+
+
+def load_run(log, stage_cls):
+    """A log's scan stream, scan stamps, odometry between scans, true planar poses at the
+    scans (None without ground truth) and the odometry increments, as the commands see
+    them."""
+    import numpy as np
+
+    from loctool.cli.localize_cmd import _increments, _truth_fn
+    from loctool.formats import ReadOptions, load_dataset
+    from loctool.formats.config import load_config
+    from loctool.pipeline.odometry import relative_motion
+
+    cfg = load_config(stage_cls, [], [])
+    ds = load_dataset(log, ReadOptions(cfg.ingest, cfg.robot))
+    scans = ds.require("scan")
+    stamps = np.array(scans.stamps)
+    inc = _increments(ds, cfg)
+    deltas, _ = relative_motion(inc, stamps)
+    return scans, stamps, deltas, _truth_fn(ds)(stamps), inc

@@ -6,20 +6,20 @@ and the same fixed particle count: ATE RMSE and time per update of each."""
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from loctool.formats import ReadOptions, load_dataset
-from loctool.formats.config import load_config
 from loctool.formats.gridmap import grid_from_map_file
 from loctool.pipeline.gridmap import select_beams
 from loctool.pipeline.mcl import MclConfig, run_mcl
-from loctool.pipeline.odometry import integrate, relative_motion
+from loctool.pipeline.odometry import integrate
 from loctool.pipeline.stages import LocalizeStage
-from loctool.pipeline.streams import interpolate_poses
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import load_run  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 LOG = REPO / "samples/office/run_001/log.mcap"
@@ -29,19 +29,7 @@ N_FIXED = 2000
 
 
 def load():
-    from loctool.cli.localize_cmd import _increments
-
-    cfg = load_config(LocalizeStage, [], [])
-    ds = load_dataset(LOG, ReadOptions(cfg.ingest, cfg.robot))
-    scans = ds.require("scan")
-    stamps = np.array(scans.stamps)
-    inc = _increments(ds, cfg)
-    deltas, _ = relative_motion(inc, stamps)
-    gt = ds.get("ground_truth")
-    a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
-                          np.array(gt["orientation"]), stamps, 10**9)
-    yaw = Rotation.from_quat(a.orientation).as_euler("ZYX")[:, 0]
-    truth = np.column_stack([a.position[:, :2], yaw])
+    scans, stamps, deltas, truth, inc = load_run(LOG, LocalizeStage)
     dr = integrate(inc)
     odo = np.column_stack([np.interp(stamps, dr.stamps, dr.poses[:, 0]),
                            np.interp(stamps, dr.stamps, dr.poses[:, 1]),

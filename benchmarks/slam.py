@@ -16,13 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from loctool.formats import ReadOptions, load_dataset
-from loctool.formats.config import load_config
 from loctool.pipeline.geometry import chain2
-from loctool.pipeline.odometry import relative_motion
 from loctool.pipeline.posegraph import se2_between, se2_compose
 from loctool.pipeline.slam2d import LoopConfig, SlamConfig, run_slam, scan_points
 from loctool.pipeline.stages import BuildMapStage
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import load_run  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 LOG = REPO / "samples/office/run_000/log.mcap"
@@ -30,15 +30,7 @@ MOUNT = (0.1, 0.0, 0.0)
 
 
 def load(log):
-    from loctool.cli.localize_cmd import _increments, _truth_fn
-
-    cfg = load_config(BuildMapStage, [], [])
-    ds = load_dataset(log, ReadOptions(cfg.ingest, cfg.robot))
-    scans = ds.require("scan")
-    stamps = np.array(scans.stamps)
-    inc = _increments(ds, cfg)
-    deltas, _ = relative_motion(inc, stamps)
-    return scans, stamps, deltas, _truth_fn(ds)(stamps)
+    return load_run(log, BuildMapStage)[:4]
 
 
 def ate(p, t):
