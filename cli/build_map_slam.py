@@ -69,6 +69,7 @@ def build_grid_map(rf, log_path, cfg) -> None:
     acc = [c for c in res.closures if c.accepted]
     m = {"type": "grid", "scans": int(len(pts)), "keyframes": int(len(res.keyframes)),
          "front_end_failures": res.front_failures,
+         "uncertainty_scale": res.uncertainty_scale,
          "closures_accepted": len(acc), "closures_rejected": len(res.closures) - len(acc),
          "final_graph_error": res.final_error,
          "time_s": {"load": t_load, **res.times, "map": t_map},

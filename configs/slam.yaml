@@ -23,15 +23,22 @@ slam:
     point_sigma: 0.02  # floor on the range noise used for the covariance [m]
   loop:  # loop closure
     min_separation: 8.0  # candidates must be this far apart along the path [m]
-    search_radius: 3.0  # candidates within this of the current estimate [m]
+    search_radius: 3.0  # candidates within this of the current estimate, widened by the pose uncertainty's gate [m]
+    max_search_radius: 12.0  # ... but never beyond this [m]
+    gate_sigma: 3.0  # candidates, search windows and corrections within this many standard deviations (Mahalanobis) of the relative pose uncertainty
+    drift: [0.01, 0.003, 0.01]  # the front end's drift, added to each scan match's own covariance for the uncertainty: position per √m, heading per √m, heading per √rad [m/√m, rad/√m, rad/√rad]
+    match_sigma: [0.05, 0.1]  # scan matches are trusted to this at best (position, heading): added to the loop closures' covariance in the uncertainty and to the gate [m, rad]
+    front_scale: 1.0  # the front end's scan-match covariances are overconfident: scaled by this squared for the uncertainty (keeps their shape: a corridor drifts along, not across)
     every: 3  # search from every n-th keyframe
     max_candidates: 3  # nearest candidates matched per keyframe
     starts: 3  # initial offsets per axis for the multi-start match (1: the estimate only)
     start_step: [0.4, 0.2]  # spacing of the starts (xy, θ) [m, rad]
+    wide_window: [4.0, 0.6]  # the wide branch-and-bound search (when the gate is wider than the starts) covers at most this half-width (xy, θ) [m, rad]
     min_inliers: 0.7  # share of points within final_correspondence after the match
+    wide_min_inliers: 0.9  # ... for a match the wide search found (far from the estimate, a fit must be better to be believed)
     max_rmse: 0.05  # RMS point-to-line distance of the inliers [m]
     min_points: 60  # both scans must have this many points
-    max_jump: 1.5  # a closure moving the keyframe farther than this from its estimate needs a second, consistent closure [m]
+    max_degeneracy: 20.0  # a match whose position is this many times less certain along one axis than the other (a plain corridor lets the scan slide) is rejected
     rounds: 3  # search, verify, optimise: this many rounds
     submap: 5  # the candidate's submap: keyframes on each side
   backend:  # the pose graph (Cauchy kernel against false loops)

@@ -500,3 +500,52 @@ def initialize_rotations_3d(g: PoseGraph) -> None:
     for c in range(3):
         t[1:, c] = lu.solve(B1.T @ (d[:, c] - B0 @ t[:1, c]))
     g.R, g.t = R, t
+
+
+def relative_covariances(g: PoseGraph, a: NDArray[np.int64], b: NDArray[np.int64],
+                         robust: str = "none", width: float = 3.0,
+                         chunk_columns: int = 600) -> F64:
+    """Marginal covariance of each relative pose bₖ⁻¹·aₖ of a 2D graph, in aₖ's frame (the
+    right perturbation the optimiser retracts with): how uncertain a pose is as seen from
+    another, from the normal equations at the graph's poses (first pose fixed, robust
+    weights applied). One sparse factorisation; H⁻¹ is formed a block of columns at a time
+    and only the blocks the pairs need are kept."""
+    if g.dim != 2:
+        raise ValueError("relative_covariances: 2D graphs only")
+    a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+    d = 3
+    pat = _Pattern(g, d)
+    r = _residuals_2d(g, g.poses)
+    Ji, Jj = _jacobians_2d(g, g.poses, r)
+    m = np.einsum("ei,eij,ej->e", r, g.info, r)
+    W = g.info * _weights(m, robust, width)[:, None, None]
+    JiW, JjW = np.swapaxes(Ji, -1, -2) @ W, np.swapaxes(Jj, -1, -2) @ W
+    Hij = JiW @ Jj
+    vals = np.concatenate([JiW @ Ji, Hij, np.swapaxes(Hij, -1, -2), JjW @ Jj]).ravel()
+    lu = splu(pat.matrix(vals, 0.0), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options={"SymmetricMode": True})
+    n = g.n
+    diag = np.zeros((n, d, d))
+    cross = np.zeros((len(a), d, d))                 # Σ_{b a}
+    per = max(1, chunk_columns // d)
+    for n0 in range(1, n, per):
+        n1 = min(n, n0 + per)
+        cols = np.arange((n0 - 1) * d, (n1 - 1) * d)
+        E = np.zeros((pat.N, cols.size))
+        E[cols, np.arange(cols.size)] = 1.0
+        X = lu.solve(E)
+        nodes = np.arange(n0, n1)
+        rows = (nodes[:, None] - 1) * d + np.arange(d)
+        cc = (nodes[:, None] - n0) * d + np.arange(d)
+        diag[nodes] = X[rows[:, :, None], cc[:, None, :]]
+        sel = np.nonzero((a >= n0) & (a < n1) & (b > 0))[0]
+        if sel.size:
+            rb = (b[sel, None] - 1) * d + np.arange(d)
+            ca = (a[sel, None] - n0) * d + np.arange(d)
+            cross[sel] = X[rb[:, :, None], ca[:, None, :]]
+    # ξ_rel = ξ_a − Ad(rel⁻¹) ξ_b
+    Ad = _se2_adjoint(se2_between(g.poses[a], g.poses[b]))
+    AdT = np.swapaxes(Ad, -1, -2)
+    cross_ab = np.swapaxes(cross, -1, -2)
+    S = diag[a] - cross_ab @ AdT - Ad @ cross + Ad @ diag[b] @ AdT
+    return 0.5 * (S + np.swapaxes(S, -1, -2))

@@ -21,10 +21,12 @@ from scipy.spatial import cKDTree
 from .geometry import chain2
 from .gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from .mcl import accumulate_updates
-from .posegraph import OptimizeConfig, PoseGraph, optimize, se2_between, se2_compose
+from .posegraph import (OptimizeConfig, PoseGraph, optimize, relative_covariances,
+                        se2_between, se2_compose)
 from .schema import param, section
 
 F64 = NDArray[np.float64]
+CHI2_3_MEDIAN = 2.3659738843753377      # scipy.stats.chi2(3).median()
 
 
 @dataclass(frozen=True)
@@ -50,22 +52,51 @@ class LoopConfig:
 
     min_separation: float = param(8.0, "candidates must be this far apart along the path",
                                   unit="m", min=0.0)
-    search_radius: float = param(3.0, "candidates within this of the current estimate",
-                                 unit="m", min=0.0, min_exclusive=True)
+    search_radius: float = param(3.0, "candidates within this of the current estimate, "
+                                 "widened by the pose uncertainty's gate", unit="m", min=0.0,
+                                 min_exclusive=True)
+    max_search_radius: float = param(12.0, "... but never beyond this", unit="m", min=0.0,
+                                     min_exclusive=True)
+    gate_sigma: float = param(3.0, "candidates, search windows and corrections within this "
+                              "many standard deviations (Mahalanobis) of the relative pose "
+                              "uncertainty", min=0.0, min_exclusive=True)
+    drift: tuple[float, float, float] = param(
+        (0.01, 0.003, 0.01), "the front end's drift, added to each scan match's own "
+        "covariance for the uncertainty: position per √m, heading per √m, heading per √rad",
+        unit="m/√m, rad/√m, rad/√rad")
+    match_sigma: tuple[float, float] = param(
+        (0.05, 0.1), "scan matches are trusted to this at best (position, heading): added "
+        "to the loop closures' covariance in the uncertainty and to the gate",
+        unit="m, rad")
+    front_scale: float = param(1.0, "the front end's scan-match covariances are "
+                               "overconfident: scaled by this squared for the uncertainty "
+                               "(keeps their shape: a corridor drifts along, not across)",
+                               min=1.0)
+    calibration_jump: float = param(
+        1.5, "the closures that correct their estimate by less than this calibrate the "
+        "uncertainty each round: it is scaled until their median Mahalanobis distance is "
+        "the χ² median (real front ends drift more than any fixed model says)", unit="m",
+        min=0.0)
     every: int = param(3, "search from every n-th keyframe", min=1)
     max_candidates: int = param(3, "nearest candidates matched per keyframe", min=1)
     starts: int = param(3, "initial offsets per axis for the multi-start match "
                         "(1: the estimate only)", min=1)
     start_step: tuple[float, float] = param((0.4, 0.2), "spacing of the starts (xy, θ)",
                                             unit="m, rad")
+    wide_window: tuple[float, float] = param(
+        (4.0, 0.6), "the wide branch-and-bound search (when the gate is wider than the "
+        "starts) covers at most this half-width (xy, θ)", unit="m, rad")
     min_inliers: float = param(0.7, "share of points within final_correspondence after "
                                "the match", min=0.0, max=1.0)
+    wide_min_inliers: float = param(0.9, "... for a match the wide search found (far from "
+                                    "the estimate, a fit must be better to be believed)",
+                                    min=0.0, max=1.0)
     max_rmse: float = param(0.05, "RMS point-to-line distance of the inliers", unit="m",
                             min=0.0, min_exclusive=True)
     min_points: int = param(60, "both scans must have this many points", min=3)
-    max_jump: float = param(1.5, "a closure moving the keyframe farther than this from "
-                            "its estimate needs a second, consistent closure", unit="m",
-                            min=0.0)
+    max_degeneracy: float = param(20.0, "a match whose position is this many times less "
+                                  "certain along one axis than the other (a plain corridor "
+                                  "lets the scan slide) is rejected", min=1.0)
     rounds: int = param(3, "search, verify, optimise: this many rounds", min=1)
     submap: int = param(5, "the candidate's submap: keyframes on each side", min=0)
 
@@ -214,6 +245,11 @@ class Closure:
     rmse: float
     accepted: bool
     reason: str
+    jump: float = 0.0                  # the correction of the estimate (m)
+    sigma: float = 0.0                 # ... in standard deviations of S (Mahalanobis)
+    S: F64 | None = field(default=None, repr=False)   # the uncertainty it was gated on
+    correction: F64 | None = field(default=None, repr=False)   # rel − estimate (b frame)
+    wide: bool = False                 # found by the wide search
 
 
 @dataclass
@@ -227,11 +263,24 @@ class SlamResult:
     times: dict[str, float] = field(default_factory=dict)
     final_error: float = 0.0
     front_failures: int = 0
+    uncertainty_scale: float = 1.0   # the calibration's factor on the modelled uncertainty
 
 
 def _information(cov: F64) -> F64:
-    cov = 0.5 * (cov + cov.T) + np.diag([1e-6, 1e-6, 1e-7])
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2)) + np.diag([1e-6, 1e-6, 1e-7])
     return np.linalg.inv(cov)
+
+
+def _drifted(rel: F64, rel_info: F64, lc: LoopConfig) -> F64:
+    """Each front-end step's covariance, scaled, plus the configured drift (position and
+    heading variance growing with the distance travelled, heading also with the turn)."""
+    cov = np.linalg.inv(rel_info) * lc.front_scale ** 2
+    drift = lc.drift
+    d, turn = np.hypot(rel[:, 0], rel[:, 1]), np.abs(rel[:, 2])
+    cov[:, 0, 0] += drift[0] ** 2 * d
+    cov[:, 1, 1] += drift[0] ** 2 * d
+    cov[:, 2, 2] += drift[1] ** 2 * d + drift[2] ** 2 * turn
+    return cov
 
 
 def run_slam(deltas: F64, points: list[F64], cfg: SlamConfig, progress=None) -> SlamResult:
@@ -284,9 +333,15 @@ def run_slam(deltas: F64, points: list[F64], cfg: SlamConfig, progress=None) -> 
     t_loop = t_back = 0.0
     graph = _graph(pose, rel, rel_info, [])
     final_error = 0.0
+    # the uncertainty the loop search gates on: the same graph with each scan match's
+    # covariance widened by the front end's drift
+    unc_info = _information(_drifted(rel, rel_info, cfg.loop))
+    floor = np.diag(np.square(np.r_[cfg.loop.match_sigma[0], cfg.loop.match_sigma]))
+    scale = 1.0
     for _round in range(cfg.loop.rounds):
         t1 = time.perf_counter()
-        new = _search_loops(pose, points, kfs, dist, cfg, accepted)
+        unc = _graph(pose, rel, unc_info, list(accepted.values()), floor)
+        new, scale = _search_loops(pose, points, kfs, dist, cfg, accepted, unc, scale)
         closures += new
         for c in new:
             if c.accepted:
@@ -305,44 +360,87 @@ def run_slam(deltas: F64, points: list[F64], cfg: SlamConfig, progress=None) -> 
     poses = se2_compose(pose[owner], se2_between(cum[kfs[owner]], cum))
     return SlamResult(kfs, pose, front, poses, closures, graph,
                       {"front_end_s": t_front, "loop_closure_s": t_loop,
-                       "back_end_s": t_back}, final_error, failures)
+                       "back_end_s": t_back}, final_error, failures, scale)
 
 
-def _graph(pose: F64, rel: F64, rel_info: F64, loops: list[Closure]) -> PoseGraph:
+def _graph(pose: F64, rel: F64, rel_info: F64, loops: list[Closure],
+           loop_floor: F64 | None = None) -> PoseGraph:
     K = len(pose)
     i = np.r_[np.arange(K - 1), [c.b for c in loops]].astype(np.int64)
     j = np.r_[np.arange(1, K), [c.a for c in loops]].astype(np.int64)
     z = np.vstack([rel] + [c.rel[None] for c in loops]) if loops else rel
-    info = np.concatenate([rel_info] + [_information(c.cov)[None] for c in loops]) \
+    extra = 0.0 if loop_floor is None else loop_floor
+    info = np.concatenate([rel_info] + [_information(c.cov + extra)[None] for c in loops]) \
         if loops else rel_info
     return PoseGraph(2, np.arange(K), poses=pose.copy(), i=i, j=j, z=z.copy(), info=info)
 
 
-def _search_loops(pose, points, kfs, dist, cfg: SlamConfig, done) -> list[Closure]:
+def _search_loops(pose, points, kfs, dist, cfg: SlamConfig, done, unc: PoseGraph,
+                  scale: float) -> tuple[list[Closure], float]:
+    """Candidates for each searching keyframe a: earlier keyframes b far enough back along
+    the path and within the search radius widened by the gate on a's uncertainty as seen
+    from b (the uncertainty graph's marginal covariance of b⁻¹·a)."""
     lc = cfg.loop
     tree = cKDTree(pose[:, :2])
-    out = []
+    pa, pb = [], []
     for a in range(0, len(pose), lc.every):
         if len(points[kfs[a]]) < lc.min_points:
             continue
-        near = tree.query_ball_point(pose[a, :2], lc.search_radius)
-        cand = [b for b in near if dist[a] - dist[b] >= lc.min_separation and b < a]
-        if not cand:
-            continue
-        cand.sort(key=lambda b: np.hypot(*(pose[b, :2] - pose[a, :2])))
+        near = tree.query_ball_point(pose[a, :2], lc.max_search_radius)
+        bs = [b for b in near if b < a and dist[a] - dist[b] >= lc.min_separation]
+        pa += [a] * len(bs)
+        pb += bs
+    if not pa:
+        return [], scale
+    pa, pb = np.array(pa), np.array(pb)
+    S = relative_covariances(unc, pa, pb) * scale ** 2
+    # the covariance in b's frame (the relative pose's x, y are b-frame coordinates)
+    S = _to_parent_frame(S, se2_between(pose[pb], pose[pa]))
+    sig_xy = np.sqrt(np.linalg.eigvalsh(S[:, :2, :2])[:, 1])
+    radius = np.minimum(lc.search_radius + lc.gate_sigma * sig_xy, lc.max_search_radius)
+    gap = np.hypot(*(pose[pa, :2] - pose[pb, :2]).T)
+    keep = gap <= radius
+    out = []
+    for a in np.unique(pa[keep]):
+        rows = np.nonzero(keep & (pa == a))[0]
+        rows = rows[np.argsort(gap[rows])]
         # one closure per stretch: skip if a neighbour of a already closed to this place
-        for b in cand[:lc.max_candidates]:
+        for k in rows[:lc.max_candidates]:
+            b = int(pb[k])
             if any(abs(a - a2) <= lc.every and abs(b - b2) <= lc.submap
                    for (a2, b2) in done):
                 break
-            c = _verify(a, b, pose, points, kfs, cfg)
+            c = _verify(int(a), b, pose, points, kfs, cfg, S[k])
             out.append(c)
             if c.accepted:
                 break
-    return out
+    # calibrate: scale the uncertainty until the small corrections' median Mahalanobis
+    # distance is χ²₃'s median; then judge the gated-out closures again at that scale
+    fit = [c for c in out if c.S is not None and c.jump <= lc.calibration_jump]
+    if len(fit) >= 5:
+        k = math.sqrt(max(1.0, float(np.median([c.sigma ** 2 for c in fit])) / CHI2_3_MEDIAN))
+        if k > 1.05:
+            scale *= k
+            for c in out:
+                if c.S is not None and not c.accepted and c.reason.startswith("moves"):
+                    c.S = c.S * k ** 2
+                    _gate(c, lc)
+    return out, scale
 
 
-def _verify(a, b, pose, points, kfs, cfg: SlamConfig) -> Closure:
+def _to_parent_frame(S: F64, rel: F64) -> F64:
+    """Covariances of right perturbations of ``rel`` (the child's frame) expressed in the
+    parent's frame, where the relative pose's x, y, θ are added."""
+    c, s = np.cos(rel[:, 2]), np.sin(rel[:, 2])
+    G = np.zeros((len(rel), 3, 3))
+    G[:, 0, 0], G[:, 0, 1], G[:, 1, 0], G[:, 1, 1], G[:, 2, 2] = c, -s, s, c, 1.0
+    return G @ S @ np.swapaxes(G, -1, -2)
+
+
+def _verify(a, b, pose, points, kfs, cfg: SlamConfig, S: F64) -> Closure:
+    """Match keyframe a against b's submap from the estimate, verify the fit, and gate the
+    correction on the uncertainty ``S`` (b's frame). A window wider than the multi-start
+    grid is searched exhaustively by branch and bound first."""
     lc = cfg.loop
     lo, hi = max(0, b - lc.submap), min(len(pose), b + lc.submap + 1)
     sub = np.vstack([transform(se2_between(pose[b], pose[q]), points[kfs[q]])
@@ -361,25 +459,150 @@ def _verify(a, b, pose, points, kfs, cfg: SlamConfig) -> Closure:
     ).mean() for o in starts])
     order = np.argsort(-overlap)[:2]
     if overlap[order[0]] < 0.5 * lc.min_inliers:
-        return Closure(a, b, guess, np.eye(3), float(overlap[order[0]]), np.inf, False,
-                       f"overlap {overlap[order[0]]:.2f} before matching")
+        first = Closure(a, b, guess, np.eye(3), float(overlap[order[0]]), np.inf, False,
+                        f"overlap {overlap[order[0]]:.2f} before matching")
+    else:
+        first = _judge(a, b, guess, S, _best_icp(src, target, guess, starts[order], cfg),
+                       lc)
+    if first.accepted or first.reason.startswith("moves"):
+        return first
+    # no fit near the estimate: when the uncertainty reaches beyond the starts (large
+    # drift), search its whole window exhaustively and match from the best place found
+    w_xy = lc.gate_sigma * math.sqrt(max(np.linalg.eigvalsh(S[:2, :2])[1], 0.0))
+    w_th = lc.gate_sigma * math.sqrt(max(S[2, 2], 0.0))
+    span_xy, span_th = offs.max() * lc.start_step[0], offs.max() * lc.start_step[1]
+    if (w_xy <= span_xy + lc.start_step[0] and w_th <= span_th + lc.start_step[1]) or \
+            min(lc.wide_window) <= 0:
+        return first
+    wide = correlative_search(src, sub, guess, min(max(w_xy, span_xy), lc.wide_window[0]),
+                              min(max(w_th, span_th), lc.wide_window[1]))
+    second = _judge(a, b, guess, S, _best_icp(src, target, wide, np.zeros((1, 3)), cfg), lc,
+                    lc.wide_min_inliers, wide=True)
+    return second if second.accepted else first
+
+
+def _best_icp(src, target, guess, offsets, cfg: SlamConfig) -> Match | None:
     best = None
-    for o in starts[order]:
+    for o in offsets:
         m = icp(src, target, guess + o, cfg.icp)
         if m.ok and (best is None or (m.inliers, -m.rmse) > (best.inliers, -best.rmse)):
             best = m
+    return best
+
+
+def _judge(a, b, guess, S, best: Match | None, lc: LoopConfig,
+           min_inliers: float | None = None, wide: bool = False) -> Closure:
+    """Verify a match (fit, degeneracy) and gate its correction of the estimate on the
+    uncertainty: Mahalanobis distance under S + the match's covariance + the floor."""
     if best is None:
         return Closure(a, b, guess, np.eye(3), 0.0, np.inf, False, "no match")
-    jump = float(np.hypot(*(best.pose[:2] - guess[:2])))
-    reason = "accepted"
-    ok = True
-    if best.inliers < lc.min_inliers:
-        ok, reason = False, f"inliers {best.inliers:.2f} < {lc.min_inliers}"
+    d = best.pose - guess
+    d[2] = (d[2] + np.pi) % (2 * np.pi) - np.pi
+    jump = float(np.hypot(d[0], d[1]))
+    ev = np.linalg.eigvalsh(best.cov[:2, :2])
+    slide = float(np.sqrt(ev[1] / max(ev[0], 1e-18)))
+    reason, ok = "accepted", True
+    min_inliers = lc.min_inliers if min_inliers is None else min_inliers
+    if best.inliers < min_inliers:
+        ok, reason = False, f"inliers {best.inliers:.2f} < {min_inliers}"
     elif best.rmse > lc.max_rmse:
         ok, reason = False, f"rmse {best.rmse:.3f} > {lc.max_rmse}"
-    elif jump > lc.max_jump:
-        ok, reason = False, f"moves the keyframe {jump:.2f} m > {lc.max_jump}"
-    return Closure(a, b, best.pose, best.cov, best.inliers, best.rmse, ok, reason)
+    elif slide > lc.max_degeneracy:
+        ok, reason = False, f"degenerate: {slide:.0f}x less certain along one axis"
+    c = Closure(a, b, best.pose, best.cov, best.inliers, best.rmse, ok, reason, jump,
+                wide=wide)
+    if ok:
+        c.S, c.correction = S, d
+        _gate(c, lc)
+    elif wide:
+        c.reason += " (wide search)"
+    return c
+
+
+def _gate(c: Closure, lc: LoopConfig) -> None:
+    """Accept a fitting match when its correction of the estimate is within gate_sigma
+    (Mahalanobis) of c.S plus the match's covariance and the floor."""
+    d = c.correction
+    floor = np.diag(np.square(np.r_[lc.match_sigma[0], lc.match_sigma]))
+    c.sigma = float(np.sqrt(d @ np.linalg.solve(c.S + c.cov + floor, d)))
+    c.accepted = c.sigma <= lc.gate_sigma
+    c.reason = "accepted" if c.accepted else (
+        f"moves the keyframe {c.jump:.2f} m {math.degrees(d[2]):.1f} deg, "
+        f"{c.sigma:.1f} sigma > {lc.gate_sigma} of its uncertainty")
+    if c.wide:
+        c.reason += " (wide search)"
+
+
+def correlative_search(src: F64, sub: F64, guess: F64, w_xy: float, w_th: float,
+                       resolution: float = 0.1, levels: int = 3,
+                       max_points: int = 150) -> F64:
+    """The pose (x, y, θ) within ±w_xy, ±w_th of ``guess`` that maximises the mean score of
+    ``src``'s points on a smoothed hit grid of ``sub``: exhaustive, by branch and bound on
+    precomputed max-grids (Cartographer's fast correlative scan matcher, two levels; the
+    coarse level's block maxima bound every offset in the block, so the result is the same
+    as trying every offset)."""
+    from scipy import ndimage
+
+    if len(src) > max_points:
+        src = src[np.linspace(0, len(src) - 1, max_points).astype(int)]
+    res, s = resolution, 2 ** levels
+    lo = sub.min(axis=0) - w_xy - 2.0
+    W, H = (np.ceil((sub.max(axis=0) + w_xy + 2.0 - lo) / res).astype(int) + 1)
+    occ = np.zeros((H, W), bool)
+    c = np.floor((sub - lo) / res).astype(int)
+    occ[c[:, 1], c[:, 0]] = True
+    dist = ndimage.distance_transform_edt(~occ) * res
+    g0 = np.zeros((H + s, W + s), np.float32)
+    g0[:H, :W] = np.exp(-0.5 * (dist / res) ** 2)
+    g = g0.copy()
+    step = 1
+    while step < s:                       # g(i, j) = max of g0 over [i, i+s) × [j, j+s)
+        g[:-step] = np.maximum(g[:-step], g[step:])
+        g[:, :-step] = np.maximum(g[:, :-step], g[:, step:])
+        step *= 2
+    # θ steps of about a cell at the scan's typical range (ICP refines what is left)
+    reach = max(float(np.percentile(np.hypot(src[:, 0], src[:, 1]), 80)), 1.0)
+    dth = min(0.02, max(0.005, res / reach))
+    thetas = guess[2] + np.arange(-w_th, w_th + 1e-12, dth)
+    n_off = int(math.ceil(w_xy / res))
+    Wp = W + s                                        # row length of the padded grids
+    coarse = np.arange(-n_off, n_off + 1, s)
+    ox, oy = [o.ravel() for o in np.meshgrid(coarse, coarse)]
+    off_c = oy * Wp + ox
+    # the scan's cells at every θ; points whose window would leave the grid lie more than
+    # 2 m from the submap at every offset (score 0) and are dropped
+    cth, sth = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    qx = guess[0] + cth * src[:, 0] - sth * src[:, 1]
+    qy = guess[1] + sth * src[:, 0] + cth * src[:, 1]
+    cx = np.floor((qx - lo[0]) / res).astype(np.int64)
+    cy = np.floor((qy - lo[1]) / res).astype(np.int64)
+    valid = (cx >= n_off) & (cx < W - n_off) & (cy >= n_off) & (cy < H - n_off)
+    base = np.where(valid, cy * Wp + cx, n_off * Wp + n_off)   # a zero-score stand-in
+    n = len(src)
+    gf, g0f = g.ravel(), g0.ravel()
+    bounds = (gf[base[:, :, None] + off_c[None, None]] * valid[:, :, None]).sum(axis=1) / n
+    fine = np.arange(s)
+    fx, fy = [f.ravel() for f in np.meshgrid(fine, fine)]
+    order = np.argsort(-bounds, axis=None)
+    flat_b = bounds.ravel()[order]
+    best, best_pose = -1.0, np.array(guess, float)
+    batch = 16
+    for i0 in range(0, order.size, batch):
+        if flat_b[i0] <= best:
+            break                          # no block left can beat the best offset
+        t, k = np.unravel_index(order[i0:i0 + batch], bounds.shape)
+        dx = ox[k][:, None] + fx[None]     # (batch, s²) children of each block
+        dy = oy[k][:, None] + fy[None]
+        inside = (np.abs(dx) <= n_off) & (np.abs(dy) <= n_off)
+        sc = (g0f[base[t][:, :, None] + (dy * Wp + dx)[:, None, :]]
+              * valid[t][:, :, None]).sum(axis=1) / n
+        sc[~inside] = -1.0
+        j = np.unravel_index(int(np.argmax(sc)), sc.shape)
+        if sc[j] > best:
+            best = float(sc[j])
+            best_pose = np.array([guess[0] + dx[j] * res, guess[1] + dy[j] * res,
+                                  thetas[t[j[0]]]])
+    return best_pose
 
 
 # -- occupancy grid -------------------------------------------------------------------------

@@ -155,3 +155,43 @@ def test_robust_kernel_resists_a_false_loop():
         return np.abs(se2_between(p[:-1], p[1:]) - [1.0, 0.0, 0.0]).max()
     assert odo_dev(plain) > 0.1 and np.abs(plain - truth).max() > 1.0
     assert odo_dev(robust) < 0.005
+
+
+def test_relative_covariance_of_a_chain_matches_monte_carlo():
+    """The marginal covariance of b⁻¹·a from the normal equations equals the spread of the
+    relative pose when each edge's measurement is drawn from its noise (a chain: the
+    posterior is the composition), and the block-wise inverse does not depend on the
+    block size (a loop edge added)."""
+    from loctool.pipeline.posegraph import (PoseGraph, relative_covariances, se2_between,
+                                            se2_compose)
+
+    rng = np.random.default_rng(3)
+    K = 12
+    z = np.column_stack([np.full(K - 1, 1.0), rng.normal(0, 0.2, K - 1),
+                         rng.normal(0, 0.3, K - 1)])
+    sig = np.array([0.05, 0.02, 0.03])
+    info = np.broadcast_to(np.diag(1 / sig ** 2), (K - 1, 3, 3)).copy()
+    poses = np.zeros((K, 3))
+    for k in range(1, K):
+        poses[k] = se2_compose(poses[k - 1], z[k - 1])
+    g = PoseGraph(2, np.arange(K), poses=poses, i=np.arange(K - 1), j=np.arange(1, K),
+                  z=z, info=info)
+    a, b = np.array([9, 11, 5]), np.array([2, 0, 4])
+    S = relative_covariances(g, a, b)
+    n = 20000
+    for k in range(len(a)):
+        rel = np.zeros((n, 3))
+        for e in range(b[k], a[k]):
+            rel = se2_compose(rel, se2_compose(np.broadcast_to(z[e], (n, 3)),
+                                               se2_exp(rng.normal(0, sig, (n, 3)))))
+        nominal = se2_between(poses[b[k]], poses[a[k]])
+        xi = se2_log(se2_between(np.broadcast_to(nominal, (n, 3)), rel))
+        emp = np.cov(xi.T)
+        assert np.allclose(S[k], emp, rtol=0.08, atol=0.03 * np.abs(emp).max())
+    # a loop edge lowers the uncertainty; the result is the same for any block size
+    g.i, g.j = np.r_[g.i, 1], np.r_[g.j, 10]
+    g.z = np.vstack([g.z, se2_between(poses[1], poses[10])])
+    g.info = np.concatenate([g.info, np.diag(1 / sig ** 2)[None]])
+    S2 = relative_covariances(g, a, b)
+    assert np.trace(S2[0]) < 0.5 * np.trace(S[0])
+    assert np.allclose(S2, relative_covariances(g, a, b, chunk_columns=3), atol=1e-12)

@@ -4,6 +4,7 @@ map files other tools read, the classic CARMEN logs."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -35,6 +36,73 @@ def test_icp_recovers_a_known_offset():
     assert m.ok and m.inliers > 0.95
     assert np.allclose(m.pose, true, atol=[0.01, 0.01, 0.003])
     assert np.allclose(transform(m.pose, src[::3]), room[::3], atol=0.03)
+
+
+def _room_scan(true, noise=0.005, seed=0):
+    """An L-shaped room with a pillar, and its points seen from pose ``true``."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, 300)
+    segs = [((0, 0), (8, 0)), ((8, 0), (8, 3)), ((8, 3), (3, 3)), ((3, 3), (3, 6)),
+            ((3, 6), (0, 6)), ((0, 6), (0, 0)), ((5, 1), (5.6, 1)), ((5.6, 1), (5.6, 1.5))]
+    room = np.vstack([np.outer(1 - t, p0) + np.outer(t, p1) for p0, p1 in segs])
+    c, s = np.cos(true[2]), np.sin(true[2])
+    d = room - true[:2]
+    src = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+    return room, src[::3] + rng.normal(0, noise, (len(src[::3]), 2))
+
+
+def test_correlative_search_is_exhaustive():
+    """Branch and bound returns the same best offset as scoring every offset of the
+    window (the coarse blocks' maxima bound every offset in them), and recovers a pose
+    2 m and 0.3 rad from the guess."""
+    from scipy import ndimage
+
+    from loctool.pipeline.slam2d import correlative_search
+
+    true = np.array([2.3, 1.1, 0.3])
+    room, src = _room_scan(true)
+    guess = true + np.array([-1.6, 1.3, -0.25])
+    p = correlative_search(src, room, guess, 2.5, 0.4)
+    assert np.hypot(*(p[:2] - true[:2])) < 0.15 and abs(p[2] - true[2]) < 0.01   # cells 0.1
+    # brute force on the same score grid, at p's θ
+    res = 0.1
+    lo = room.min(axis=0) - 2.5 - 2.0
+    W, H = np.ceil((room.max(axis=0) + 4.5 - lo) / res).astype(int) + 1
+    occ = np.zeros((H, W), bool)
+    c = np.floor((room - lo) / res).astype(int)
+    occ[c[:, 1], c[:, 0]] = True
+    g0 = np.exp(-0.5 * (ndimage.distance_transform_edt(~occ)) ** 2)
+    sub = src[np.linspace(0, len(src) - 1, 150).astype(int)]
+    q = transform(np.array([guess[0], guess[1], p[2]]), sub)
+    ci = np.floor((q - lo) / res).astype(int)
+    n = int(np.ceil(2.5 / res))
+    scores = {(dx, dy): g0[ci[:, 1] + dy, ci[:, 0] + dx].sum()
+              for dx in range(-n, n + 1) for dy in range(-n, n + 1)}
+    bx, by = max(scores, key=scores.get)
+    assert np.allclose(p[:2], guess[:2] + res * np.array([bx, by]), atol=1e-9)
+
+
+@pytest.mark.parametrize("uncertain", [True, False])
+def test_loop_gate_follows_the_uncertainty(uncertain):
+    """A keyframe whose estimate is 1.9 m and 0.2 rad off, beyond the multi-start grid:
+    with an uncertainty that covers the error the wide search finds the true relative
+    pose and the closure is accepted; with a small one the correction is refused."""
+    from loctool.pipeline.slam2d import SlamConfig, _verify
+
+    true = np.array([2.3, 1.1, 0.3])
+    room, src = _room_scan(true)
+    b_pts = _room_scan(np.zeros(3), seed=1)[1]
+    pose = np.array([[0.0, 0.0, 0.0], true + [1.5, -1.2, 0.2]])
+    S = np.diag([1.0, 1.0, 0.04]) if uncertain else np.diag([0.01, 0.01, 0.001])
+    cfg = SlamConfig()
+    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, submap=0))  # b alone
+    c = _verify(1, 0, pose, [b_pts, src], np.array([0, 1]), cfg, S)
+    if uncertain:
+        assert c.accepted, c.reason
+        assert "wide search" in c.reason
+        assert np.hypot(*(c.rel[:2] - true[:2])) < 0.03 and abs(c.rel[2] - true[2]) < 0.005
+    else:
+        assert not c.accepted
 
 
 def _metrics(out):
@@ -105,6 +173,7 @@ def test_no_false_loop_between_identical_corridors(loctool, tmp_path, parallel_s
     assert bad == 0 and accepted >= 3
     m = _metrics(out)
     assert m["ate_rmse_m"] < 0.05
+    assert m["uncertainty_scale"] == 1.0     # a good front end: the model is not widened
     if trap:
         with open(out / "loop_closures.csv") as fh:
             reasons = [r["reason"] for r in csv.DictReader(fh)]
@@ -118,7 +187,9 @@ def test_mit_csail_map_has_single_walls(loctool, tmp_path, shared_data):
     assert r.code == 0, r
     m = _metrics(out)
     # end points on the walls (the mean carries people and glass), walls one or two cells
-    assert m["endpoint_to_wall_median_m"] < 0.02 and m["endpoint_to_wall_mean_m"] < 0.08
+    assert m["endpoint_to_wall_median_m"] < 0.02 and m["endpoint_to_wall_mean_m"] < 0.05
+    # its front end drifts far more than the model says: the closures calibrate that
+    assert m["uncertainty_scale"] > 2
     assert m["wall_thickness_m"] < 0.15
     assert m["occupied_near_endpoint_share"] > 0.9
     assert m["closures_accepted"] >= 10
