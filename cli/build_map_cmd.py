@@ -38,25 +38,38 @@ def _poses(ds, poses: str, log_path: Path):
 @click.option("--type", "map_type", type=click.Choice(["grid", "lines"]), default="grid",
               show_default=True, help="grid: 2D laser SLAM (scan matching, loop closure, "
               "pose graph) to an occupancy grid; lines: a line-feature map from given poses.")
+@click.option("--lidar", type=click.Choice(["auto", "2d", "3d"]), default="auto",
+              show_default=True, help="grid maps: 2d from LaserScans, 3d from PointCloud2 "
+              "(kiss-icp); auto: 3d when the log has point clouds and no laser scans.")
 @click.option("--poses", default="ground_truth", show_default=True,
               help="Robot poses in the map frame: a TUM file, or the log's ground_truth or "
                    "odometry stream.")
 @stage_options
-def build_map(log_path: Path, map_type: str, poses: str, configs, overrides, out, seed,
-              force) -> None:
+def build_map(log_path: Path, map_type: str, lidar: str, poses: str, configs, overrides,
+              out, seed, force) -> None:
     """Build a map from LOG.
 
     grid (default): offline SLAM; OUT gets map.pgm + map.yaml (ROS map_server), map.png,
-    trajectory.tum (every scan), graph.g2o, loop_closures.csv, build_map.png, metrics.json.
-    The map frame is the first scan's pose. lines: a line map from given --poses."""
+    trajectory.tum (every scan), graph.g2o, loop_closures.csv, build_map.png, metrics.json;
+    with --lidar 3d also map.ply and trajectory_kitti.txt. The map frame is the first
+    base_link pose. lines: a line map from given --poses."""
     cfg = resolve_config(BuildMapStage, configs, overrides)
     inputs = [log_path] + ([Path(poses)] if Path(poses).is_file() else [])
     if map_type == "grid":
+        from .build_map_lidar import build_lidar_map
         from .build_map_slam import build_grid_map
 
         with run_folder(out, "build-map", cfg, inputs=[log_path], seed=seed,
                         force=force) as rf:
-            build_grid_map(rf, log_path, cfg)
+            ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
+            if lidar == "auto":
+                lidar = "3d" if ds.get("pointcloud") is not None and \
+                    ds.get("scan") is None else "2d"
+                log.info("--lidar auto: %s", lidar)
+            if lidar == "3d":
+                build_lidar_map(rf, ds, log_path, cfg)
+            else:
+                build_grid_map(rf, log_path, cfg, ds)
         return
     with run_folder(out, "build-map", cfg, inputs=inputs, seed=seed, force=force) as rf:
         ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))

@@ -21,13 +21,14 @@ from loctool.pipeline.slam2d import (map_quality, occupancy_grid, run_slam, scan
 from .common import echo, log, progress
 
 
-def build_grid_map(rf, log_path, cfg) -> None:
+def build_grid_map(rf, log_path, cfg, ds=None) -> None:
     from .localize_cmd import _scans_in_odometry, _truth_fn
     from .odometry_cmd import planar_mount
 
     sc = cfg.slam
     t0 = time.perf_counter()
-    ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
+    if ds is None:
+        ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
     scans, idx, stamps, inc = _scans_in_odometry(ds, cfg, log_path)
     deltas, _ = relative_motion(inc, stamps)
     mnt = planar_mount(ds, cfg.robot, scans)

@@ -40,3 +40,17 @@ def write_kitti_bin(path: Path, points: np.ndarray) -> None:
     if p.shape[1] == 3:
         p = np.column_stack([p, np.zeros(len(p), np.float32)])
     p.astype(np.float32).tofile(path)
+
+
+def write_ply(path: Path, points: np.ndarray, voxel: float = 0.0) -> int:
+    """(N, 3) points as a binary PLY through open3d (Open3D, CloudCompare, Foxglove and
+    PCL read it), thinned to one per voxel first when voxel > 0; returns the count."""
+    import open3d as o3d  # lazily
+
+    pc = o3d.geometry.PointCloud()
+    pc.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
+    if voxel > 0:
+        pc = pc.voxel_down_sample(voxel)
+    if not o3d.io.write_point_cloud(str(path), pc, write_ascii=False):
+        raise FormatError(f"{path}: open3d could not write the point cloud")
+    return len(pc.points)

@@ -61,3 +61,9 @@ def write_tum(path: Path, stamps_ns: np.ndarray, positions: np.ndarray,
         for s, p, q in zip(np.asarray(stamps_ns, np.int64), pos, quat):
             fh.write(f"{format_stamp(int(s))} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} "
                      f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+
+
+def write_kitti(path: Path, poses: np.ndarray) -> None:
+    """KITTI odometry format: the first three rows of each 4 × 4 pose, 12 numbers a line."""
+    P = np.asarray(poses, np.float64).reshape(-1, 4, 4)[:, :3, :].reshape(-1, 12)
+    np.savetxt(path, P, fmt="%.9e")

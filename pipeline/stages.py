@@ -11,6 +11,7 @@ from .ingest import IngestConfig
 from .linemap import LineMapConfig
 from .markov import GridMarkovConfig
 from .mcl import MclConfig
+from .lidar3d import Lidar3dConfig
 from .lines import LinesConfig
 from .odometry import OdometryConfig
 from .posegraph import OptimizeConfig
@@ -74,6 +75,7 @@ class BuildMapStage:
     lines: LinesConfig = section(LinesConfig, "line extraction")
     linemap: LineMapConfig = section(LineMapConfig, "line-map fusion and credibility")
     slam: SlamConfig = section(SlamConfig, "2D laser SLAM (--type grid)")
+    lidar3d: Lidar3dConfig = section(Lidar3dConfig, "3D LiDAR SLAM (--lidar 3d)")
 
 
 @dataclass(frozen=True)
@@ -134,4 +136,5 @@ SECTIONS: dict[str, type] = {
     "optimize": OptimizeConfig,
     "slam": SlamConfig,
     "register": RegisterConfig,
+    "lidar3d": Lidar3dConfig,
 }
