@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: demo test bench sysdeps venv samples clean
+.PHONY: demo test bench bench-peers sysdeps venv samples clean
 
 # open3d needs the system library libusb-1.0 (Debian package libusb-1.0-0).
 sysdeps:
@@ -34,12 +34,21 @@ demo: venv
 test: venv
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests
 
-bench: venv
-	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+# Peers that pin versions loctool does not get their own environment (benchmarks only).
+PEER_VENV := .venv-kiss-slam
+$(PEER_VENV)/.installed:
+	@test -x $(PEER_VENV)/bin/python || $(PYTHON) -m venv $(PEER_VENV)
+	$(PEER_VENV)/bin/python -m pip install -q kiss-slam==0.0.2 pillow
+	@touch $@
+
+bench-peers: $(PEER_VENV)/.installed
+
+bench: venv bench-peers
+	@for b in benchmarks/[!_]*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 # Regenerates the bundled sample logs (committed; see samples/README.md).
 samples: venv
 	@bash samples/regenerate.sh $(BIN)/loctool
 
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) build *.egg-info
+	rm -rf $(VENV) $(PEER_VENV) $(DEMO_OUT) build *.egg-info

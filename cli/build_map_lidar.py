@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from loctool.formats.clouds import write_ply
+from loctool.formats.dataset import cloud_frames
 from loctool.formats.graphio import write_graph
 from loctool.formats.gridmap import save_map_png, write_grid_map
 from loctool.formats.plots import plot_slam
@@ -23,7 +24,7 @@ from loctool.pipeline.streams import TfBuffer, interpolate_poses
 from .common import echo, log, progress
 
 
-def _mount(ds, cfg, frame: str) -> np.ndarray:
+def lidar_mount(ds, cfg, frame: str) -> np.ndarray:
     """T_base_lidar from /tf_static, else identity (logged)."""
     T = np.eye(4)
     tf = TfBuffer(ds.streams.get("tf"), ds.frames)
@@ -38,6 +39,20 @@ def _mount(ds, cfg, frame: str) -> np.ndarray:
     return T
 
 
+def truth_base_poses(ds, stamps: np.ndarray) -> np.ndarray | None:
+    """The ground truth at the stamps as 4 × 4 base_link poses from its first (the map
+    frame), or None without ground truth."""
+    gt = ds.get("ground_truth")
+    if gt is None or len(gt) < 2:
+        return None
+    a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
+                          np.array(gt["orientation"]), stamps, 10**9)
+    T = np.tile(np.eye(4), (len(stamps), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(a.orientation).as_matrix()
+    T[:, :3, 3] = a.position
+    return np.linalg.inv(T[0]) @ T
+
+
 def build_lidar_map(rf, ds, log_path, cfg) -> None:
     lc = cfg.lidar3d
     t0 = time.perf_counter()
@@ -45,23 +60,14 @@ def build_lidar_map(rf, ds, log_path, cfg) -> None:
     if pc is None or len(pc) < 2:
         raise DataError(f"{log_path}: --lidar 3d needs a sensor_msgs/PointCloud2 topic with "
                         "at least two clouds (set ingest.topics.pointcloud)")
-    frames, times = [], []
-    tname = None
-    for i in range(len(pc)):
-        p = np.asarray(pc.ragged("points", i))
-        if tname is None:
-            tname = next((n for n in ("t", "time", "timestamp") if n in p.dtype.names), "")
-        xyz = np.column_stack([p["x"], p["y"], p["z"]]).astype(np.float64)
-        ok = np.all(np.isfinite(xyz), axis=1)
-        frames.append(xyz[ok])
-        times.append(np.asarray(p[tname], np.float64)[ok] if tname else None)
+    frames, times, tname = cloud_frames(pc)
     stamps = np.array(pc.stamps, np.int64)
-    M = _mount(ds, cfg, pc.frame_id)
+    M = lidar_mount(ds, cfg, pc.frame_id)
     t_load = time.perf_counter() - t0
     log.info("%d clouds from %s (per-point time: %s); kiss-icp", len(frames), log_path,
              tname or "none")
     with progress(len(frames), "lidar odometry") as bar:
-        res = run_slam3d(frames, times if tname else None, lc, bar)
+        res = run_slam3d(frames, times, lc, bar)
     t1 = time.perf_counter()
     # base_link in the map frame (the first base_link pose)
     base = transform_poses(M, res.poses)
@@ -107,14 +113,8 @@ def build_lidar_map(rf, ds, log_path, cfg) -> None:
          "map": {"resolution": grid.resolution, "width": grid.shape[1],
                  "height": grid.shape[0]}}
     truth_xy = None
-    gt = ds.get("ground_truth")
-    if gt is not None and len(gt) >= 2:
-        a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
-                              np.array(gt["orientation"]), stamps, 10**9)
-        T = np.tile(np.eye(4), (len(stamps), 1, 1))
-        T[:, :3, :3] = Rotation.from_quat(a.orientation).as_matrix()
-        T[:, :3, 3] = a.position
-        ref = np.linalg.inv(T[0]) @ T                  # base_link, from its first pose
+    ref = truth_base_poses(ds, stamps)
+    if ref is not None:
         m.update(slam3d_truth_metrics(res, base, transform_poses(M, res.odometry.poses), ref))
         truth_xy = ref[:, :2, 3]
     rf.metrics.update(m)

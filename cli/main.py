@@ -45,14 +45,15 @@ def cli(debug: bool, verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import (build_map_cmd, calibrate_cmd, config_cmd, lines_cmd, localize_cmd, logs_cmd,
-                   odometry_cmd, optimize_cmd, register_cmd, simulate_cmd)
+    from . import (build_map_cmd, calibrate_cmd, config_cmd, evaluate_cmd, lines_cmd,
+                   localize_cmd, logs_cmd, odometry_cmd, optimize_cmd, register_cmd,
+                   simulate_cmd)
 
     cli.add_command(config_cmd.config)
     cli.add_command(calibrate_cmd.calibrate)
     for cmd in (logs_cmd.info, logs_cmd.ingest, simulate_cmd.simulate, odometry_cmd.odometry,
                 lines_cmd.lines, build_map_cmd.build_map, localize_cmd.localize,
-                optimize_cmd.optimize, register_cmd.register):
+                optimize_cmd.optimize, register_cmd.register, evaluate_cmd.evaluate):
         cli.add_command(cmd)
 
 

@@ -25,12 +25,12 @@ lidar3d:
     sectors: 60  # ... and sectors
     descriptor_range: 30.0  # ... out to this range [m]
     max_descriptor_distance: 0.25  # a place-descriptor candidate needs a distance below this (0..1)
-    submap: 3  # the candidate's submap: keyframes on each side
+    submap: 5  # the candidate's submap: keyframes on each side
     min_fitness: 0.8  # GICP fitness (share of points paired at the last level) at least
     max_rmse: 0.3  # GICP inlier RMSE at most (point to point: a sparse LiDAR's rings make it a few decimetres even when right) [m]
-    voxels: [1.0, 0.5, 0.25]  # GICP levels' voxel sizes [m]
-    max_correspondence: [3.0, 1.5, 0.6]  # ... and pairing distances [m]
-    sigma: [0.05, 0.01]  # loop edge std (translation, rotation) [m, rad]
+    voxels: [0.5, 0.25, 0.1]  # GICP levels' voxel sizes [m]
+    max_correspondence: [1.5, 0.6, 0.3]  # ... and pairing distances [m]
+    sigma: [0.02, 0.005]  # loop edge std (translation, rotation) [m, rad]
   backend:  # the SE(3) pose graph
     max_iterations: 100  # Levenberg–Marquardt iterations at most
     lambda_initial: 1.0e-05  # initial damping (GTSAM's default)

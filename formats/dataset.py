@@ -691,3 +691,21 @@ def read_string_topic(path: Path, topic: str, opts: ReadOptions | None = None
                 raise DataError(f"{path}: {topic} carries {msgtype}, not std_msgs/String")
             out.append((int(log_ns), str(r.deserialize(key, msgtype, data).data)))
     return out
+
+
+def cloud_frames(stream) -> tuple[list[np.ndarray], list[np.ndarray] | None, str]:
+    """A pointcloud stream's clouds as (N, 3) float64 arrays with their finite points,
+    the per-point times when the clouds have a t, time or timestamp field (else None),
+    and that field's name ('' without one)."""
+    frames, times = [], []
+    tname = None
+    for i in range(len(stream)):
+        p = np.asarray(stream.ragged("points", i))
+        if tname is None:
+            tname = next((n for n in ("t", "time", "timestamp") if n in p.dtype.names), "")
+        xyz = np.column_stack([p["x"], p["y"], p["z"]]).astype(np.float64)
+        ok = np.all(np.isfinite(xyz), axis=1)
+        frames.append(xyz[ok])
+        if tname:
+            times.append(np.asarray(p[tname], np.float64)[ok])
+    return frames, (times if tname else None), tname or ""

@@ -242,3 +242,25 @@ def plot_slam(path: Path, grid, traj_xy: np.ndarray, closures: np.ndarray,
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_evaluation(path: Path, est_xyz: np.ndarray, ref_xyz: np.ndarray, t: np.ndarray,
+                    err: np.ndarray, title: str) -> None:
+    """The aligned estimate coloured by its APE over the reference (top view), and the
+    error over time."""
+    plt = _plt()
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 5), dpi=100)
+    ax.plot(ref_xyz[:, 0], ref_xyz[:, 1], "--", color="0.5", lw=0.8, label="reference")
+    sc = ax.scatter(est_xyz[:, 0], est_xyz[:, 1], c=err, s=3, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="APE [m]")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="best", fontsize=7)
+    bx.plot(t - t[0], err, lw=0.8)
+    bx.set_xlabel("time [s]")
+    bx.set_ylabel("APE [m]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -67,3 +67,67 @@ def write_kitti(path: Path, poses: np.ndarray) -> None:
     """KITTI odometry format: the first three rows of each 4 × 4 pose, 12 numbers a line."""
     P = np.asarray(poses, np.float64).reshape(-1, 4, 4)[:, :3, :].reshape(-1, 12)
     np.savetxt(path, P, fmt="%.9e")
+
+
+def _poses(pos: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.tile(np.eye(4), (len(pos), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
+    T[:, :3, 3] = pos
+    return T
+
+
+def _numbers(path: Path, what: str) -> np.ndarray:
+    try:
+        rows = [line.replace(",", " ").split() for line in Path(path).read_text().splitlines()
+                if line.strip() and not line.lstrip().startswith("#")]
+    except OSError as err:
+        raise FormatError(f"cannot read {what} {path}: {err.strerror}") from err
+    if not rows:
+        raise FormatError(f"{path} holds no rows")
+    widths = {len(r) for r in rows}
+    if len(widths) != 1:
+        raise FormatError(f"{path}: rows of different lengths {sorted(widths)}")
+    try:
+        return np.array(rows, float)
+    except ValueError as err:
+        raise FormatError(f"{path}: not a number ({err})") from err
+
+
+def read_trajectory(path: Path, fmt: str = "auto", times: Path | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, str]:
+    """(stamps in seconds (N,), poses (N, 4, 4), the format) of a TUM, KITTI (stamps from a
+    times file, one per line, else the pose index) or EuRoC CSV (ns stamps, w x y z) file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"trajectory {path} does not exist")
+    if fmt == "auto":
+        if path.suffix.lower() == ".csv":
+            fmt = "euroc"
+        else:
+            fmt = {8: "tum", 12: "kitti"}.get(_numbers(path, "trajectory").shape[1], "")
+            if not fmt:
+                raise FormatError(f"{path}: neither TUM (8 columns) nor KITTI (12); give "
+                                  "the format (--est-format / --ref-format)")
+    if fmt == "tum":
+        st, pos, quat = read_tum(path)
+        return st / 1e9, _poses(pos, quat), fmt
+    if fmt == "euroc":
+        a = _numbers(path, "EuRoC trajectory")
+        if a.shape[1] < 8:
+            raise FormatError(f"{path}: an EuRoC CSV needs timestamp, p x y z, q w x y z")
+        return a[:, 0] / 1e9, _poses(a[:, 1:4], a[:, [5, 6, 7, 4]]), fmt
+    if fmt == "kitti":
+        a = _numbers(path, "KITTI trajectory")
+        if a.shape[1] != 12:
+            raise FormatError(f"{path}: KITTI poses have 12 numbers a row, found {a.shape[1]}")
+        T = np.tile(np.eye(4), (len(a), 1, 1))
+        T[:, :3, :] = a.reshape(-1, 3, 4)
+        st = np.arange(len(a), dtype=float)
+        if times is not None:
+            st = _numbers(Path(times), "times file")[:, 0]
+            if len(st) != len(a):
+                raise FormatError(f"{times}: {len(st)} stamps for the {len(a)} poses of {path}")
+        return st, T, fmt
+    raise FormatError(f"unknown trajectory format {fmt!r} (tum, kitti, euroc)")

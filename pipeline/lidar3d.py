@@ -56,17 +56,17 @@ class Loop3dConfig:
     descriptor_range: float = param(30.0, "... out to this range", unit="m", min=1.0)
     max_descriptor_distance: float = param(0.25, "a place-descriptor candidate needs "
                                            "a distance below this (0..1)", min=0.0, max=1.0)
-    submap: int = param(3, "the candidate's submap: keyframes on each side", min=0)
+    submap: int = param(5, "the candidate's submap: keyframes on each side", min=0)
     min_fitness: float = param(0.8, "GICP fitness (share of points paired at the last "
                                "level) at least", min=0.0, max=1.0)
     max_rmse: float = param(0.3, "GICP inlier RMSE at most (point to point: a sparse "
                             "LiDAR's rings make it a few decimetres even when right)",
                             unit="m", min=0.0, min_exclusive=True)
-    voxels: tuple[float, ...] = param((1.0, 0.5, 0.25), "GICP levels' voxel sizes",
+    voxels: tuple[float, ...] = param((0.5, 0.25, 0.1), "GICP levels' voxel sizes",
                                       unit="m")
-    max_correspondence: tuple[float, ...] = param((3.0, 1.5, 0.6), "... and pairing "
+    max_correspondence: tuple[float, ...] = param((1.5, 0.6, 0.3), "... and pairing "
                                                   "distances", unit="m")
-    sigma: tuple[float, float] = param((0.05, 0.01), "loop edge std (translation, "
+    sigma: tuple[float, float] = param((0.02, 0.005), "loop edge std (translation, "
                                        "rotation)", unit="m, rad")
 
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from .beacons import BeaconConfig
 from .calibration import CalibrateConfig
 from .ekf import EkfConfig
+from .evaluate import EvaluateConfig
 from .ingest import IngestConfig
 from .linemap import LineMapConfig
 from .markov import GridMarkovConfig
@@ -100,6 +101,13 @@ class OptimizeStage:
 
 
 @dataclass(frozen=True)
+class EvaluateStage:
+    """`loctool evaluate`."""
+
+    evaluate: EvaluateConfig = section(EvaluateConfig, "trajectory evaluation")
+
+
+@dataclass(frozen=True)
 class RegisterStage:
     """`loctool register`."""
 
@@ -117,6 +125,7 @@ STAGES: dict[str, type] = {
     "localize": LocalizeStage,
     "optimize": OptimizeStage,
     "register": RegisterStage,
+    "evaluate": EvaluateStage,
 }
 
 #: top-level section name -> its class (a file given to `config validate` without --stage)
@@ -137,4 +146,5 @@ SECTIONS: dict[str, type] = {
     "slam": SlamConfig,
     "register": RegisterConfig,
     "lidar3d": Lidar3dConfig,
+    "evaluate": EvaluateConfig,
 }

@@ -1,0 +1,84 @@
+"""`loctool evaluate EST --ref REF -o OUT`: APE and RPE against a reference, as evo computes
+them."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import click
+import numpy as np
+
+from loctool.formats.plots import plot_evaluation
+from loctool.formats.trajectory import read_trajectory
+from loctool.pipeline.evaluate import align, ape, associate, rpe, statistics
+from loctool.pipeline.stages import EvaluateStage
+
+from .common import echo, log, resolve_config, run_folder, stage_options
+
+FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
+
+
+@click.command()
+@click.argument("est_path", metavar="EST", type=click.Path(path_type=Path))
+@click.option("--ref", "ref_path", required=True, type=click.Path(path_type=Path),
+              help="The reference trajectory (ground truth).")
+@click.option("--est-format", default="auto", type=FORMATS, show_default=True)
+@click.option("--ref-format", default="auto", type=FORMATS, show_default=True)
+@click.option("--est-times", type=click.Path(path_type=Path), default=None,
+              help="KITTI: the estimate's stamps, one per line.")
+@click.option("--ref-times", type=click.Path(path_type=Path), default=None,
+              help="KITTI: the reference's stamps, one per line.")
+@click.option("--align", "align_mode", type=click.Choice(["none", "se3", "sim3", "origin"]),
+              default=None, help="Shorthand for --set evaluate.align=...")
+@click.option("--max-diff", type=float, default=None, help="Shorthand for evaluate.max_diff.")
+@click.option("--offset", type=float, default=None, help="Shorthand for evaluate.offset.")
+@click.option("--delta", type=int, default=None, help="Shorthand for evaluate.rpe_delta.")
+@stage_options
+def evaluate(est_path: Path, ref_path: Path, est_format, ref_format, est_times, ref_times,
+             align_mode, max_diff, offset, delta, configs, overrides, out, seed,
+             force) -> None:
+    """APE and RPE of EST against --ref (TUM, KITTI with optional times files, EuRoC CSV):
+    evo's association, alignment and statistics. OUT gets metrics.json, errors.csv (per
+    associated pose) and evaluate.png."""
+    extra = tuple(f"evaluate.{k}={v}" for k, v in (
+        ("align", align_mode), ("max_diff", max_diff), ("offset", offset),
+        ("rpe_delta", delta)) if v is not None)
+    cfg = resolve_config(EvaluateStage, configs, overrides + extra).evaluate
+    inputs = [est_path, ref_path] + [p for p in (est_times, ref_times) if p]
+    with run_folder(out, "evaluate", cfg, inputs=inputs, seed=seed, force=force) as rf:
+        est_st, est, est_fmt = read_trajectory(est_path, est_format, est_times)
+        ref_st, ref, ref_fmt = read_trajectory(ref_path, ref_format, ref_times)
+        pair = associate(est_st, est, ref_st, ref, cfg.max_diff, cfg.offset)
+        n_short = min(len(est), len(ref))
+        if len(pair.est) < 0.5 * n_short:
+            log.warning("only %d of %d poses associated within %s s", len(pair.est), n_short,
+                        cfg.max_diff)
+        aligned, scale = align(pair.est, pair.ref, cfg.align, cfg.align_n)
+        t_err, r_err = ape(aligned, pair.ref)
+        rt, rr, ri = rpe(aligned, pair.ref, cfg.rpe_delta, cfg.rpe_all_pairs)
+        with open(rf.path("errors.csv"), "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["stamp_s", "ape_translation_m", "ape_rotation_deg",
+                        "rpe_translation_m", "rpe_rotation_deg"])
+            rpe_t = np.full(len(t_err), np.nan)
+            rpe_r = np.full(len(t_err), np.nan)
+            rpe_t[ri], rpe_r[ri] = rt, np.degrees(rr)
+            for k in range(len(t_err)):
+                w.writerow([f"{pair.stamps[k]:.9f}", f"{t_err[k]:.9g}",
+                            f"{np.degrees(r_err[k]):.9g}", f"{rpe_t[k]:.9g}",
+                            f"{rpe_r[k]:.9g}"])
+        m = {"estimate": {"path": str(est_path), "format": est_fmt, "poses": len(est)},
+             "reference": {"path": str(ref_path), "format": ref_fmt, "poses": len(ref)},
+             "associated": int(len(pair.est)), "align": cfg.align, "scale": scale,
+             "ape_translation_m": statistics(t_err),
+             "ape_rotation_deg": statistics(np.degrees(r_err)),
+             "rpe_delta_frames": cfg.rpe_delta,
+             "rpe_translation_m": statistics(rt),
+             "rpe_rotation_deg": statistics(np.degrees(rr))}
+        m["ate_rmse_m"] = m["ape_translation_m"]["rmse"]
+        rf.metrics.update(m)
+        plot_evaluation(rf.path("evaluate.png"), aligned[:, :3, 3], pair.ref[:, :3, 3],
+                        pair.stamps, t_err, f"{est_path.name} vs {ref_path.name}")
+    echo(f"{len(pair.est)} poses associated; APE RMSE {m['ate_rmse_m']:.6g} m, RPE RMSE "
+         f"{m['rpe_translation_m']['rmse']:.6g} m / {cfg.rpe_delta} frames; {out}")

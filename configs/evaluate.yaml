@@ -1,0 +1,9 @@
+# `loctool evaluate`: association, alignment, APE and RPE as evo computes them.
+# Units in brackets. `loctool config show STAGE` prints the same with every section.
+evaluate:
+  max_diff: 0.01  # stamps further apart than this are not associated [s]
+  offset: 0.0  # added to the estimate's stamps before associating [s]
+  align: none  # none, se3 / sim3 (Umeyama on positions, sim3 with scale), or origin (the first poses made equal)
+  align_n: -1  # align on the first n poses only (-1: all)
+  rpe_delta: 1  # RPE between poses this many frames apart
+  rpe_all_pairs: false  # RPE from every pose, not every delta-th

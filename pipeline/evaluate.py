@@ -1,0 +1,172 @@
+"""Trajectory evaluation: time association, alignment, APE and RPE, computed as evo
+computes them (association of the shorter trajectory's stamps into the longer's, Umeyama
+on positions, statistics rmse/mean/median/std/min/max/sse), so the figures can be
+compared with evo's number for number.
+
+Poses are 4 × 4 arrays (N, 4, 4); stamps are float seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import DataError
+from .metrics import umeyama
+from .schema import param
+
+F64 = NDArray[np.float64]
+AlignMode = Literal["none", "se3", "sim3", "origin"]
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """`loctool evaluate`."""
+
+    max_diff: float = param(0.01, "stamps further apart than this are not associated",
+                            unit="s", min=0.0)
+    offset: float = param(0.0, "added to the estimate's stamps before associating", unit="s")
+    align: AlignMode = param("none", "none, se3 / sim3 (Umeyama on positions, sim3 with "
+                             "scale), or origin (the first poses made equal)")
+    align_n: int = param(-1, "align on the first n poses only (-1: all)")
+    rpe_delta: int = param(1, "RPE between poses this many frames apart", min=1)
+    rpe_all_pairs: bool = param(False, "RPE from every pose, not every delta-th")
+
+
+def associate_nearest(short: F64, long: F64, max_diff: float
+                      ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """For each stamp of ``short`` the nearest of ``long`` within ``max_diff`` (a stamp of
+    ``long`` may serve several): evo's `matching_time_indices`, vectorised."""
+    s, L = np.asarray(short, float), np.asarray(long, float)
+    if s.size == 0 or L.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    inside = (s >= L[0] - max_diff) & (s <= L[-1] + max_diff)
+    j = np.minimum(np.searchsorted(L, s, side="right"), L.size - 1)
+    ub = L[j] - s
+    lb = np.where(j > 0, s - L[np.maximum(j - 1, 0)], np.inf)
+    pick_ub = (ub <= max_diff) & (ub < lb)
+    pick_lb = ~pick_ub & (lb <= max_diff) & (lb <= ub)
+    ok = inside & (pick_ub | pick_lb)
+    best = np.where(pick_ub, j, j - 1)
+    return np.nonzero(ok)[0].astype(np.int64), best[ok].astype(np.int64)
+
+
+def association_hint(est: F64, ref: F64, max_diff: float) -> str:
+    """Why few stamps matched: ranges that do not overlap, a clock offset, or units."""
+    if est.size == 0 or ref.size == 0:
+        return "one of the trajectories is empty"
+    e0, e1, r0, r1 = est[0], est[-1], ref[0], ref[-1]
+    de = np.median(np.diff(est)) if est.size > 1 else 0.0
+    dr = np.median(np.diff(ref)) if ref.size > 1 else 0.0
+    scale = max(de, 1e-12) / max(dr, 1e-12)          # the spacing of the stamps
+    for name, f in (("ms", 1e3), ("µs", 1e6), ("ns", 1e9)):
+        if 0.5 * f < scale < 2 * f:
+            return f"the estimate's stamps look {f:g} times the reference's: stamps in {name}?"
+        if 0.5 * f < 1 / scale < 2 * f:
+            return f"the reference's stamps look {f:g} times the estimate's: stamps in {name}?"
+    if e1 < r0 or r1 < e0:
+        return (f"the time ranges do not overlap (estimate {e0:.3f}..{e1:.3f} s, reference "
+                f"{r0:.3f}..{r1:.3f} s): a clock offset of about {r0 - e0:.3f} s? "
+                "(--offset)")
+    return (f"the stamps are {de:.4f} s and {dr:.4f} s apart, max difference {max_diff} s: "
+            "raise --max-diff, or look for an offset between the clocks (--offset)")
+
+
+@dataclass
+class Pair:
+    """Associated poses: est[k] and ref[k] at stamps[k] (the reference's)."""
+
+    stamps: F64
+    est: F64
+    ref: F64
+
+
+def associate(est_stamps: F64, est: F64, ref_stamps: F64, ref: F64, max_diff: float = 0.01,
+              offset: float = 0.0, min_share: float = 0.5) -> Pair:
+    """evo's association (offset added to the estimate's stamps). Raises DataError naming
+    the likely cause when nothing matches; warns through the returned pair's size."""
+    e_st = np.asarray(est_stamps, float) + offset
+    r_st = np.asarray(ref_stamps, float)
+    if len(e_st) <= len(r_st):          # evo: the shorter one's stamps, ties the estimate's
+        i_e, i_r = associate_nearest(e_st, r_st, max_diff)
+    else:
+        i_r, i_e = associate_nearest(r_st, e_st, max_diff)
+    if i_e.size < 3:
+        raise DataError(f"only {i_e.size} stamps matched within {max_diff} s: "
+                        + association_hint(e_st, r_st, max_diff))
+    return Pair(r_st[i_r], est[i_e], ref[i_r])
+
+
+def align(est: F64, ref: F64, mode: AlignMode, n: int = -1) -> tuple[F64, float]:
+    """The estimate aligned onto the reference (evo's `align` / `align_origin`): Umeyama
+    on positions (the first n poses when n > 0), Sim(3) with scale; or the first pose's
+    frame. Returns the aligned poses and the scale."""
+    if mode == "none":
+        return est.copy(), 1.0
+    if mode == "origin":
+        T = ref[0] @ se3_inv(est[0])
+        return T @ est, 1.0
+    k = len(est) if n <= 0 else min(n, len(est))
+    a = umeyama(est[:k, :3, 3], ref[:k, :3, 3], with_scale=(mode == "sim3"))
+    out = est.copy()
+    out[:, :3, :3] = a.rotation @ est[:, :3, :3]
+    out[:, :3, 3] = a.apply(est[:, :3, 3])
+    return out, float(a.scale)
+
+
+def statistics(e: F64) -> dict[str, float]:
+    """evo's statistics of an error vector."""
+    e = np.asarray(e, float)
+    return {"rmse": float(np.sqrt(np.mean(e ** 2))), "mean": float(np.mean(e)),
+            "median": float(np.median(e)), "std": float(np.std(e)), "min": float(np.min(e)),
+            "max": float(np.max(e)), "sse": float(np.sum(e ** 2))}
+
+
+def rotation_angle(R: F64) -> F64:
+    """The angle (rad) of each rotation matrix, through scipy's rotation vector (as evo:
+    the nearest rotation of a matrix that files have rounded)."""
+    from scipy.spatial.transform import Rotation
+
+    return np.linalg.norm(Rotation.from_matrix(R).as_rotvec(), axis=-1)
+
+
+def se3_inv(T: F64) -> F64:
+    """Inverse of rigid transforms by the transpose of their rotation (as evo)."""
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def ape(est: F64, ref: F64) -> tuple[F64, F64]:
+    """Per pose: translation error (m) and rotation error (rad) of ref⁻¹ · est."""
+    E = se3_inv(ref) @ est
+    return np.linalg.norm(E[:, :3, 3], axis=1), rotation_angle(E[:, :3, :3])
+
+
+def rpe_pairs(n: int, delta: int, all_pairs: bool = False) -> tuple[NDArray, NDArray]:
+    """evo's frame pairs: (i, i + delta) for every i, or consecutive ids 0, Δ, 2Δ, …"""
+    if all_pairs:
+        i = np.arange(0, n - delta)
+        return i, i + delta
+    ids = np.arange(0, n, delta)
+    return ids[:-1], ids[1:]
+
+
+def rpe(est: F64, ref: F64, delta: int = 1, all_pairs: bool = False
+        ) -> tuple[F64, F64, NDArray]:
+    """Per pair: translation (m) and rotation (rad) of (ref_i⁻¹ ref_j)⁻¹ (est_i⁻¹ est_j)."""
+    if delta < 1:
+        raise DataError("RPE delta must be at least one frame")
+    i, j = rpe_pairs(len(est), delta, all_pairs)
+    if i.size == 0:
+        raise DataError(f"RPE with a delta of {delta} frames needs more than {delta} "
+                        f"associated poses (there are {len(est)})")
+    inv = se3_inv
+    E = inv(inv(ref[i]) @ ref[j]) @ (inv(est[i]) @ est[j])
+    return np.linalg.norm(E[:, :3, 3], axis=1), rotation_angle(E[:, :3, :3]), i
