@@ -10,8 +10,9 @@ import click
 import numpy as np
 
 from loctool.formats.plots import plot_evaluation
-from loctool.formats.trajectory import read_trajectory
-from loctool.pipeline.evaluate import align, ape, associate, rpe, statistics
+from loctool.formats.trajectory import read_relations, read_trajectory
+from loctool.pipeline.errors import UsageError
+from loctool.pipeline.evaluate import align, ape, associate, relations_metric, rpe, statistics
 from loctool.pipeline.stages import EvaluateStage
 
 from .common import echo, log, resolve_config, run_folder, stage_options
@@ -21,8 +22,10 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
 
 @click.command()
 @click.argument("est_path", metavar="EST", type=click.Path(path_type=Path))
-@click.option("--ref", "ref_path", required=True, type=click.Path(path_type=Path),
+@click.option("--ref", "ref_path", type=click.Path(path_type=Path), default=None,
               help="The reference trajectory (ground truth).")
+@click.option("--relations", "relations_path", type=click.Path(path_type=Path), default=None,
+              help="A relations file (t1 t2 x y z roll pitch yaw): Kümmerle's metric.")
 @click.option("--est-format", default="auto", type=FORMATS, show_default=True)
 @click.option("--ref-format", default="auto", type=FORMATS, show_default=True)
 @click.option("--est-times", type=click.Path(path_type=Path), default=None,
@@ -35,19 +38,37 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
 @click.option("--offset", type=float, default=None, help="Shorthand for evaluate.offset.")
 @click.option("--delta", type=int, default=None, help="Shorthand for evaluate.rpe_delta.")
 @stage_options
-def evaluate(est_path: Path, ref_path: Path, est_format, ref_format, est_times, ref_times,
-             align_mode, max_diff, offset, delta, configs, overrides, out, seed,
-             force) -> None:
+def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None, est_format,
+             ref_format, est_times, ref_times, align_mode, max_diff, offset, delta, configs,
+             overrides, out, seed, force) -> None:
     """APE and RPE of EST against --ref (TUM, KITTI with optional times files, EuRoC CSV):
-    evo's association, alignment and statistics. OUT gets metrics.json, errors.csv (per
-    associated pose) and evaluate.png."""
+    evo's association, alignment and statistics; and/or the relations metric of EST against
+    --relations. OUT gets metrics.json, errors.csv (per associated pose) and evaluate.png."""
+    if ref_path is None and relations_path is None:
+        raise UsageError("evaluate needs --ref REF, --relations FILE, or both")
     extra = tuple(f"evaluate.{k}={v}" for k, v in (
         ("align", align_mode), ("max_diff", max_diff), ("offset", offset),
         ("rpe_delta", delta)) if v is not None)
     cfg = resolve_config(EvaluateStage, configs, overrides + extra).evaluate
-    inputs = [est_path, ref_path] + [p for p in (est_times, ref_times) if p]
+    inputs = [p for p in (est_path, ref_path, relations_path, est_times, ref_times) if p]
     with run_folder(out, "evaluate", cfg, inputs=inputs, seed=seed, force=force) as rf:
         est_st, est, est_fmt = read_trajectory(est_path, est_format, est_times)
+        line = ""
+        if relations_path is not None:
+            rel = relations_metric(est_st, est, read_relations(relations_path),
+                                   cfg.relations_order)
+            rf.metrics["relations"] = rel
+            line = (f"relations: {rel['translation_m']['mean']:.5f} +/- "
+                    f"{rel['translation_m']['std']:.5f} m, {rel['rotation_deg']['mean']:.5f} "
+                    f"+/- {rel['rotation_deg']['std']:.5f} deg ({rel['relations']}); ")
+            if rel["stamps_outside_trajectory"]:
+                log.warning("%d relation stamps lie outside %s's time range (the nearest "
+                            "end pose is used)", rel["stamps_outside_trajectory"], est_path)
+        if ref_path is None:
+            rf.metrics.update({"estimate": {"path": str(est_path), "format": est_fmt,
+                                            "poses": len(est)}})
+            echo(line + str(out))
+            return
         ref_st, ref, ref_fmt = read_trajectory(ref_path, ref_format, ref_times)
         pair = associate(est_st, est, ref_st, ref, cfg.max_diff, cfg.offset)
         n_short = min(len(est), len(ref))
@@ -80,5 +101,5 @@ def evaluate(est_path: Path, ref_path: Path, est_format, ref_format, est_times, 
         rf.metrics.update(m)
         plot_evaluation(rf.path("evaluate.png"), aligned[:, :3, 3], pair.ref[:, :3, 3],
                         pair.stamps, t_err, f"{est_path.name} vs {ref_path.name}")
-    echo(f"{len(pair.est)} poses associated; APE RMSE {m['ate_rmse_m']:.6g} m, RPE RMSE "
+    echo(line + f"{len(pair.est)} poses associated; APE RMSE {m['ate_rmse_m']:.6g} m, RPE RMSE "
          f"{m['rpe_translation_m']['rmse']:.6g} m / {cfg.rpe_delta} frames; {out}")

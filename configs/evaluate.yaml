@@ -7,3 +7,4 @@ evaluate:
   align_n: -1  # align on the first n poses only (-1: all)
   rpe_delta: 1  # RPE between poses this many frames apart
   rpe_all_pairs: false  # RPE from every pose, not every delta-th
+  relations_order: expected_first  # relations metric error: expected⁻¹·(p₁⁻¹·p₂), or (p₁⁻¹·p₂)·expected⁻¹ as Cartographer's current source composes it

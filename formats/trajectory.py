@@ -131,3 +131,13 @@ def read_trajectory(path: Path, fmt: str = "auto", times: Path | None = None
                 raise FormatError(f"{times}: {len(st)} stamps for the {len(a)} poses of {path}")
         return st, T, fmt
     raise FormatError(f"unknown trajectory format {fmt!r} (tum, kitti, euroc)")
+
+
+def read_relations(path: Path) -> np.ndarray:
+    """A relations file (Kümmerle et al.; Cartographer's text format): rows of
+    `t1 t2 x y z roll pitch yaw`, stamps in seconds, angles in radians."""
+    a = _numbers(Path(path), "relations file")
+    if a.shape[1] != 8:
+        raise FormatError(f"{path}: relations rows have 8 numbers (t1 t2 x y z roll pitch "
+                          f"yaw), found {a.shape[1]}")
+    return a

@@ -34,6 +34,9 @@ class EvaluateConfig:
     align_n: int = param(-1, "align on the first n poses only (-1: all)")
     rpe_delta: int = param(1, "RPE between poses this many frames apart", min=1)
     rpe_all_pairs: bool = param(False, "RPE from every pose, not every delta-th")
+    relations_order: Literal["expected_first", "expected_last"] = param(
+        "expected_first", "relations metric error: expected⁻¹·(p₁⁻¹·p₂), or "
+        "(p₁⁻¹·p₂)·expected⁻¹ as Cartographer's current source composes it")
 
 
 def associate_nearest(short: F64, long: F64, max_diff: float
@@ -170,3 +173,45 @@ def rpe(est: F64, ref: F64, delta: int = 1, all_pairs: bool = False
     inv = se3_inv
     E = inv(inv(ref[i]) @ ref[j]) @ (inv(est[i]) @ est[j])
     return np.linalg.norm(E[:, :3, 3], axis=1), rotation_angle(E[:, :3, :3]), i
+
+
+def interpolate_se3(stamps: F64, poses: F64, t: F64) -> F64:
+    """Poses at times t: positions linear, rotations slerped; clamped to the first and last
+    pose outside the trajectory (as Cartographer's relations lookup)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    st = np.asarray(stamps, float)
+    tc = np.clip(np.asarray(t, float), st[0], st[-1])
+    out = np.tile(np.eye(4), (len(tc), 1, 1))
+    for k in range(3):
+        out[:, k, 3] = np.interp(tc, st, poses[:, k, 3])
+    out[:, :3, :3] = Slerp(st, Rotation.from_matrix(poses[:, :3, :3]))(tc).as_matrix()
+    return out
+
+
+def relations_metric(stamps: F64, poses: F64, relations: F64,
+                     order: str = "expected_first") -> dict:
+    """Kümmerle et al.'s relations metric: for each relation (t1, t2, expected) the error
+    expected⁻¹ · (pose₁⁻¹ · pose₂) (order "expected_last": (pose₁⁻¹ · pose₂) · expected⁻¹,
+    the composition in Cartographer's current source; the angle is the same); mean ± std
+    (n − 1, as Cartographer prints them) of its translation norm and angle."""
+    from scipy.spatial.transform import Rotation
+
+    if len(relations) < 2:
+        raise DataError("the relations metric needs at least two relations")
+    p1 = interpolate_se3(stamps, poses, relations[:, 0])
+    p2 = interpolate_se3(stamps, poses, relations[:, 1])
+    E = np.tile(np.eye(4), (len(relations), 1, 1))
+    E[:, :3, 3] = relations[:, 2:5]
+    E[:, :3, :3] = Rotation.from_euler("ZYX", relations[:, [7, 6, 5]]).as_matrix()
+    rel = se3_inv(p1) @ p2
+    err = se3_inv(E) @ rel if order == "expected_first" else rel @ se3_inv(E)
+    t = np.linalg.norm(err[:, :3, 3], axis=1)
+    r = np.degrees(rotation_angle(err[:, :3, :3]))
+    outside = int(np.sum((relations[:, :2] < stamps[0]) | (relations[:, :2] > stamps[-1])))
+
+    def ms(v):
+        return {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1))}
+    return {"relations": int(len(relations)), "stamps_outside_trajectory": outside,
+            "order": order, "translation_m": ms(t), "translation_squared_m2": ms(t ** 2),
+            "rotation_deg": ms(r), "rotation_squared_deg2": ms(r ** 2)}

@@ -92,3 +92,52 @@ def test_few_matches_say_why(loctool, tmp_path):
     m = json.loads((tmp_path / "c" / "metrics.json").read_text())
     assert m["associated"] == 100 and m["ate_rmse_m"] < 1e-9
     assert not (tmp_path / "a").exists()
+
+
+@pytest.mark.parametrize("order", ["expected_first", "expected_last"])
+def test_relations_metric(loctool, tmp_path, order):
+    """Relations taken from the true trajectory with a known error added: the metric gives
+    that error back (0.1 m and 2°, every relation), mean ± std as Cartographer prints them;
+    relations of the truth itself give zero."""
+    from scipy.spatial.transform import Rotation
+
+    from loctool.formats.trajectory import read_trajectory
+    from loctool.pipeline.evaluate import interpolate_se3, se3_inv
+
+    t = np.arange(200) * 0.1
+    pos = np.column_stack([np.cos(t / 3) * 5, np.sin(t / 3) * 5, 0.01 * t])
+    q = Rotation.from_euler("z", (t / 3 + np.pi / 2)[:, None]).as_quat()
+    np.savetxt(tmp_path / "est.tum", np.column_stack([t, pos, q]))
+    st, P, _ = read_trajectory(tmp_path / "est.tum")
+    t1 = np.arange(0.05, 15, 0.7)
+    t2 = t1 + 2.3
+    A = se3_inv(interpolate_se3(st, P, t1)) @ interpolate_se3(st, P, t2)
+    D = np.eye(4)
+    D[:3, :3] = Rotation.from_euler("z", 2, degrees=True).as_matrix()
+    D[:3, 3] = [0.1, 0.0, 0.0]
+    for name, err in (("zero", np.eye(4)), ("known", D)):
+        # expected such that the metric's error is err
+        E = A @ se3_inv(err) if order == "expected_first" else se3_inv(err) @ A
+        rpy = Rotation.from_matrix(E[:, :3, :3]).as_euler("ZYX")[:, ::-1]
+        np.savetxt(tmp_path / f"{name}.rel", np.column_stack([t1, t2, E[:, :3, 3], rpy]))
+        out = tmp_path / f"out_{name}"
+        r = loctool("evaluate", tmp_path / "est.tum", "--relations", tmp_path / f"{name}.rel",
+                    "--set", f"evaluate.relations_order={order}", "-o", out)
+        assert r.code == 0, r
+        m = json.loads((out / "metrics.json").read_text())["relations"]
+        assert m["relations"] == len(t1)
+        want_t, want_r = (0.0, 0.0) if name == "zero" else (0.1, 2.0)
+        assert m["translation_m"]["mean"] == pytest.approx(want_t, abs=1e-9)
+        assert m["rotation_deg"]["mean"] == pytest.approx(want_r, abs=1e-7)
+        assert m["translation_m"]["std"] < 1e-9
+
+
+def test_relations_file_errors(loctool, tmp_path):
+    np.savetxt(tmp_path / "est.tum", np.column_stack([np.arange(5.0), np.zeros((5, 6)),
+                                                      np.ones(5)]))
+    (tmp_path / "bad.rel").write_text("0 1 0 0 0 0 0\n")
+    r = loctool("evaluate", tmp_path / "est.tum", "--relations", tmp_path / "bad.rel", "-o",
+                tmp_path / "o")
+    assert r.code == 1 and "8 numbers" in r.err
+    r = loctool("evaluate", tmp_path / "est.tum", "-o", tmp_path / "o")
+    assert r.code == 2 and "--relations" in r.err
