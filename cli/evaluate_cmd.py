@@ -12,7 +12,8 @@ import numpy as np
 from loctool.formats.plots import plot_evaluation
 from loctool.formats.trajectory import read_relations, read_trajectory
 from loctool.pipeline.errors import UsageError
-from loctool.pipeline.evaluate import align, ape, associate, relations_metric, rpe, statistics
+from loctool.pipeline.evaluate import (align, ape, associate, kitti_drift, relations_metric,
+                                       rpe, statistics)
 from loctool.pipeline.stages import EvaluateStage
 
 from .common import echo, log, resolve_config, run_folder, stage_options
@@ -98,6 +99,9 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
              "rpe_translation_m": statistics(rt),
              "rpe_rotation_deg": statistics(np.degrees(rr))}
         m["ate_rmse_m"] = m["ape_translation_m"]["rmse"]
+        drift = kitti_drift(aligned, pair.ref)
+        if drift is not None:
+            m["kitti_drift"] = drift
         rf.metrics.update(m)
         plot_evaluation(rf.path("evaluate.png"), aligned[:, :3, 3], pair.ref[:, :3, 3],
                         pair.stamps, t_err, f"{est_path.name} vs {ref_path.name}")

@@ -215,3 +215,38 @@ def relations_metric(stamps: F64, poses: F64, relations: F64,
     return {"relations": int(len(relations)), "stamps_outside_trajectory": outside,
             "order": order, "translation_m": ms(t), "translation_squared_m2": ms(t ** 2),
             "rotation_deg": ms(r), "rotation_squared_deg2": ms(r ** 2)}
+
+
+KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+
+
+def kitti_drift(est: F64, ref: F64, lengths=KITTI_LENGTHS, step: int = 10) -> dict | None:
+    """The KITTI odometry benchmark's drift (its devkit's evaluation): from every step-th
+    frame, over each segment length of the reference's path, the error of the relative
+    pose ((ref_i⁻¹ ref_j)⁻¹ (est_i⁻¹ est_j)) divided by the length; means of translation
+    (%) and rotation (deg/m) over all segments. None when the path is shorter than the
+    shortest length."""
+    d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1))]
+    t_err, r_err, per = [], [], {}
+    for L in lengths:
+        i = np.arange(0, len(ref), step)
+        j = np.searchsorted(d, d[i] + L, side="right")   # first frame beyond L (devkit)
+        ok = j < len(ref)
+        i, j = i[ok], j[ok]
+        if i.size == 0:
+            continue
+        E = se3_inv(se3_inv(ref[i]) @ ref[j]) @ (se3_inv(est[i]) @ est[j])
+        c = np.clip(0.5 * (np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0), -1.0, 1.0)
+        te = np.linalg.norm(E[:, :3, 3], axis=1) / L
+        re = np.arccos(c) / L
+        t_err.append(te)
+        r_err.append(re)
+        per[f"{L:g}"] = {"translation_pct": float(100 * te.mean()),
+                         "rotation_deg_per_m": float(np.degrees(re.mean())),
+                         "segments": int(i.size)}
+    if not t_err:
+        return None
+    te, re = np.concatenate(t_err), np.concatenate(r_err)
+    return {"translation_pct": float(100 * te.mean()),
+            "rotation_deg_per_m": float(np.degrees(re.mean())), "segments": int(te.size),
+            "per_length": per}

@@ -141,3 +141,29 @@ def test_relations_file_errors(loctool, tmp_path):
     assert r.code == 1 and "8 numbers" in r.err
     r = loctool("evaluate", tmp_path / "est.tum", "-o", tmp_path / "o")
     assert r.code == 2 and "--relations" in r.err
+
+
+def test_kitti_drift(loctool, tmp_path, shared_data):
+    """A 1 % scale error on a straight 1 km path is 1 % drift (the devkit ends a segment
+    at the first frame beyond its length and divides by the length: 1 m frames make
+    it 1 % · (L + 1) / L); ORB-SLAM2 on KITTI 00 gives its published 0.70 % and
+    0.25°/100 m."""
+    from loctool.pipeline.evaluate import kitti_drift
+
+    n = 1001
+    ref = np.tile(np.eye(4), (n, 1, 1))
+    ref[:, 0, 3] = np.arange(n) * 1.0
+    est = ref.copy()
+    est[:, 0, 3] *= 1.01
+    d = kitti_drift(est, ref)
+    for L, v in d["per_length"].items():
+        assert v["translation_pct"] == pytest.approx((float(L) + 1) / float(L), rel=1e-9)
+    assert d["rotation_deg_per_m"] == 0.0
+    assert kitti_drift(est[:50], ref[:50]) is None          # shorter than 100 m
+    t = shared_data / "trajectories"
+    r = loctool("evaluate", t / "KITTI_00_ORB.txt", "--ref", t / "KITTI_00_gt.txt", "-o",
+                tmp_path / "k")
+    assert r.code == 0, r
+    m = json.loads((tmp_path / "k" / "metrics.json").read_text())["kitti_drift"]
+    assert m["translation_pct"] == pytest.approx(0.70, abs=0.01)
+    assert 100 * m["rotation_deg_per_m"] == pytest.approx(0.25, abs=0.01)
