@@ -11,7 +11,7 @@ import numpy as np
 
 from loctool.formats.plots import plot_evaluation
 from loctool.formats.trajectory import read_relations, read_trajectory
-from loctool.pipeline.errors import UsageError
+from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.evaluate import (align, ape, associate, kitti_drift, relations_metric,
                                        rpe, statistics)
 from loctool.pipeline.stages import EvaluateStage
@@ -33,6 +33,13 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
               help="KITTI: the estimate's stamps, one per line.")
 @click.option("--ref-times", type=click.Path(path_type=Path), default=None,
               help="KITTI: the reference's stamps, one per line.")
+@click.option("--topic", default=None, help="EST is a log: the estimate from this topic "
+              "(PoseStamped, PoseWithCovarianceStamped, Odometry).")
+@click.option("--ref-topic", default=None, help="REF is a log: the reference from this topic.")
+@click.option("--tf", "est_tf", nargs=2, default=None, metavar="PARENT CHILD",
+              help="EST is a log: the estimate from tf, CHILD's pose in PARENT.")
+@click.option("--ref-tf", nargs=2, default=None, metavar="PARENT CHILD",
+              help="REF is a log: the reference from tf.")
 @click.option("--align", "align_mode", type=click.Choice(["none", "se3", "sim3", "origin"]),
               default=None, help="Shorthand for --set evaluate.align=...")
 @click.option("--max-diff", type=float, default=None, help="Shorthand for evaluate.max_diff.")
@@ -40,8 +47,8 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
 @click.option("--delta", type=int, default=None, help="Shorthand for evaluate.rpe_delta.")
 @stage_options
 def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None, est_format,
-             ref_format, est_times, ref_times, align_mode, max_diff, offset, delta, configs,
-             overrides, out, seed, force) -> None:
+             ref_format, est_times, ref_times, topic, ref_topic, est_tf, ref_tf, align_mode,
+             max_diff, offset, delta, configs, overrides, out, seed, force) -> None:
     """APE and RPE of EST against --ref (TUM, KITTI with optional times files, EuRoC CSV):
     evo's association, alignment and statistics; and/or the relations metric of EST against
     --relations. OUT gets metrics.json, errors.csv (per associated pose) and evaluate.png."""
@@ -53,7 +60,7 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
     cfg = resolve_config(EvaluateStage, configs, overrides + extra).evaluate
     inputs = [p for p in (est_path, ref_path, relations_path, est_times, ref_times) if p]
     with run_folder(out, "evaluate", cfg, inputs=inputs, seed=seed, force=force) as rf:
-        est_st, est, est_fmt = read_trajectory(est_path, est_format, est_times)
+        est_st, est, est_fmt = _source(est_path, est_format, est_times, topic, est_tf)
         line = ""
         if relations_path is not None:
             rel = relations_metric(est_st, est, read_relations(relations_path),
@@ -70,7 +77,7 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
                                             "poses": len(est)}})
             echo(line + str(out))
             return
-        ref_st, ref, ref_fmt = read_trajectory(ref_path, ref_format, ref_times)
+        ref_st, ref, ref_fmt = _source(ref_path, ref_format, ref_times, ref_topic, ref_tf)
         pair = associate(est_st, est, ref_st, ref, cfg.max_diff, cfg.offset)
         n_short = min(len(est), len(ref))
         if len(pair.est) < 0.5 * n_short:
@@ -107,3 +114,39 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
                         pair.stamps, t_err, f"{est_path.name} vs {ref_path.name}")
     echo(line + f"{len(pair.est)} poses associated; APE RMSE {m['ate_rmse_m']:.6g} m, RPE RMSE "
          f"{m['rpe_translation_m']['rmse']:.6g} m / {cfg.rpe_delta} frames; {out}")
+
+
+def _source(path: Path, fmt: str, times, topic: str | None, tf) -> tuple:
+    """A trajectory file, or a log's topic or tf edge: (stamps s, poses 4 × 4, origin)."""
+    if topic is None and not tf:
+        return read_trajectory(path, fmt, times)
+    from scipy.spatial.transform import Rotation
+
+    from loctool.formats import load_dataset
+    from loctool.pipeline.streams import TfBuffer
+
+    ds = load_dataset(path)
+    if topic is not None:
+        s = ds.streams.get(topic)
+        if s is None or "position" not in s.columns:
+            have = [t for t, x in ds.streams.items() if "position" in x.columns]
+            raise DataError(f"{path}: no pose topic {topic}; pose topics: "
+                            f"{', '.join(have) or 'none'}")
+        stamps = np.asarray(s.stamps, np.int64)
+        pos, quat = np.asarray(s["position"]), np.asarray(s["orientation"])
+        origin = f"topic {topic} ({s.msgtype})"
+    else:
+        buf = TfBuffer(ds.streams.get("tf"), ds.frames)
+        tfs = ds.streams.get("tf")
+        if tfs is None:
+            raise DataError(f"{path}: no tf messages; use --topic")
+        stamps = np.unique(np.asarray(tfs.stamps, np.int64))
+        pos, quat, ok = buf.lookup(tf[0], tf[1], stamps)
+        stamps, pos, quat = stamps[ok], pos[ok], quat[ok]
+        if stamps.size == 0:
+            raise DataError(f"{path}: tf {tf[0]} -> {tf[1]} has no pose at any tf stamp")
+        origin = f"tf {tf[0]} -> {tf[1]}"
+    T = np.tile(np.eye(4), (len(stamps), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(quat).as_matrix()
+    T[:, :3, 3] = pos
+    return stamps / 1e9, T, origin

@@ -167,3 +167,26 @@ def test_kitti_drift(loctool, tmp_path, shared_data):
     m = json.loads((tmp_path / "k" / "metrics.json").read_text())["kitti_drift"]
     assert m["translation_pct"] == pytest.approx(0.70, abs=0.01)
     assert 100 * m["rotation_deg_per_m"] == pytest.approx(0.25, abs=0.01)
+
+
+def test_trajectories_from_a_log(loctool, tmp_path):
+    """Topics and tf of a simulated log: ground truth against itself is zero; the
+    odometry topic and tf odom -> base_link are the same trajectory."""
+    from pathlib import Path
+
+    log = Path(__file__).resolve().parents[1] / "samples/office/run_000/log.mcap"
+    r = loctool("evaluate", log, "--topic", "/ground_truth", "--ref", log, "--ref-topic",
+                "/ground_truth", "-o", tmp_path / "a")
+    assert r.code == 0, r
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["ate_rmse_m"] < 1e-9
+    r = loctool("evaluate", log, "--topic", "/odom", "--ref", log, "--ref-topic",
+                "/ground_truth", "--align", "se3", "-o", tmp_path / "b")
+    assert r.code == 0, r
+    odo = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert odo["ate_rmse_m"] > 0.05
+    r = loctool("evaluate", log, "--tf", "odom", "base_link", "--ref", log, "--ref-topic",
+                "/odom", "-o", tmp_path / "c")
+    assert r.code == 0, r
+    assert json.loads((tmp_path / "c" / "metrics.json").read_text())["ate_rmse_m"] < 1e-6
+    r = loctool("evaluate", log, "--topic", "/nope", "--ref", log, "-o", tmp_path / "d")
+    assert r.code == 1 and "/ground_truth" in r.err
