@@ -45,7 +45,7 @@ def cli(debug: bool, verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import (build_map_cmd, calibrate_cmd, config_cmd, evaluate_cmd, lines_cmd,
+    from . import (batch_cmd, build_map_cmd, calibrate_cmd, config_cmd, evaluate_cmd, lines_cmd,
                    localize_cmd, logs_cmd, odometry_cmd, optimize_cmd, register_cmd,
                    simulate_cmd)
 
@@ -53,7 +53,8 @@ def _register() -> None:
     cli.add_command(calibrate_cmd.calibrate)
     for cmd in (logs_cmd.info, logs_cmd.ingest, simulate_cmd.simulate, odometry_cmd.odometry,
                 lines_cmd.lines, build_map_cmd.build_map, localize_cmd.localize,
-                optimize_cmd.optimize, register_cmd.register, evaluate_cmd.evaluate):
+                optimize_cmd.optimize, register_cmd.register, evaluate_cmd.evaluate,
+                batch_cmd.batch):
         cli.add_command(cmd)
 
 
