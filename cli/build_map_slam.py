@@ -14,7 +14,8 @@ from loctool.formats.plots import plot_slam
 from loctool.formats.trajectory import write_tum
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.odometry import relative_motion
-from loctool.pipeline.posegraph import se2_between
+from loctool.pipeline.errors import DataError
+from loctool.pipeline.posegraph import se2_between, se2_compose
 from loctool.pipeline.slam2d import (map_quality, occupancy_grid, run_slam, scan_points,
                                     slam_truth_metrics)
 
@@ -47,17 +48,25 @@ def build_grid_map(rf, log_path, cfg, ds=None) -> None:
     with progress(len(pts), "front end") as bar:
         res = run_slam(deltas, pts, sc, bar)
     t1 = time.perf_counter()
-    kp = res.poses[res.keyframes]
+    truth = _truth_fn(ds)(stamps)
+    anchor = np.zeros(3)
+    if sc.anchor == "ground_truth":
+        if truth is None:
+            raise DataError(f"{log_path}: slam.anchor is ground_truth but the log has no "
+                            "ground-truth stream; use slam.anchor=first_scan")
+        anchor = truth[0]                   # the map frame becomes the truth's
+    poses_out, kf_out = se2_compose(anchor, res.poses), se2_compose(anchor, res.kf_poses)
+    kp = poses_out[res.keyframes]
     kpts = [pts[k] for k in res.keyframes]
     grid, _ = occupancy_grid(kp, kpts, sc, sensor_xy=(mnt[0], mnt[1]))
     t_map = time.perf_counter() - t1
     write_grid_map(rf.path("map.yaml"), grid, "map.pgm")
     save_map_png(rf.path("map.png"), grid)
     write_tum(rf.path("trajectory.tum"), stamps,
-              np.column_stack([res.poses[:, :2], np.zeros(len(stamps))]),
-              yaw_to_quat(res.poses[:, 2]))
+              np.column_stack([poses_out[:, :2], np.zeros(len(stamps))]),
+              yaw_to_quat(poses_out[:, 2]))
     g = res.graph
-    g.poses = res.kf_poses
+    g.poses = kf_out
     write_graph(rf.path("graph.g2o"), g)
     with open(rf.path("loop_closures.csv"), "w", newline="") as fh:
         w = csv.writer(fh)
@@ -78,16 +87,16 @@ def build_grid_map(rf, log_path, cfg, ds=None) -> None:
          "map": {"resolution": grid.resolution, "width": grid.shape[1],
                  "height": grid.shape[0]}}
     m.update(map_quality(grid, kp, kpts))
-    truth = _truth_fn(ds)(stamps)
     truth_xy = None
     if truth is not None:
-        # the map frame is the first pose's: compare in the truth's frame from its start
+        # the SLAM frame is the first pose's: compare in the truth's frame from its start
         m.update(slam_truth_metrics(res, deltas, truth))
-        truth_xy = se2_between(truth[0], truth)[:, :2]
+        truth_xy = se2_compose(anchor, se2_between(truth[0], truth))[:, :2]
+    m["map_frame"] = sc.anchor
     rf.metrics.update(m)
-    plot_slam(rf.path("build_map.png"), grid, res.poses[:, :2],
-              np.array([[res.kf_poses[c.a, 0], res.kf_poses[c.a, 1], res.kf_poses[c.b, 0],
-                         res.kf_poses[c.b, 1]] for c in acc]).reshape(-1, 4), truth_xy,
+    plot_slam(rf.path("build_map.png"), grid, poses_out[:, :2],
+              np.array([[kf_out[c.a, 0], kf_out[c.a, 1], kf_out[c.b, 0],
+                         kf_out[c.b, 1]] for c in acc]).reshape(-1, 4), truth_xy,
               f"{log_path.name}: {len(res.keyframes)} keyframes, {len(acc)} closures")
     line = (f"map {grid.shape[1]}x{grid.shape[0]} at {grid.resolution} m from "
             f"{len(res.keyframes)} keyframes, {len(acc)} loop closures")

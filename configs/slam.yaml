@@ -1,6 +1,7 @@
 # `loctool build-map` (--type grid): offline 2D laser SLAM.
 # Units in brackets. `loctool config show STAGE` prints the same with every section.
 slam:
+  anchor: first_scan  # the map frame: the first scan's pose, or the log's ground-truth frame (the first pose placed where the truth has it; needs ground truth)
   keyframe_distance: 0.3  # a new keyframe after this much travel [m]
   keyframe_angle: 0.25  # ... or this much rotation [rad]
   submap_keyframes: 10  # the front end matches against this many previous keyframes
@@ -29,6 +30,7 @@ slam:
     drift: [0.01, 0.003, 0.01]  # the front end's drift, added to each scan match's own covariance for the uncertainty: position per √m, heading per √m, heading per √rad [m/√m, rad/√m, rad/√rad]
     match_sigma: [0.05, 0.1]  # scan matches are trusted to this at best (position, heading): added to the loop closures' covariance in the uncertainty and to the gate [m, rad]
     front_scale: 1.0  # the front end's scan-match covariances are overconfident: scaled by this squared for the uncertainty (keeps their shape: a corridor drifts along, not across)
+    calibration_jump: 1.5  # the closures that correct their estimate by less than this calibrate the uncertainty each round: it is scaled until their median Mahalanobis distance is the χ² median (real front ends drift more than any fixed model says) [m]
     every: 3  # search from every n-th keyframe
     max_candidates: 3  # nearest candidates matched per keyframe
     starts: 3  # initial offsets per axis for the multi-start match (1: the estimate only)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -105,6 +106,9 @@ class LoopConfig:
 class SlamConfig:
     """`loctool build-map` (2D laser SLAM)."""
 
+    anchor: Literal["first_scan", "ground_truth"] = param(
+        "first_scan", "the map frame: the first scan's pose, or the log's ground-truth frame "
+        "(the first pose placed where the truth has it; needs ground truth)")
     keyframe_distance: float = param(0.3, "a new keyframe after this much travel",
                                      unit="m", min=0.0)
     keyframe_angle: float = param(0.25, "... or this much rotation", unit="rad", min=0.0)

@@ -205,3 +205,25 @@ def test_chain_equals_composing_one_step_at_a_time():
     for k in range(1, 300):
         step[k] = compose2(step[k - 1], d[k])
     assert np.allclose(chain2(d), step, atol=1e-12)
+
+
+def test_map_frame_anchored_to_the_ground_truth(loctool, tmp_path):
+    """slam.anchor=ground_truth: the trajectory and map are in the truth's frame, so the
+    trajectory compares with the truth without alignment."""
+    from loctool.formats import load_dataset
+    from loctool.pipeline.streams import interpolate_poses
+
+    log = REPO / "samples/office/run_000/log.mcap"
+    out = tmp_path / "m"
+    r = loctool("build-map", log, "-o", out, "--set", "slam.anchor=ground_truth")
+    assert r.code == 0, r
+    m = _metrics(out)
+    assert m["map_frame"] == "ground_truth"
+    st, pos, _ = read_tum(out / "trajectory.tum")
+    gt = load_dataset(log).get("ground_truth")
+    a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
+                          np.array(gt["orientation"]), st, 10**9)
+    err = np.hypot(*(pos[a.valid, :2] - a.position[a.valid, :2]).T)
+    assert np.sqrt(np.mean(err ** 2)) == pytest.approx(m["ate_rmse_m"], abs=0.005)
+    g = read_grid_map(out / "map.yaml")
+    assert g.origin[0] < pos[:, 0].min() and g.origin[1] < pos[:, 1].min()
