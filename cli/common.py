@@ -21,6 +21,7 @@ class State:
 
     debug = False
     quiet = False
+    mcap = False                       # --mcap: the run folder also gets result.mcap
     argv: list[str] = []
 
 
@@ -38,6 +39,9 @@ def stage_options(func: Callable[..., Any]) -> Callable[..., Any]:
                      help="Seed of every random choice of the run."),
         click.option("--force", is_flag=True,
                      help="Replace an existing non-empty output folder."),
+        click.option("--mcap", is_flag=True, expose_value=False, is_eager=True,
+                     callback=lambda ctx, p, v: setattr(State, "mcap", bool(v)),
+                     help="Also write result.mcap (tf, path, map, markers) for Foxglove."),
     ]
     for opt in reversed(options):
         func = opt(func)
@@ -67,7 +71,7 @@ def run_folder(out: Path, stage: str, config: Any, inputs: Any = (), seed: int |
                force: bool = False) -> RunFolder:
     """The stage's atomic output folder, recording the command line as typed."""
     return RunFolder(out, stage, config, inputs=inputs, seed=seed, force=force,
-                     argv=list(State.argv) or list(sys.argv))
+                     argv=list(State.argv) or list(sys.argv), mcap=State.mcap)
 
 
 def echo(text: str) -> None:

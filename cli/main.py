@@ -64,6 +64,7 @@ _register()
 def run(argv: Sequence[str] | None = None) -> int:
     """Run the CLI and return its exit code (0 ok, 1 data/run error, 2 usage/config)."""
     State.debug = False
+    State.mcap = False
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args
     State.argv = ["loctool", *args]

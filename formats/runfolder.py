@@ -89,6 +89,7 @@ class RunFolder:
     seed: int | None = None
     force: bool = False
     argv: list[str] = field(default_factory=lambda: list(sys.argv))
+    mcap: bool = False                 # also write result.mcap from the artefacts
     metrics: dict[str, Any] = field(default_factory=dict)
     tmp: Path = field(init=False)
     _t0: float = field(init=False, default=0.0)
@@ -135,6 +136,10 @@ class RunFolder:
             raise
 
     def _finish(self) -> None:
+        if self.mcap:
+            from .resultmcap import write_result_mcap
+
+            self.metrics["result_mcap"] = write_result_mcap(self.tmp, self.tmp / "result.mcap")
         wall = time.perf_counter() - self._t0
         metrics = {"schema_version": SCHEMA_VERSION, "stage": self.stage, **self.metrics,
                    "wall_time_s": round(wall, 6)}
