@@ -12,8 +12,8 @@ import numpy as np
 from loctool.formats.plots import plot_evaluation
 from loctool.formats.trajectory import read_relations, read_trajectory
 from loctool.pipeline.errors import DataError, UsageError
-from loctool.pipeline.evaluate import (align, ape, associate, kitti_drift, relations_metric,
-                                       rpe, statistics)
+from loctool.pipeline.evaluate import (align, ape, associate, kitti_drift, planar_nees,
+                                       relations_metric, rpe, statistics)
 from loctool.pipeline.stages import EvaluateStage
 
 from .common import echo, log, resolve_config, run_folder, stage_options
@@ -40,6 +40,9 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
               help="EST is a log: the estimate from tf, CHILD's pose in PARENT.")
 @click.option("--ref-tf", nargs=2, default=None, metavar="PARENT CHILD",
               help="REF is a log: the reference from tf.")
+@click.option("--covariances", "cov_path", type=click.Path(path_type=Path), default=None,
+              help="(N, 3, 3) x, y, θ covariances of EST's poses (.npy): NEES. Default: "
+              "covariances.npy next to EST when it has one per pose.")
 @click.option("--align", "align_mode", type=click.Choice(["none", "se3", "sim3", "origin"]),
               default=None, help="Shorthand for --set evaluate.align=...")
 @click.option("--max-diff", type=float, default=None, help="Shorthand for evaluate.max_diff.")
@@ -47,7 +50,8 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
 @click.option("--delta", type=int, default=None, help="Shorthand for evaluate.rpe_delta.")
 @stage_options
 def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None, est_format,
-             ref_format, est_times, ref_times, topic, ref_topic, est_tf, ref_tf, align_mode,
+             ref_format, est_times, ref_times, topic, ref_topic, est_tf, ref_tf, cov_path,
+             align_mode,
              max_diff, offset, delta, configs, overrides, out, seed, force) -> None:
     """APE and RPE of EST against --ref (TUM, KITTI with optional times files, EuRoC CSV):
     evo's association, alignment and statistics; and/or the relations metric of EST against
@@ -106,6 +110,9 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
              "rpe_translation_m": statistics(rt),
              "rpe_rotation_deg": statistics(np.degrees(rr))}
         m["ate_rmse_m"] = m["ape_translation_m"]["rmse"]
+        cov = _covariances(cov_path, est_path, len(est))
+        if cov is not None:
+            m["consistency"] = planar_nees(aligned, pair.ref, cov[pair.est_index])
         drift = kitti_drift(aligned, pair.ref)
         if drift is not None:
             m["kitti_drift"] = drift
@@ -150,3 +157,20 @@ def _source(path: Path, fmt: str, times, topic: str | None, tf) -> tuple:
     T[:, :3, :3] = Rotation.from_quat(quat).as_matrix()
     T[:, :3, 3] = pos
     return stamps / 1e9, T, origin
+
+
+def _covariances(cov_path: Path | None, est_path: Path, n: int):
+    """The estimate's (n, 3, 3) covariances: the given file, or covariances.npy beside it."""
+    path = cov_path or est_path.parent / "covariances.npy"
+    if cov_path is None and not path.is_file():
+        return None
+    try:
+        C = np.load(path)
+    except (OSError, ValueError) as err:
+        raise DataError(f"cannot read covariances {path}: {err}") from err
+    if C.shape != (n, 3, 3):
+        if cov_path is None:
+            return None
+        raise DataError(f"{path}: covariances of shape {C.shape}; the estimate has {n} "
+                        "poses, so (n, 3, 3) x, y, θ covariances are needed")
+    return C

@@ -85,6 +85,7 @@ class Pair:
     stamps: F64
     est: F64
     ref: F64
+    est_index: NDArray[np.int64] | None = None   # which estimate pose each pair holds
 
 
 def associate(est_stamps: F64, est: F64, ref_stamps: F64, ref: F64, max_diff: float = 0.01,
@@ -100,7 +101,7 @@ def associate(est_stamps: F64, est: F64, ref_stamps: F64, ref: F64, max_diff: fl
     if i_e.size < 3:
         raise DataError(f"only {i_e.size} stamps matched within {max_diff} s: "
                         + association_hint(e_st, r_st, max_diff))
-    return Pair(r_st[i_r], est[i_e], ref[i_r])
+    return Pair(r_st[i_r], est[i_e], ref[i_r], i_e)
 
 
 def align(est: F64, ref: F64, mode: AlignMode, n: int = -1) -> tuple[F64, float]:
@@ -250,3 +251,15 @@ def kitti_drift(est: F64, ref: F64, lengths=KITTI_LENGTHS, step: int = 10) -> di
     return {"translation_pct": float(100 * te.mean()),
             "rotation_deg_per_m": float(np.degrees(re.mean())), "segments": int(te.size),
             "per_length": per}
+
+
+def planar_nees(est: F64, ref: F64, cov: F64, level: float = 0.95) -> dict:
+    """NEES of planar estimates against their (x, y, θ) covariances: eᵀ P⁻¹ e with e the
+    estimate minus the reference (θ wrapped), mean and share inside the χ²₃ interval."""
+    from .metrics import consistency, nees
+
+    yaw = lambda T: np.arctan2(T[:, 1, 0], T[:, 0, 0])   # noqa: E731
+    e = np.column_stack([est[:, 0, 3] - ref[:, 0, 3], est[:, 1, 3] - ref[:, 1, 3],
+                         np.angle(np.exp(1j * (yaw(est) - yaw(ref))))])
+    v = nees(e, cov)
+    return consistency(v[None], 3, level)

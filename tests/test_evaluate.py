@@ -190,3 +190,27 @@ def test_trajectories_from_a_log(loctool, tmp_path):
     assert json.loads((tmp_path / "c" / "metrics.json").read_text())["ate_rmse_m"] < 1e-6
     r = loctool("evaluate", log, "--topic", "/nope", "--ref", log, "-o", tmp_path / "d")
     assert r.code == 1 and "/ground_truth" in r.err
+
+
+def test_nees_from_the_run_folders_covariances(loctool, tmp_path):
+    """evaluate finds covariances.npy beside an EKF's trajectory and its NEES is the one the
+    localize stage computed itself against the same ground truth."""
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    assert loctool("build-map", repo / "samples/office/run_000/log.mcap", "--type", "lines",
+                   "-o", tmp_path / "map").code == 0
+    log1 = repo / "samples/office/run_001/log.mcap"
+    assert loctool("localize", log1, "--method", "ekf", "--map",
+                   tmp_path / "map" / "map_lines.yaml", "-o", tmp_path / "loc").code == 0
+    r = loctool("evaluate", tmp_path / "loc" / "trajectory.tum", "--ref", log1,
+                "--ref-topic", "/ground_truth", "--max-diff", "0.02", "-o", tmp_path / "ev")
+    assert r.code == 0, r
+    own = json.loads((tmp_path / "loc" / "metrics.json").read_text())
+    ev = json.loads((tmp_path / "ev" / "metrics.json").read_text())["consistency"]
+    assert ev["nees_mean"] == pytest.approx(own["nees_mean"], rel=1e-4)
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.zeros((3, 3, 3)))
+    r = loctool("evaluate", tmp_path / "loc" / "trajectory.tum", "--ref", log1,
+                "--ref-topic", "/ground_truth", "--covariances", bad, "-o", tmp_path / "x")
+    assert r.code == 1 and "(n, 3, 3)" in r.err
