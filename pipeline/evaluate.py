@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import DataError
+from .geometry import se3_inv
 from .metrics import umeyama
 from .schema import param
 
@@ -135,16 +136,6 @@ def rotation_angle(R: F64) -> F64:
     from scipy.spatial.transform import Rotation
 
     return np.linalg.norm(Rotation.from_matrix(R).as_rotvec(), axis=-1)
-
-
-def se3_inv(T: F64) -> F64:
-    """Inverse of rigid transforms by the transpose of their rotation (as evo)."""
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def ape(est: F64, ref: F64) -> tuple[F64, F64]:

@@ -91,3 +91,14 @@ def chain2(deltas: F64) -> F64:
     x = np.cumsum(c * d[:, 0] - s * d[:, 1])
     y = np.cumsum(s * d[:, 0] + c * d[:, 1])
     return np.column_stack([x, y, wrap_angle(th)])
+
+
+def se3_inv(T: F64) -> F64:
+    """Inverse of (…, 4, 4) rigid transforms by the transpose of their rotation (as evo
+    does; exact for rotations, and what evaluation tools compare against)."""
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out

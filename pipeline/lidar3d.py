@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from .geometry import se3_inv
 from .posegraph import OptimizeConfig, PoseGraph, optimize
 from .register3d import RegisterConfig, register
 from .schema import param, section
@@ -211,18 +212,9 @@ class Slam3dResult:
     times: dict[str, float] = field(default_factory=dict)
 
 
-def _inv(T: F64) -> F64:
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def _submap(odo: Odometry3d, K: F64, b: int, n: int) -> F64:
     lo, hi = max(0, b - n), min(len(K), b + n + 1)
-    Tb = _inv(K[b])
+    Tb = se3_inv(K[b])
     parts = []
     for q in range(lo, hi):
         T = Tb @ K[q]
@@ -257,7 +249,7 @@ def find_loops(odo: Odometry3d, cfg: Lidar3dConfig) -> list[Closure3d]:
             ok = [b for b, g, r in zip(near, gap, radius) if g <= r]
             if ok:
                 b = min(ok, key=lambda q: np.linalg.norm(p[q] - p[a]))
-                cands.append((b, _inv(K[b]) @ K[a], "distance"))
+                cands.append((b, se3_inv(K[b]) @ K[a], "distance"))
         # the place descriptor: nearest ring keys among the older keyframes, then the full
         # distance with its yaw
         idx = np.nonzero(older)[0]
@@ -273,7 +265,7 @@ def find_loops(odo: Odometry3d, cfg: Lidar3dConfig) -> list[Closure3d]:
             cands.append((b, T, "descriptor"))
         for b, init, src in cands:
             gate = lc.search_radius + 3 * lc.drift * (dist[a] - dist[b])
-            c = _verify(odo, K, a, b, init, src, rcfg, lc, _inv(K[b]) @ K[a], gate)
+            c = _verify(odo, K, a, b, init, src, rcfg, lc, se3_inv(K[b]) @ K[a], gate)
             out.append(c)
             if c.accepted:
                 break
@@ -293,7 +285,7 @@ def _verify(odo, K, a, b, init, src, rcfg, lc: Loop3dConfig, estimate: F64,
     elif r.inlier_rmse > lc.max_rmse:
         ok, reason = False, f"rmse {r.inlier_rmse:.3f} > {lc.max_rmse}"
     else:
-        jump = float(np.linalg.norm((_inv(estimate) @ r.T)[:3, 3]))
+        jump = float(np.linalg.norm((se3_inv(estimate) @ r.T)[:3, 3]))
         if jump > gate:
             ok, reason = False, (f"moves the keyframe {jump:.2f} m, beyond the odometry's "
                                  f"uncertainty ({gate:.2f} m)")
@@ -336,7 +328,7 @@ def run_slam3d(frames, times, cfg: Lidar3dConfig, progress=None) -> Slam3dResult
     t2 = time.perf_counter()
     K = odo.poses[odo.keyframes]
     n = len(K)
-    rel = _inv(K[:-1]) @ K[1:]
+    rel = se3_inv(K[:-1]) @ K[1:]
     info = list(odometry_information(odo, rel, cfg))
     acc = [c for c in closures if c.accepted]
     i = np.r_[np.arange(n - 1), [c.b for c in acc]].astype(np.int64)
@@ -356,7 +348,7 @@ def run_slam3d(frames, times, cfg: Lidar3dConfig, progress=None) -> Slam3dResult
     # every frame: its keyframe's correction applied to its odometry pose
     F = len(odo.poses)
     owner = np.searchsorted(odo.keyframes, np.arange(F), side="right") - 1
-    corr = kf_poses @ _inv(K)
+    corr = kf_poses @ se3_inv(K)
     poses = corr[owner] @ odo.poses
     return Slam3dResult(odo, kf_poses, poses, closures, g, final_error,
                         {"odometry_s": odo.time_s, "loop_closure_s": t2 - t1,
@@ -391,10 +383,10 @@ def slam3d_truth_metrics(res: Slam3dResult, base: F64, odo_base: F64, ref: F64) 
     if acc:
         a = np.array([kf[c.a] for c in acc])
         b = np.array([kf[c.b] for c in acc])
-        truth = _inv(ref[b]) @ ref[a]
+        truth = se3_inv(ref[b]) @ ref[a]
 
         def err(P):
-            return float(np.mean(np.linalg.norm((_inv(truth) @ (_inv(P[b]) @ P[a]))[:, :3, 3],
+            return float(np.mean(np.linalg.norm((se3_inv(truth) @ (se3_inv(P[b]) @ P[a]))[:, :3, 3],
                                                 axis=1)))
         out["loop_drift_before_m"] = err(odo_base)
         out["loop_drift_after_m"] = err(base)
