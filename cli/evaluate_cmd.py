@@ -47,12 +47,14 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
               default=None, help="Shorthand for --set evaluate.align=...")
 @click.option("--max-diff", type=float, default=None, help="Shorthand for evaluate.max_diff.")
 @click.option("--offset", type=float, default=None, help="Shorthand for evaluate.offset.")
-@click.option("--delta", type=int, default=None, help="Shorthand for evaluate.rpe_delta.")
+@click.option("--delta", type=float, default=None, help="Shorthand for evaluate.rpe_delta.")
+@click.option("--delta-unit", type=click.Choice(["frames", "m"]), default=None,
+              help="Shorthand for evaluate.rpe_delta_unit.")
 @stage_options
 def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None, est_format,
              ref_format, est_times, ref_times, topic, ref_topic, est_tf, ref_tf, cov_path,
-             align_mode,
-             max_diff, offset, delta, configs, overrides, out, seed, force) -> None:
+             align_mode, max_diff, offset, delta, delta_unit, configs, overrides, out, seed,
+             force) -> None:
     """APE and RPE of EST against --ref (TUM, KITTI with optional times files, EuRoC CSV):
     evo's association, alignment and statistics; and/or the relations metric of EST against
     --relations. OUT gets metrics.json, errors.csv (per associated pose) and evaluate.png."""
@@ -60,7 +62,7 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
         raise UsageError("evaluate needs --ref REF, --relations FILE, or both")
     extra = tuple(f"evaluate.{k}={v}" for k, v in (
         ("align", align_mode), ("max_diff", max_diff), ("offset", offset),
-        ("rpe_delta", delta)) if v is not None)
+        ("rpe_delta", delta), ("rpe_delta_unit", delta_unit)) if v is not None)
     cfg = resolve_config(EvaluateStage, configs, overrides + extra).evaluate
     inputs = [p for p in (est_path, ref_path, relations_path, est_times, ref_times) if p]
     with run_folder(out, "evaluate", cfg, inputs=inputs, seed=seed, force=force) as rf:
@@ -89,7 +91,8 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
                         cfg.max_diff)
         aligned, scale = align(pair.est, pair.ref, cfg.align, cfg.align_n)
         t_err, r_err = ape(aligned, pair.ref)
-        rt, rr, ri = rpe(aligned, pair.ref, cfg.rpe_delta, cfg.rpe_all_pairs)
+        rt, rr, ri = rpe(aligned, pair.ref, cfg.rpe_delta, cfg.rpe_all_pairs,
+                         cfg.rpe_delta_unit)
         with open(rf.path("errors.csv"), "w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(["stamp_s", "ape_translation_m", "ape_rotation_deg",
@@ -106,7 +109,7 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
              "associated": int(len(pair.est)), "align": cfg.align, "scale": scale,
              "ape_translation_m": statistics(t_err),
              "ape_rotation_deg": statistics(np.degrees(r_err)),
-             "rpe_delta_frames": cfg.rpe_delta,
+             "rpe_delta": cfg.rpe_delta, "rpe_delta_unit": cfg.rpe_delta_unit,
              "rpe_translation_m": statistics(rt),
              "rpe_rotation_deg": statistics(np.degrees(rr))}
         m["ate_rmse_m"] = m["ape_translation_m"]["rmse"]
@@ -120,7 +123,8 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
         plot_evaluation(rf.path("evaluate.png"), aligned[:, :3, 3], pair.ref[:, :3, 3],
                         pair.stamps, t_err, f"{est_path.name} vs {ref_path.name}")
     echo(line + f"{len(pair.est)} poses associated; APE RMSE {m['ate_rmse_m']:.6g} m, RPE RMSE "
-         f"{m['rpe_translation_m']['rmse']:.6g} m / {cfg.rpe_delta} frames; {out}")
+         f"{m['rpe_translation_m']['rmse']:.6g} m / {cfg.rpe_delta:g} {cfg.rpe_delta_unit}; "
+         f"{out}")
 
 
 def _source(path: Path, fmt: str, times, topic: str | None, tf) -> tuple:

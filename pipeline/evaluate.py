@@ -33,7 +33,10 @@ class EvaluateConfig:
     align: AlignMode = param("none", "none, se3 / sim3 (Umeyama on positions, sim3 with "
                              "scale), or origin (the first poses made equal)")
     align_n: int = param(-1, "align on the first n poses only (-1: all)")
-    rpe_delta: int = param(1, "RPE between poses this many frames apart", min=1)
+    rpe_delta: float = param(1, "RPE between poses this far apart (frames or metres)",
+                             min=0.0, min_exclusive=True)
+    rpe_delta_unit: Literal["frames", "m"] = param(
+        "frames", "frames, or metres of the estimate's path (evo's pairs)")
     rpe_all_pairs: bool = param(False, "RPE from every pose, not every delta-th")
     relations_order: Literal["expected_first", "expected_last"] = param(
         "expected_first", "relations metric error: expected⁻¹·(p₁⁻¹·p₂), or "
@@ -153,15 +156,44 @@ def rpe_pairs(n: int, delta: int, all_pairs: bool = False) -> tuple[NDArray, NDA
     return ids[:-1], ids[1:]
 
 
-def rpe(est: F64, ref: F64, delta: int = 1, all_pairs: bool = False
+def rpe_pairs_by_path(est: F64, delta: float, all_pairs: bool = False,
+                      rel_tol: float = 0.1) -> tuple[NDArray, NDArray]:
+    """evo's pairs by path distance on the estimate: consecutive poses each at least delta
+    metres of path after the previous; or (all pairs) from every pose the one whose path
+    distance is nearest delta, within rel_tol · delta."""
+    step = np.r_[0.0, np.linalg.norm(np.diff(est[:, :3, 3], axis=0), axis=1)]
+    if all_pairs:
+        d = np.cumsum(step)
+        i_out, j_out = [], []
+        for i in range(len(d) - 1):
+            rest = d[i + 1:] - d[i]
+            k = int(np.argmin(np.abs(rest - delta)))
+            if abs(rest[k] - delta) <= rel_tol * delta:
+                i_out.append(i)
+                j_out.append(k + i + 1)
+        return np.array(i_out, np.int64), np.array(j_out, np.int64)
+    ids, run = [0], 0.0
+    for k in range(1, len(step)):          # a running sum reset at each pick, as evo's
+        run += step[k]
+        if run >= delta:
+            ids.append(k)
+            run = 0.0
+    ids_a = np.array(ids, np.int64)
+    return ids_a[:-1], ids_a[1:]
+
+
+def rpe(est: F64, ref: F64, delta: float = 1, all_pairs: bool = False, unit: str = "frames"
         ) -> tuple[F64, F64, NDArray]:
     """Per pair: translation (m) and rotation (rad) of (ref_i⁻¹ ref_j)⁻¹ (est_i⁻¹ est_j)."""
-    if delta < 1:
-        raise DataError("RPE delta must be at least one frame")
-    i, j = rpe_pairs(len(est), delta, all_pairs)
+    if unit == "m":
+        i, j = rpe_pairs_by_path(est, float(delta), all_pairs)
+    else:
+        if delta < 1 or int(delta) != delta:
+            raise DataError(f"RPE delta {delta} frames: a whole number of frames, at least 1")
+        i, j = rpe_pairs(len(est), int(delta), all_pairs)
     if i.size == 0:
-        raise DataError(f"RPE with a delta of {delta} frames needs more than {delta} "
-                        f"associated poses (there are {len(est)})")
+        raise DataError(f"no RPE pair is {delta} {unit} apart among the {len(est)} "
+                        "associated poses; choose a smaller --delta")
     inv = se3_inv
     E = inv(inv(ref[i]) @ ref[j]) @ (inv(est[i]) @ est[j])
     return np.linalg.norm(E[:, :3, 3], axis=1), rotation_angle(E[:, :3, :3]), i

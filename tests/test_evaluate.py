@@ -18,7 +18,7 @@ CASES = {
 }
 
 
-def _evo(est_path, ref_path, kind, align, delta):
+def _evo(est_path, ref_path, kind, align, delta, unit="frames"):
     from evo.core import metrics, sync
     from evo.tools import file_interface
 
@@ -37,8 +37,8 @@ def _evo(est_path, ref_path, kind, align, delta):
             ("ape_translation_m", metrics.APE, metrics.PoseRelation.translation_part),
             ("rpe_translation_m", metrics.RPE, metrics.PoseRelation.translation_part),
             ("rpe_rotation_deg", metrics.RPE, metrics.PoseRelation.rotation_angle_deg)):
-        m = metric(rel, delta=delta, delta_unit=metrics.Unit.frames) if metric is metrics.RPE \
-            else metric(rel)
+        u = metrics.Unit.meters if unit == "m" else metrics.Unit.frames
+        m = metric(rel, delta=delta, delta_unit=u) if metric is metrics.RPE else metric(rel)
         m.process_data((ref, est))
         out[name] = m.get_all_statistics()
     return out
@@ -59,6 +59,20 @@ def test_equals_evo(loctool, tmp_path, shared_data, case, align):
         for key in ("rmse", "mean", "median", "std", "min", "max", "sse"):
             assert ours[name][key] == pytest.approx(stats[key], rel=1e-6, abs=1e-12), \
                 (name, key)
+
+
+@pytest.mark.parametrize("case, delta", [("kitti_orb", 100.0), ("euroc_v102", 0.5)])
+def test_rpe_by_path_distance_equals_evo(loctool, tmp_path, shared_data, case, delta):
+    est, ref, kind = CASES[case]
+    d = shared_data / "trajectories"
+    r = loctool("evaluate", d / est, "--ref", d / ref, "--align", "se3", "--delta", delta,
+                "--delta-unit", "m", "-o", tmp_path / "ev")
+    assert r.code == 0, r
+    ours = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    theirs = _evo(d / est, d / ref, kind, "se3", delta, "m")
+    for name in ("rpe_translation_m", "rpe_rotation_deg"):
+        for key in ("rmse", "mean", "median", "std", "min", "max", "sse"):
+            assert ours[name][key] == pytest.approx(theirs[name][key], rel=1e-6), (name, key)
 
 
 def test_association_equals_evos_on_random_stamps():
