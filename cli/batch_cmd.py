@@ -193,6 +193,11 @@ def batch(manifest: Path, out: Path, n_jobs: int, executor: str, scheduler: str 
         raise click.UsageError("--executor dask needs --scheduler ADDRESS")
     jobs, th = expand(manifest)
     (out / "jobs").mkdir(parents=True, exist_ok=True)
+    # a batch killed mid-job leaves that job's temporary run folder behind: clear them
+    import shutil
+
+    for stale in (out / "jobs").glob(".*.tmp-*"):
+        shutil.rmtree(stale, ignore_errors=True)
     rows: dict[str, dict] = {}
     todo = []
     for j in jobs:

@@ -111,8 +111,9 @@ def test_killed_batch_resumes_only_unfinished_jobs(logs, tmp_path):
     resumed = {row["name"] for row in s["jobs"] if row["status"] == "resumed"}
     ran = {row["name"] for row in s["jobs"] if row["status"] == "passed"}
     assert resumed == finished and len(ran) == 40 - len(finished)
-    # no half-written job folder survived the kill
+    # the killed job's temporary folder is gone, and no job folder is half-written
     assert not [d for d in (out / "jobs").iterdir() if d.name.startswith(".")]
+    assert all((out / "jobs" / n / "metrics.json").is_file() for n in resumed | ran)
 
 
 def test_a_failing_job_does_not_stop_the_others(loctool, logs, tmp_path):
