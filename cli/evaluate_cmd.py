@@ -18,7 +18,7 @@ from loctool.pipeline.stages import EvaluateStage
 
 from .common import echo, log, resolve_config, run_folder, stage_options
 
-FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
+FORMATS = click.Choice(["auto", "tum", "kitti", "euroc", "g2o"])
 
 
 @click.command()
@@ -43,7 +43,8 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc"])
 @click.option("--covariances", "cov_path", type=click.Path(path_type=Path), default=None,
               help="(N, 3, 3) x, y, θ covariances of EST's poses (.npy): NEES. Default: "
               "covariances.npy next to EST when it has one per pose.")
-@click.option("--align", "align_mode", type=click.Choice(["none", "se3", "sim3", "origin"]),
+@click.option("--align", "align_mode",
+              type=click.Choice(["none", "se2", "se3", "sim3", "origin"]),
               default=None, help="Shorthand for --set evaluate.align=...")
 @click.option("--max-diff", type=float, default=None, help="Shorthand for evaluate.max_diff.")
 @click.option("--offset", type=float, default=None, help="Shorthand for evaluate.offset.")

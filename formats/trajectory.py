@@ -98,13 +98,16 @@ def _numbers(path: Path, what: str) -> np.ndarray:
 def read_trajectory(path: Path, fmt: str = "auto", times: Path | None = None
                     ) -> tuple[np.ndarray, np.ndarray, str]:
     """(stamps in seconds (N,), poses (N, 4, 4), the format) of a TUM, KITTI (stamps from a
-    times file, one per line, else the pose index) or EuRoC CSV (ns stamps, w x y z) file."""
+    times file, one per line, else the pose index), EuRoC CSV (ns stamps, w x y z) or g2o
+    file (its vertices in id order; stamps from a times file, else the ids)."""
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"trajectory {path} does not exist")
     if fmt == "auto":
         if path.suffix.lower() == ".csv":
             fmt = "euroc"
+        elif path.suffix.lower() in (".g2o", ".graph"):
+            fmt = "g2o"
         else:
             fmt = {8: "tum", 12: "kitti"}.get(_numbers(path, "trajectory").shape[1], "")
             if not fmt:
@@ -130,7 +133,24 @@ def read_trajectory(path: Path, fmt: str = "auto", times: Path | None = None
             if len(st) != len(a):
                 raise FormatError(f"{times}: {len(st)} stamps for the {len(a)} poses of {path}")
         return st, T, fmt
-    raise FormatError(f"unknown trajectory format {fmt!r} (tum, kitti, euroc)")
+    if fmt == "g2o":
+        from .graphio import read_graph
+
+        g = read_graph(path)
+        T = np.tile(np.eye(4), (g.n, 1, 1))
+        if g.dim == 2:
+            c, s_ = np.cos(g.poses[:, 2]), np.sin(g.poses[:, 2])
+            T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s_, s_, c
+            T[:, :2, 3] = g.poses[:, :2]
+        else:
+            T[:, :3, :3], T[:, :3, 3] = g.R, g.t
+        st = np.asarray(g.ids, float)
+        if times is not None:
+            st = _numbers(Path(times), "times file")[:, 0]
+            if len(st) != g.n:
+                raise FormatError(f"{times}: {len(st)} stamps for the {g.n} vertices of {path}")
+        return st, T, fmt
+    raise FormatError(f"unknown trajectory format {fmt!r} (tum, kitti, euroc, g2o)")
 
 
 def read_relations(path: Path) -> np.ndarray:

@@ -20,7 +20,7 @@ from .metrics import umeyama
 from .schema import param
 
 F64 = NDArray[np.float64]
-AlignMode = Literal["none", "se3", "sim3", "origin"]
+AlignMode = Literal["none", "se2", "se3", "sim3", "origin"]
 
 
 @dataclass(frozen=True)
@@ -30,8 +30,9 @@ class EvaluateConfig:
     max_diff: float = param(0.01, "stamps further apart than this are not associated",
                             unit="s", min=0.0)
     offset: float = param(0.0, "added to the estimate's stamps before associating", unit="s")
-    align: AlignMode = param("none", "none, se3 / sim3 (Umeyama on positions, sim3 with "
-                             "scale), or origin (the first poses made equal)")
+    align: AlignMode = param("none", "none, se2 (Umeyama on x, y: a yaw and a planar "
+                             "shift), se3 / sim3 (Umeyama on positions, sim3 with scale), or "
+                             "origin (the first poses made equal)")
     align_n: int = param(-1, "align on the first n poses only (-1: all)")
     rpe_delta: float = param(1, "RPE between poses this far apart (frames or metres)",
                              min=0.0, min_exclusive=True)
@@ -118,8 +119,15 @@ def align(est: F64, ref: F64, mode: AlignMode, n: int = -1) -> tuple[F64, float]
         T = ref[0] @ se3_inv(est[0])
         return T @ est, 1.0
     k = len(est) if n <= 0 else min(n, len(est))
-    a = umeyama(est[:k, :3, 3], ref[:k, :3, 3], with_scale=(mode == "sim3"))
     out = est.copy()
+    if mode == "se2":                    # planar robots: yaw and x, y only
+        a = umeyama(est[:k, :2, 3], ref[:k, :2, 3])
+        R = np.eye(3)
+        R[:2, :2] = a.rotation
+        out[:, :3, :3] = R @ est[:, :3, :3]
+        out[:, :2, 3] = a.apply(est[:, :2, 3])
+        return out, 1.0
+    a = umeyama(est[:k, :3, 3], ref[:k, :3, 3], with_scale=(mode == "sim3"))
     out[:, :3, :3] = a.rotation @ est[:, :3, :3]
     out[:, :3, 3] = a.apply(est[:, :3, 3])
     return out, float(a.scale)

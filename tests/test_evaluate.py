@@ -228,3 +228,48 @@ def test_nees_from_the_run_folders_covariances(loctool, tmp_path):
     r = loctool("evaluate", tmp_path / "loc" / "trajectory.tum", "--ref", log1,
                 "--ref-topic", "/ground_truth", "--covariances", bad, "-o", tmp_path / "x")
     assert r.code == 1 and "(n, 3, 3)" in r.err
+
+
+@pytest.mark.parametrize("name, args", [
+    ("orb_ape", ["KITTI_00_ORB.txt", "--align", "se3"]),
+    ("sptam_ape", ["KITTI_00_SPTAM.txt", "--align", "se3"]),
+])   # the saved RPE results (10 m) are not reproduced by today's evo either (0.2368 m
+#       against the saved 0.2263 m for ORB): its path pairing has changed since
+def test_evo_saved_results(loctool, tmp_path, shared_data, name, args):
+    """evo's own saved APE results (evo_res_files/*.zip: stats.json) are reproduced."""
+    import zipfile
+
+    d = shared_data / "trajectories"
+    with zipfile.ZipFile(d / "evo_res_files" / f"{name}.zip") as z:
+        stats = json.loads(z.read("stats.json"))
+    r = loctool("evaluate", d / args[0], "--ref", d / "KITTI_00_gt.txt", *args[1:], "-o",
+                tmp_path / "ev")
+    assert r.code == 0, r
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    ours = m["ape_translation_m" if name.endswith("ape") else "rpe_translation_m"]
+    for key, v in stats.items():
+        assert ours[key] == pytest.approx(v, rel=1e-6), key
+
+
+def test_g2o_vertices_and_se2_alignment(loctool, tmp_path, shared_data):
+    """A g2o graph's vertices as a trajectory (paired by id): intel's optimised graph
+    against itself turned by 30° and shifted is zero after SE(2) alignment, not before."""
+    from loctool.formats.graphio import read_graph, write_graph
+
+    g = read_graph(shared_data / "g2o" / "intel.g2o")
+    write_graph(tmp_path / "a.g2o", g)
+    th = np.radians(30)
+    c, s = np.cos(th), np.sin(th)
+    g.poses = np.column_stack([c * g.poses[:, 0] - s * g.poses[:, 1] + 2.0,
+                               s * g.poses[:, 0] + c * g.poses[:, 1] - 1.0,
+                               g.poses[:, 2] + th])
+    write_graph(tmp_path / "b.g2o", g)
+    for align, small in (("se2", True), ("none", False)):
+        out = tmp_path / align
+        r = loctool("evaluate", tmp_path / "b.g2o", "--ref", tmp_path / "a.g2o", "--align",
+                    align, "--max-diff", "0.1", "-o", out)
+        assert r.code == 0, r
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["associated"] == g.n and (m["ate_rmse_m"] < 1e-9) == small
+        if small:
+            assert m["ape_rotation_deg"]["max"] < 1e-6
