@@ -17,7 +17,9 @@ from loctool.formats.gridmap import save_map_png, write_grid_map
 from loctool.formats.plots import plot_slam
 from loctool.formats.trajectory import write_kitti, write_tum
 from loctool.pipeline.errors import DataError
-from loctool.pipeline.lidar3d import run_slam3d, slam3d_truth_metrics, transform_poses
+from loctool.pipeline.geometry import pose_matrices, se3_inv
+from loctool.pipeline.lidar3d import (map_points, obstacle_scans, run_slam3d,
+                                      slam3d_truth_metrics, transform_poses)
 from loctool.pipeline.slam2d import occupancy_grid
 from loctool.pipeline.streams import TfBuffer, interpolate_poses
 
@@ -26,17 +28,14 @@ from .common import echo, log, progress
 
 def lidar_mount(ds, cfg, frame: str) -> np.ndarray:
     """T_base_lidar from /tf_static, else identity (logged)."""
-    T = np.eye(4)
     tf = TfBuffer(ds.streams.get("tf"), ds.frames)
     m = tf.lookup_static(cfg.robot.base_frame, frame) if frame else None
     if m is None:
         log.warning("no static transform %s -> %s in the log: the LiDAR is taken to be at "
                     "base_link", cfg.robot.base_frame, frame or "(no frame id)")
-        return T
-    T[:3, :3] = Rotation.from_quat(m[1]).as_matrix()
-    T[:3, 3] = m[0]
+        return np.eye(4)
     log.info("mounting of %s: t=%s", frame, np.round(m[0], 4).tolist())
-    return T
+    return pose_matrices(m[0], m[1])[0]
 
 
 def truth_base_poses(ds, stamps: np.ndarray) -> np.ndarray | None:
@@ -47,10 +46,8 @@ def truth_base_poses(ds, stamps: np.ndarray) -> np.ndarray | None:
         return None
     a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
                           np.array(gt["orientation"]), stamps, 10**9)
-    T = np.tile(np.eye(4), (len(stamps), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(a.orientation).as_matrix()
-    T[:, :3, 3] = a.position
-    return np.linalg.inv(T[0]) @ T
+    T = pose_matrices(a.position, a.orientation)
+    return se3_inv(T[0]) @ T
 
 
 def build_lidar_map(rf, ds, log_path, cfg) -> None:
@@ -76,19 +73,12 @@ def build_lidar_map(rf, ds, log_path, cfg) -> None:
               Rotation.from_matrix(base[:, :3, :3]).as_quat())
     write_kitti(rf.path("trajectory_kitti.txt"), base)
     # the map: keyframe clouds in the map frame, voxel-thinned by open3d
-    world = [c @ (Kb @ M)[:3, :3].T + (Kb @ M)[:3, 3]
-             for c, Kb in zip(res.odometry.clouds, kbase)]
-    n_map = write_ply(rf.path("map.ply"), np.vstack(world), lc.map_voxel)
+    n_map = write_ply(rf.path("map.ply"), map_points(res.odometry.clouds, kbase, M),
+                      lc.map_voxel)
     # 2D projection: the obstacle band's points, ray cast from the sensor
-    lo, hi = lc.obstacle_band
-    pts2, poses2 = [], []
-    for c, Kb in zip(res.odometry.clouds, kbase):
-        q = c @ M[:3, :3].T + M[:3, 3]                 # base_link frame
-        z = (q @ Kb[:3, :3].T + Kb[:3, 3])[:, 2]        # height in the map
-        pts2.append(q[(z >= lo) & (z <= hi), :2])
-        poses2.append([Kb[0, 3], Kb[1, 3], np.arctan2(Kb[1, 0], Kb[0, 0])])
+    poses2, pts2 = obstacle_scans(res.odometry.clouds, kbase, M, lc.obstacle_band)
     gcfg = dataclasses.replace(cfg.slam, resolution=lc.grid_resolution)
-    grid, _ = occupancy_grid(np.array(poses2), pts2, gcfg, sensor_xy=(M[0, 3], M[1, 3]))
+    grid, _ = occupancy_grid(poses2, pts2, gcfg, sensor_xy=(M[0, 3], M[1, 3]))
     write_grid_map(rf.path("map.yaml"), grid, "map.pgm")
     save_map_png(rf.path("map.png"), grid)
     write_graph(rf.path("graph.g2o"), res.graph)

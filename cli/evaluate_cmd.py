@@ -132,9 +132,8 @@ def _source(path: Path, fmt: str, times, topic: str | None, tf) -> tuple:
     """A trajectory file, or a log's topic or tf edge: (stamps s, poses 4 × 4, origin)."""
     if topic is None and not tf:
         return read_trajectory(path, fmt, times)
-    from scipy.spatial.transform import Rotation
-
     from loctool.formats import load_dataset
+    from loctool.pipeline.geometry import pose_matrices
     from loctool.pipeline.streams import TfBuffer
 
     ds = load_dataset(path)
@@ -158,10 +157,7 @@ def _source(path: Path, fmt: str, times, topic: str | None, tf) -> tuple:
         if stamps.size == 0:
             raise DataError(f"{path}: tf {tf[0]} -> {tf[1]} has no pose at any tf stamp")
         origin = f"tf {tf[0]} -> {tf[1]}"
-    T = np.tile(np.eye(4), (len(stamps), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(quat).as_matrix()
-    T[:, :3, 3] = pos
-    return stamps / 1e9, T, origin
+    return stamps / 1e9, pose_matrices(pos, quat), origin
 
 
 def _covariances(cov_path: Path | None, est_path: Path, n: int):

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from loctool.pipeline.errors import FormatError
+from loctool.pipeline.geometry import pose_matrices
 
 
 def _parse_stamp_ns(text: str) -> int:
@@ -69,15 +70,6 @@ def write_kitti(path: Path, poses: np.ndarray) -> None:
     np.savetxt(path, P, fmt="%.9e")
 
 
-def _poses(pos: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    T = np.tile(np.eye(4), (len(pos), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(quat_xyzw).as_matrix()
-    T[:, :3, 3] = pos
-    return T
-
-
 def _numbers(path: Path, what: str) -> np.ndarray:
     try:
         rows = [line.replace(",", " ").split() for line in Path(path).read_text().splitlines()
@@ -115,12 +107,12 @@ def read_trajectory(path: Path, fmt: str = "auto", times: Path | None = None
                                   "the format (--est-format / --ref-format)")
     if fmt == "tum":
         st, pos, quat = read_tum(path)
-        return st / 1e9, _poses(pos, quat), fmt
+        return st / 1e9, pose_matrices(pos, quat), fmt
     if fmt == "euroc":
         a = _numbers(path, "EuRoC trajectory")
         if a.shape[1] < 8:
             raise FormatError(f"{path}: an EuRoC CSV needs timestamp, p x y z, q w x y z")
-        return a[:, 0] / 1e9, _poses(a[:, 1:4], a[:, [5, 6, 7, 4]]), fmt
+        return a[:, 0] / 1e9, pose_matrices(a[:, 1:4], a[:, [5, 6, 7, 4]]), fmt
     if fmt == "kitti":
         a = _numbers(path, "KITTI trajectory")
         if a.shape[1] != 12:

@@ -102,3 +102,14 @@ def se3_inv(T: F64) -> F64:
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
     out[..., 3, 3] = 1.0
     return out
+
+
+def pose_matrices(pos: F64, quat_xyzw: F64) -> F64:
+    """(N, 4, 4) rigid transforms from positions (N, 3) and quaternions x, y, z, w."""
+    from scipy.spatial.transform import Rotation
+
+    pos = np.asarray(pos, float).reshape(-1, 3)
+    T = np.tile(np.eye(4), (len(pos), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(np.asarray(quat_xyzw, float).reshape(-1, 4)).as_matrix()
+    T[:, :3, 3] = pos
+    return T

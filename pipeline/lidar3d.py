@@ -361,6 +361,28 @@ def transform_poses(M: F64, P: F64) -> F64:
     return M @ P @ np.linalg.inv(M)
 
 
+def map_points(clouds: list[F64], kf_base: F64, M: F64) -> F64:
+    """Every keyframe cloud (sensor frame) in the map frame, for base_link keyframe poses
+    ``kf_base`` and the mounting M = T_base_sensor."""
+    return np.vstack([c @ (Kb @ M)[:3, :3].T + (Kb @ M)[:3, 3]
+                      for c, Kb in zip(clouds, kf_base)])
+
+
+def obstacle_scans(clouds: list[F64], kf_base: F64, M: F64, band: tuple[float, float]
+                   ) -> tuple[F64, list[F64]]:
+    """A 2D laser's view of the 3D keyframes: the planar base_link poses (K, 3) and, per
+    keyframe, the x, y (base_link) of its points whose height in the map lies in band."""
+    lo, hi = band
+    pts = []
+    for c, Kb in zip(clouds, kf_base):
+        q = c @ M[:3, :3].T + M[:3, 3]                 # base_link frame
+        z = q @ Kb[2, :3] + Kb[2, 3]                    # height in the map
+        pts.append(q[(z >= lo) & (z <= hi), :2])
+    poses = np.column_stack([kf_base[:, 0, 3], kf_base[:, 1, 3],
+                             np.arctan2(kf_base[:, 1, 0], kf_base[:, 0, 0])])
+    return poses, pts
+
+
 def _aligned_rmse(est: F64, ref: F64) -> float:
     from .metrics import rmse, umeyama
 
