@@ -28,13 +28,14 @@ import glob
 import hashlib
 import io
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Any
 
 import click
-import yaml
 
+from loctool.formats.config import read_yaml
 from loctool.formats.reports import write_reports
 from loctool.formats.runfolder import sha256_of
 from loctool.pipeline.errors import ConfigError, DataError
@@ -63,12 +64,7 @@ def _fail(path: Path, what: str) -> ConfigError:
 
 def expand(manifest: Path) -> tuple[list[dict], dict]:
     """The manifest's jobs, one per log, paths resolved; and the global thresholds."""
-    try:
-        doc = yaml.safe_load(manifest.read_text())
-    except OSError as err:
-        raise ConfigError(f"cannot read manifest {manifest}: {err.strerror}") from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{manifest}: not valid YAML ({err})") from err
+    doc = read_yaml(manifest)
     if not isinstance(doc, dict) or not isinstance(doc.get("jobs"), list) or not doc["jobs"]:
         raise _fail(manifest, "needs a non-empty list `jobs`")
     unknown = set(doc) - {"jobs", "thresholds"}
@@ -194,8 +190,6 @@ def batch(manifest: Path, out: Path, n_jobs: int, executor: str, scheduler: str 
     jobs, th = expand(manifest)
     (out / "jobs").mkdir(parents=True, exist_ok=True)
     # a batch killed mid-job leaves that job's temporary run folder behind: clear them
-    import shutil
-
     for stale in (out / "jobs").glob(".*.tmp-*"):
         shutil.rmtree(stale, ignore_errors=True)
     rows: dict[str, dict] = {}
