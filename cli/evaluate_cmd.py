@@ -3,14 +3,13 @@ them."""
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import click
 import numpy as np
 
 from loctool.formats.plots import plot_evaluation
-from loctool.formats.trajectory import read_relations, read_trajectory
+from loctool.formats.trajectory import read_relations, read_trajectory, write_errors_csv
 from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.evaluate import (align, ape, associate, kitti_drift, planar_nees,
                                        relations_metric, rpe, statistics)
@@ -94,17 +93,11 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
         t_err, r_err = ape(aligned, pair.ref)
         rt, rr, ri = rpe(aligned, pair.ref, cfg.rpe_delta, cfg.rpe_all_pairs,
                          cfg.rpe_delta_unit)
-        with open(rf.path("errors.csv"), "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(["stamp_s", "ape_translation_m", "ape_rotation_deg",
-                        "rpe_translation_m", "rpe_rotation_deg"])
-            rpe_t = np.full(len(t_err), np.nan)
-            rpe_r = np.full(len(t_err), np.nan)
-            rpe_t[ri], rpe_r[ri] = rt, np.degrees(rr)
-            for k in range(len(t_err)):
-                w.writerow([f"{pair.stamps[k]:.9f}", f"{t_err[k]:.9g}",
-                            f"{np.degrees(r_err[k]):.9g}", f"{rpe_t[k]:.9g}",
-                            f"{rpe_r[k]:.9g}"])
+        rpe_t = np.full(len(t_err), np.nan)
+        rpe_r = np.full(len(t_err), np.nan)
+        rpe_t[ri], rpe_r[ri] = rt, np.degrees(rr)
+        write_errors_csv(rf.path("errors.csv"), pair.stamps, t_err, np.degrees(r_err), rpe_t,
+                         rpe_r)
         m = {"estimate": {"path": str(est_path), "format": est_fmt, "poses": len(est)},
              "reference": {"path": str(ref_path), "format": ref_fmt, "poses": len(ref)},
              "associated": int(len(pair.est)), "align": cfg.align, "scale": scale,

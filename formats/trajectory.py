@@ -153,3 +153,12 @@ def read_relations(path: Path) -> np.ndarray:
         raise FormatError(f"{path}: relations rows have 8 numbers (t1 t2 x y z roll pitch "
                           f"yaw), found {a.shape[1]}")
     return a
+
+
+def write_errors_csv(path: Path, stamps_s: np.ndarray, *columns: np.ndarray) -> None:
+    """evaluate's errors.csv: stamp (s) and the per-pose APE and RPE columns (RPE empty as
+    nan where a pose starts no pair)."""
+    names = ["stamp_s", "ape_translation_m", "ape_rotation_deg", "rpe_translation_m",
+             "rpe_rotation_deg"]
+    np.savetxt(path, np.column_stack([stamps_s, *columns]), delimiter=",",
+               fmt=["%.9f"] + ["%.9g"] * len(columns), header=",".join(names), comments="")
