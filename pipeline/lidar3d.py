@@ -171,20 +171,20 @@ def scan_context(pts: F64, rings: int, sectors: int, max_range: float) -> F64:
 
 def context_distance(A: F64, B: F64) -> tuple[float, int]:
     """Scan-context distance (mean of 1 − column cosine similarity over the columns both
-    see) at the best column shift, and that shift (B's columns rolled by it match A)."""
-    best, best_s = 2.0, 0
-    na = np.linalg.norm(A, axis=0)
-    for s in range(A.shape[1]):
-        Bs = np.roll(B, s, axis=1)
-        nb = np.linalg.norm(Bs, axis=0)
-        both = (na > 0) & (nb > 0)
-        if both.sum() < 3:
-            continue
-        cos = (A[:, both] * Bs[:, both]).sum(axis=0) / (na[both] * nb[both])
-        d = float(1.0 - cos.mean())
-        if d < best:
-            best, best_s = d, s
-    return best, best_s
+    see) at the best column shift, and that shift (B's columns rolled by it match A);
+    every shift at once."""
+    S = A.shape[1]
+    idx = (np.arange(S)[None, :] - np.arange(S)[:, None]) % S    # row s: np.roll(B, s)
+    Bs = B[:, idx]                                                 # (rings, shifts, S)
+    na = np.linalg.norm(A, axis=0)                                 # (S,)
+    nb = np.linalg.norm(Bs, axis=0)                                # (shifts, S)
+    both = (na[None] > 0) & (nb > 0)
+    dot = np.einsum("rc,rsc->sc", A, Bs)
+    cos = np.where(both, dot / np.where(both, na[None] * nb, 1.0), 0.0)
+    count = both.sum(axis=1)
+    d = np.where(count >= 3, 1.0 - cos.sum(axis=1) / np.maximum(count, 1), 2.0)
+    s = int(np.argmin(d))
+    return float(d[s]), s
 
 
 # -- loop closure and the graph ------------------------------------------------------------
