@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -12,6 +14,7 @@ import click
 
 from loctool.formats.config import load_config
 from loctool.formats.runfolder import RunFolder
+from loctool.formats.scratch import defer_signal
 
 log = logging.getLogger("loctool")
 
@@ -23,6 +26,51 @@ class State:
     quiet = False
     mcap = False                       # --mcap: the run folder also gets result.mcap
     argv: list[str] = []
+    configs: list[Path] = []           # --config files of the command (run_folder protects)
+
+
+# the signals that stop a run the way Ctrl-C does (SIGHUP: the terminal closed)
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
+                     if hasattr(signal, n))
+
+
+class Interrupted(BaseException):
+    """SIGINT, SIGTERM or SIGHUP arrived: raised from the handler so that every context
+    manager cleans up on the way out; the process then exits with 128 + signum."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+        self.exit_code = 128 + signum
+        self.signame = signal.Signals(signum).name
+        super().__init__(f"interrupted by {self.signame}")
+
+
+def _raise_interrupted(signum: int, frame: Any) -> None:
+    if not defer_signal(signum):   # a rename pair or a cleanup in progress finishes first
+        raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def stop_signals_raise() -> Iterator[None]:
+    """Within the block SIGINT/SIGTERM/SIGHUP raise :class:`Interrupted` (main thread only:
+    Python runs handlers there); the previous handlers are back afterwards. A signal ignored
+    on entry stays ignored (``nohup``, a batch's pool workers)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, _raise_interrupted) for s in STOP_SIGNALS
+                if signal.getsignal(s) is not signal.SIG_IGN}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+
+
+def _remember_configs(ctx: click.Context, param: click.Parameter,
+                      value: tuple[Path, ...]) -> tuple[Path, ...]:
+    State.configs = list(value)
+    return value
 
 
 def stage_options(func: Callable[..., Any]) -> Callable[..., Any]:
@@ -30,6 +78,7 @@ def stage_options(func: Callable[..., Any]) -> Callable[..., Any]:
     options = [
         click.option("--config", "configs", multiple=True,
                      type=click.Path(dir_okay=False, path_type=Path),
+                     callback=_remember_configs,
                      help="YAML config file; repeatable, later files override earlier ones."),
         click.option("--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE",
                      help="Override one config value (typed by the schema); repeatable."),
@@ -69,9 +118,11 @@ def progress(length: int, label: str) -> Iterator[Callable[[int], None]]:
 
 def run_folder(out: Path, stage: str, config: Any, inputs: Any = (), seed: int | None = None,
                force: bool = False) -> RunFolder:
-    """The stage's atomic output folder, recording the command line as typed."""
+    """The stage's atomic output folder, recording the command line as typed (the --config
+    files are protected like inputs: never inside or replaced by -o)."""
     return RunFolder(out, stage, config, inputs=inputs, seed=seed, force=force,
-                     argv=list(State.argv) or list(sys.argv), mcap=State.mcap)
+                     argv=list(State.argv) or list(sys.argv), mcap=State.mcap,
+                     protect=list(State.configs))
 
 
 def echo(text: str) -> None:

@@ -107,7 +107,8 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose, beacons_
         raise UsageError("--initial-pose triangulation needs --beacons BEACONS.yaml")
     given_pose = _parse_pose(initial_pose) if initial_pose not in (None, "triangulation") \
         else None
-    with run_folder(out, "localize", cfg, inputs=[log_path, map_path], seed=seed,
+    with run_folder(out, "localize", cfg, inputs=[log_path, map_path] + (
+                    [beacons_path] if beacons_path else []), seed=seed,
                     force=force) as rf:
         from loctool.formats.maps import map_kind, read_beacon_map
 

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import traceback
+import warnings
 from importlib.metadata import version
-from typing import Sequence
+from pathlib import Path
+from typing import Any, Iterator, Sequence
 
 import click
 
-from loctool.pipeline.errors import LoctoolError
+from loctool.pipeline.errors import LoctoolError, os_error
 
-from .common import State
+from .common import Interrupted, State, stop_signals_raise
 
 log = logging.getLogger("loctool")
 
@@ -61,37 +64,99 @@ def _register() -> None:
 _register()
 
 
+# click >= 8.2 raises this for a group called without a command (8.1 prints the help itself)
+_HELP_FOR_NO_ARGS: Any = getattr(click.exceptions, "NoArgsIsHelpError", ())
+
+
 def run(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI and return its exit code (0 ok, 1 data/run error, 2 usage/config)."""
+    """Run the CLI and return its exit code: 0 ok, 1 data/run error, 2 usage/config, 128+N
+    stopped by signal N (130 Ctrl-C, 143 SIGTERM, 129 SIGHUP)."""
     State.debug = False
     State.mcap = False
+    State.configs = []
     args = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in args
     State.argv = ["loctool", *args]
+    with stop_signals_raise(), _warnings_logged():
+        try:
+            return _dispatch(args, "--debug" in args)
+        except Interrupted as exc:  # also when it lands while an error is being reported
+            return _interrupted(exc.signame, exc.exit_code)
+
+
+def _dispatch(args: list[str], debug: bool) -> int:
+    """The error boundary: every failure becomes one line on stderr and an exit code."""
     try:
-        cli.main(args=args, prog_name="loctool", standalone_mode=False)
-        return 0
+        # with standalone_mode=False click returns ctx.exit()'s code instead of raising it
+        rv = cli.main(args=args, prog_name="loctool", standalone_mode=False)
+        return rv if isinstance(rv, int) else 0
     except click.exceptions.Exit as exc:
         return int(exc.exit_code)
-    except click.ClickException as exc:
+    except _HELP_FOR_NO_ARGS as exc:  # `loctool` or `loctool config` alone: the help text
         exc.show(file=sys.stderr)
         return int(exc.exit_code)
+    except click.UsageError as exc:
+        where = exc.ctx.command_path if exc.ctx is not None else "loctool"
+        _error(f"{_one_line(exc.format_message())} ({where} --help)")
+        return int(exc.exit_code)
+    except click.ClickException as exc:
+        _error(_one_line(exc.format_message()))
+        return int(exc.exit_code)
     except (click.exceptions.Abort, KeyboardInterrupt):
-        click.echo("loctool: interrupted; no output was written", err=True)
-        return 130
+        return _interrupted("SIGINT", 130)
     except LoctoolError as exc:
-        if debug or State.debug:
-            traceback.print_exc()
-        click.echo(f"loctool: error: {exc}", err=True)
+        _traceback(debug)
+        _error(str(exc))
         return exc.exit_code
+    except OSError as exc:  # a file operation the commands did not foresee: errno → message
+        _traceback(debug)
+        err = os_error(exc)
+        _error(str(err))
+        return err.exit_code
     except Exception as exc:  # a bug: still one line unless --debug
-        if debug or State.debug:
-            traceback.print_exc()
-        click.echo(f"loctool: internal error: {type(exc).__name__}: {exc} "
+        _traceback(debug)
+        click.echo(f"loctool: internal error: {type(exc).__name__}: {_one_line(str(exc))} "
                    "(rerun with --debug for the traceback and report it)", err=True)
         return 1
 
 
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+def _error(message: str) -> None:
+    click.echo(f"loctool: error: {_one_line(message)}", err=True)
+
+
+def _traceback(debug: bool) -> None:
+    if debug or State.debug:
+        traceback.print_exc()
+
+
+def _interrupted(signame: str, code: int) -> int:
+    click.echo(f"loctool: interrupted by {signame}; no partial output was left behind", err=True)
+    return code
+
+
+@contextlib.contextmanager
+def _warnings_logged() -> Iterator[None]:
+    """Python warnings (numpy, scipy, ...) go to the loctool logger, so to stderr and
+    run.log: one line each, each text once per run."""
+    seen: set[tuple[str, str]] = set()
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: Any = None, line: str | None = None) -> None:
+        text = _one_line(str(message))
+        if (category.__name__, text) not in seen:
+            seen.add((category.__name__, text))
+            log.warning("%s: %s (%s:%d)", category.__name__, text, Path(filename).name, lineno)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
 def main() -> None:
-    """Console-script entry point."""
-    sys.exit(run())
+    """Console-script entry point (the installed one is :func:`loctool.cli.entry.main`)."""
+    from .entry import main as entry_main
+
+    entry_main()

@@ -79,7 +79,7 @@ def test_config_error_exit_2_no_output(loctool, tmp_path):
 def test_force_and_refuse_non_empty(loctool, tmp_path):
     sc = tiny_scenario(tmp_path)
     out = tmp_path / "out"
-    out.mkdir()
+    assert loctool("simulate", sc, "-o", out, *FAST).code == 0  # --force replaces only these
     (out / "keep.txt").write_text("x")
     r = loctool("simulate", sc, "-o", out, *FAST)
     assert r.code == 2 and "--force" in r.err and "not empty" in r.err

@@ -1,0 +1,1 @@
+"""Fault injection: bad inputs, damaged logs, signals, full disks (issue 15)."""
