@@ -12,6 +12,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 
@@ -161,3 +162,113 @@ def test_dask_executor_on_a_local_cluster(loctool, logs, tmp_path):
     assert r.code == 0, r
     c = json.loads((tmp_path / "c" / "summary.json").read_text())
     assert [x["metrics"] for x in s["jobs"]] == [x["metrics"] for x in c["jobs"]]
+
+
+# -- thresholds: scoped to a command, the catalogue of what each command reports ----------
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    """One tiny simulated log (logs_helpers' 5 m × 4 m room)."""
+    from tests.logs_helpers import simulate
+
+    return simulate(tmp_path_factory.mktemp("tiny"), "mcap")
+
+
+def test_thresholds_scoped_to_a_command(loctool, tiny, tmp_path):
+    m = _manifest(tmp_path, f"""
+jobs:
+  - {{name: odo, command: odometry, log: {tiny}}}
+  - name: lines
+    command: lines
+    log: {tiny}
+    thresholds: {{lines: {{lines_per_scan: {{min: 0.5}}}}}}
+thresholds:
+  wall_time_s: {{max: 600}}
+  odometry: {{drift_percent: {{max: 100}}}}
+  lines: {{lines: {{min: 1}}}}
+""")
+    out = tmp_path / "b"
+    r = loctool("batch", m, "-o", out)
+    assert r.code == 0, r
+    assert "2 of 2 jobs passed" in r.out        # the in-process jobs' -q is not the batch's
+    rows = {row["name"]: row for row in json.loads((out / "summary.json").read_text())["jobs"]}
+    assert set(rows["odo"]["metrics"]) == {"wall_time_s", "drift_percent"}
+    assert set(rows["lines"]["metrics"]) == {"wall_time_s", "lines", "lines_per_scan"}
+    assert rows["lines"]["metrics"]["lines"] >= 1
+    head = (out / "summary.md").read_text().splitlines()[2]
+    assert all(n in head for n in ("drift_percent", "lines_per_scan", "wall_time_s"))
+
+
+def test_every_metric_the_cheap_stages_write_is_in_the_catalogue(loctool, tiny, tmp_path):
+    from loctool.formats.graphio import write_graph
+    from loctool.pipeline.posegraph import PoseGraph
+    from loctool.pipeline.thresholds import METRICS
+
+    poses = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 1.57], [0, 1, 3.14]], float)
+    z = np.array([[1, 0, 0], [0, 1, 1.57], [1, 0, 1.57], [1, 0, 1.57]], float)
+    write_graph(tmp_path / "g.g2o", PoseGraph(2, np.arange(4), poses=poses,
+                                             i=np.array([0, 1, 2, 3]), j=np.array([1, 2, 3, 0]),
+                                             z=z, info=np.tile(np.eye(3) * 100, (4, 1, 1))))
+    t = tmp_path
+    runs = {
+        "odometry": ["odometry", tiny, "-o", t / "odo"],
+        "lines": ["lines", tiny, "-o", t / "lines"],
+        "build-map": ["build-map", tiny, "--type", "lines", "-o", t / "bm"],
+        "localize": ["localize", tiny, "--method", "ekf", "--map", t / "bm" / "map_lines.yaml",
+                     "-o", t / "loc"],
+        "evaluate": ["evaluate", t / "loc" / "trajectory.tum", "--ref", tiny, "--ref-topic",
+                     "/ground_truth", "-o", t / "ev"],
+        "optimize": ["optimize", t / "g.g2o", "-o", t / "opt"],
+        "ingest": ["ingest", tiny, "-o", t / "ds"],
+    }
+    written = {"simulate": tiny.parents[1] / "metrics.json"}
+    for command, argv in runs.items():
+        r = loctool("-q", *argv)
+        assert r.code == 0, (command, r)
+        written[command] = Path(argv[-1]) / "metrics.json"
+    for command, path in written.items():
+        keys = set(json.loads(path.read_text()))
+        assert keys <= METRICS[command], f"{command} writes {sorted(keys - METRICS[command])}"
+
+
+def test_dotted_names_and_what_a_rule_cannot_judge():
+    from loctool.pipeline.thresholds import Rule, judge, lookup, parse_rule
+    from loctool.pipeline.errors import ConfigError
+
+    m = {"ape_translation_m": {"rmse": 0.2}, "error_share_over_0.5m": 0.1, "nees_mean": None}
+    assert lookup(m, "ape_translation_m.rmse") == (True, 0.2)
+    assert lookup(m, "error_share_over_0.5m") == (True, 0.1)     # a key with a dot in it
+    assert lookup(m, "ape_translation_m.max") == (False, None)
+    rules = {"ape_translation_m.rmse": Rule(max=0.1), "nees_mean": Rule(max=3),
+             "ape_translation_m": Rule(max=1), "error_share_over_0.5m": Rule(max=0.5)}
+    row = judge({"name": "a", "log": "l", "command": "evaluate"}, 0, "", 1.0, "f", m, rules,
+                resumed=False)
+    assert row["status"] == "missed"
+    assert row["misses"] == ["ape_translation_m.rmse 0.2 > max 0.1",
+                             "nees_mean is null in metrics.json (not available in this run)",
+                             "ape_translation_m is a group in metrics.json, not a number; "
+                             "gate one of its keys: ape_translation_m.rmse"]
+    assert parse_rule({"max": "1e-3"}, "t.x") == Rule(max=0.001)   # YAML 1.1's 1e-3 string
+    with pytest.raises(ConfigError, match=r"t\.x\.min must be a finite number"):
+        parse_rule({"min": float("nan")}, "t.x")
+    with pytest.raises(ConfigError, match=r"t\.x: min 2 > max 1"):
+        parse_rule({"min": 2, "max": 1}, "t.x")
+
+
+def test_reports_never_vouch_for_a_folder_that_is_not_the_jobs_own(tmp_path):
+    from loctool.formats.reports import write_reports
+
+    out = tmp_path / "out"
+    (out / "jobs").mkdir(parents=True)
+
+    def row(name: str, folder: Path) -> dict:
+        return {"name": name, "log": "l", "command": "odometry", "status": "passed",
+                "exit_code": 0, "error": None, "seconds": 1.0, "metrics": {}, "misses": [],
+                "folder": str(folder)}
+
+    rows = write_reports(out, [row("a", tmp_path / "elsewhere" / "a"),
+                               row("b", out / "jobs" / "a"), row("c", out / "jobs" / "c")], [])
+    assert [r["status"] for r in rows] == ["failed", "failed", "passed"]
+    assert json.loads((out / "summary.json").read_text())["failed"] == ["a", "b"]
+    assert ET.parse(out / "junit.xml").getroot().get("errors") == "2"
+    assert "**1 of 3 jobs passed**" in (out / "summary.md").read_text()
