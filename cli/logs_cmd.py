@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import click
 
 from loctool.formats.dataset import ingest_log, read_dataset
+from loctool.formats.scratch import scratch_dir
 from loctool.formats.logs import ReadOptions, open_log
 from loctool.pipeline.stages import IngestStage
 
@@ -30,7 +30,7 @@ def _total(path: Path, opts: ReadOptions) -> int:
 
 
 def _report(path: Path, opts: ReadOptions) -> dict[str, Any]:
-    tmp = Path(tempfile.mkdtemp(prefix="loctool-info-"))
+    tmp = scratch_dir("info")
     try:
         reader = open_log(path, opts)
         try:

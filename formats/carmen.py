@@ -13,6 +13,7 @@ from __future__ import annotations
 import bz2
 import gzip
 import math
+import zlib
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
@@ -38,12 +39,49 @@ def _open_text(path: Path) -> Any:
     return open(path, "rt", encoding="ascii", errors="replace")
 
 
+_INT64_MAX = 2**63 - 1
+
+
 def _ns(text: str) -> int:
     """Decimal seconds as int64 ns, exactly (no float rounding)."""
     neg = text.startswith("-")
-    sec, _, frac = text.lstrip("-").partition(".")
+    sec, _, frac = (text[1:] if neg else text).partition(".")
+    if not (sec + frac).isascii() or not (sec + frac).isdigit():
+        raise ValueError(f"timestamp {text[:30]!r} is not decimal seconds")
     ns = int(sec or 0) * 1_000_000_000 + int((frac + "000000000")[:9] or 0)
+    if ns > _INT64_MAX:
+        raise ValueError(f"timestamp {text[:30]!r} is beyond the int64 nanosecond range")
     return -ns if neg else ns
+
+
+def _finite(values: list[float], what: str) -> list[float]:
+    """``values``, or ValueError when one is NaN or infinite (a damaged line)."""
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"non-finite {what}")
+    return values
+
+
+def _ranges(tokens: list[str]) -> np.ndarray:
+    """Beam ranges as float32; one too large for float32 (a damaged digit) becomes +inf,
+    which is what a range beyond max_range means anyway."""
+    with np.errstate(over="ignore"):
+        return np.array(tokens, dtype=np.float64).astype(np.float32)
+
+
+def _read_lines(path: Path) -> tuple[list[str], str | None]:
+    """The log's lines, and why reading stopped early (a damaged .gz/.bz2 stream) or None;
+    the lines before the damage are kept."""
+    lines: list[str] = []
+    try:
+        with _open_text(path) as fh:
+            for line in fh:
+                lines += line.splitlines()
+    except (OSError, EOFError, ValueError, zlib.error) as err:
+        why = " ".join(str(err).split()) or type(err).__name__
+        if not lines:
+            raise FormatError(f"cannot read CARMEN log {path}: {why}") from err
+        return lines, why
+    return lines, None
 
 
 class CarmenReader(ReaderBase):
@@ -70,12 +108,7 @@ class CarmenReader(ReaderBase):
         untimed = 0
         bad = 0
         first_bad = None
-        try:
-            fh = _open_text(self.path)
-            lines = fh.read().splitlines()
-            fh.close()
-        except (OSError, EOFError, ValueError) as err:
-            raise FormatError(f"cannot read CARMEN log {self.path}: {err}") from err
+        lines, cut = _read_lines(self.path)
         for lineno, line in enumerate(lines, 1):
             tok = line.split()
             if not tok or tok[0].startswith("#"):
@@ -84,10 +117,12 @@ class CarmenReader(ReaderBase):
             try:
                 if kind == "FLASER":
                     n = int(tok[1])
-                    ranges = np.array(tok[2:2 + n], dtype=np.float32)
+                    if not 2 <= n <= len(tok):
+                        raise ValueError(f"beam count {n} is impossible")
+                    ranges = _ranges(tok[2:2 + n])
                     if ranges.size != n or len(tok) < 8 + n:
                         raise ValueError("fewer fields than its beam count says")
-                    odo = [float(v) for v in tok[5 + n:8 + n]]
+                    odo = _finite([float(v) for v in tok[5 + n:8 + n]], "odometry")
                     if len(tok) >= 11 + n:
                         stamp = _ns(tok[8 + n])
                     else:
@@ -96,13 +131,20 @@ class CarmenReader(ReaderBase):
                     inc = c.fov / (n - 1) if n % 2 == 1 else c.fov / n
                     self._add_scan(stamp, c.angle_min, inc, c.max_range, ranges, odo)
                 elif kind == "ROBOTLASER1":
-                    start, fov, res, max_range = (float(v) for v in tok[2:6])
+                    start, fov, res, max_range = _finite(
+                        [float(v) for v in tok[2:6]], "laser parameters")
                     n = int(tok[8])
-                    ranges = np.array(tok[9:9 + n], dtype=np.float32)
+                    if not 1 <= n <= len(tok):
+                        raise ValueError(f"beam count {n} is impossible")
+                    ranges = _ranges(tok[9:9 + n])
                     nrem = int(tok[9 + n])
+                    if ranges.size != n or nrem < 0:
+                        raise ValueError("fewer fields than its beam count says")
                     j = 10 + n + nrem
-                    laser = [float(v) for v in tok[j:j + 3]]
-                    robot = [float(v) for v in tok[j + 3:j + 6]]
+                    laser = _finite([float(v) for v in tok[j:j + 3]], "laser pose")
+                    robot = _finite([float(v) for v in tok[j + 3:j + 6]], "robot pose")
+                    if len(robot) != 3:
+                        raise ValueError("fewer fields than its beam count says")
                     stamp = _ns(tok[j + 11]) if len(tok) > j + 11 else None
                     if stamp is None:
                         untimed += 1
@@ -110,7 +152,7 @@ class CarmenReader(ReaderBase):
                         self._mount = _mount_from(robot, laser, stamp or 0)
                     self._add_scan(stamp, start, res, max_range, ranges, robot)
                 elif kind == "ODOM":
-                    x, y, th, tv, rv = (float(v) for v in tok[1:6])
+                    x, y, th, tv, rv = _finite([float(v) for v in tok[1:6]], "odometry")
                     stamp = _ns(tok[7]) if len(tok) >= 10 else None
                     if stamp is None:
                         untimed += 1
@@ -118,16 +160,25 @@ class CarmenReader(ReaderBase):
                     self._odom_lines.append(_odom(stamp, x, y, th, tv, rv))
                 elif kind == "PARAM":
                     self.params[tok[1]] = tok[2] if len(tok) > 2 else ""
-                else:
+                elif kind.isascii() and kind.replace("_", "").isalnum() and len(kind) <= 40:
                     self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                else:  # binary garbage, not a message kind
+                    raise ValueError("not a CARMEN line")
             except (ValueError, IndexError) as err:
                 bad += 1
                 self.undecodable[kind] = self.undecodable.get(kind, 0) + 1
                 if first_bad is None:
-                    first_bad = f"line {lineno} ({kind}): {err}"
+                    first_bad = f"line {lineno} ({kind[:20]!r}): {err}"
         if bad:
             self.findings.append(Finding("warning", None, f"{bad} malformed line(s) skipped, "
                                          f"first at {first_bad}"))
+        self._check_offset()
+        if cut is not None:
+            if not self._scans and not self._odom_lines:
+                raise FormatError(f"{self.path}: the compressed stream is damaged before the "
+                                  f"first laser or odometry line ({cut})")
+            self.damaged(f"{self.path.name}: the compressed stream is damaged after line "
+                         f"{len(lines)} ({cut}); the lines before it were read")
         if untimed:
             rate = c.nominal_rate_hz
             self.findings.append(Finding(
@@ -136,6 +187,19 @@ class CarmenReader(ReaderBase):
             self._stamp_untimed(rate)
         if not self._scans and not self._odom_lines:
             raise FormatError(f"{self.path} holds no FLASER, ROBOTLASER1 or ODOM lines")
+
+    def _check_offset(self) -> None:
+        """Drop a PARAM robot_frontlaser_offset that is no finite number, with a finding."""
+        off = self.params.get("robot_frontlaser_offset")
+        if off is None:
+            return
+        try:
+            _finite([float(off)], "offset")
+        except ValueError:
+            del self.params["robot_frontlaser_offset"]
+            self.findings.append(Finding("warning", None, (
+                f"PARAM robot_frontlaser_offset {off[:30]!r} is not a number: ignored (the "
+                "robot profile's laser mounting applies)")))
 
     def _add_scan(self, stamp: int | None, amin: float, inc: float, max_range: float,
                   ranges: np.ndarray, odo: list[float]) -> None:
@@ -209,5 +273,6 @@ def _mount_from(robot: list[float], laser: list[float], stamp: int) -> Transform
     dx, dy = laser[0] - robot[0], laser[1] - robot[1]
     c, s = math.cos(robot[2]), math.sin(robot[2])
     yaw = math.atan2(math.sin(laser[2] - robot[2]), math.cos(laser[2] - robot[2]))
-    return Transform(stamp, "base_link", "laser", np.array([c * dx + s * dy, -s * dx + c * dy, 0.0]),
-                     yaw_to_quat(yaw), static=True)
+    return Transform(stamp, "base_link", "laser",
+                     np.array([c * dx + s * dy, -s * dx + c * dy, 0.0]), yaw_to_quat(yaw),
+                     static=True)

@@ -75,8 +75,8 @@ class _Walker:
 
     def string(self, name: str) -> None:
         n = self.u32(f"#len:{name}")
-        if n > len(self.buf):
-            raise LayoutError("string longer than the payload")
+        if n > len(self.buf) - self.pos:
+            raise LayoutError("string longer than the rest of the payload")
         raw = bytes(self.buf[self.pos:self.pos + n])
         if n:
             self.add(name, f"S{n}", n)
@@ -102,8 +102,10 @@ class _Walker:
             (sub_kind, sub_detail), length = detail
             if int(kind) == 4:
                 length = self.u32(f"#len:{name}")
-                if length > len(self.buf):
-                    raise LayoutError("sequence longer than the payload")
+                # every element takes a byte at least: a lying length fails here, not after
+                # walking a million elements
+                if length > len(self.buf) - self.pos:
+                    raise LayoutError("sequence longer than the rest of the payload")
             if int(sub_kind) == 1 and sub_detail[0] in _BASE:
                 dt, size = _BASE[sub_detail[0]]
                 if length:

@@ -7,13 +7,10 @@ Every later command accepts a raw log or such a folder (:func:`load_dataset`).
 
 from __future__ import annotations
 
-import atexit
 import logging
 import re
-import shutil
 import struct
 import zlib
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -27,7 +24,9 @@ from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Tr
                                       WheelEncoders)
 from loctool.pipeline.streams import COLUMNS, RAGGED, Dataset, Stream, TfBuffer, record_row
 
-from .logs import Finding, ReaderBase, ReadOptions, TopicInfo, open_log
+from .scratch import scratch_dir
+from .logs import (Finding, ReaderBase, ReadOptions, TopicInfo, one_line, open_log,
+                   read_log_yaml)
 
 log = logging.getLogger("loctool")
 
@@ -218,7 +217,8 @@ def _gather_ragged(src: Path, dtype: np.dtype, src_off: np.ndarray, order: np.nd
             for i in range(0, total, step):
                 _read_rows(src, dtype, 1, i, min(i + step, total)).tofile(out)
             return
-        per = max(1, int(BLOCK_BYTES // max(1, dtype.itemsize * max(1, total // max(1, order.size)))))
+        per_record = dtype.itemsize * max(1, total // max(1, order.size))
+        per = max(1, int(BLOCK_BYTES // max(1, per_record)))
         for i in range(0, order.size, per):
             idx = order[i:i + per]
             starts, ln = src_off[idx], src_off[idx + 1] - src_off[idx]
@@ -279,10 +279,14 @@ def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
 
     try:
         if fast and hasattr(reader, "raw"):
-            _read_batched(reader, read_topics, kinds, writer_for, tf_writer, frames, opts,
-                          progress)
+            n_read = _read_batched(reader, read_topics, kinds, writer_for, tf_writer, frames,
+                                   opts, progress)
         else:
-            _read_records(reader, read_topics, kinds, writer_for, tf_writer, frames, progress)
+            n_read = _read_records(reader, read_topics, kinds, writer_for, tf_writer, frames,
+                                   progress)
+        unread = sum(i.count or 0 for t, i in topics.items() if t not in read_topics)
+        if n_read == 0 and unread == 0 and not any(getattr(reader, "undecodable", {}).values()):
+            raise _no_messages(path, reader.findings)
     except BaseException:
         for w in (*writers.values(), tf_writer):
             w.abort()
@@ -352,10 +356,18 @@ def _ingest(reader: Any, path: Path, out: Path, opts: ReadOptions,
     return IngestResult(manifest, findings)
 
 
+def _no_messages(path: Path, findings: list[Finding]) -> DataError:
+    """The error for a log from which not one message could be read (a cut header, a
+    damaged or empty file), naming what the reader found wrong."""
+    why = next((f.message for f in findings if f.severity in ("warning", "error")), None)
+    return DataError(f"{path}: no message could be read from this log" + (
+        f" ({' '.join(why.split())})" if why else ": it holds none"))
+
+
 def _read_records(reader: Any, read_topics: list[str], kinds: dict[str, str],
                   writer_for: Callable[[str], _ColumnWriter], tf_writer: _ColumnWriter,
-                  frames: dict[str, int], progress: Callable[[int], None] | None) -> None:
-    """Generic path: one record at a time (CARMEN logs, datasets)."""
+                  frames: dict[str, int], progress: Callable[[int], None] | None) -> int:
+    """Generic path: one record at a time (CARMEN logs, datasets); returns the count."""
     counted = 0
     for topic, log_ns, rec in reader.messages(read_topics):
         counted += 1
@@ -369,6 +381,7 @@ def _read_records(reader: Any, read_topics: list[str], kinds: dict[str, str],
             continue
         writer_for(topic).append(rec.stamp_ns, log_ns, record_row(kinds[topic], rec),
                                  getattr(rec, "frame_id", None), getattr(rec, "child_frame_id", ""))
+    return counted
 
 
 class _Pending:
@@ -385,9 +398,10 @@ class _Pending:
 def _read_batched(reader: Any, read_topics: list[str], kinds: dict[str, str],
                   writer_for: Callable[[str], _ColumnWriter], tf_writer: _ColumnWriter,
                   frames: dict[str, int], opts: ReadOptions,
-                  progress: Callable[[int], None] | None) -> None:
+                  progress: Callable[[int], None] | None) -> int:
     """Fast path for ROS logs: raw payloads gathered per topic, decoded a batch at a time
-    through structured dtypes (cdrview); what does not fit goes through rosbags."""
+    through structured dtypes (cdrview); what does not fit goes through rosbags. Returns
+    how many messages the reader yielded."""
     from .cdrview import LayoutError, NotHot, columns_of, layout_of, view_batch
     from .rosmsg import convert
 
@@ -427,7 +441,12 @@ def _read_batched(reader: Any, read_topics: list[str], kinds: dict[str, str],
         if not p.payloads:
             return
         kind = kinds[topic]
-        ts, cdr = reader.codec(p.key)
+        try:
+            ts, cdr = reader.codec(p.key)
+        except Exception:  # no decoder for this encoding: each message is rejected, counted
+            slow(topic, p, list(range(len(p.payloads))))
+            pending[topic] = _Pending(p.msgtype, p.key)
+            return
         payloads = p.payloads
         lens = np.fromiter(map(len, payloads), np.int64, len(payloads))
         log_all = np.array(p.log_ns, np.int64)
@@ -439,8 +458,8 @@ def _read_batched(reader: Any, read_topics: list[str], kinds: dict[str, str],
             if lay is False:
                 try:
                     lay = layout_of(ts, p.msgtype, payloads[idx[0]], cdr)
-                except (LayoutError, KeyError, struct.error):
-                    lay = None
+                except (LayoutError, ValueError, KeyError, IndexError, TypeError, struct.error):
+                    lay = None  # a damaged or unusual sample: rosbags decodes (and rejects)
                 layouts[lk] = lay
             if lay is None:
                 slow(topic, p, idx.tolist())
@@ -453,7 +472,7 @@ def _read_batched(reader: Any, read_topics: list[str], kinds: dict[str, str],
                 log_arr = log_all[good]
                 try:
                     cols = columns_of(p.msgtype, kind, lay, sel, log_arr, use_log, joints)
-                except NotHot:
+                except (NotHot, ValueError, IndexError, KeyError):
                     bad, good = idx, idx[:0]
             if good.size:
                 good_payloads = group if bad.size == 0 else [payloads[i] for i in good]
@@ -485,12 +504,14 @@ def _read_batched(reader: Any, read_topics: list[str], kinds: dict[str, str],
 
     counted = 0
     progress_done = [0]
+    others = 0  # messages of topics that are no stream
     for topic, msgtype, log_ns, data, key in reader.raw(read_topics):
         p = pending.get(topic)
         if p is None or p.key is not key:
             if topic not in kinds:
                 reader.skipped[topic] = reader.skipped.get(topic, 0) + 1
                 reader.note_log_time(topic, log_ns)
+                others += 1
                 continue
             if p is not None:
                 flush(topic)
@@ -507,6 +528,7 @@ def _read_batched(reader: Any, read_topics: list[str], kinds: dict[str, str],
                 progress_done[0] = counted
     for topic in list(pending):
         flush(topic)
+    return counted + others
 
 
 def _skipped(reader: Any, topics: dict[str, TopicInfo], read: list[str]) -> dict[str, int]:
@@ -568,56 +590,105 @@ def _static_list(ds: Dataset) -> list[dict[str, Any]]:
              "rotation": [float(v) for v in r]} for (p, c), (t, r) in tf.static.items()]
 
 
+_REINGEST = "re-run `loctool ingest` on the source log"
+
+
 def read_dataset(folder: Path, manifest: dict[str, Any] | None = None) -> Dataset:
-    """A dataset folder as a Dataset whose arrays are memory-mapped."""
+    """A dataset folder as a Dataset whose arrays are memory-mapped; a damaged manifest or
+    array (unreadable, wrong shape, offsets or frame indices out of range) is a FormatError."""
     folder = Path(folder)
+    path = folder / "manifest.yaml"
     if manifest is None:
-        try:
-            manifest = yaml.safe_load((folder / "manifest.yaml").read_text())
-        except (OSError, yaml.YAMLError) as err:
-            raise FormatError(f"{folder}/manifest.yaml cannot be read: {err}") from err
+        manifest = read_log_yaml(path, "loctool dataset manifest", _REINGEST)
     if not isinstance(manifest, dict) or manifest.get("format_version") != MANIFEST_VERSION:
         raise FormatError(f"{folder}/manifest.yaml is not a loctool dataset manifest "
                           f"(format_version {MANIFEST_VERSION})")
+    metas = manifest.get("streams")
+    selected = manifest.get("selected")
+    frames = manifest.get("frames", [])
+    source = manifest.get("source")
+    for key, value, want in (("streams", metas, dict), ("selected", selected, dict),
+                             ("frames", frames, list), ("source", source, dict)):
+        if not isinstance(value, want):
+            raise FormatError(f"{path}: {key} must be a {want.__name__}: {_REINGEST}")
     streams = {}
-    for topic, meta in manifest["streams"].items():
-        cols = {}
-        for name, fname in meta["files"].items():
-            try:
-                cols[name] = np.load(folder / fname, mmap_mode="r", allow_pickle=False)
-            except (OSError, ValueError) as err:
-                raise FormatError(f"{folder}/{fname} cannot be read: {err}") from err
-        stamps = cols.pop("stamps")
-        log_stamps = cols.pop("log_stamps", None)
-        streams[topic] = Stream(meta["kind"], topic, meta["msgtype"], meta.get("frame_id", ""),
-                                meta.get("child_frame_id", ""), stamps, cols, log_stamps)
-    return Dataset(str(manifest["source"]["path"]), streams, dict(manifest["selected"]),
-                   tuple(manifest.get("frames", [])), manifest)
+    for topic, meta in metas.items():
+        streams[topic] = _read_stream(folder, str(topic), meta, len(frames))
+    for kind, topic in selected.items():
+        if topic not in streams:
+            raise FormatError(f"{path}: selected.{kind} names {topic!r}, which is no stream: "
+                              f"{_REINGEST}")
+    return Dataset(str(source.get("path", "")), streams, dict(selected),
+                   tuple(str(f) for f in frames), manifest)
 
 
-_TEMP_DIRS: list[str] = []
+def _read_stream(folder: Path, topic: str, meta: Any, n_frames: int) -> Stream:
+    """One stream of a dataset folder, its arrays checked against each other."""
+    where = f"{folder}/manifest.yaml: streams.{topic}"
+    files = meta.get("files") if isinstance(meta, dict) else None
+    kind = meta.get("kind") if isinstance(meta, dict) else None
+    if kind not in COLUMNS or not isinstance(files, dict) or "stamps" not in files:
+        raise FormatError(f"{where} needs a known kind and files with stamps: {_REINGEST}")
+    cols = {}
+    for name, fname in files.items():
+        try:
+            cols[name] = np.load(folder / str(fname), mmap_mode="r", allow_pickle=False)
+        except Exception as err:  # numpy raises several kinds on a damaged .npy header
+            raise FormatError(f"{folder}/{fname} cannot be read ({one_line(err)}): "
+                              f"{_REINGEST}") from err
+    _check_columns(folder, kind, files, cols, n_frames)
+    stamps = cols.pop("stamps")
+    log_stamps = cols.pop("log_stamps", None)
+    return Stream(kind, topic, str(meta.get("msgtype", "")), str(meta.get("frame_id", "")),
+                  str(meta.get("child_frame_id", "")), stamps, cols, log_stamps)
 
 
-def _cleanup_temp() -> None:
-    for d in _TEMP_DIRS:
-        shutil.rmtree(d, ignore_errors=True)
+def _check_columns(folder: Path, kind: str, files: dict[str, Any], cols: dict[str, Any],
+                   n_frames: int) -> None:
+    """Every column has a row per stamp; offsets and tf frame indices are in range."""
+    def bad(name: str, problem: str) -> FormatError:
+        return FormatError(f"{folder}/{files.get(name, name)}: {problem}: {_REINGEST}")
 
-
-atexit.register(_cleanup_temp)
+    n = cols["stamps"].shape[0] if cols["stamps"].ndim == 1 else -1
+    if n < 0 or cols["stamps"].dtype.kind != "i":
+        raise bad("stamps", "stamps must be one int64 column")
+    for name in ("log_stamps", *COLUMNS[kind]) if "log_stamps" in cols else COLUMNS[kind]:
+        want = (n, *COLUMNS[kind][name][1]) if name in COLUMNS[kind] else (n,)
+        if name not in cols:
+            raise bad(name, f"the {kind} column {name} is missing")
+        if cols[name].shape != want:
+            raise bad(name, f"shape {cols[name].shape}, {want} expected")
+    ragged = RAGGED.get(kind, ())
+    if ragged:
+        off = cols.get("offsets")
+        if off is None or off.shape != (n + 1,) or off.dtype.kind != "i":
+            raise bad("offsets", f"offsets must be {n + 1} integers")
+        steps = np.diff(off)
+        if off[0] != 0 or (steps.size and steps.min() < 0):
+            raise bad("offsets", "offsets must start at 0 and never decrease")
+        for name in ragged:
+            if name not in cols or cols[name].shape[:1] != (int(off[-1]),):
+                raise bad(name, f"{int(off[-1])} values expected (the last offset)")
+    if kind == "tf":
+        for name in ("parent", "child"):
+            idx = cols[name]
+            if idx.size and (idx.min() < 0 or idx.max() >= n_frames):
+                raise bad(name, f"frame indices outside the manifest's {n_frames} frames")
 
 
 def load_dataset(path: Path | str, opts: ReadOptions | None = None,
                  progress: Callable[[int], None] | None = None) -> Dataset:
     """A raw log or an ingested dataset folder as a Dataset (a raw log is ingested to a
-    temporary folder first, so memory stays bounded)."""
+    scratch folder first, so memory stays bounded: inside the active run folder, else in the
+    system temp dir, see :mod:`loctool.formats.scratch`)."""
+
     path = Path(path)
     opts = opts or ReadOptions()
     if path.is_dir() and (path / "manifest.yaml").is_file():
         return read_dataset(path)
-    tmp = tempfile.mkdtemp(prefix="loctool-ingest-")
-    _TEMP_DIRS.append(tmp)
-    ingest_log(path, Path(tmp), opts, progress)
-    return read_dataset(Path(tmp))
+    tmp = scratch_dir("ingest")
+    ingest_log(path, tmp, opts, progress)
+    return read_dataset(tmp)
 
 
 class DatasetReader(ReaderBase):
