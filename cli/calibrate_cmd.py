@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
@@ -10,7 +11,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from loctool.formats import ReadOptions, load_dataset
-from loctool.formats.config import read_yaml
+from loctool.formats.config import read_yaml, short_repr
 from loctool.formats.plots import plot_square_path
 from loctool.pipeline.calibration import (CalibrationRun, calibrate_odometry,
                                           square_path_error, umbmark, unidirectional)
@@ -76,6 +77,61 @@ def _errors_from_logs(logs: list[Path], cfg) -> tuple[list, list]:
     return cw, ccw
 
 
+def _positive(data: dict, key: str, default: float, path: Path) -> float:
+    """A finite length > 0 from the measurement file (the default when absent)."""
+    value = data.get(key, default)
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{path}: `{key}` must be a length in m, got {short_repr(value)}"
+                          ) from err
+    if not (math.isfinite(out) and out > 0):
+        raise ConfigError(f"{path}: `{key}` must be a finite length > 0 m, got "
+                          f"{short_repr(value)}")
+    return out
+
+
+def _errors(data: dict, key: str, side: float, path: Path) -> list[list[float]]:
+    """The return-position errors [ex, ey] of one direction: finite, and smaller than the
+    square's side (UMBmark's geometry assumes small errors; 1e300 is a typo)."""
+    rows = data.get(key) or []
+    if not isinstance(rows, list):
+        raise ConfigError(f"{path}: `{key}` must be a list of [ex, ey] in m, got "
+                          f"{short_repr(rows)}")
+    out = []
+    for i, e in enumerate(rows):
+        try:
+            ex, ey = (float(v) for v in e)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{path}: `{key}[{i}]`: each error must be [ex, ey] in m, got "
+                              f"{short_repr(e)}") from err
+        if not (math.isfinite(ex) and math.isfinite(ey)):
+            raise ConfigError(f"{path}: `{key}[{i}]` must be finite, got {short_repr(e)}")
+        if math.hypot(ex, ey) >= side:
+            raise ConfigError(f"{path}: `{key}[{i}]` = {short_repr(e)} m is not smaller than "
+                              f"the square's side ({side:g} m); check the units (m) and "
+                              "square_side")
+        out.append([ex, ey])
+    return out
+
+
+def _measurements(path: Path, cfg) -> tuple[float, float, float, list, list]:
+    """square_side, wheelbase, wheel_diameter and the cw, ccw errors of a tape file."""
+    data = read_yaml(path)
+    if not isinstance(data, dict) or not {"square_side", "cw", "ccw"} & set(data):
+        raise ConfigError(f"{path} must have square_side, wheelbase, wheel_diameter, cw and "
+                          "ccw (lists of [ex, ey] in m)")
+    unknown = set(data) - MEASURE_KEYS
+    if unknown:
+        raise ConfigError(f"unknown key `{sorted(unknown, key=str)[0]}` in {path}; valid "
+                          f"keys: {', '.join(sorted(MEASURE_KEYS))}")
+    L = _positive(data, "square_side", cfg.calibrate.square_side, path)
+    b = _positive(data, "wheelbase", cfg.robot.wheelbase, path)
+    D = _positive(data, "wheel_diameter", 0.5 * (cfg.robot.wheel_diameter_left
+                                                 + cfg.robot.wheel_diameter_right), path)
+    return L, b, D, _errors(data, "cw", L, path), _errors(data, "ccw", L, path)
+
+
 @calibrate.command("square-path")
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
 @stage_options
@@ -90,25 +146,7 @@ def square_path(inputs, configs, overrides, out, seed, force) -> None:
     with run_folder(out, "calibrate-square-path", cfg, inputs=list(inputs), seed=seed,
                     force=force) as rf:
         if measured:
-            data = read_yaml(inputs[0])
-            if not isinstance(data, dict) or not {"square_side", "cw", "ccw"} & set(data):
-                raise ConfigError(f"{inputs[0]} must have square_side, wheelbase, "
-                                  "wheel_diameter, cw and ccw (lists of [ex, ey] in m)")
-            unknown = set(data) - MEASURE_KEYS
-            if unknown:
-                raise ConfigError(f"unknown key `{sorted(unknown)[0]}` in {inputs[0]}; valid "
-                                  f"keys: {', '.join(sorted(MEASURE_KEYS))}")
-            try:
-                L = float(data.get("square_side", cfg.calibrate.square_side))
-                b = float(data.get("wheelbase", cfg.robot.wheelbase))
-                D = float(data.get("wheel_diameter", 0.5 * (cfg.robot.wheel_diameter_left
-                                                             + cfg.robot.wheel_diameter_right)))
-                cw = [list(map(float, e)) for e in (data.get("cw") or [])]
-                ccw = [list(map(float, e)) for e in (data.get("ccw") or [])]
-                if any(len(e) != 2 for e in cw + ccw):
-                    raise ValueError("each error must be [ex, ey]")
-            except (TypeError, ValueError) as err:
-                raise ConfigError(f"{inputs[0]}: {err}") from err
+            L, b, D, cw, ccw = _measurements(inputs[0], cfg)
         else:
             L = cfg.calibrate.square_side
             b = cfg.robot.wheelbase

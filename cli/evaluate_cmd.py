@@ -50,11 +50,14 @@ FORMATS = click.Choice(["auto", "tum", "kitti", "euroc", "g2o"])
 @click.option("--delta", type=float, default=None, help="Shorthand for evaluate.rpe_delta.")
 @click.option("--delta-unit", type=click.Choice(["frames", "m"]), default=None,
               help="Shorthand for evaluate.rpe_delta_unit.")
+@click.option("--keep-duplicate-stamps", is_flag=True,
+              help="Keep two different poses at one stamp, as evo does (default: refused "
+              "with the line).")
 @stage_options
 def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None, est_format,
              ref_format, est_times, ref_times, topic, ref_topic, est_tf, ref_tf, cov_path,
-             align_mode, max_diff, offset, delta, delta_unit, configs, overrides, out, seed,
-             force) -> None:
+             align_mode, max_diff, offset, delta, delta_unit, keep_duplicate_stamps, configs,
+             overrides, out, seed, force) -> None:
     """APE and RPE of EST against --ref (TUM, KITTI with optional times files, EuRoC CSV):
     evo's association, alignment and statistics; and/or the relations metric of EST against
     --relations. OUT gets metrics.json, errors.csv (per associated pose) and evaluate.png."""
@@ -65,8 +68,10 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
         ("rpe_delta", delta), ("rpe_delta_unit", delta_unit)) if v is not None)
     cfg = resolve_config(EvaluateStage, configs, overrides + extra).evaluate
     inputs = [p for p in (est_path, ref_path, relations_path, est_times, ref_times) if p]
-    with run_folder(out, "evaluate", cfg, inputs=inputs, seed=seed, force=force) as rf:
-        est_st, est, est_fmt = _source(est_path, est_format, est_times, topic, est_tf)
+    with run_folder(out, "evaluate", cfg, inputs=inputs + ([cov_path] if cov_path else []),
+                    seed=seed, force=force) as rf:
+        est_st, est, est_fmt = _source(est_path, est_format, est_times, topic, est_tf,
+                                       keep_duplicate_stamps)
         line = ""
         if relations_path is not None:
             rel = relations_metric(est_st, est, read_relations(relations_path),
@@ -83,7 +88,8 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
                                             "poses": len(est)}})
             echo(line + str(out))
             return
-        ref_st, ref, ref_fmt = _source(ref_path, ref_format, ref_times, ref_topic, ref_tf)
+        ref_st, ref, ref_fmt = _source(ref_path, ref_format, ref_times, ref_topic, ref_tf,
+                                       keep_duplicate_stamps)
         pair = associate(est_st, est, ref_st, ref, cfg.max_diff, cfg.offset)
         n_short = min(len(est), len(ref))
         if len(pair.est) < 0.5 * n_short:
@@ -121,10 +127,11 @@ def evaluate(est_path: Path, ref_path: Path | None, relations_path: Path | None,
          f"{out}")
 
 
-def _source(path: Path, fmt: str, times, topic: str | None, tf) -> tuple:
+def _source(path: Path, fmt: str, times, topic: str | None, tf,
+            keep_duplicates: bool = False) -> tuple:
     """A trajectory file, or a log's topic or tf edge: (stamps s, poses 4 × 4, origin)."""
     if topic is None and not tf:
-        return read_trajectory(path, fmt, times)
+        return read_trajectory(path, fmt, times, keep_duplicates)
     from loctool.formats import load_dataset
     from loctool.pipeline.geometry import pose_matrices
     from loctool.pipeline.streams import TfBuffer
@@ -150,7 +157,23 @@ def _source(path: Path, fmt: str, times, topic: str | None, tf) -> tuple:
         if stamps.size == 0:
             raise DataError(f"{path}: tf {tf[0]} -> {tf[1]} has no pose at any tf stamp")
         origin = f"tf {tf[0]} -> {tf[1]}"
+    stamps, pos, quat = _usable_poses(path, origin, stamps, pos, quat)
     return stamps / 1e9, pose_matrices(pos, quat), origin
+
+
+def _usable_poses(path: Path, origin: str, stamps: np.ndarray, pos: np.ndarray,
+                  quat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A log's poses without those holding NaN/inf or a zero quaternion (a message cannot
+    be fixed by hand as a file's line can: they are left out, with a warning)."""
+    pos, quat = np.asarray(pos, float), np.asarray(quat, float)
+    ok = (np.isfinite(pos).all(axis=1) & np.isfinite(quat).all(axis=1)
+          & (np.linalg.norm(np.nan_to_num(quat), axis=1) > 1e-9))
+    if not ok.any():
+        raise DataError(f"{path}: no pose of {origin} is finite with a nonzero quaternion")
+    if not ok.all():
+        log.warning("%s: %d of %d poses of %s hold NaN/inf or a zero quaternion and are left "
+                    "out", path, int((~ok).sum()), len(ok), origin)
+    return stamps[ok], pos[ok], quat[ok]
 
 
 def _covariances(cov_path: Path | None, est_path: Path, n: int):
@@ -160,11 +183,36 @@ def _covariances(cov_path: Path | None, est_path: Path, n: int):
         return None
     try:
         C = np.load(path)
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError) as err:
         raise DataError(f"cannot read covariances {path}: {err}") from err
+    if not isinstance(C, np.ndarray):           # an .npz archive
+        raise DataError(f"{path}: covariances must be one .npy array of shape (n, 3, 3)")
     if C.shape != (n, 3, 3):
         if cov_path is None:
             return None
         raise DataError(f"{path}: covariances of shape {C.shape}; the estimate has {n} "
                         "poses, so (n, 3, 3) x, y, θ covariances are needed")
+    try:
+        _check_covariances(path, np.asarray(C, float))
+    except DataError as err:
+        if cov_path is not None:
+            raise
+        log.warning("%s; no NEES computed", err)    # found beside EST, not asked for
+        return None
     return C
+
+
+def _check_covariances(path: Path, C: np.ndarray) -> None:
+    """NEES needs each covariance's inverse: finite, symmetric and positive definite."""
+    finite = np.isfinite(C).all(axis=(1, 2))
+    if not finite.all():
+        raise DataError(f"{path}: covariance {int(np.argmax(~finite))} holds NaN or inf; "
+                        "NEES needs finite covariances")
+    scale = np.maximum(np.abs(C).max(axis=(1, 2)), 1e-300)
+    asym = np.abs(C - np.swapaxes(C, 1, 2)).max(axis=(1, 2)) > 1e-9 * scale
+    if asym.any():
+        raise DataError(f"{path}: covariance {int(np.argmax(asym))} is not symmetric")
+    pd = np.linalg.eigvalsh(C).min(axis=1) > 1e-12 * scale
+    if not pd.all():
+        raise DataError(f"{path}: covariance {int(np.argmax(~pd))} is not positive definite; "
+                        "NEES needs its inverse (drop --covariances, or fix the file)")

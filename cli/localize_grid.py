@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loctool.formats.gridmap import grid_from_map_file, resample_grid
+from loctool.formats.gridmap import check_grid_size, grid_from_map_file, resample_grid
 from loctool.formats.plots import plot_belief, plot_trajectory
 from loctool.formats.trajectory import write_tum
 from loctool.pipeline.errors import UsageError
@@ -30,6 +30,9 @@ def load_grid(map_path: Path, kind: str, method: str, cfg):
     if method == "grid" and abs(grid.resolution - res) > 1e-9:
         log.info("map resolution %.3f m resampled to the belief's %.3f m", grid.resolution,
                  res)
+        scale = grid.resolution / res
+        check_grid_size(grid.shape[1] * scale, grid.shape[0] * scale,
+                        f"{map_path} resampled to {res:g} m")
         grid = resample_grid(grid, res)
     return grid
 

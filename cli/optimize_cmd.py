@@ -9,6 +9,7 @@ import numpy as np
 
 from loctool.formats.graphio import read_graph, write_graph
 from loctool.formats.plots import plot_pose_graph
+from loctool.pipeline.errors import DataError
 from loctool.pipeline.posegraph import optimize as run_optimize
 from loctool.pipeline.stages import OptimizeStage
 
@@ -29,7 +30,10 @@ def optimize(graph_path: Path, configs, overrides, out, seed, force) -> None:
     with run_folder(out, "optimize", cfg, inputs=[graph_path], seed=seed, force=force) as rf:
         g = read_graph(graph_path)
         log.info("%s: %dD graph, %d poses, %d edges", graph_path, g.dim, g.n, len(g.i))
-        res = run_optimize(g, cfg.optimize)
+        try:
+            res = run_optimize(g, cfg.optimize)
+        except DataError as err:
+            raise DataError(f"{graph_path}: {err}") from err
         if res.not_psd_edges:
             log.warning("%d edge information matrices were not positive semi-definite; their "
                         "negative eigenvalues were set to 0", res.not_psd_edges)

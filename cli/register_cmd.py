@@ -8,7 +8,7 @@ import click
 import numpy as np
 
 from loctool.formats.clouds import read_cloud
-from loctool.pipeline.errors import UsageError
+from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.register3d import register as run_register
 from loctool.pipeline.stages import RegisterStage
 
@@ -33,10 +33,15 @@ def register(source: Path, target: Path, init_path, configs, overrides, out, see
             init = np.loadtxt(init_path).reshape(4, 4)
         except ValueError as err:
             raise UsageError(f"--init {init_path}: needs 16 numbers (a 4×4 matrix)") from err
+        if not np.isfinite(init).all() or not np.allclose(init[3], [0, 0, 0, 1]):
+            raise UsageError(f"--init {init_path}: needs a finite rigid 4×4 transform (last "
+                             "row 0 0 0 1)")
     inputs = [source, target] + ([init_path] if init_path else [])
     with run_folder(out, "register", cfg, inputs=inputs, seed=seed, force=force) as rf:
         src, tgt = read_cloud(source), read_cloud(target)
         log.info("%s: %d points; %s: %d points", source, len(src), target, len(tgt))
+        for path, pts in ((source, src), (target, tgt)):
+            _check_extent(path, pts, cfg.register.voxels)
         res = run_register(src, tgt, cfg.register, init)
         np.savetxt(rf.path("transform.txt"), res.T, fmt="%.9f")
         rf.metrics.update(fitness=res.fitness, inlier_rmse_m=res.inlier_rmse,
@@ -45,3 +50,13 @@ def register(source: Path, target: Path, init_path, configs, overrides, out, see
                           source_points=len(src), target_points=len(tgt))
     echo("T_target_source =\n" + "\n".join(" ".join(f"{v: .6f}" for v in row) for row in res.T)
          + f"\nfitness {res.fitness:.3f}, inlier RMSE {res.inlier_rmse:.3f} m; {out}")
+
+
+def _check_extent(path: Path, pts: np.ndarray, voxels: tuple[float, ...]) -> None:
+    """open3d indexes voxels with 32-bit integers: a cloud spanning more than 2^31 voxels
+    (corrupt coordinates, or millimetres read as metres) fails inside it."""
+    finest = min((v for v in voxels if v > 0), default=0.0)
+    span = float(np.ptp(pts, axis=0).max())
+    if finest > 0 and span / finest >= 2**31:
+        raise DataError(f"{path}: the points span {span:.3g} m, more than 2^31 voxels of "
+                        f"{finest:g} m; check the file's coordinates and units")

@@ -11,6 +11,7 @@ import dataclasses
 import difflib
 import math
 import re
+import reprlib
 import types
 import typing
 from pathlib import Path
@@ -20,6 +21,32 @@ import yaml
 
 from loctool.pipeline.errors import ConfigError
 from loctool.pipeline.schema import to_plain
+
+
+#: a config file or manifest larger than this is refused before parsing (a real one is a
+#: few kB; parsing 50 MB of YAML takes minutes)
+MAX_YAML_BYTES = 8 * 1024 * 1024
+
+#: how much of a value an error message shows
+_SHOWN_CHARS = 80
+
+_REPR = reprlib.Repr()
+_REPR.maxstring = _REPR.maxother = _SHOWN_CHARS
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 6
+_REPR.maxlevel = 3
+
+
+def _clip(text: str, limit: int = _SHOWN_CHARS) -> str:
+    """``text`` cut to ``limit`` characters with an ellipsis, on one line."""
+    text = " ".join(text.split()) if "\n" in text or "\r" in text else text
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+def short_repr(value: Any, limit: int = _SHOWN_CHARS) -> str:
+    """``repr(value)`` for an error message: bounded (reprlib never walks a whole huge or
+    deeply shared structure) and cut to ``limit`` characters, so a wrong value never copies
+    a whole file into stderr."""
+    return _clip(_REPR.repr(value), limit)
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -64,20 +91,22 @@ def _convert(tp: Any, value: Any, path: str, source: str, meta: Mapping[str, Any
                 return _convert(a, value, path, source, meta)
             except ConfigError as err:
                 errors.append(err)
-        raise ConfigError(f"{_where(path, source)} must be {_type_name(tp)}, got {value!r}")
+        raise ConfigError(f"{_where(path, source)} "
+                          f"must be {_type_name(tp)}, got {short_repr(value)}")
     if origin is Literal:
         choices = typing.get_args(tp)
         if value not in choices:
-            close = difflib.get_close_matches(str(value), [str(c) for c in choices], n=1)
+            close = difflib.get_close_matches(_clip(str(value)), [str(c) for c in choices], n=1)
             hint = f"; did you mean `{close[0]}`?" if close else ""
             raise ConfigError(
-                f"{_where(path, source)} must be {_type_name(tp)}, got {value!r}{hint}"
+                f"{_where(path, source)} must be {_type_name(tp)}, got {short_repr(value)}{hint}"
             )
         return value
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{_where(path, source)} must be {_type_name(tp)}, got {value!r}")
+            raise ConfigError(f"{_where(path, source)} "
+                              f"must be {_type_name(tp)}, got {short_repr(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(
                 _convert(args[0], v, f"{path}[{i}]", source, {}) for i, v in enumerate(value)
@@ -91,27 +120,31 @@ def _convert(tp: Any, value: Any, path: str, source: str, meta: Mapping[str, Any
         )
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{_where(path, source)} must be true or false, got {value!r}")
+            raise ConfigError(f"{_where(path, source)} "
+                              f"must be true or false, got {short_repr(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{_where(path, source)} must be an integer, got {value!r}")
+            raise ConfigError(f"{_where(path, source)} must be an integer, got {short_repr(value)}")
         return _check_range(value, path, source, meta)
     if tp is float:
         if isinstance(value, str) and _FLOAT_LITERAL.fullmatch(value.strip()):
             value = float(value)  # YAML 1.1 reads 1e-7 (no dot) as a string
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{_where(path, source)} must be a number, got {value!r}")
+            raise ConfigError(f"{_where(path, source)} must be a number, got {short_repr(value)}")
+        if isinstance(value, int) and abs(value) > 1e300:
+            value = math.inf        # an integer too large for a float (10**400) is infinite
         if not math.isfinite(value):
-            raise ConfigError(f"{_where(path, source)} must be finite, got {value!r}")
+            raise ConfigError(f"{_where(path, source)} must be finite, got {short_repr(value)}")
         return _check_range(float(value), path, source, meta)
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{_where(path, source)} must be a string, got {value!r}")
+            raise ConfigError(f"{_where(path, source)} must be a string, got {short_repr(value)}")
         choices = meta.get("choices")
         if choices and value not in choices:
             raise ConfigError(
-                f"{_where(path, source)} must be one of {', '.join(choices)}, got {value!r}"
+                f"{_where(path, source)} "
+                f"must be one of {', '.join(choices)}, got {short_repr(value)}"
             )
         return value
     raise TypeError(f"unsupported config type {tp!r} at {path}")  # a schema bug, not user error
@@ -127,10 +160,19 @@ def _check_range(value: float, path: str, source: str, meta: Mapping[str, Any]) 
         rng = f"> {lo}" if excl else f">= {lo}"
         if hi is not None:
             rng += f" and <= {hi}"
-        raise ConfigError(f"{_where(path, source)} must be {rng}, got {value!r}")
+        raise ConfigError(f"{_where(path, source)} must be {rng}, got {short_repr(value)}")
     if hi is not None and value > hi:
-        raise ConfigError(f"{_where(path, source)} must be <= {hi}, got {value!r}")
+        raise ConfigError(f"{_where(path, source)} must be <= {hi}, got {short_repr(value)}")
     return value
+
+
+class _CrossFieldError(ConfigError):
+    """Two values of one section disagree (``detail`` says how); a later file or --set may
+    still settle it, so load_config judges it on the merged configuration."""
+
+    def __init__(self, message: str, detail: str):
+        super().__init__(message)
+        self.detail = detail
 
 
 def build(cls: type, data: Any, path: str = "", source: str = "config") -> Any:
@@ -138,13 +180,14 @@ def build(cls: type, data: Any, path: str = "", source: str = "config") -> Any:
     if data is None:
         data = {}
     if not isinstance(data, Mapping):
-        raise ConfigError(f"{_where(path, source)} must be a mapping of keys, got {data!r}")
+        raise ConfigError(f"{_where(path, source)} "
+                          f"must be a mapping of keys, got {short_repr(data)}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = _hints(cls)
     for key in data:
         if key not in fields:
-            full = f"{path}.{key}" if path else str(key)
-            close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.6)
+            full = f"{path}.{_clip(str(key))}" if path else _clip(str(key))
+            close = difflib.get_close_matches(_clip(str(key)), list(fields), n=1, cutoff=0.6)
             hint = f"; did you mean `{close[0]}`?" if close else (
                 f"; valid keys here: {', '.join(fields)}")
             raise ConfigError(f"unknown key `{full}` in {source}{hint}")
@@ -155,8 +198,8 @@ def build(cls: type, data: Any, path: str = "", source: str = "config") -> Any:
             kwargs[name] = _convert(hints[name], data[name], sub, source, f.metadata)
     try:
         return cls(**kwargs)
-    except (ValueError, ConfigError) as err:
-        raise ConfigError(f"{_where(path, source)}: {err}") from err
+    except ValueError as err:               # a __post_init__ cross-field check
+        raise _CrossFieldError(f"{_where(path, source)}: {err}", str(err)) from err
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
@@ -169,30 +212,66 @@ def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (it would silently
+    keep the last value)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> Any:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue                # `<<: *anchor` keys may be overridden explicitly
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            try:
+                again = key in seen
+            except TypeError:           # unhashable: the base class reports it
+                break
+            if again:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {short_repr(key)} is given twice in one mapping",
+                    key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
 def read_yaml(path: Path) -> Any:
-    """Parse one YAML file, turning every failure into a one-line ConfigError."""
+    """Parse one YAML file, turning every failure into a one-line ConfigError: a missing,
+    unreadable, binary (not UTF-8) or oversized file (more than MAX_YAML_BYTES, refused
+    before parsing) and invalid YAML."""
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_YAML_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"config file {path} does not exist") from None
     except OSError as err:
         raise ConfigError(f"cannot read config file {path}: {err.strerror}") from err
+    if len(raw) > MAX_YAML_BYTES:
+        raise ConfigError(f"{path} is larger than {MAX_YAML_BYTES // (1024 * 1024)} MiB; a "
+                          "config file or manifest is a few kB of YAML: check the path")
     try:
-        return yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path} is not a YAML text file (byte {err.start} is not UTF-8 "
+                          "text): check the path") from err
+    try:
+        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}{where} is not valid YAML: {getattr(err, 'problem', err)}") from err
+        what = getattr(err, "problem", None) or str(err)
+        raise ConfigError(f"{path}{where} is not valid YAML: {_clip(str(what))}") from err
+    except RecursionError as err:
+        raise ConfigError(f"{path} is nested too deeply to be a config file") from err
 
 
 def parse_override(text: str) -> dict[str, Any]:
     """``a.b.c=value`` as a nested mapping; the value is read as YAML (typed by the schema)."""
     if "=" not in text:
-        raise ConfigError(f"--set {text!r} must look like key.path=value")
+        raise ConfigError(f"--set {short_repr(text)} must look like key.path=value")
     key, raw = text.split("=", 1)
     key = key.strip()
     if not key or any(not part for part in key.split(".")):
-        raise ConfigError(f"--set {text!r} has an empty key path")
+        raise ConfigError(f"--set {short_repr(text)} has an empty key path")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
@@ -209,19 +288,32 @@ def load_config(
     overrides: Iterable[str] = (),
     base: Mapping[str, Any] | None = None,
 ) -> Any:
-    """Defaults, then ``base``, then each file, then each ``--set`` override, validated."""
+    """Defaults, then ``base``, then each file, then each ``--set`` override, validated.
+    Each source is checked alone (its errors name it); a cross-field disagreement is judged
+    on the merged result, and named by the source that alone has it when one does."""
     merged: dict[str, Any] = dict(base or {})
+    alone: list[_CrossFieldError] = []
+
+    def check(data: Any, source: str) -> None:
+        try:
+            build(cls, data, source=source)
+        except _CrossFieldError as err:
+            alone.append(err)
+
     if base:
-        build(cls, base, source="built-in settings")
+        check(base, "built-in settings")
     for f in files:
         data = read_yaml(Path(f))
-        build(cls, data, source=str(f))  # attribute errors to the file that has them
+        check(data, str(f))  # attribute errors to the file that has them
         merged = _merge(merged, data or {})
     for text in overrides:
         data = parse_override(text)
-        build(cls, data, source=f"--set {text}")
+        check(data, f"--set {_clip(text)}")
         merged = _merge(merged, data)
-    return build(cls, merged, source="the merged configuration")
+    try:
+        return build(cls, merged, source="the merged configuration")
+    except _CrossFieldError as err:
+        raise next((e for e in alone if e.detail == err.detail), err) from None
 
 
 def render_yaml(obj: Any, indent: int = 0) -> str:

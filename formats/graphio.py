@@ -11,6 +11,7 @@ files use %.17g: every double survives the round trip.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -34,73 +35,151 @@ def _swap_blocks(M: np.ndarray) -> np.ndarray:
     return M[np.ix_(P, P)]
 
 
+#: tag -> (dimension, tokens a line needs at least: tag, ids and numbers)
+_TAGS: dict[str, tuple[int, int]] = {
+    "VERTEX_SE2": (2, 5), "VERTEX2": (2, 5), "VERTEX_SE3:QUAT": (3, 9), "VERTEX3": (3, 8),
+    "EDGE_SE2": (2, 12), "EDGE2": (2, 12), "EDGE_SE3:QUAT": (3, 31), "EDGE3": (3, 30),
+}
+
+
+def _numbers(tok: list[str], first: int, count: int, path: Path, lineno: int) -> list[float]:
+    """``count`` finite numbers from ``tok[first:]``: a NaN or inf would be optimised into a
+    graph full of nan, so it is refused here with its line."""
+    vals = [float(v) for v in tok[first:first + count]]
+    if not all(map(math.isfinite, vals)):
+        bad = next(v for v in vals if not math.isfinite(v))
+        raise FormatError(f"{path} line {lineno}: {tok[0]} holds {bad!r}; every value of a "
+                          "pose graph must be a finite number (fix or remove the line)")
+    return vals
+
+
+def _unit_quat(q: list[float], path: Path, lineno: int, tag: str) -> list[float]:
+    """q (x, y, z, w) as given (scipy normalises it); a zero quaternion is no rotation."""
+    if math.hypot(*q) < 1e-9:
+        raise FormatError(f"{path} line {lineno}: {tag} has a zero quaternion (qx qy qz qw "
+                          "all 0); a rotation needs a unit quaternion, e.g. 0 0 0 1")
+    return q
+
+
+def _parse_line(tok: list[str], path: Path, lineno: int
+                ) -> tuple[str, int, int | None, list[float], np.ndarray | None]:
+    """One vertex or edge line: (kind, id_a, id_b, pose or measurement, information)."""
+    tag = tok[0]
+    need = _TAGS[tag][1]
+    if len(tok) < need:
+        raise FormatError(f"{path} line {lineno}: malformed {tag} line: needs {need - 1} "
+                          f"values after the tag, found {len(tok) - 1}")
+    a = int(tok[1])
+    if tag in ("VERTEX_SE2", "VERTEX2"):
+        return "vertex", a, None, _numbers(tok, 2, 3, path, lineno), None
+    if tag == "VERTEX_SE3:QUAT":
+        v = _numbers(tok, 2, 7, path, lineno)
+        return "vertex", a, None, v[:3] + _unit_quat(v[3:7], path, lineno, tag), None
+    if tag == "VERTEX3":
+        x, y, z, ro, pi, ya = _numbers(tok, 2, 6, path, lineno)
+        q = Rotation.from_euler("ZYX", [ya, pi, ro]).as_quat()
+        return "vertex", a, None, [x, y, z, *q], None
+    b = int(tok[2])
+    if tag == "EDGE_SE2":
+        v = _numbers(tok, 3, 9, path, lineno)
+        return "edge", a, b, v[:3], _info_from_tri(v[3:9], 3)
+    if tag == "EDGE2":
+        v = _numbers(tok, 3, 9, path, lineno)
+        i11, i12, i22, i33, i13, i23 = v[3:9]
+        M = np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]])
+        return "edge", a, b, v[:3], M
+    if tag == "EDGE_SE3:QUAT":
+        v = _numbers(tok, 3, 28, path, lineno)
+        z = v[:3] + _unit_quat(v[3:7], path, lineno, tag)
+        return "edge", a, b, z, _swap_blocks(_info_from_tri(v[7:28], 6))
+    v = _numbers(tok, 3, 27, path, lineno)                    # EDGE3
+    x, y, z, ro, pi, ya = v[:6]
+    q = Rotation.from_euler("ZYX", [ya, pi, ro]).as_quat()
+    return "edge", a, b, [x, y, z, *q], _swap_blocks(_info_from_tri(v[6:27], 6))
+
+
 def read_graph(path: Path) -> PoseGraph:
-    """A g2o or TORO file as a PoseGraph (2D or 3D by its lines)."""
+    """A g2o or TORO file as a PoseGraph (2D or 3D by its lines). Refused with the line:
+    non-finite values, zero quaternions, a vertex id given twice, and (when the file has
+    vertex lines) an edge or EQUIV naming a vertex the file does not have."""
     verts: dict[int, list[float]] = {}
+    vert_line: dict[int, int] = {}
     edges: list[tuple[int, int, list[float], np.ndarray]] = []
-    equiv: list[tuple[int, int]] = []
+    edge_line: list[int] = []
+    equiv: list[tuple[int, int, int]] = []
     dim = None
     try:
-        text = Path(path).read_text()
-    except (OSError, UnicodeDecodeError) as err:
-        raise FormatError(f"cannot read {path}: {err}") from err
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise FormatError(f"{path} is not a text g2o/TORO file (byte {err.start} is not UTF-8 "
+                          "text): check the path") from err
+    except OSError as err:
+        raise FormatError(f"cannot read {path}: {err.strerror}") from err
     for lineno, line in enumerate(text.splitlines(), 1):
         tok = line.split()
         if not tok or tok[0].startswith("#"):
             continue
         tag = tok[0]
         try:
-            if tag in ("VERTEX_SE2", "VERTEX2"):
-                dim = _dim(dim, 2, path, lineno)
-                verts[int(tok[1])] = [float(v) for v in tok[2:5]]
-            elif tag in ("VERTEX_SE3:QUAT",):
-                dim = _dim(dim, 3, path, lineno)
-                verts[int(tok[1])] = [float(v) for v in tok[2:9]]
-            elif tag == "VERTEX3":
-                dim = _dim(dim, 3, path, lineno)
-                x, y, z, ro, pi, ya = (float(v) for v in tok[2:8])
-                q = Rotation.from_euler("ZYX", [ya, pi, ro]).as_quat()
-                verts[int(tok[1])] = [x, y, z, *q]
-            elif tag == "EDGE_SE2":
-                dim = _dim(dim, 2, path, lineno)
-                v = [float(x) for x in tok[3:12]]
-                edges.append((int(tok[1]), int(tok[2]), v[:3], _info_from_tri(v[3:9], 3)))
-            elif tag == "EDGE2":
-                dim = _dim(dim, 2, path, lineno)
-                v = [float(x) for x in tok[3:12]]
-                i11, i12, i22, i33, i13, i23 = v[3:9]
-                M = np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]])
-                edges.append((int(tok[1]), int(tok[2]), v[:3], M))
-            elif tag == "EDGE_SE3:QUAT":
-                dim = _dim(dim, 3, path, lineno)
-                v = [float(x) for x in tok[3:31]]
-                M = _swap_blocks(_info_from_tri(v[7:28], 6))
-                edges.append((int(tok[1]), int(tok[2]), v[:7], M))
-            elif tag == "EDGE3":
-                dim = _dim(dim, 3, path, lineno)
-                v = [float(x) for x in tok[3:30]]
-                x, y, z, ro, pi, ya = v[:6]
-                q = Rotation.from_euler("ZYX", [ya, pi, ro]).as_quat()
-                M = _swap_blocks(_info_from_tri(v[6:27], 6))
-                edges.append((int(tok[1]), int(tok[2]), [x, y, z, *q], M))
+            if tag in _TAGS:
+                dim = _dim(dim, _TAGS[tag][0], path, lineno)
+                kind, a, b, vals, M = _parse_line(tok, path, lineno)
+                if kind == "vertex":
+                    if a in verts:
+                        raise FormatError(f"{path} line {lineno}: vertex {a} is defined "
+                                          f"again (first on line {vert_line[a]}); give each "
+                                          "vertex id once")
+                    verts[a], vert_line[a] = vals, lineno
+                else:
+                    edges.append((a, int(b), vals, M))      # type: ignore[arg-type]
+                    edge_line.append(lineno)
             elif tag == "EQUIV":
-                equiv.append((int(tok[1]), int(tok[2])))
-            elif tag in ("FIX", "PARAMS_SE3OFFSET"):
-                continue
+                equiv.append((int(tok[1]), int(tok[2]), lineno))
             else:
-                continue        # landmarks and other types are not pose-graph edges
+                continue        # FIX, PARAMS_SE3OFFSET, landmarks: not pose-graph edges
         except (IndexError, ValueError) as err:
             raise FormatError(f"{path} line {lineno}: malformed {tag} line ({err})") from err
     if dim is None or not edges:
         raise FormatError(f"{path}: no pose-graph edges (EDGE_SE2, EDGE_SE3:QUAT, EDGE2, "
                           "EDGE3) found")
-    merge = {}
-    for a, b in equiv:
+    _check_references(path, verts, edges, edge_line, equiv)
+    merge: dict[int, int] = {}
+    for a, b, _ in equiv:
         merge[b] = merge.get(a, a)
     edges = [(merge.get(i, i), merge.get(j, j), z, M) for i, j, z, M in edges]
     edges = [e for e in edges if e[0] != e[1]]
     for b in merge:
         verts.pop(b, None)
+    if not edges:
+        raise FormatError(f"{path}: no edge joins two different poses (self-edges, and "
+                          "edges EQUIV merged into one pose, constrain nothing)")
+    return _graph(dim, verts, edges)
+
+
+def _check_references(path: Path, verts: dict[int, list[float]],
+                      edges: list[tuple[int, int, list[float], np.ndarray]],
+                      edge_line: list[int], equiv: list[tuple[int, int, int]]) -> None:
+    """With vertex lines, every edge and EQUIV must name vertices the file defines (an
+    unknown id would silently become a new pose); without them, EQUIV names edge ends."""
+    known = set(verts) if verts else {e[0] for e in edges} | {e[1] for e in edges}
+    what = "no VERTEX line" if verts else "no edge"
+    if verts:
+        for (a, b, _, _), lineno in zip(edges, edge_line):
+            for v in (a, b):
+                if v not in known:
+                    raise FormatError(f"{path} line {lineno}: the edge {a} -> {b} names "
+                                      f"vertex {v}, which has {what}; add the vertex or fix "
+                                      "the id")
+    for a, b, lineno in equiv:
+        for v in (a, b):
+            if v not in known:
+                raise FormatError(f"{path} line {lineno}: EQUIV {a} {b} names vertex {v}, "
+                                  f"which has {what}; fix the id or remove the line")
+
+
+def _graph(dim: int, verts: dict[int, list[float]],
+           edges: list[tuple[int, int, list[float], np.ndarray]]) -> PoseGraph:
+    """The PoseGraph of parsed vertices and edges (poses composed where vertices lack)."""
     ids = sorted(set(verts) | {e[0] for e in edges} | {e[1] for e in edges})
     index = {v: k for k, v in enumerate(ids)}
     ii = np.array([index[e[0]] for e in edges], np.int64)

@@ -34,7 +34,7 @@ def write_result_mcap(folder: Path, path: Path) -> dict[str, int]:
     if traj.is_file():
         from .trajectory import read_tum
 
-        stamps, pos, quat = read_tum(traj)
+        stamps, pos, quat = read_tum(traj, keep_duplicates=True)
     t0 = int(stamps[0]) if stamps is not None and len(stamps) else 0
     t_end = int(stamps[-1]) if stamps is not None and len(stamps) else 0
     with LogWriter(path, "mcap") as w:

@@ -25,7 +25,7 @@ from .errors import DataError
 from .geometry import mount_pose, wrap_angle
 from .linemap import LineMap
 from .lines import Lines
-from .schema import param
+from .schema import check_items, param
 
 F64 = NDArray[np.float64]
 
@@ -57,6 +57,9 @@ class EkfConfig:
                                      "observed in that window matched no map line", min=0.0,
                                      max=1.0)
     min_credibility: float = param(0.0, "map lines below this credibility are ignored")
+
+    def __post_init__(self) -> None:
+        check_items(self, "initial_sigma")
 
 
 @dataclass(frozen=True)

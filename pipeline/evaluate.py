@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from .errors import DataError
 from .geometry import se3_inv
 from .metrics import umeyama
-from .schema import param
+from .schema import param, require
 
 F64 = NDArray[np.float64]
 AlignMode = Literal["none", "se2", "se3", "sim3", "origin"]
@@ -33,7 +33,7 @@ class EvaluateConfig:
     align: AlignMode = param("none", "none, se2 (Umeyama on x, y: a yaw and a planar "
                              "shift), se3 / sim3 (Umeyama on positions, sim3 with scale), or "
                              "origin (the first poses made equal)")
-    align_n: int = param(-1, "align on the first n poses only (-1: all)")
+    align_n: int = param(-1, "align on the first n poses only (-1: all)", min=-1)
     rpe_delta: float = param(1, "RPE between poses this far apart (frames or metres)",
                              min=0.0, min_exclusive=True)
     rpe_delta_unit: Literal["frames", "m"] = param(
@@ -42,6 +42,11 @@ class EvaluateConfig:
     relations_order: Literal["expected_first", "expected_last"] = param(
         "expected_first", "relations metric error: expected⁻¹·(p₁⁻¹·p₂), or "
         "(p₁⁻¹·p₂)·expected⁻¹ as Cartographer's current source composes it")
+
+    def __post_init__(self) -> None:
+        require(self.rpe_delta_unit == "m" or float(self.rpe_delta).is_integer(),
+                f"rpe_delta {self.rpe_delta:g} frames: a whole number of frames, at least 1 "
+                "(or rpe_delta_unit: m)")
 
 
 def associate_nearest(short: F64, long: F64, max_diff: float

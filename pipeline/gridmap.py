@@ -21,6 +21,20 @@ FREE, OCCUPIED, UNKNOWN = 0, 100, -1
 GRID_FORMAT_VERSION = 1
 
 
+#: the largest occupancy grid loctool reads or rasterises: 10^8 cells (10000 × 10000, a
+#: 500 m square at 5 cm), far above any real map; a larger one is refused before anything
+#: is allocated (a PGM header claiming 200000 × 200000 pixels would need 40 GB)
+MAX_GRID_CELLS = 100_000_000
+
+
+def check_grid_size(width: float, height: float, source: str) -> None:
+    """Refuse a grid of more than MAX_GRID_CELLS cells, naming the source."""
+    if not (width * height <= MAX_GRID_CELLS):        # also catches nan and inf
+        raise DataError(f"{source}: a {width:.0f} × {height:.0f} grid is more than the "
+                        f"{MAX_GRID_CELLS:.0e} cells loctool handles; use a coarser "
+                        "resolution or a smaller map")
+
+
 @dataclass(frozen=True)
 class OccupancyGrid:
     """``cells`` (H, W) int8: 0 free, 100 occupied, -1 unknown (nav_msgs/OccupancyGrid)."""

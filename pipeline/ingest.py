@@ -27,7 +27,8 @@ class Topics:
 
 @dataclass(frozen=True)
 class Carmen:
-    """Defaults for CARMEN logs, whose FLASER lines do not carry their beam geometry."""
+    """Defaults for CARMEN logs, whose FLASER lines do not carry their beam geometry
+    (nominal_rate_hz at most 10 kHz: faster, consecutive stamps would coincide)."""
 
     fov: float = param(math.pi, "FLASER field of view", unit="rad", min=0.0, min_exclusive=True,
                        max=2 * math.pi)
@@ -36,7 +37,7 @@ class Carmen:
                              min=0.0, min_exclusive=True)
     nominal_rate_hz: float = param(
         10.0, "stamp rate given to lines without timestamps", unit="Hz", min=0.0,
-        min_exclusive=True)
+        min_exclusive=True, max=10_000.0)
 
 
 @dataclass(frozen=True)

@@ -19,21 +19,23 @@ from scipy.spatial import cKDTree
 from .geometry import se3_inv
 from .posegraph import OptimizeConfig, PoseGraph, optimize
 from .register3d import RegisterConfig, register
-from .schema import param, section
+from .schema import check_interval, check_items, check_levels, check_order, param, section
 
 F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
 class KissConfig:
-    """kiss-icp's own settings (mapped one to one onto its KISSConfig)."""
+    """kiss-icp's own settings (mapped one to one onto its KISSConfig; min_range <
+    max_range, max_points_per_voxel at most 10000)."""
 
     max_range: float = param(100.0, "points farther than this are dropped", unit="m",
                              min=0.0, min_exclusive=True)
     min_range: float = param(0.0, "... and nearer than this", unit="m", min=0.0)
     voxel_size: float = param(0.0, "the local map's voxel (0: kiss-icp's rule, "
                               "max_range / 100)", unit="m", min=0.0)
-    max_points_per_voxel: int = param(20, "points kept per voxel of the local map", min=1)
+    max_points_per_voxel: int = param(20, "points kept per voxel of the local map", min=1,
+                                      max=10_000)
     deskew: bool = param(True, "motion-compensate each sweep with its per-point times "
                          "(field t, time or timestamp) when the cloud has them")
     initial_threshold: float = param(2.0, "adaptive threshold's start", unit="m",
@@ -41,10 +43,14 @@ class KissConfig:
     min_motion_th: float = param(0.1, "adaptive threshold: motions smaller than this are "
                                  "not used to adapt it", unit="m", min=0.0)
 
+    def __post_init__(self) -> None:
+        check_order(self, "min_range", "max_range")
+
 
 @dataclass(frozen=True)
 class Loop3dConfig:
-    """Loop closure for 3D LiDAR."""
+    """Loop closure for 3D LiDAR (descriptor rings at most 1000, sectors at most 3600, submap
+    at most 1000; one voxel and one pairing distance per GICP level)."""
 
     min_separation: float = param(15.0, "candidates must be this far back along the path",
                                   unit="m", min=0.0)
@@ -52,12 +58,13 @@ class Loop3dConfig:
                                  unit="m", min=0.0)
     drift: float = param(0.02, "... plus 3 × this × the path travelled since the "
                          "candidate (the odometry's accumulated uncertainty)", min=0.0)
-    rings: int = param(20, "scan-context descriptor: rings", min=2)
-    sectors: int = param(60, "... and sectors", min=4)
+    rings: int = param(20, "scan-context descriptor: rings", min=2, max=1000)
+    sectors: int = param(60, "... and sectors", min=4, max=3600)
     descriptor_range: float = param(30.0, "... out to this range", unit="m", min=1.0)
     max_descriptor_distance: float = param(0.25, "a place-descriptor candidate needs "
                                            "a distance below this (0..1)", min=0.0, max=1.0)
-    submap: int = param(5, "the candidate's submap: keyframes on each side", min=0)
+    submap: int = param(5, "the candidate's submap: keyframes on each side", min=0,
+                        max=1000)
     min_fitness: float = param(0.8, "GICP fitness (share of points paired at the last "
                                "level) at least", min=0.0, max=1.0)
     max_rmse: float = param(0.3, "GICP inlier RMSE at most (point to point: a sparse "
@@ -69,6 +76,10 @@ class Loop3dConfig:
                                                   "distances", unit="m")
     sigma: tuple[float, float] = param((0.02, 0.005), "loop edge std (translation, "
                                        "rotation)", unit="m, rad")
+
+    def __post_init__(self) -> None:
+        check_levels(self, "voxels", "max_correspondence")
+        check_items(self, "sigma", positive=True)
 
 
 @dataclass(frozen=True)
@@ -97,6 +108,10 @@ class Lidar3dConfig:
     backend: OptimizeConfig = section(
         lambda: OptimizeConfig(robust="cauchy", robust_width=3.0, initialization="file"),
         "the SE(3) pose graph")
+
+    def __post_init__(self) -> None:
+        check_items(self, "odometry_sigma", positive=True)
+        check_interval(self, "obstacle_band")
 
 
 # -- odometry ------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ LINE_MAP_FORMAT_VERSION = 1
 
 @dataclass(frozen=True)
 class LineMapConfig:
-    """`loctool build-map --type lines`."""
+    """`loctool build-map --type lines` (predict_min_beams at most 100000)."""
 
     match_chi2: float = param(0.999, "gate: a line matches a feature inside this chi2(2) "
                               "quantile of their (alpha, r) difference", min=0.0, max=1.0)
@@ -48,7 +48,7 @@ class LineMapConfig:
     predict_max_incidence: float = param(1.2, "nor one seen at a grazing angle beyond this",
                                          unit="rad", min=0.0, max=1.5708)
     predict_min_beams: int = param(8, "nor one that fewer beams than this would fall on",
-                                   min=1)
+                                   min=1, max=100_000)
 
 
 @dataclass

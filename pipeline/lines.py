@@ -30,7 +30,8 @@ I64 = NDArray[np.int64]
 
 @dataclass(frozen=True)
 class LinesConfig:
-    """`loctool lines` and the line features of every later stage."""
+    """`loctool lines` and the line features of every later stage (min_points and
+    ransac_iterations at most 100000: RANSAC draws its samples at once)."""
 
     extractor: Literal["split_and_merge", "incremental", "ransac"] = param(
         "split_and_merge", "line extractor")
@@ -43,7 +44,7 @@ class LinesConfig:
     discontinuity: float = param(0.15, "a range jump larger than this (plus 5% of the range) "
                                  "between neighbouring beams starts a new segment", unit="m",
                                  min=0.0, min_exclusive=True)
-    min_points: int = param(8, "fewest points of a line", min=2)
+    min_points: int = param(8, "fewest points of a line", min=2, max=100_000)
     min_length: float = param(0.3, "shortest line", unit="m", min=0.0)
     max_range: float = param(0.0, "ignore beams further than this (0: the scan's range_max)",
                              unit="m", min=0.0)
@@ -54,7 +55,7 @@ class LinesConfig:
                              unit="m", min=0.0)
     incremental_rms: float = param(0.02, "incremental: largest RMS distance of the points to "
                                    "the growing line", unit="m", min=0.0, min_exclusive=True)
-    ransac_iterations: int = param(60, "RANSAC: samples per line", min=1)
+    ransac_iterations: int = param(60, "RANSAC: samples per line", min=1, max=100_000)
     ransac_inlier: float = param(0.03, "RANSAC: inlier distance", unit="m", min=0.0,
                                  min_exclusive=True)
 

@@ -31,10 +31,15 @@ from .errors import DataError
 from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, log_likelihood_field
 from .mcl import FilterResult, RecoveryMonitor, accumulate_updates, odometry_decomposition
-from .schema import param
+from .schema import check_items, check_order, param, require
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
+
+
+#: the largest (x, y, θ) belief: float32 cells plus work arrays of the same size stay near
+#: 3 GB (a 90 × 60 m building at 15 cm and 1° is 86 M cells)
+MAX_BELIEF_CELLS = 250_000_000
 
 
 @dataclass(frozen=True)
@@ -79,6 +84,13 @@ class GridMarkovConfig:
                                     "below this", unit="m", min=0.0, min_exclusive=True)
     converged_heading: float = param(0.15, "... and its heading spread below this",
                                      unit="rad", min=0.0, min_exclusive=True)
+
+    def __post_init__(self) -> None:
+        check_items(self, "alpha")
+        check_items(self, "initial_sigma")
+        check_order(self, "alpha_slow", "alpha_fast", strict=False)
+        require(self.z_hit + self.z_rand > 0, "z_hit + z_rand must be > 0 (the likelihood "
+                "of every scan would be 0)")
 
 
 def _taps(s: float, sigma: float) -> tuple[NDArray[np.int64], F32]:
@@ -136,6 +148,10 @@ class GridMarkov:
         self.grid, self.cfg = grid, cfg
         self.H, self.W = grid.shape
         self.T = int(round(360.0 / cfg.angular_resolution))
+        if self.H * self.W * self.T > MAX_BELIEF_CELLS:
+            raise DataError(f"a {self.W} × {self.H} × {self.T} belief is more than the "
+                            f"{MAX_BELIEF_CELLS:.0e} cells grid Markov localization holds; "
+                            "raise grid.resolution or grid.angular_resolution")
         self.res, self.res_t = grid.resolution, 2 * np.pi / self.T
         self.theta = -np.pi + (np.arange(self.T) + 0.5) * self.res_t
         llf = log_likelihood_field(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)

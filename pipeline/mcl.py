@@ -28,25 +28,34 @@ from scipy.stats import norm
 from .errors import DataError
 from .geometry import wrap_angle
 from .gridmap import OccupancyGrid, log_likelihood_field
-from .schema import param
+from .schema import check_items, check_order, param, require
 
 F64 = NDArray[np.float64]
 
 
+#: the most particles a filter may hold: 20 × the default maximum (AMCL's default is 5000);
+#: 1e30 would otherwise pass validation and fail with a MemoryError
+MAX_PARTICLES = 2_000_000
+#: ... and particles × beams at most (8 × the defaults' 6e6): the sensor models' work arrays
+#: hold one value per particle and beam (the beam model's rays 24 bytes each)
+MAX_PARTICLE_BEAMS = 50_000_000
+
+
 @dataclass(frozen=True)
 class MclConfig:
-    """`loctool localize --method mcl`."""
+    """`loctool localize --method mcl` (particle counts at most MAX_PARTICLES = 2e6 and
+    particles × beams at most MAX_PARTICLE_BEAMS = 5e7; particles_min <= particles_max)."""
 
     model: Literal["likelihood_field", "beam"] = param(
         "likelihood_field", "sensor model: likelihood field (fast, default) or beam model")
     beams: int = param(60, "beams used per scan (evenly spaced, AMCL's max_beams)", min=1,
                        max=4096)
     particles_min: int = param(500, "KLD-sampling's lower bound on the particle count",
-                               min=10)
+                               min=10, max=MAX_PARTICLES)
     particles_max: int = param(100000, "KLD-sampling's upper bound (also the count of a "
-                               "global start)", min=10)
+                               "global start)", min=10, max=MAX_PARTICLES)
     particles_fixed: int = param(0, "a fixed particle count instead of KLD-sampling; 0: KLD",
-                                 min=0)
+                                 min=0, max=MAX_PARTICLES)
     kld_err: float = param(0.05, "KLD-sampling's error bound epsilon", min=0.0,
                            min_exclusive=True)
     kld_z: float = param(0.99, "KLD-sampling's quantile (1 − delta)", min=0.5, max=0.9999)
@@ -89,6 +98,23 @@ class MclConfig:
                                     unit="m", min=0.0, min_exclusive=True)
     converged_heading: float = param(0.15, "... and their heading spread below this",
                                      unit="rad", min=0.0, min_exclusive=True)
+
+    def __post_init__(self) -> None:
+        check_order(self, "particles_min", "particles_max", strict=False)
+        most = max(self.particles_max, self.particles_fixed)
+        require(most * self.beams <= MAX_PARTICLE_BEAMS,
+                f"{most} particles × {self.beams} beams is more than the {MAX_PARTICLE_BEAMS:.0e} "
+                "the sensor model's work arrays are sized for; use fewer particles or beams")
+        require(self.particles_fixed == 0 or self.particles_fixed >= 10,
+                f"particles_fixed must be 0 (KLD-sampling) or at least 10, got "
+                f"{self.particles_fixed}")
+        check_items(self, "kld_bin", positive=True)
+        check_items(self, "alpha")
+        check_items(self, "initial_sigma")
+        check_order(self, "alpha_slow", "alpha_fast", strict=False)
+        require(self.z_hit + self.z_rand + self.z_short + self.z_max > 0,
+                "z_hit + z_rand + z_short + z_max must be > 0 (the likelihood of every scan "
+                "would be 0)")
 
 
 @dataclass

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from .errors import DataError
 from .geometry import wrap_angle, yaw_to_quat
 from .robot import RobotProfile
-from .schema import param
+from .schema import check_items, param
 
 F64 = NDArray[np.float64]
 
@@ -50,6 +50,9 @@ class OdometryConfig:
                              unit="s", min=0.0, min_exclusive=True)
     ellipse_every_m: float = param(2.0, "odometry.png: a 3-sigma ellipse every this distance",
                                    unit="m", min=0.0, min_exclusive=True)
+
+    def __post_init__(self) -> None:
+        check_items(self, "initial_sigma")
 
 
 @dataclass(frozen=True)

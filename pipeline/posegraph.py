@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 from scipy import sparse
+from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import splu
 
 from .errors import DataError
@@ -320,6 +321,7 @@ def optimize(g: PoseGraph, cfg: OptimizeConfig = OptimizeConfig()) -> OptimizeRe
     """Levenberg–Marquardt on the graph (first pose fixed); returns a new graph."""
     if g.n < 2 or len(g.i) == 0:
         raise DataError("the pose graph needs at least two poses and one edge")
+    check_connected(g)
     t_start = time.perf_counter()
     g = g.copy()
     e_given = graph_error(g, cfg.robust, cfg.robust_width)
@@ -387,6 +389,20 @@ def optimize(g: PoseGraph, cfg: OptimizeConfig = OptimizeConfig()) -> OptimizeRe
             break
     return OptimizeResult(g, e_given, e0, err, it, time.perf_counter() - t_start, converged,
                           history, n_fixed)
+
+
+def check_connected(g: PoseGraph) -> None:
+    """Raise a DataError when the edges leave the graph in several parts: only the first
+    pose is fixed, so every other part floats freely and the normal equations are
+    singular (scipy would warn and return nan)."""
+    adj = sparse.coo_matrix((np.ones(len(g.i)), (g.i, g.j)), shape=(g.n, g.n))
+    parts, labels = connected_components(adj, directed=False)
+    if parts > 1:
+        other = int(g.ids[np.argmax(labels != labels[0])])
+        raise DataError(f"the pose graph falls into {parts} disconnected parts: no chain of "
+                        f"edges links vertex {other} to vertex {int(g.ids[0])} (the fixed "
+                        "first pose); add an edge between the parts or optimise each part "
+                        "as a file of its own")
 
 
 def nearest_psd(info: F64) -> tuple[F64, int]:

@@ -15,14 +15,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import DataError
-from .schema import param
+from .schema import check_levels, param
 
 F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
 class RegisterConfig:
-    """`loctool register`."""
+    """`loctool register` (one voxel >= 0 and one pairing distance > 0 per level;
+    max_iterations at most 100000)."""
 
     method: Literal["gicp", "point_to_plane"] = param(
         "gicp", "generalized ICP (plane-to-plane) or point-to-plane ICP")
@@ -30,9 +31,12 @@ class RegisterConfig:
                                       "to fine", unit="m")
     max_correspondence: tuple[float, ...] = param((2.0, 1.0, 0.5), "pairing distance of "
                                                   "each level", unit="m")
-    max_iterations: int = param(64, "iterations per level", min=1)
+    max_iterations: int = param(64, "iterations per level", min=1, max=100_000)
     normal_radius_factor: float = param(4.0, "point-to-plane: normals from neighbours "
                                         "within this many voxels", min=1.0)
+
+    def __post_init__(self) -> None:
+        check_levels(self, "voxels", "max_correspondence")
 
 
 @dataclass

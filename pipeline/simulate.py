@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from .errors import DataError
 from .geometry import wrap_angle
 from .robot import RobotProfile
-from .schema import param, section
+from .schema import check_order, param, section
 from .worlds import RunPlan, World
 
 F64 = NDArray[np.float64]
@@ -39,24 +39,29 @@ class TrueErrors:
 
 @dataclass(frozen=True)
 class LaserSim:
-    """The simulated planar laser."""
+    """The simulated planar laser (range_max at most 1000 m: LaserScan holds it as float32;
+    range_min below range_max)."""
 
     beams: int = param(360, "beams per scan", min=2, max=8192)
     fov: float = param(2 * math.pi, "field of view", unit="rad", min=0.0, min_exclusive=True,
                        max=2 * math.pi)
     rate_hz: float = param(10.0, "scan rate", unit="Hz", min=0.1, max=100.0)
     range_max: float = param(12.0, "maximum range; beyond it the beam returns +inf", unit="m",
-                             min=0.0, min_exclusive=True)
+                             min=0.0, min_exclusive=True, max=1000.0)
     range_min: float = param(0.05, "minimum range", unit="m", min=0.0)
     sigma: float = param(0.01, "Gaussian range noise sigma_rho", unit="m", min=0.0)
     dropout: float = param(0.0, "probability that a beam returns NaN", min=0.0, max=1.0)
     wall_intensity: float = param(100.0, "intensity of a wall return", min=0.0)
     beacon_intensity: float = param(1000.0, "intensity of a retro-reflective beacon", min=0.0)
 
+    def __post_init__(self) -> None:
+        check_order(self, "range_min", "range_max")
+
 
 @dataclass(frozen=True)
 class Lidar3dSim:
-    """The simulated spinning LiDAR (lidar3d scenario): rings x azimuth steps per sweep."""
+    """The simulated spinning LiDAR (lidar3d scenario): rings x azimuth steps per sweep
+    (range_max at most 1000 m; elevation_min at most elevation_max)."""
 
     rings: int = param(16, "laser rings", min=1, max=128)
     elevation_min: float = param(-0.2618, "lowest ring's elevation", unit="rad", min=-1.5,
@@ -66,9 +71,12 @@ class Lidar3dSim:
     azimuth_steps: int = param(360, "columns per sweep", min=8, max=4096)
     rate_hz: float = param(10.0, "sweep rate", unit="Hz", min=1.0, max=50.0)
     height: float = param(0.8, "sensor height above the floor", unit="m", min=0.05)
-    range_max: float = param(40.0, "maximum range", unit="m", min=1.0)
+    range_max: float = param(40.0, "maximum range", unit="m", min=1.0, max=1000.0)
     sigma: float = param(0.02, "Gaussian range noise", unit="m", min=0.0)
     frame_id: str = param("lidar", "frame id of the LiDAR")
+
+    def __post_init__(self) -> None:
+        check_order(self, "elevation_min", "elevation_max", strict=False)
 
 
 @dataclass(frozen=True)
@@ -95,7 +103,8 @@ class MotionSim:
 
 @dataclass(frozen=True)
 class SimulateConfig:
-    """`loctool simulate`: robot, sensors, rates and errors."""
+    """`loctool simulate`: robot, sensors, rates and errors (start_time_s at most 4e9 s, the
+    year 2096: int64 nanosecond stamps end in 2262)."""
 
     runs: int = param(0, "number of runs; 0 takes the scenario's own", min=0, max=1000)
     physics_rate_hz: float = param(200.0, "integration rate of the true motion", unit="Hz",
@@ -105,7 +114,7 @@ class SimulateConfig:
     ground_truth_rate_hz: float = param(50.0, "rate of /ground_truth", unit="Hz", min=1.0,
                                         max=1000.0)
     start_time_s: float = param(1_700_000_000.0, "stamp of the first message", unit="s",
-                                min=0.0)
+                                min=0.0, max=4e9)
     compression: str = param("none", "chunk compression of MCAP logs (none, zstd, lz4)",
                              choices=("none", "zstd", "lz4"))
     return_position_noise: float = param(

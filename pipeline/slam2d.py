@@ -20,11 +20,11 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from .geometry import chain2
-from .gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from .gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid, check_grid_size
 from .mcl import accumulate_updates
 from .posegraph import (OptimizeConfig, PoseGraph, optimize, relative_covariances,
                         se2_between, se2_compose)
-from .schema import param, section
+from .schema import check_items, check_order, param, section
 
 F64 = NDArray[np.float64]
 CHI2_3_MEDIAN = 2.3659738843753377      # scipy.stats.chi2(3).median()
@@ -32,9 +32,10 @@ CHI2_3_MEDIAN = 2.3659738843753377      # scipy.stats.chi2(3).median()
 
 @dataclass(frozen=True)
 class IcpConfig:
-    """Point-to-line ICP."""
+    """Point-to-line ICP (max_iterations at most 10000, normal_neighbours at most 1000;
+    final_correspondence at most max_correspondence)."""
 
-    max_iterations: int = param(30, "iterations at most", min=1)
+    max_iterations: int = param(30, "iterations at most", min=1, max=10_000)
     max_correspondence: float = param(0.5, "nearest neighbours farther than this are not "
                                       "paired (first iterations)", unit="m", min=0.0,
                                       min_exclusive=True)
@@ -42,14 +43,19 @@ class IcpConfig:
                                         min=0.0, min_exclusive=True)
     huber: float = param(0.05, "Huber width on the point-to-line distance", unit="m",
                          min=0.0, min_exclusive=True)
-    normal_neighbours: int = param(6, "neighbours for the target's normals", min=3)
+    normal_neighbours: int = param(6, "neighbours for the target's normals", min=3,
+                                   max=1000)
     point_sigma: float = param(0.02, "floor on the range noise used for the covariance",
                                unit="m", min=0.0, min_exclusive=True)
+
+    def __post_init__(self) -> None:
+        check_order(self, "final_correspondence", "max_correspondence", strict=False)
 
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """Loop-closure search and verification."""
+    """Loop-closure search and verification (sizes bounded far above use: starts at most 100
+    — starts³ matches per candidate —, max_candidates, submap at most 1000, rounds 100)."""
 
     min_separation: float = param(8.0, "candidates must be this far apart along the path",
                                   unit="m", min=0.0)
@@ -79,9 +85,10 @@ class LoopConfig:
         "the χ² median (real front ends drift more than any fixed model says)", unit="m",
         min=0.0)
     every: int = param(3, "search from every n-th keyframe", min=1)
-    max_candidates: int = param(3, "nearest candidates matched per keyframe", min=1)
+    max_candidates: int = param(3, "nearest candidates matched per keyframe", min=1,
+                                max=1000)
     starts: int = param(3, "initial offsets per axis for the multi-start match "
-                        "(1: the estimate only)", min=1)
+                        "(1: the estimate only)", min=1, max=100)
     start_step: tuple[float, float] = param((0.4, 0.2), "spacing of the starts (xy, θ)",
                                             unit="m, rad")
     wide_window: tuple[float, float] = param(
@@ -94,17 +101,27 @@ class LoopConfig:
                                     min=0.0, max=1.0)
     max_rmse: float = param(0.05, "RMS point-to-line distance of the inliers", unit="m",
                             min=0.0, min_exclusive=True)
-    min_points: int = param(60, "both scans must have this many points", min=3)
+    min_points: int = param(60, "both scans must have this many points", min=3,
+                            max=1_000_000)
     max_degeneracy: float = param(20.0, "a match whose position is this many times less "
                                   "certain along one axis than the other (a plain corridor "
                                   "lets the scan slide) is rejected", min=1.0)
-    rounds: int = param(3, "search, verify, optimise: this many rounds", min=1)
-    submap: int = param(5, "the candidate's submap: keyframes on each side", min=0)
+    rounds: int = param(3, "search, verify, optimise: this many rounds", min=1, max=100)
+    submap: int = param(5, "the candidate's submap: keyframes on each side", min=0,
+                        max=1000)
+
+    def __post_init__(self) -> None:
+        check_order(self, "search_radius", "max_search_radius", strict=False)
+        check_items(self, "drift")
+        check_items(self, "match_sigma", positive=True)
+        check_items(self, "start_step")
+        check_items(self, "wide_window")
 
 
 @dataclass(frozen=True)
 class SlamConfig:
-    """`loctool build-map` (2D laser SLAM)."""
+    """`loctool build-map` (2D laser SLAM): range_min < range_max, free_threshold <
+    occupied_threshold, submap_keyframes at most 1000."""
 
     anchor: Literal["first_scan", "ground_truth"] = param(
         "first_scan", "the map frame: the first scan's pose, or the log's ground-truth frame "
@@ -113,7 +130,7 @@ class SlamConfig:
                                      unit="m", min=0.0)
     keyframe_angle: float = param(0.25, "... or this much rotation", unit="rad", min=0.0)
     submap_keyframes: int = param(10, "the front end matches against this many previous "
-                                  "keyframes", min=1)
+                                  "keyframes", min=1, max=1000)
     front_min_inliers: float = param(0.5, "a front-end match needs this share of inliers, "
                                      "else the odometry is used", min=0.0, max=1.0)
     voxel: float = param(0.05, "scan points are thinned to one per cell of this size",
@@ -137,6 +154,11 @@ class SlamConfig:
     backend: OptimizeConfig = section(
         lambda: OptimizeConfig(robust="cauchy", robust_width=3.0, initialization="file"),
         "the pose graph (Cauchy kernel against false loops)")
+
+    def __post_init__(self) -> None:
+        check_order(self, "range_min", "range_max")
+        check_order(self, "free_threshold", "occupied_threshold")
+        check_items(self, "odometry_sigma", positive=True)
 
 
 # -- scan points ---------------------------------------------------------------------------
@@ -622,6 +644,7 @@ def occupancy_grid(poses: F64, points: list[F64], cfg: SlamConfig,
     lo = allp.min(axis=0) - 1.0 if origin_xy is None else np.asarray(origin_xy)
     hi = allp.max(axis=0) + 1.0
     W, H = (np.ceil((hi - lo) / res).astype(int) + 1)
+    check_grid_size(W, H, f"the map at {res:g} m")
     hits = np.zeros(H * W)
     miss = np.zeros(H * W)
     batch_pts, batch_org = [], []

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import wrap_angle
-from .schema import param
+from .schema import check_order, param, require
 
 F64 = NDArray[np.float64]
 
@@ -77,7 +77,8 @@ def progress(belief: float, passed: Sequence[Node], target: Node, percepts: tupl
 
 @dataclass(frozen=True)
 class TopoConfig:
-    """`loctool localize --method topological`."""
+    """`loctool localize --method topological` (min_scans at most 100000; the perception
+    table 4 × 5 probabilities)."""
 
     perception_table: tuple[tuple[float, ...], ...] = param(
         tuple(tuple(float(v) for v in row) for row in CHAPTER_TABLE),
@@ -96,11 +97,27 @@ class TopoConfig:
     opening_min: float = param(0.4, "... at least this much, an opening", unit="m", min=0.0)
     hallway_width: float = param(1.5, "openings at least this wide are hallways, narrower "
                                  "ones open doors", unit="m", min=0.0)
-    min_scans: int = param(3, "a percept must hold for this many consecutive scans", min=1)
+    min_scans: int = param(3, "a percept must hold for this many consecutive scans", min=1,
+                           max=100_000)
     merge_distance: float = param(0.6, "left and right percepts this close along the path "
                                   "are one node", unit="m", min=0.0)
     sigma_distance: tuple[float, float] = param((0.3, 0.05), "odometry distance between "
                                                 "nodes: std = a + b × distance", unit="m, -")
+
+    def __post_init__(self) -> None:
+        table = self.perception_table
+        require(len(table) == len(PERCEPTS) and all(len(r) == len(TYPES) for r in table),
+                f"perception_table must have {len(PERCEPTS)} rows ({', '.join(PERCEPTS)}) of "
+                f"{len(TYPES)} values ({', '.join(TYPES)})")
+        require(all(0.0 <= v <= 1.0 for r in table for v in r),
+                "perception_table values are probabilities: each in [0, 1]")
+        require(0.0 <= self.reference[0] < self.reference[1],
+                f"reference must be [near, far] with 0 <= near < far, got "
+                f"{list(self.reference)}")
+        check_order(self, "recess_min", "opening_min", strict=False)
+        require(self.sigma_distance[0] > 0 and self.sigma_distance[1] >= 0,
+                f"sigma_distance [a, b] needs a > 0 and b >= 0 (std = a + b × distance), got "
+                f"{list(self.sigma_distance)}")
 
 
 @dataclass(frozen=True)

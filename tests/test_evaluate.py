@@ -17,6 +17,10 @@ CASES = {
     "euroc_v102": ("V102.txt", "V102_groundtruth.csv", "euroc"),
 }
 
+# V102.txt has 4 stamps with two different poses each: loctool refuses that by default,
+# evo keeps both poses (so does loctool with the flag)
+_KEEP = {"euroc_v102": ("--keep-duplicate-stamps",)}
+
 
 def _evo(est_path, ref_path, kind, align, delta, unit="frames"):
     from evo.core import metrics, sync
@@ -51,7 +55,7 @@ def test_equals_evo(loctool, tmp_path, shared_data, case, align):
     d = shared_data / "trajectories"
     delta = 10 if kind == "kitti" else 1
     r = loctool("evaluate", d / est, "--ref", d / ref, "--align", align, "--delta", delta,
-                "-o", tmp_path / "ev")
+                *_KEEP.get(case, ()), "-o", tmp_path / "ev")
     assert r.code == 0, r
     ours = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     theirs = _evo(d / est, d / ref, kind, align, delta)
@@ -66,7 +70,7 @@ def test_rpe_by_path_distance_equals_evo(loctool, tmp_path, shared_data, case, d
     est, ref, kind = CASES[case]
     d = shared_data / "trajectories"
     r = loctool("evaluate", d / est, "--ref", d / ref, "--align", "se3", "--delta", delta,
-                "--delta-unit", "m", "-o", tmp_path / "ev")
+                "--delta-unit", "m", *_KEEP.get(case, ()), "-o", tmp_path / "ev")
     assert r.code == 0, r
     ours = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     theirs = _evo(d / est, d / ref, kind, "se3", delta, "m")
