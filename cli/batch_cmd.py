@@ -244,7 +244,8 @@ def expand(manifest: Path) -> list[dict]:
                 check_unscoped(own, j["command"], f"{where}.thresholds", name)
             except ConfigError as err:
                 raise _fail(manifest, str(err)) from err
-            jobs.append({"name": name, "command": j["command"], "log": lg, "args": args,
+            jobs.append({"name": name, "command": j["command"], "log": lg,
+                         "args": [_rebase(base, a) for a in args],
                          "config": [base / c for c in config], "set": sets,
                          "rules": rules_for(j["command"], top, own)})
     names = [j["name"] for j in jobs]
@@ -253,6 +254,14 @@ def expand(manifest: Path) -> list[dict]:
         raise _fail(manifest, f"job names must be unique; repeated: {dup} (use {{log}} in "
                     "the name of a job with `logs`)")
     return jobs
+
+
+def _rebase(base: Path, arg: str) -> str:
+    """An argument that names a file or folder relative to the manifest, as that path (the
+    README: paths are relative to the manifest); any other argument as it is."""
+    if arg.startswith("-") or Path(arg).is_absolute() or not (base / arg).exists():
+        return arg
+    return str(base / arg)
 
 
 def _argv(job: dict, folder: Path) -> list[str]:

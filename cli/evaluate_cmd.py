@@ -203,7 +203,8 @@ def _covariances(cov_path: Path | None, est_path: Path, n: int):
 
 
 def _check_covariances(path: Path, C: np.ndarray) -> None:
-    """NEES needs each covariance's inverse: finite, symmetric and positive definite."""
+    """Covariances must be finite, symmetric and positive semi-definite (a singular one,
+    such as a dead-reckoning start known exactly, is left out of the NEES)."""
     finite = np.isfinite(C).all(axis=(1, 2))
     if not finite.all():
         raise DataError(f"{path}: covariance {int(np.argmax(~finite))} holds NaN or inf; "
@@ -212,7 +213,8 @@ def _check_covariances(path: Path, C: np.ndarray) -> None:
     asym = np.abs(C - np.swapaxes(C, 1, 2)).max(axis=(1, 2)) > 1e-9 * scale
     if asym.any():
         raise DataError(f"{path}: covariance {int(np.argmax(asym))} is not symmetric")
-    pd = np.linalg.eigvalsh(C).min(axis=1) > 1e-12 * scale
-    if not pd.all():
-        raise DataError(f"{path}: covariance {int(np.argmax(~pd))} is not positive definite; "
-                        "NEES needs its inverse (drop --covariances, or fix the file)")
+    psd = np.linalg.eigvalsh(C).min(axis=1) >= -1e-9 * scale
+    if not psd.all():
+        raise DataError(f"{path}: covariance {int(np.argmax(~psd))} is not positive "
+                        "semi-definite (a negative variance); fix the file or drop "
+                        "--covariances")

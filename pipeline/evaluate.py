@@ -297,5 +297,10 @@ def planar_nees(est: F64, ref: F64, cov: F64, level: float = 0.95) -> dict:
     yaw = lambda T: np.arctan2(T[:, 1, 0], T[:, 0, 0])   # noqa: E731
     e = np.column_stack([est[:, 0, 3] - ref[:, 0, 3], est[:, 1, 3] - ref[:, 1, 3],
                          np.angle(np.exp(1j * (yaw(est) - yaw(ref))))])
-    v = nees(e, cov)
-    return consistency(v[None], 3, level)
+    # a singular covariance (a start known exactly) has no NEES: such poses are left out
+    scale = np.maximum(np.abs(cov).max(axis=(1, 2)), 1e-300)
+    ok = np.linalg.eigvalsh(cov).min(axis=1) > 1e-12 * scale
+    if not ok.any():
+        return {"poses": 0, "singular_covariances": int(ok.size)}
+    out = consistency(nees(e[ok], cov[ok])[None], 3, level)
+    return {**out, "poses": int(ok.sum()), "singular_covariances": int((~ok).sum())}

@@ -272,3 +272,23 @@ def test_reports_never_vouch_for_a_folder_that_is_not_the_jobs_own(tmp_path):
     assert json.loads((out / "summary.json").read_text())["failed"] == ["a", "b"]
     assert ET.parse(out / "junit.xml").getroot().get("errors") == "2"
     assert "**1 of 3 jobs passed**" in (out / "summary.md").read_text()
+
+
+def test_paths_in_args_are_relative_to_the_manifest(loctool, tmp_path):
+    """`--ref ref.tum` in a job's args names the file beside the manifest, whatever the
+    current folder is (the README's rule for every path in a manifest)."""
+    from loctool.formats.trajectory import write_tum
+
+    d = tmp_path / "m"
+    d.mkdir()
+    st = np.arange(20, dtype=np.int64) * 100_000_000
+    pos = np.column_stack([np.linspace(0, 2, 20), np.zeros(20), np.zeros(20)])
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (20, 1))
+    write_tum(d / "est.tum", st, pos + [0.01, 0, 0], quat)
+    write_tum(d / "ref.tum", st, pos, quat)
+    m = d / "manifest.yaml"
+    m.write_text("jobs:\n  - {name: ev, command: evaluate, log: est.tum, args: [--ref, ref.tum]}\n")
+    r = loctool("batch", m, "-o", tmp_path / "b")
+    assert r.code == 0, r
+    metrics = json.loads((tmp_path / "b" / "jobs" / "ev" / "metrics.json").read_text())
+    assert metrics["ate_rmse_m"] == pytest.approx(0.01, abs=1e-6)

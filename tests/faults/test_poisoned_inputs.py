@@ -324,7 +324,7 @@ def test_kitti_euroc_times_and_relations_are_checked(tmp_path):
 
 @pytest.mark.parametrize("cov, match", [
     (np.full((30, 3, 3), np.nan), "covariance 0 holds NaN"),
-    (np.zeros((30, 3, 3)), "covariance 0 is not positive definite"),
+    (-np.tile(np.eye(3), (30, 1, 1)), "covariance 0 is not positive semi-definite"),
 ])
 def test_nees_covariances_are_checked(loctool, tmp_path, cov, match):
     """A singular covariance was a LinAlgError (internal error), NaN a nan NEES."""
@@ -332,6 +332,20 @@ def test_nees_covariances_are_checked(loctool, tmp_path, cov, match):
     r = loctool("evaluate", _tum(tmp_path / "est.tum"), "--ref", _tum(tmp_path / "ref.tum"),
                 "--covariances", tmp_path / "cov.npy", "-o", tmp_path / "out")
     one_error(r, 1, "cov.npy", match)
+
+
+def test_singular_covariances_are_left_out_of_the_nees(loctool, tmp_path):
+    """Dead reckoning's first covariance is zero (the start is known exactly): the NEES of
+    the other poses is still computed (it was a LinAlgError, then no NEES at all)."""
+    cov = np.tile(np.eye(3) * 1e-2, (30, 1, 1))
+    cov[0] = 0.0
+    np.save(tmp_path / "cov.npy", cov)
+    r = loctool("evaluate", _tum(tmp_path / "est.tum"), "--ref", _tum(tmp_path / "ref.tum"),
+                "--covariances", tmp_path / "cov.npy", "-o", tmp_path / "out")
+    assert r.code == 0, r
+    c = json.loads((tmp_path / "out" / "metrics.json").read_text())["consistency"]
+    assert c["poses"] == 29 and c["singular_covariances"] == 1
+    assert np.isfinite(c["nees_mean"])
 
 
 # -- point clouds --------------------------------------------------------------------------
