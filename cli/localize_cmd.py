@@ -19,8 +19,7 @@ from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.lines import lines_of_scans
 from loctool.pipeline.metrics import (localization_metrics, nis_share_inside, planar_errors,
                                      rmse)
-from loctool.pipeline.odometry import (pose_increments, relative_motion, twist_increments,
-                                       wheel_increments)
+from loctool.pipeline.odometry import motion_increments, motion_source, relative_motion
 from loctool.pipeline.stages import LocalizeStage
 from loctool.pipeline.streams import interpolate_poses
 
@@ -29,18 +28,9 @@ from .odometry_cmd import planar_mount
 
 
 def _increments(ds, cfg):
-    w, o = ds.get("wheels"), ds.get("odometry")
-    if w is not None and len(w) > 1:
-        return wheel_increments(np.array(w.stamps), np.array(w["position"]), cfg.robot)
-    o = ds.require("odometry", " (nor wheel encoders) for the prediction")
-    pos = np.array(o["position"])[:, :2]
-    # the integrated pose is what odometry messages get right; some logs' twists are not
-    # (fr079's rotational velocities are near zero while its heading turns)
-    if len(pos) > 1 and np.ptp(pos, axis=0).max() > 1e-6:
-        yaw = Rotation.from_quat(np.array(o["orientation"])).as_euler("ZYX")[:, 0]
-        return pose_increments(np.array(o.stamps), pos, yaw, cfg.robot)
-    return twist_increments(np.array(o.stamps), np.array(o["linear"])[:, 0],
-                            np.array(o["angular"])[:, 2], cfg.robot)
+    source = motion_source(ds, cfg.odometry.source)
+    log.info("motion from %s", source)
+    return motion_increments(ds, cfg.robot, source)
 
 
 def _scans_in_odometry(ds, cfg, log_path):

@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 from .errors import DataError
 from .geometry import wrap_angle, yaw_to_quat
 from .robot import RobotProfile
+from .streams import Dataset, Stream, interpolate_poses
 from .schema import check_items, param
 
 F64 = NDArray[np.float64]
@@ -277,24 +278,56 @@ class OdometryResult:
         return Rotation.from_quat(self.orientations).as_euler("ZYX")[:, 0]
 
 
-def _twist_is_useful(odo) -> bool:
-    lin = np.asarray(odo["linear"])
-    return bool(np.any(np.abs(lin[:, 0]) > 1e-9))
+#: the order ``odometry.source: auto`` tries (see :func:`motion_source`)
+MOTION_SOURCES = ("wheels", "pose", "twist")
+
+
+def poses_move(odo: Stream) -> bool:
+    """Whether an Odometry stream's integrated positions change at all."""
+    pos = np.asarray(odo["position"])[:, :2]
+    return len(pos) > 1 and bool(np.ptp(pos, axis=0).max() > 1e-6)
+
+
+def motion_source(ds: Dataset, requested: str = "auto") -> str:
+    """The one rule every stage uses for its motion input: ``requested`` unless ``auto``;
+    else wheel encoders when the log has them, else the Odometry messages' integrated poses
+    when they move, else their twist. The poses win over the twist because the integrated
+    pose is what odometry messages get right: some logs' twists are not (fr079's rotational
+    velocities are near zero while its heading turns, which bent its map into a spiral)."""
+    if requested != "auto":
+        ds.require("wheels" if requested == "wheels" else "odometry",
+                   f" (odometry.source is {requested})")
+        return requested
+    wheels, odo = ds.get("wheels"), ds.get("odometry")
+    if wheels is not None and len(wheels) > 1:
+        return "wheels"
+    if odo is not None and len(odo) > 1:
+        return "pose" if poses_move(odo) else "twist"
+    odo = ds.require("odometry", " (nor wheel encoders) for the motion")
+    raise DataError(f"{ds.source}: {odo.topic} has {len(odo)} message(s) and there are no "
+                    "wheel encoders; the motion needs at least two")
+
+
+def motion_increments(ds: Dataset, robot: RobotProfile, source: str) -> Increments:
+    """The log's per-step motion (Δs, Δθ) with the chapter's error model from ``source``
+    (wheels, pose or twist, as :func:`motion_source` decides)."""
+    if source == "wheels":
+        w = ds.require("wheels")
+        return wheel_increments(np.asarray(w.stamps), np.asarray(w["position"]), robot)
+    o = ds.require("odometry")
+    stamps = np.asarray(o.stamps)
+    if source == "pose":
+        yaw = Rotation.from_quat(np.asarray(o["orientation"])).as_euler("ZYX")[:, 0]
+        return pose_increments(stamps, np.asarray(o["position"])[:, :2], yaw, robot)
+    return twist_increments(stamps, np.asarray(o["linear"])[:, 0],
+                            np.asarray(o["angular"])[:, 2], robot)
 
 
 def dead_reckon(ds, cfg: OdometryConfig, robot: RobotProfile,
                 imu_mount_rotation: F64 | None = None) -> OdometryResult:
     """Dead reckoning from a Dataset's streams as configured (see OdometryConfig)."""
     notes: list[str] = []
-    wheels, odo = ds.get("wheels"), ds.get("odometry")
-    source = cfg.source
-    if source == "auto":
-        if wheels is not None and len(wheels) > 1:
-            source = "wheels"
-        elif odo is not None and len(odo) > 1:
-            source = "twist" if _twist_is_useful(odo) else "pose"
-        else:
-            ds.require("wheels", " (nor odometry)")
+    source = motion_source(ds, cfg.source)
     notes.append(f"motion from {source}")
     imu = ds.get("imu") if cfg.fuse == "imu" else None
     if cfg.fuse == "imu" and imu is None:
@@ -310,19 +343,8 @@ def dead_reckon(ds, cfg: OdometryConfig, robot: RobotProfile,
         if mode == "orientation" and not has_ori:
             raise DataError(f"{imu.topic} has no orientation; use odometry.imu_mode: yaw_rate")
         if mode == "orientation":
-            return _dead_reckon_3d(ds, source, odo, wheels, imu, cfg, robot,
-                                   imu_mount_rotation, notes)
-    if source == "wheels":
-        w = ds.require("wheels")
-        inc = wheel_increments(np.array(w.stamps), np.array(w["position"]), robot)
-    elif source == "twist":
-        o = ds.require("odometry")
-        inc = twist_increments(np.array(o.stamps), np.array(o["linear"])[:, 0],
-                               np.array(o["angular"])[:, 2], robot)
-    else:
-        o = ds.require("odometry")
-        yaw = Rotation.from_quat(np.array(o["orientation"])).as_euler("ZYX")[:, 0]
-        inc = pose_increments(np.array(o.stamps), np.array(o["position"])[:, :2], yaw, robot)
+            return _dead_reckon_3d(ds, source, imu, cfg, robot, imu_mount_rotation, notes)
+    inc = motion_increments(ds, robot, source)
     gaps = np.diff(inc.stamps) > cfg.max_gap_s * 1e9
     if gaps.any():
         notes.append(f"{int(gaps.sum())} gap(s) longer than {cfg.max_gap_s} s in the {source} "
@@ -344,12 +366,9 @@ def dead_reckon(ds, cfg: OdometryConfig, robot: RobotProfile,
     return OdometryResult(dr.stamps, pos, quat, dr.covariances, "2d", inc.source, tuple(notes))
 
 
-def _dead_reckon_3d(ds, source, odo, wheels, imu, cfg, robot, mount_q, notes) -> OdometryResult:
-    from .streams import interpolate_poses
-
-    if source == "wheels":
-        w = ds.require("wheels")
-        inc = wheel_increments(np.array(w.stamps), np.array(w["position"]), robot)
+def _dead_reckon_3d(ds, source, imu, cfg, robot, mount_q, notes) -> OdometryResult:
+    if source != "twist":   # body velocity from the wheels' or the poses' increments
+        inc = motion_increments(ds, robot, source)
         dt = np.diff(inc.stamps) * 1e-9
         vx = np.concatenate([[0.0], inc.u[:, 0] / np.maximum(dt, 1e-9)])
         v = np.column_stack([vx, np.zeros_like(vx), np.zeros_like(vx)])

@@ -73,6 +73,7 @@ class BuildMapStage:
 
     robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
     ingest: IngestConfig = section(IngestConfig, "reading logs")
+    odometry: OdometryConfig = section(OdometryConfig, "the motion input (only `odometry.source` applies here)")
     lines: LinesConfig = section(LinesConfig, "line extraction")
     linemap: LineMapConfig = section(LineMapConfig, "line-map fusion and credibility")
     slam: SlamConfig = section(SlamConfig, "2D laser SLAM (--type grid)")
@@ -85,6 +86,7 @@ class LocalizeStage:
 
     robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
     ingest: IngestConfig = section(IngestConfig, "reading logs")
+    odometry: OdometryConfig = section(OdometryConfig, "the motion input (only `odometry.source` applies here)")
     lines: LinesConfig = section(LinesConfig, "line extraction")
     ekf: EkfConfig = section(EkfConfig, "EKF localization on a line map")
     beacons: BeaconConfig = section(BeaconConfig, "beacon detection and triangulation")

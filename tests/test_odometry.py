@@ -114,7 +114,7 @@ def test_odometry_without_motion_streams_names_the_topics(loctool, tmp_path):
                                    "std_msgs/msg/String"))
     log = _mcap_with(tmp_path, [("/chatter", "std_msgs/msg/String", hello)])
     r = loctool("odometry", log, "-o", tmp_path / "o")
-    assert r.code == 1 and "no wheels stream" in r.err and "/chatter" in r.err
+    assert r.code == 1 and "no odometry stream (nor wheel encoders)" in r.err and "/chatter" in r.err
     assert not (tmp_path / "o").exists()
 
 
