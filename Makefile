@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: demo test bench bench-peers sysdeps venv samples clean
+.PHONY: demo test bench bench-peers sysdeps venv samples golden clean
 
 # open3d needs the system library libusb-1.0 (Debian package libusb-1.0-0).
 sysdeps:
@@ -45,6 +45,11 @@ bench-peers: $(PEER_VENV)/.installed
 
 bench: venv bench-peers
 	@for b in benchmarks/[!_]*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+# Every stage's run folder on the bundled samples against tests/golden/golden.json (byte for
+# byte but for timing fields): how a refactoring shows it changed nothing. UPDATE=1 rewrites.
+golden: venv
+	$(BIN)/python tests/golden/run_golden.py $(if $(UPDATE),--update)
 
 # Regenerates the bundled sample logs (committed; see samples/README.md).
 samples: venv

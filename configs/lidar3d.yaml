@@ -9,6 +9,7 @@ lidar3d:
     deskew: true  # motion-compensate each sweep with its per-point times (field t, time or timestamp) when the cloud has them
     initial_threshold: 2.0  # adaptive threshold's start [m]
     min_motion_th: 0.1  # adaptive threshold: motions smaller than this are not used to adapt it [m]
+    threads: 0  # kiss-icp's and open3d's worker threads (0: every core); 1 makes the result repeatable to the last digit
   keyframe_distance: 1.0  # a keyframe after this much travel [m]
   keyframe_voxel: 0.1  # keyframe clouds (loop closure, map) thinned to this voxel [m]
   odometry_sigma: [0.01, 0.001]  # odometry edge std floor per metre travelled (translation, rotation), plus a tenth of it per edge [m/m, rad/m]

@@ -6,3 +6,4 @@ register:
   max_correspondence: [2.0, 1.0, 0.5]  # pairing distance of each level [m]
   max_iterations: 64  # iterations per level
   normal_radius_factor: 4.0  # point-to-plane: normals from neighbours within this many voxels
+  threads: 0  # open3d's worker threads (0: every core); 1 makes the result repeatable to the last digit

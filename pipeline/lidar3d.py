@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import se3_inv
 from .posegraph import OptimizeConfig, PoseGraph, optimize
-from .register3d import RegisterConfig, register
+from .register3d import RegisterConfig, register, set_open3d_threads
 from .schema import check_interval, check_items, check_levels, check_order, param, section
 
 F64 = NDArray[np.float64]
@@ -42,6 +42,8 @@ class KissConfig:
                                      min=0.0, min_exclusive=True)
     min_motion_th: float = param(0.1, "adaptive threshold: motions smaller than this are "
                                  "not used to adapt it", unit="m", min=0.0)
+    threads: int = param(0, "kiss-icp's and open3d's worker threads (0: every core); 1 "
+                         "makes the result repeatable to the last digit", min=0, max=1024)
 
     def __post_init__(self) -> None:
         check_order(self, "min_range", "max_range")
@@ -119,10 +121,12 @@ class Lidar3dConfig:
 def kiss_config(cfg: KissConfig):
     """kiss-icp's KISSConfig from ours (an unset voxel: kiss-icp's rule, max_range / 100)."""
     from kiss_icp.config import KISSConfig
-    from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig
+    from kiss_icp.config.config import (AdaptiveThresholdConfig, DataConfig, MappingConfig,
+                                        RegistrationConfig)
 
     voxel = cfg.voxel_size if cfg.voxel_size > 0 else cfg.max_range / 100.0
     return KISSConfig(
+        registration=RegistrationConfig(max_num_threads=cfg.threads),
         data=DataConfig(max_range=cfg.max_range, min_range=cfg.min_range, deskew=cfg.deskew),
         mapping=MappingConfig(voxel_size=voxel, max_points_per_voxel=cfg.max_points_per_voxel),
         adaptive_threshold=AdaptiveThresholdConfig(initial_threshold=cfg.initial_threshold,
@@ -337,6 +341,7 @@ def odometry_information(odo: Odometry3d, rel: F64, cfg: Lidar3dConfig) -> F64:
 
 
 def run_slam3d(frames, times, cfg: Lidar3dConfig, progress=None) -> Slam3dResult:
+    set_open3d_threads(cfg.kiss.threads)
     odo = lidar_odometry(frames, times, cfg, progress)
     t1 = time.perf_counter()
     closures = find_loops(odo, cfg)

@@ -34,9 +34,20 @@ class RegisterConfig:
     max_iterations: int = param(64, "iterations per level", min=1, max=100_000)
     normal_radius_factor: float = param(4.0, "point-to-plane: normals from neighbours "
                                         "within this many voxels", min=1.0)
+    threads: int = param(0, "open3d's worker threads (0: every core); 1 makes the result "
+                         "repeatable to the last digit", min=0, max=1024)
 
     def __post_init__(self) -> None:
         check_levels(self, "voxels", "max_correspondence")
+
+
+def set_open3d_threads(n: int) -> None:
+    """Limit open3d's parallel loops to ``n`` threads (0: leave its default, every core).
+    Its reductions then sum in one order, so a result repeats to the last digit."""
+    import open3d as o3d
+
+    if n > 0:
+        o3d.utility.set_max_threads(n)
 
 
 @dataclass
@@ -56,6 +67,7 @@ def register(source: F64, target: F64, cfg: RegisterConfig = RegisterConfig(),
 
     if len(cfg.voxels) != len(cfg.max_correspondence):
         raise DataError("register: voxels and max_correspondence need one value per level")
+    set_open3d_threads(cfg.threads)
     reg = o3d.pipelines.registration
     clouds = []
     for name, pts in (("source", source), ("target", target)):
