@@ -4,8 +4,10 @@
 artefact with `tests/golden/golden.json`; `make golden UPDATE=1` rewrites that file. Timing
 fields are removed before hashing (metrics.json: wall/stage times, rates; run.yaml: start
 time, wall time; junit.xml/summary.*: job seconds), absolute paths are replaced by
-placeholders, and run.log is left out (its lines carry clock times). Everything else must
-come out byte for byte the same: it is how a refactoring proves it changed no behaviour.
+placeholders, run.log is left out (its lines carry clock times), and result.mcap is compared
+as its decoded messages with floats to 6 significant digits (it is written from the results
+in memory, which carry more digits than the text artefacts). Everything else must come out
+byte for byte the same: it is how a refactoring proves it changed no behaviour.
 
     python tests/golden/run_golden.py [--update] [--only NAME ...] [--keep DIR]
 """
@@ -86,6 +88,8 @@ def _strip(obj: Any) -> Any:
 
 def _normalise(path: Path, w: Path) -> bytes:
     """The bytes that must not change: timing fields out, absolute paths as placeholders."""
+    if path.suffix == ".mcap":
+        return _mcap_text(path)
     data = path.read_bytes()
     if path.suffix in (".json", ".yaml", ".md", ".xml", ".csv", ".tum", ".g2o", ".txt"):
         text = data.decode("utf-8", "replace").replace(str(w), "$W").replace(str(REPO), "$REPO")
@@ -97,6 +101,41 @@ def _normalise(path: Path, w: Path) -> bytes:
             text = re.sub(r'time="[^"]*"', 'time=""', text)
         return text.encode()
     return data
+
+
+def _canonical(obj: Any, out: list[str]) -> None:
+    """A decoded ROS message as text, floats to 6 significant digits."""
+    import numpy as np
+
+    if isinstance(obj, float):
+        out.append(f"{obj:.6g}")
+    elif isinstance(obj, (bool, int, str, bytes)):
+        out.append(repr(obj))
+    elif isinstance(obj, np.ndarray):
+        out.append(",".join(f"{v:.6g}" if np.issubdtype(obj.dtype, np.floating) else str(v)
+                            for v in obj.ravel()))
+    elif isinstance(obj, (list, tuple)):
+        out.append("[")
+        for v in obj:
+            _canonical(v, out)
+        out.append("]")
+    else:
+        for name in getattr(obj, "__slots__", None) or sorted(vars(obj)):
+            out.append(name + "=")
+            _canonical(getattr(obj, name), out)
+
+
+def _mcap_text(path: Path) -> bytes:
+    """result.mcap as its decoded messages (topic, log time, content rounded): the writer's
+    bytes may change with the library, and values written from memory carry more digits
+    than the same values re-read from a text artefact."""
+    from mcap_ros2.reader import read_ros2_messages
+
+    out: list[str] = []
+    for m in read_ros2_messages(str(path)):
+        out.append(f"\n{m.channel.topic} {m.log_time_ns} {m.schema.name} ")
+        _canonical(m.ros_msg, out)
+    return "".join(out).encode()
 
 
 def digest(folder: Path, w: Path) -> dict[str, str]:
