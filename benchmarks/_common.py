@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 
 def best_of(fn: Callable[[], object], repeat: int = 5) -> float:
@@ -42,7 +42,6 @@ def load_run(log, stage_cls):
     scans (None without ground truth) and the odometry increments, as the commands see
     them."""
     import numpy as np
-
     from loctool.cli.localize_cmd import _increments, _truth_fn
     from loctool.formats import ReadOptions, load_dataset
     from loctool.formats.config import load_config

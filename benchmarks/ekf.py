@@ -12,15 +12,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import best_of  # noqa: E402
-
-from loctool.cli.main import run  # noqa: E402
-from loctool.formats import load_dataset  # noqa: E402
-from loctool.formats.maps import read_line_map  # noqa: E402
-from loctool.pipeline.ekf import EkfConfig, run_ekf  # noqa: E402
-from loctool.pipeline.lines import LinesConfig, lines_of_scans  # noqa: E402
-from loctool.pipeline.odometry import relative_motion, wheel_increments  # noqa: E402
-from loctool.pipeline.robot import RobotProfile  # noqa: E402
+from _common import best_of
+from loctool.cli.main import run
+from loctool.formats import load_dataset
+from loctool.formats.maps import read_line_map
+from loctool.pipeline.ekf import EkfConfig, run_ekf
+from loctool.pipeline.lines import LinesConfig, lines_of_scans
+from loctool.pipeline.odometry import relative_motion, wheel_increments
+from loctool.pipeline.robot import RobotProfile
 
 REPO = Path(__file__).resolve().parents[1]
 

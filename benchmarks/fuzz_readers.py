@@ -20,8 +20,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.faults.test_fuzz_readers import (KINDS, check_damaged, make_samples,  # noqa: E402
-                                            random_damage)
+from tests.faults.test_fuzz_readers import KINDS, check_damaged, make_samples, random_damage
 
 
 def main() -> int:

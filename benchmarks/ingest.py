@@ -18,9 +18,8 @@ from pathlib import Path
 import yaml
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import side_by_side  # noqa: E402
-
-from loctool.cli.main import run  # noqa: E402
+from _common import side_by_side
+from loctool.cli.main import run
 
 RATES = ["--set", "simulate.imu.rate_hz=200", "--set", "simulate.odometry_rate_hz=100",
          "--set", "simulate.ground_truth_rate_hz=100"]

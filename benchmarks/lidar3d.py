@@ -18,17 +18,15 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-
 from loctool.cli.build_map_lidar import lidar_mount, truth_base_poses
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.dataset import cloud_frames
-from loctool.pipeline.lidar3d import (kiss_config, lidar_odometry, run_slam3d,
-                                      transform_poses)
+from loctool.pipeline.lidar3d import kiss_config, lidar_odometry, run_slam3d, transform_poses
 from loctool.pipeline.metrics import rmse, umeyama
 from loctool.pipeline.stages import BuildMapStage
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import side_by_side  # noqa: E402
+from _common import side_by_side
 
 REPO = Path(__file__).resolve().parents[1]
 PEER = REPO / ".venv-kiss-slam" / "bin" / "python"

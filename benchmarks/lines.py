@@ -13,12 +13,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import best_of  # noqa: E402
-
-from loctool.pipeline.lines import LinesConfig, extract_lines  # noqa: E402
-from loctool.pipeline.robot import RobotProfile  # noqa: E402
-from loctool.pipeline.simulate import LaserSim, SimulateConfig, simulate_run  # noqa: E402
-from loctool.pipeline.worlds import office  # noqa: E402
+from _common import best_of
+from loctool.pipeline.lines import LinesConfig, extract_lines
+from loctool.pipeline.robot import RobotProfile
+from loctool.pipeline.simulate import LaserSim, SimulateConfig, simulate_run
+from loctool.pipeline.worlds import office
 
 
 def scans(beams: int, n: int = 2000) -> tuple[np.ndarray, np.ndarray]:

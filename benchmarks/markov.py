@@ -13,10 +13,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import best_of  # noqa: E402
-
-from loctool.pipeline.gridmap import rasterise_segments  # noqa: E402
-from loctool.pipeline.markov import GridMarkov, GridMarkovConfig  # noqa: E402
+from _common import best_of
+from loctool.pipeline.gridmap import rasterise_segments
+from loctool.pipeline.markov import GridMarkov, GridMarkovConfig
 
 
 def world(size: float) -> np.ndarray:
@@ -54,9 +53,10 @@ def main() -> None:
         print(f"  {c2 / 1e6:5.1f} M cells, {beams:3d} beams: {t2:.3f} s ({t2 / f2:.0f}x its "
               f"numpy pass)")
     # tracking, pruned: the office sample from its true start
-    from loctool.cli.main import run
     import json
     import tempfile
+
+    from loctool.cli.main import run
     repo = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "g"

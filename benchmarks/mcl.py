@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from loctool.formats.gridmap import grid_from_map_file
 from loctool.pipeline.gridmap import select_beams
 from loctool.pipeline.mcl import MclConfig, run_mcl
@@ -19,7 +18,7 @@ from loctool.pipeline.odometry import integrate
 from loctool.pipeline.stages import LocalizeStage
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import load_run  # noqa: E402
+from _common import load_run
 
 REPO = Path(__file__).resolve().parents[1]
 LOG = REPO / "samples/office/run_001/log.mcap"

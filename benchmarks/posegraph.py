@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from loctool.formats.graphio import read_graph
 from loctool.pipeline.posegraph import OptimizeConfig, graph_error, optimize
 
@@ -55,7 +54,6 @@ def run_g2o(g):
     import tempfile
 
     import g2opy
-
     from loctool.formats.graphio import write_graph
 
     opt = g2opy.SparseOptimizer()

@@ -15,14 +15,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from loctool.pipeline.geometry import chain2
 from loctool.pipeline.posegraph import se2_between, se2_compose
 from loctool.pipeline.slam2d import LoopConfig, SlamConfig, run_slam, scan_points
 from loctool.pipeline.stages import BuildMapStage
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import load_run  # noqa: E402
+from _common import load_run
 
 REPO = Path(__file__).resolve().parents[1]
 LOG = REPO / "samples/office/run_000/log.mcap"

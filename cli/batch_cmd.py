@@ -37,18 +37,24 @@ import os
 import signal
 import time
 import unicodedata
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import click
-
 from loctool.formats.config import read_yaml
-from loctool.formats.reports import (check_batch_out, read_key, read_run_result, run_stamp,
-                                     write_key, write_marker, write_reports)
+from loctool.formats.reports import (
+    check_batch_out,
+    read_key,
+    read_run_result,
+    run_stamp,
+    write_key,
+    write_marker,
+    write_reports,
+)
 from loctool.formats.runfolder import clear_stale, output_lock, sha256_of
 from loctool.pipeline.errors import ConfigError, DataError
-from loctool.pipeline.thresholds import (METRICS, check_unscoped, judge, parse_thresholds,
-                                         rules_for)
+from loctool.pipeline.thresholds import METRICS, check_unscoped, judge, parse_thresholds, rules_for
 
 from .common import Interrupted, State, echo, log
 

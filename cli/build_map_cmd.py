@@ -6,8 +6,6 @@ from pathlib import Path
 
 import click
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.maps import write_line_map
 from loctool.formats.plots import plot_line_map
@@ -18,6 +16,7 @@ from loctool.pipeline.linemap import build_line_map
 from loctool.pipeline.lines import lines_of_scans
 from loctool.pipeline.stages import BuildMapStage
 from loctool.pipeline.streams import interpolate_poses
+from scipy.spatial.transform import Rotation
 
 from .common import echo, log, resolve_config, run_folder, stage_options
 from .odometry_cmd import mount_of

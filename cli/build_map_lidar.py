@@ -8,8 +8,6 @@ import dataclasses
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from loctool.formats.clouds import write_ply
 from loctool.formats.dataset import cloud_frames
 from loctool.formats.graphio import write_graph
@@ -18,10 +16,16 @@ from loctool.formats.plots import plot_slam
 from loctool.formats.trajectory import write_kitti, write_tum
 from loctool.pipeline.errors import DataError
 from loctool.pipeline.geometry import pose_matrices, se3_inv
-from loctool.pipeline.lidar3d import (map_points, obstacle_scans, run_slam3d,
-                                      slam3d_truth_metrics, transform_poses)
+from loctool.pipeline.lidar3d import (
+    map_points,
+    obstacle_scans,
+    run_slam3d,
+    slam3d_truth_metrics,
+    transform_poses,
+)
 from loctool.pipeline.slam2d import occupancy_grid
 from loctool.pipeline.streams import TfBuffer, interpolate_poses
+from scipy.spatial.transform import Rotation
 
 from .common import echo, log, progress
 
@@ -63,7 +67,7 @@ def build_lidar_map(rf, ds, log_path, cfg) -> None:
     t_load = time.perf_counter() - t0
     log.info("%d clouds from %s (per-point time: %s); kiss-icp", len(frames), log_path,
              tname or "none")
-    with progress(len(frames), "lidar odometry") as bar:
+    with progress("lidar odometry", len(frames)) as bar:
         res = run_slam3d(frames, times, lc, bar)
     t1 = time.perf_counter()
     # base_link in the map frame (the first base_link pose)

@@ -6,18 +6,22 @@ import csv
 import time
 
 import numpy as np
-
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.graphio import write_graph
 from loctool.formats.gridmap import save_map_png, write_grid_map
 from loctool.formats.plots import plot_slam
 from loctool.formats.trajectory import write_tum
+from loctool.pipeline.errors import DataError
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.odometry import relative_motion
-from loctool.pipeline.errors import DataError
 from loctool.pipeline.posegraph import se2_between, se2_compose
-from loctool.pipeline.slam2d import (map_quality, occupancy_grid, run_slam, scan_points,
-                                    slam_truth_metrics)
+from loctool.pipeline.slam2d import (
+    map_quality,
+    occupancy_grid,
+    run_slam,
+    scan_points,
+    slam_truth_metrics,
+)
 
 from .common import echo, log, progress
 
@@ -45,7 +49,7 @@ def build_grid_map(rf, log_path, cfg, ds=None) -> None:
                                sc.voxel))
     t_load = time.perf_counter() - t0
     log.info("%d scans from %s; SLAM", len(pts), log_path)
-    with progress(len(pts), "front end") as bar:
+    with progress("front end", len(pts)) as bar:
         res = run_slam(deltas, pts, sc, bar)
     t1 = time.perf_counter()
     truth = _truth_fn(ds)(stamps)

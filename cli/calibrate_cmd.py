@@ -8,18 +8,22 @@ from pathlib import Path
 import click
 import numpy as np
 import yaml
-from scipy.spatial.transform import Rotation
-
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.config import read_yaml, short_repr
 from loctool.formats.plots import plot_square_path
-from loctool.pipeline.calibration import (CalibrationRun, calibrate_odometry,
-                                          square_path_error, umbmark, unidirectional)
+from loctool.pipeline.calibration import (
+    CalibrationRun,
+    calibrate_odometry,
+    square_path_error,
+    umbmark,
+    unidirectional,
+)
 from loctool.pipeline.errors import ConfigError, DataError
 from loctool.pipeline.geometry import wrap_angle
 from loctool.pipeline.odometry import integrate, wheel_increments
 from loctool.pipeline.stages import CalibrateStage
 from loctool.pipeline.streams import interpolate_poses
+from scipy.spatial.transform import Rotation
 
 from .common import echo, log, resolve_config, run_folder, stage_options
 

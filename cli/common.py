@@ -7,14 +7,17 @@ import logging
 import signal
 import sys
 import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import click
-
 from loctool.formats.config import load_config
+from loctool.formats.results import write_result
 from loctool.formats.runfolder import RunFolder
 from loctool.formats.scratch import defer_signal
+from loctool.pipeline.progress import Tick
+from loctool.pipeline.results import StageResult
 
 log = logging.getLogger("loctool")
 
@@ -106,14 +109,34 @@ def resolve_config(cls: type, configs: tuple[Path, ...], overrides: tuple[str, .
     return cfg
 
 
+def _counters(values: dict[str, Any]) -> str:
+    parts = []
+    for k, v in values.items():
+        parts.append(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}")
+    return ", ".join(parts)
+
+
 @contextlib.contextmanager
-def progress(length: int, label: str) -> Iterator[Callable[[int], None]]:
-    """A progress bar on stderr when it is a terminal and not --quiet; else silent."""
-    if State.quiet or not sys.stderr.isatty() or length <= 0:
-        yield lambda n=1: None
+def progress(label: str, total: int | None = None) -> Iterator[Tick]:
+    """The CLI's :class:`loctool.pipeline.progress.Progress`: click's bar on stderr with the
+    stage's counters beside it, only on a terminal and without --quiet; else silent. An
+    unknown total shows the count so far."""
+    if State.quiet or not sys.stderr.isatty():
+        yield _silent
         return
-    with click.progressbar(length=length, label=label, file=sys.stderr) as bar:
-        yield bar.update
+    shown: dict[str, Any] = {}
+    with click.progressbar(length=total if total else 0, label=label, file=sys.stderr,
+                           item_show_func=lambda _: _counters(shown) or None,
+                           show_pos=True, show_percent=total is not None) as bar:
+        def tick(n: int = 1, **counters: Any) -> None:
+            shown.update(counters)
+            bar.update(n)
+
+        yield tick
+
+
+def _silent(n: int = 1, **counters: Any) -> None:
+    """A tick that shows nothing (not a terminal, or --quiet)."""
 
 
 def run_folder(out: Path, stage: str, config: Any, inputs: Any = (), seed: int | None = None,
@@ -121,8 +144,15 @@ def run_folder(out: Path, stage: str, config: Any, inputs: Any = (), seed: int |
     """The stage's atomic output folder, recording the command line as typed (the --config
     files are protected like inputs: never inside or replaced by -o)."""
     return RunFolder(out, stage, config, inputs=inputs, seed=seed, force=force,
-                     argv=list(State.argv) or list(sys.argv), mcap=State.mcap,
+                     argv=list(State.argv) or list(sys.argv),
                      protect=list(State.configs))
+
+
+def write(rf: RunFolder, res: StageResult) -> None:
+    """Hand a stage's result to formats/ (every artefact, result.mcap with --mcap) and print
+    its summary line with the run folder."""
+    write_result(rf, res, State.mcap)
+    echo(f"{res.summary}; {rf.out}")
 
 
 def echo(text: str) -> None:

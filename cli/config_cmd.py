@@ -6,7 +6,6 @@ import difflib
 from pathlib import Path
 
 import click
-
 from loctool.formats.config import build, read_yaml, render_yaml
 from loctool.pipeline.errors import ConfigError, UsageError
 from loctool.pipeline.stages import SECTIONS, STAGES

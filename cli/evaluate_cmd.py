@@ -7,12 +7,19 @@ from pathlib import Path
 
 import click
 import numpy as np
-
 from loctool.formats.plots import plot_evaluation
 from loctool.formats.trajectory import read_relations, read_trajectory, write_errors_csv
 from loctool.pipeline.errors import DataError, UsageError
-from loctool.pipeline.evaluate import (align, ape, associate, kitti_drift, planar_nees,
-                                       relations_metric, rpe, statistics)
+from loctool.pipeline.evaluate import (
+    align,
+    ape,
+    associate,
+    kitti_drift,
+    planar_nees,
+    relations_metric,
+    rpe,
+    statistics,
+)
 from loctool.pipeline.stages import EvaluateStage
 
 from .common import echo, log, resolve_config, run_folder, stage_options

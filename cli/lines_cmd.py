@@ -7,7 +7,6 @@ from pathlib import Path
 
 import click
 import numpy as np
-
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.plots import plot_lines
 from loctool.pipeline.lines import lines_of_scans

@@ -7,8 +7,6 @@ from pathlib import Path
 
 import click
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.maps import read_line_map
 from loctool.formats.plots import plot_trajectory
@@ -17,11 +15,11 @@ from loctool.pipeline.ekf import lost_intervals, run_ekf
 from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.lines import lines_of_scans
-from loctool.pipeline.metrics import (localization_metrics, nis_share_inside, planar_errors,
-                                     rmse)
+from loctool.pipeline.metrics import localization_metrics, nis_share_inside, planar_errors, rmse
 from loctool.pipeline.odometry import motion_increments, motion_source, relative_motion
 from loctool.pipeline.stages import LocalizeStage
 from loctool.pipeline.streams import interpolate_poses
+from scipy.spatial.transform import Rotation
 
 from .common import echo, log, resolve_config, run_folder, stage_options
 from .odometry_cmd import planar_mount

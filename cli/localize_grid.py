@@ -6,7 +6,6 @@ import csv
 from pathlib import Path
 
 import numpy as np
-
 from loctool.formats.gridmap import check_grid_size, grid_from_map_file, resample_grid
 from loctool.formats.plots import plot_belief, plot_trajectory
 from loctool.formats.trajectory import write_tum

@@ -5,15 +5,19 @@ from __future__ import annotations
 import csv
 
 import numpy as np
-
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.maps import read_topological_map
 from loctool.formats.plots import plot_topological
 from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.gridmap import select_beams
 from loctool.pipeline.odometry import relative_motion
-from loctool.pipeline.topological import (localize_topological, node_accuracy, percept_events,
-                                          scan_percepts, true_nodes)
+from loctool.pipeline.topological import (
+    localize_topological,
+    node_accuracy,
+    percept_events,
+    scan_percepts,
+    true_nodes,
+)
 
 from .common import echo, log
 

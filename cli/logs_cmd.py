@@ -8,10 +8,9 @@ from pathlib import Path
 from typing import Any
 
 import click
-
 from loctool.formats.dataset import ingest_log, read_dataset
-from loctool.formats.scratch import scratch_dir
 from loctool.formats.logs import ReadOptions, open_log
+from loctool.formats.scratch import scratch_dir
 from loctool.pipeline.stages import IngestStage
 
 from .common import echo, progress, resolve_config, run_folder, stage_options
@@ -35,7 +34,7 @@ def _report(path: Path, opts: ReadOptions) -> dict[str, Any]:
         reader = open_log(path, opts)
         try:
             topics = reader.topics()
-            with progress(sum(i.count or 0 for i in topics.values()), "reading") as bar:
+            with progress("reading", sum(i.count or 0 for i in topics.values())) as bar:
                 from loctool.formats.dataset import _ingest
 
                 res = _ingest(reader, path, tmp, opts, bar, all_topics=True)
@@ -122,7 +121,7 @@ def ingest(log_path: Path, strict: bool, ground_truth: Path | None, configs, ove
     inputs = [log_path] + ([ground_truth] if ground_truth else [])
     with run_folder(out, "ingest", cfg, inputs=inputs, seed=seed, force=force) as rf:
         total = _total(log_path, opts)
-        with progress(total, "ingesting") as bar:
+        with progress("ingesting", total) as bar:
             res = ingest_log(log_path, rf.tmp, opts, bar)
         m = res.manifest
         m["source"]["sha256"] = rf._inputs[0]["sha256"]

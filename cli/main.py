@@ -7,12 +7,12 @@ import logging
 import sys
 import traceback
 import warnings
+from collections.abc import Iterator, Sequence
 from importlib.metadata import version
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import click
-
 from loctool.pipeline.errors import LoctoolError, os_error
 
 from .common import Interrupted, State, stop_signals_raise
@@ -48,9 +48,20 @@ def cli(debug: bool, verbose: int, quiet: bool) -> None:
 
 
 def _register() -> None:
-    from . import (batch_cmd, build_map_cmd, calibrate_cmd, config_cmd, evaluate_cmd, lines_cmd,
-                   localize_cmd, logs_cmd, odometry_cmd, optimize_cmd, register_cmd,
-                   simulate_cmd)
+    from . import (
+        batch_cmd,
+        build_map_cmd,
+        calibrate_cmd,
+        config_cmd,
+        evaluate_cmd,
+        lines_cmd,
+        localize_cmd,
+        logs_cmd,
+        odometry_cmd,
+        optimize_cmd,
+        register_cmd,
+        simulate_cmd,
+    )
 
     cli.add_command(config_cmd.config)
     cli.add_command(calibrate_cmd.calibrate)

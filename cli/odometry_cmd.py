@@ -6,7 +6,6 @@ from pathlib import Path
 
 import click
 import numpy as np
-
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.plots import plot_trajectory
 from loctool.formats.trajectory import write_tum
@@ -52,7 +51,7 @@ def odometry(log_path: Path, fuse, ground_truth, configs, overrides, out, seed, 
     cfg = resolve_config(OdometryStage, configs, overrides + extra)
     inputs = [log_path] + ([ground_truth] if ground_truth else [])
     with run_folder(out, "odometry", cfg, inputs=inputs, seed=seed, force=force) as rf:
-        with progress(1, "reading") as bar:
+        with progress("reading", 1) as bar:
             ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot, ground_truth))
             bar(1)
         imu = ds.get("imu")

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import click
 import numpy as np
-
 from loctool.formats.graphio import read_graph, write_graph
 from loctool.formats.plots import plot_pose_graph
 from loctool.pipeline.errors import DataError

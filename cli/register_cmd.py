@@ -6,7 +6,6 @@ from pathlib import Path
 
 import click
 import numpy as np
-
 from loctool.formats.clouds import read_cloud
 from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.register3d import register as run_register

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-
 import click
 import numpy as np
 import yaml
-
 from loctool.formats.logwriter import LOG_NAMES, LogWriter
 from loctool.formats.rosmsg import record_msg
 from loctool.formats.worldio import load_scenario, write_world
@@ -40,7 +38,7 @@ def simulate(scenario: str, fmt: str, configs, overrides, out, seed, force) -> N
         if sc.topology is not None:
             rf.path("topological.yaml").write_text(yaml.safe_dump(sc.topology, sort_keys=False))
         total_s = 0.0
-        with progress(len(plans), "simulating") as bar:
+        with progress("simulating", len(plans)) as bar:
             for i, plan in enumerate(plans):
                 rng = np.random.default_rng([seed, i])
                 run = simulate_run(sc.world, plan, cfg.simulate, cfg.robot, rng)

@@ -14,11 +14,11 @@ import bz2
 import gzip
 import math
 import zlib
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
-
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.records import Odometry, Scan, Transform
@@ -36,7 +36,7 @@ def _open_text(path: Path) -> Any:
         return bz2.open(path, "rt", encoding="ascii", errors="replace")
     if head.startswith(b"\x1f\x8b"):
         return gzip.open(path, "rt", encoding="ascii", errors="replace")
-    return open(path, "rt", encoding="ascii", errors="replace")
+    return open(path, encoding="ascii", errors="replace")
 
 
 _INT64_MAX = 2**63 - 1

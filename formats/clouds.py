@@ -6,7 +6,6 @@ import logging
 from pathlib import Path
 
 import numpy as np
-
 from loctool.pipeline.errors import FormatError
 
 log = logging.getLogger("loctool")

@@ -14,14 +14,13 @@ import re
 import reprlib
 import types
 import typing
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Literal, Mapping, Union
+from typing import Any, Literal, Union
 
 import yaml
-
 from loctool.pipeline.errors import ConfigError
 from loctool.pipeline.schema import to_plain
-
 
 #: a config file or manifest larger than this is refused before parsing (a real one is a
 #: few kB; parsing 50 MB of YAML takes minutes)
@@ -254,7 +253,7 @@ def read_yaml(path: Path) -> Any:
         raise ConfigError(f"{path} is not a YAML text file (byte {err.start} is not UTF-8 "
                           "text): check the path") from err
     try:
-        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 (a SafeLoader)
+        return yaml.load(text, Loader=_StrictLoader)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""

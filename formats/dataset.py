@@ -11,22 +11,27 @@ import logging
 import re
 import struct
 import zlib
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import yaml
-
 from loctool.pipeline.errors import DataError, FormatError
 from loctool.pipeline.ingest import clean_stamps, select_topics
-from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Transform,
-                                      WheelEncoders)
+from loctool.pipeline.records import (
+    GroundTruth,
+    Imu,
+    Odometry,
+    PointCloud,
+    Transform,
+    WheelEncoders,
+)
 from loctool.pipeline.streams import COLUMNS, RAGGED, Dataset, Stream, TfBuffer, record_row
 
+from .logs import Finding, ReaderBase, ReadOptions, TopicInfo, one_line, open_log, read_log_yaml
 from .scratch import scratch_dir
-from .logs import (Finding, ReaderBase, ReadOptions, TopicInfo, one_line, open_log,
-                   read_log_yaml)
 
 log = logging.getLogger("loctool")
 

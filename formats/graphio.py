@@ -15,10 +15,9 @@ import math
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.posegraph import PoseGraph, se2_compose
+from scipy.spatial.transform import Rotation
 
 _TRI6 = np.triu_indices(6)
 

@@ -15,11 +15,18 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-
 from loctool.pipeline.errors import FormatError
-from loctool.pipeline.gridmap import (FREE, GRID_FORMAT_VERSION, MAX_GRID_CELLS, OCCUPIED,
-                                      UNKNOWN, OccupancyGrid, check_grid_size,
-                                      rasterise_segments, resample_grid)
+from loctool.pipeline.gridmap import (
+    FREE,
+    GRID_FORMAT_VERSION,
+    MAX_GRID_CELLS,
+    OCCUPIED,
+    UNKNOWN,
+    OccupancyGrid,
+    check_grid_size,
+    rasterise_segments,
+    resample_grid,
+)
 
 __all__ = ["read_grid_map", "write_grid_map", "save_map_png", "grid_from_map_file",
            "resample_grid", "check_grid_size", "MAX_GRID_CELLS"]

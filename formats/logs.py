@@ -18,12 +18,12 @@ import mmap
 import os
 import struct
 import zlib
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Protocol
+from typing import Any, Protocol
 
 import yaml
-
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.ingest import IngestConfig
 from loctool.pipeline.robot import RobotProfile
@@ -121,7 +121,7 @@ class ReaderBase:
     def close(self) -> None:
         """Release the file (readers that hold none do nothing)."""
 
-    def __enter__(self) -> "ReaderBase":
+    def __enter__(self) -> ReaderBase:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -334,7 +334,7 @@ class McapReader(_RosReader):
                                   printable(channel.topic))
         return km
 
-    def _report_scan(self, f: Path, scan: "_McapScan", n_read: int) -> None:
+    def _report_scan(self, f: Path, scan: _McapScan, n_read: int) -> None:
         """Findings for one walked file: truncation, skipped chunks and stretches, losses."""
         if scan.error is not None:
             lost = ""

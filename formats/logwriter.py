@@ -51,7 +51,7 @@ class LogWriter:
         else:  # pragma: no cover - guarded by the CLI choice
             raise ValueError(fmt)
 
-    def __enter__(self) -> "LogWriter":
+    def __enter__(self) -> LogWriter:
         self._writer.open()
         return self
 

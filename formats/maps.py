@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.linemap import LINE_MAP_FORMAT_VERSION, LineMap
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from loctool.pipeline.results import Figure
 
 
 def _plt():
@@ -264,3 +265,16 @@ def plot_evaluation(path: Path, est_xyz: np.ndarray, ref_xyz: np.ndarray, t: np.
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+#: Figure.kind → its drawing (the keyword arguments are the Figure's args)
+DRAWINGS = {
+    "trajectory": plot_trajectory, "square_path": plot_square_path, "lines": plot_lines,
+    "line_map": plot_line_map, "belief": plot_belief, "topological": plot_topological,
+    "pose_graph": plot_pose_graph, "slam": plot_slam, "evaluation": plot_evaluation,
+}
+
+
+def draw(path: Path, fig: Figure) -> None:
+    """Draw a stage's Figure into the PNG ``path``."""
+    DRAWINGS[fig.kind](path, **fig.args)

@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
-
-from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Scan, Transform,
-                                      WheelEncoders)
+from loctool.pipeline.records import (
+    GroundTruth,
+    Imu,
+    Odometry,
+    PointCloud,
+    Scan,
+    Transform,
+    WheelEncoders,
+)
 
 
 def _time(ts: Any, stamp_ns: int) -> Any:

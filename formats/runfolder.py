@@ -24,14 +24,14 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import yaml
-
 from loctool.pipeline.errors import WRITE_ERRNOS, UsageError, os_error
 from loctool.pipeline.schema import to_plain
 
@@ -299,7 +299,6 @@ class RunFolder:
     seed: int | None = None
     force: bool = False
     argv: list[str] = field(default_factory=lambda: list(sys.argv))
-    mcap: bool = False                 # also write result.mcap from the artefacts
     metrics: dict[str, Any] = field(default_factory=dict)
     protect: Iterable[Path] = ()       # other files the run reads (config files): not recorded
     tmp: Path = field(init=False)
@@ -321,7 +320,7 @@ class RunFolder:
         """Where an artefact goes while the run is in progress."""
         return self.tmp / name
 
-    def __enter__(self) -> "RunFolder":
+    def __enter__(self) -> RunFolder:
         with contextlib.ExitStack() as stack:
             made = [p for p in self.dest.parents if not p.exists()]
             self.dest.parent.mkdir(parents=True, exist_ok=True)
@@ -393,10 +392,6 @@ class RunFolder:
         return os_error(err, writing=f"{self.out}{part}")
 
     def _finish(self) -> None:
-        if self.mcap:
-            from .resultmcap import write_result_mcap
-
-            self.metrics["result_mcap"] = write_result_mcap(self.tmp, self.tmp / "result.mcap")
         wall = time.perf_counter() - self._t0
         metrics = {"schema_version": SCHEMA_VERSION, "stage": self.stage, **self.metrics,
                    "wall_time_s": round(wall, 6)}

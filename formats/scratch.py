@@ -18,9 +18,9 @@ import shutil
 import signal
 import socket
 import tempfile
+from collections.abc import Iterator
 from contextvars import ContextVar
 from pathlib import Path
-from typing import Iterator
 
 # '-' may appear in a host name: names are parsed from the right (pid, then random part)
 HOST = re.sub(r"[^A-Za-z0-9._-]", "_", socket.gethostname()) or "localhost"

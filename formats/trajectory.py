@@ -7,7 +7,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.geometry import pose_matrices
 

@@ -8,10 +8,15 @@ from typing import Any
 
 import numpy as np
 import yaml
-
 from loctool.pipeline.errors import ConfigError, FormatError, LoctoolError
-from loctool.pipeline.worlds import (BUILTIN_SCENARIOS, WORLD_FORMAT_VERSION, Kidnap, RunPlan,
-                                     Scenario, World)
+from loctool.pipeline.worlds import (
+    BUILTIN_SCENARIOS,
+    WORLD_FORMAT_VERSION,
+    Kidnap,
+    RunPlan,
+    Scenario,
+    World,
+)
 
 from .config import read_yaml, short_repr
 

@@ -99,7 +99,7 @@ class _LostMonitor:
     """Lost when nothing matched for a while, when most NIS in a window were too high, or
     when too many observations in that window matched nothing."""
 
-    def __init__(self, cfg: "EkfConfig", t0: int):
+    def __init__(self, cfg: EkfConfig, t0: int):
         self.cfg = cfg
         self.last_match = t0
         self.nis: list[tuple[int, bool]] = []

@@ -294,7 +294,7 @@ def planar_nees(est: F64, ref: F64, cov: F64, level: float = 0.95) -> dict:
     estimate minus the reference (θ wrapped), mean and share inside the χ²₃ interval."""
     from .metrics import consistency, nees
 
-    yaw = lambda T: np.arctan2(T[:, 1, 0], T[:, 0, 0])   # noqa: E731
+    yaw = lambda T: np.arctan2(T[:, 1, 0], T[:, 0, 0])
     e = np.column_stack([est[:, 0, 3] - ref[:, 0, 3], est[:, 1, 3] - ref[:, 1, 3],
                          np.angle(np.exp(1j * (yaw(est) - yaw(ref))))])
     # a singular covariance (a start known exactly) has no NEES: such poses are left out

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Literal
 
 import numpy as np
 
@@ -16,12 +16,12 @@ from .schema import param, section
 class Topics:
     """Topic per stream; null means "found by message type" (see the README's rule)."""
 
-    scan: Optional[str] = param(None, "sensor_msgs/LaserScan topic")
-    pointcloud: Optional[str] = param(None, "sensor_msgs/PointCloud2 topic")
-    odometry: Optional[str] = param(None, "nav_msgs/Odometry topic")
-    wheels: Optional[str] = param(None, "sensor_msgs/JointState topic with the wheel joints")
-    imu: Optional[str] = param(None, "sensor_msgs/Imu topic")
-    ground_truth: Optional[str] = param(
+    scan: str | None = param(None, "sensor_msgs/LaserScan topic")
+    pointcloud: str | None = param(None, "sensor_msgs/PointCloud2 topic")
+    odometry: str | None = param(None, "nav_msgs/Odometry topic")
+    wheels: str | None = param(None, "sensor_msgs/JointState topic with the wheel joints")
+    imu: str | None = param(None, "sensor_msgs/Imu topic")
+    ground_truth: str | None = param(
         None, "PoseStamped / PoseWithCovarianceStamped / Odometry topic of the reference")
 
 

@@ -121,8 +121,12 @@ class Lidar3dConfig:
 def kiss_config(cfg: KissConfig):
     """kiss-icp's KISSConfig from ours (an unset voxel: kiss-icp's rule, max_range / 100)."""
     from kiss_icp.config import KISSConfig
-    from kiss_icp.config.config import (AdaptiveThresholdConfig, DataConfig, MappingConfig,
-                                        RegistrationConfig)
+    from kiss_icp.config.config import (
+        AdaptiveThresholdConfig,
+        DataConfig,
+        MappingConfig,
+        RegistrationConfig,
+    )
 
     voxel = cfg.voxel_size if cfg.voxel_size > 0 else cfg.max_range / 100.0
     return KISSConfig(

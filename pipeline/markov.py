@@ -28,9 +28,10 @@ from scipy import ndimage
 from scipy.linalg.blas import saxpy as _saxpy
 
 from .errors import DataError
+from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, log_likelihood_field
-from .mcl import FilterResult, RecoveryMonitor, accumulate_updates, odometry_decomposition
+from .mcl import odometry_decomposition
 from .schema import check_items, check_order, param, require
 
 F64 = NDArray[np.float64]

@@ -18,7 +18,7 @@ Everything is vectorised over particles and beams; only the loop over scans is P
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from scipy.stats import norm
 
 from .errors import DataError
+from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import wrap_angle
 from .gridmap import OccupancyGrid, log_likelihood_field
 from .schema import check_items, check_order, param, require
@@ -115,27 +116,6 @@ class MclConfig:
         require(self.z_hit + self.z_rand + self.z_short + self.z_max > 0,
                 "z_hit + z_rand + z_short + z_max must be > 0 (the likelihood of every scan "
                 "would be 0)")
-
-
-@dataclass
-class FilterResult:
-    """Per scan: the estimate, its spread, what the filter did."""
-
-    poses: F64                      # (S, 3) estimate (mean of the heaviest cluster)
-    spread: F64                     # (S, 2) position spread (m), heading spread (rad)
-    count: NDArray[np.int64]        # (S,) particles (MCL) or cells updated (grid)
-    updated: NDArray[np.bool_]      # (S,) a sensor update ran at this scan
-    converged: NDArray[np.bool_]    # (S,)
-    recoveries: list[int] = field(default_factory=list)   # scans where recovery kicked in
-    covariances: F64 | None = None  # (S, 3, 3)
-    snapshots: dict[int, object] = field(default_factory=dict)
-    work_s: float = 0.0             # time in the filter, excluding set-up
-
-    @classmethod
-    def blank(cls, updated: NDArray[np.bool_]) -> "FilterResult":
-        S = len(updated)
-        return cls(np.zeros((S, 3)), np.zeros((S, 2)), np.zeros(S, np.int64), updated,
-                   np.zeros(S, bool), covariances=np.zeros((S, 3, 3)))
 
 
 class SensorModel:
@@ -275,28 +255,6 @@ def tempered_weights(w: F64, ll: F64, power: float, min_ess: float) -> F64:
     return weights(lo)
 
 
-class RecoveryMonitor:
-    """Augmented MCL's w_slow / w_fast over the average per-beam likelihood, with a dead
-    band; the slow average never stays below the fast one (a global start's low
-    likelihoods would otherwise hold it down for hundreds of updates, hiding a kidnapping
-    that follows soon after)."""
-
-    def __init__(self, alpha_slow: float, alpha_fast: float, ratio: float):
-        self.a_s, self.a_f, self.ratio = alpha_slow, alpha_fast, ratio
-        self.slow = self.fast = 0.0
-
-    def update(self, w_avg: float) -> None:
-        self.slow = w_avg if self.slow == 0 else self.slow + self.a_s * (w_avg - self.slow)
-        self.fast = w_avg if self.fast == 0 else self.fast + self.a_f * (w_avg - self.fast)
-        self.slow = max(self.slow, self.fast)
-
-    def share(self) -> float:
-        """The share of random particles (uniform belief) to add now."""
-        if self.a_s <= 0 or self.slow <= 0:
-            return 0.0
-        return max(0.0, 1.0 - self.fast / (self.ratio * self.slow))
-
-
 def kld_count(k: NDArray[np.int64] | int, err: float, z_quantile: float) -> NDArray[np.float64]:
     """Fox's KLD bound on the number of samples for ``k`` occupied bins."""
     k = np.maximum(np.asarray(k, float), 2.0)
@@ -394,22 +352,6 @@ def _cov(p: F64, w: F64, mean: F64) -> F64:
     d = p - mean
     d[:, 2] = wrap_angle(d[:, 2])
     return (d * w[:, None]).T @ d
-
-
-def accumulate_updates(deltas: F64, min_d: float, min_a: float) -> NDArray[np.bool_]:
-    """Scans at which a filter update runs: the first, then whenever the motion since the
-    last update exceeds ``min_d`` or ``min_a`` (AMCL's update_min_d / update_min_a)."""
-    from .geometry import compose2
-
-    upd = np.zeros(len(deltas), bool)
-    upd[0] = True
-    acc = np.zeros(3)
-    for k in range(1, len(deltas)):
-        acc = compose2(acc, deltas[k])
-        if np.hypot(acc[0], acc[1]) >= min_d or abs(acc[2]) >= min_a:
-            upd[k] = True
-            acc = np.zeros(3)
-    return upd
 
 
 def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyGrid,

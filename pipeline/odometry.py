@@ -23,8 +23,8 @@ from scipy.spatial.transform import Rotation
 from .errors import DataError
 from .geometry import wrap_angle, yaw_to_quat
 from .robot import RobotProfile
-from .streams import Dataset, Stream, interpolate_poses
 from .schema import check_items, param
+from .streams import Dataset, Stream, interpolate_poses
 
 F64 = NDArray[np.float64]
 

@@ -69,7 +69,7 @@ class PoseGraph:
     def n(self) -> int:
         return len(self.ids)
 
-    def copy(self) -> "PoseGraph":
+    def copy(self) -> PoseGraph:
         c = PoseGraph(self.dim, self.ids.copy(), i=self.i, j=self.j, z=self.z, zR=self.zR,
                       zt=self.zt, info=self.info)
         if self.dim == 2:

@@ -8,7 +8,8 @@ YAML loader in ``loctool.formats.config`` reads this metadata; nothing here does
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, TypeVar
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 T = TypeVar("T")
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 from numpy.typing import NDArray
@@ -142,7 +141,7 @@ class TrueRobot:
     wheelbase: float
 
     @staticmethod
-    def from_errors(nominal: RobotProfile, err: TrueErrors) -> "TrueRobot":
+    def from_errors(nominal: RobotProfile, err: TrueErrors) -> TrueRobot:
         """Mean diameter kept, ratio D_R/D_L = E_d; wheelbase scaled by E_b."""
         d = 0.5 * (nominal.wheel_diameter_left + nominal.wheel_diameter_right)
         d_left = 2 * d / (err.E_d + 1)
@@ -167,11 +166,11 @@ class SimRun:
     gyro: F64                       # (I, 3)
     accel: F64                      # (I, 3)
     imu_yaw: F64                    # (I,) orientation integrated from the gyro
-    kidnap_index: Optional[int]     # physics index at which the robot was carried away
+    kidnap_index: int | None     # physics index at which the robot was carried away
     angle_min: float
     angle_increment: float
-    clouds: Optional[list[np.ndarray]] = None  # 3D worlds: one structured cloud per sweep
-    cloud_idx: Optional[NDArray[np.int64]] = None
+    clouds: list[np.ndarray] | None = None  # 3D worlds: one structured cloud per sweep
+    cloud_idx: NDArray[np.int64] | None = None
 
 
 def raycast(world: World, origins: F64, angles: F64, range_max: float,

@@ -19,11 +19,17 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from .filters import accumulate_updates
 from .geometry import chain2
 from .gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid, check_grid_size
-from .mcl import accumulate_updates
-from .posegraph import (OptimizeConfig, PoseGraph, optimize, relative_covariances,
-                        se2_between, se2_compose)
+from .posegraph import (
+    OptimizeConfig,
+    PoseGraph,
+    optimize,
+    relative_covariances,
+    se2_between,
+    se2_compose,
+)
 from .schema import check_items, check_order, param, section
 
 F64 = NDArray[np.float64]

@@ -9,11 +9,11 @@ from .calibration import CalibrateConfig
 from .ekf import EkfConfig
 from .evaluate import EvaluateConfig
 from .ingest import IngestConfig
+from .lidar3d import Lidar3dConfig
 from .linemap import LineMapConfig
+from .lines import LinesConfig
 from .markov import GridMarkovConfig
 from .mcl import MclConfig
-from .lidar3d import Lidar3dConfig
-from .lines import LinesConfig
 from .odometry import OdometryConfig
 from .posegraph import OptimizeConfig
 from .register3d import RegisterConfig

@@ -8,8 +8,9 @@ concatenated array plus ``offsets`` (N + 1): record i is ``data[offsets[i]:offse
 from __future__ import annotations
 
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-
 from loctool.cli.main import run
 
 TINY_WORLD = {

@@ -232,8 +232,8 @@ def test_every_metric_the_cheap_stages_write_is_in_the_catalogue(loctool, tiny, 
 
 
 def test_dotted_names_and_what_a_rule_cannot_judge():
-    from loctool.pipeline.thresholds import Rule, judge, lookup, parse_rule
     from loctool.pipeline.errors import ConfigError
+    from loctool.pipeline.thresholds import Rule, judge, lookup, parse_rule
 
     m = {"ape_translation_m": {"rmse": 0.2}, "error_share_over_0.5m": 0.1, "nees_mean": None}
     assert lookup(m, "ape_translation_m.rmse") == (True, 0.2)

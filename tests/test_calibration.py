@@ -7,9 +7,7 @@ import json
 import numpy as np
 import pytest
 import yaml
-
-from loctool.pipeline.calibration import (CalibrationRun, calibrate_odometry, square_return,
-                                          umbmark)
+from loctool.pipeline.calibration import CalibrationRun, calibrate_odometry, square_return, umbmark
 from loctool.pipeline.errors import DataError
 from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import LaserSim, SimulateConfig, TrueErrors, TrueRobot, simulate_run

@@ -195,9 +195,8 @@ def test_wheel_layout(tmp_path):
 def test_builtin_scenarios_run(name):
     """Every built-in scenario drives its routes to the end (no wall blocks a route)."""
     import numpy as np
-
     from loctool.pipeline.robot import RobotProfile
-    from loctool.pipeline.simulate import Lidar3dSim, LaserSim, SimulateConfig, simulate_run
+    from loctool.pipeline.simulate import LaserSim, Lidar3dSim, SimulateConfig, simulate_run
     from loctool.pipeline.worlds import BUILTIN_SCENARIOS
 
     sc = BUILTIN_SCENARIOS[name]()

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from loctool.formats.config import build, load_config, parse_override, render_yaml
 from loctool.pipeline.errors import ConfigError
 from loctool.pipeline.schema import to_plain

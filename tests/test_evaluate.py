@@ -7,7 +7,6 @@ import json
 
 import numpy as np
 import pytest
-
 from loctool.pipeline.evaluate import associate_nearest
 
 CASES = {
@@ -117,10 +116,9 @@ def test_relations_metric(loctool, tmp_path, order):
     """Relations taken from the true trajectory with a known error added: the metric gives
     that error back (0.1 m and 2°, every relation), mean ± std as Cartographer prints them;
     relations of the truth itself give zero."""
-    from scipy.spatial.transform import Rotation
-
     from loctool.formats.trajectory import read_trajectory
     from loctool.pipeline.evaluate import interpolate_se3, se3_inv
+    from scipy.spatial.transform import Rotation
 
     t = np.arange(200) * 0.1
     pos = np.column_stack([np.cos(t / 3) * 5, np.sin(t / 3) * 5, 0.01 * t])

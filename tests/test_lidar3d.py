@@ -9,12 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from loctool.formats.graphio import read_graph
 from loctool.formats.gridmap import read_grid_map
 from loctool.formats.trajectory import read_tum
-from loctool.pipeline.lidar3d import (KissConfig, context_distance, kiss_config,
-                                      scan_context)
+from loctool.pipeline.lidar3d import KissConfig, context_distance, kiss_config, scan_context
 
 REPO = Path(__file__).resolve().parents[1]
 

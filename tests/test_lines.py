@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
-
 from loctool.pipeline.lines import LinesConfig, extract_lines, score_lines
 from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import SimulateConfig, raycast, simulate_run
 from loctool.pipeline.worlds import office
-
-from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -142,7 +140,6 @@ def test_lines_command_on_a_simulated_log(loctool, tmp_path):
 def test_line_map_from_ground_truth_matches_the_world(loctool, tmp_path):
     """build-map --type lines on the bundled office sample reproduces the world's walls."""
     import yaml
-
     from loctool.formats.maps import read_line_map
     from loctool.formats.worldio import read_world
     from loctool.pipeline.lines import Lines

@@ -10,14 +10,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from loctool.formats.config import load_config
 from loctool.formats.dataset import ingest_log, load_dataset
 from loctool.formats.logs import ReadOptions, open_log
 from loctool.formats.worldio import load_scenario
 from loctool.pipeline.errors import DataError
-from loctool.pipeline.records import (GroundTruth, Imu, Odometry, PointCloud, Scan, Transform,
-                                      WheelEncoders)
+from loctool.pipeline.records import (
+    GroundTruth,
+    Imu,
+    Odometry,
+    PointCloud,
+    Scan,
+    Transform,
+    WheelEncoders,
+)
 from loctool.pipeline.simulate import sim_records, simulate_run
 from loctool.pipeline.stages import SimulateStage
 
@@ -260,9 +266,8 @@ def _mcap_with(tmp_path: Path, topics: list[tuple[str, str, bytes]]) -> Path:
 
 
 def _scan_cdr(n: int = 8) -> bytes:
-    from rosbags.typesys import Stores, get_typestore
-
     from loctool.formats.rosmsg import scan_msg
+    from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     rec = Scan(5, "laser", -1.0, 0.1, 0.1, 10.0, np.arange(n, dtype=np.float32) + 1,

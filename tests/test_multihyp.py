@@ -5,19 +5,23 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-
 from loctool.cli.main import run
 from loctool.formats.gridmap import read_grid_map, write_grid_map
 from loctool.formats.maps import map_kind
-from loctool.pipeline.gridmap import (FREE, OCCUPIED, UNKNOWN, OccupancyGrid,
-                                      rasterise_segments, resample_grid)
+from loctool.pipeline.gridmap import (
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    OccupancyGrid,
+    rasterise_segments,
+    resample_grid,
+)
 from loctool.pipeline.mcl import kld_count, low_variance
-
-from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 

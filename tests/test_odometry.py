@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
 from loctool.formats import load_dataset
 from loctool.pipeline.metrics import chi2_interval, consistency, nees
 from loctool.pipeline.odometry import integrate, wheel_increments
@@ -106,9 +105,9 @@ def test_odometry_command_outputs(loctool, tmp_path):
 
 
 def test_odometry_without_motion_streams_names_the_topics(loctool, tmp_path):
-    from .test_logs import _mcap_with
-
     from rosbags.typesys import Stores, get_typestore
+
+    from .test_logs import _mcap_with
     ts = get_typestore(Stores.ROS2_HUMBLE)
     hello = bytes(ts.serialize_cdr(ts.types["std_msgs/msg/String"](data="x"),
                                    "std_msgs/msg/String"))
@@ -138,9 +137,8 @@ def test_husky_matches_robot_localization(loctool, shared_data, tmp_path):
 
 
 def test_pose_increments_reproduce_the_poses(tmp_path):
-    from scipy.spatial.transform import Rotation
-
     from loctool.pipeline.odometry import pose_increments
+    from scipy.spatial.transform import Rotation
 
     ds = load_dataset(simulate(tmp_path, "mcap"))
     o = ds.require("odometry")

@@ -9,10 +9,16 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from loctool.formats.graphio import read_graph, write_graph
-from loctool.pipeline.posegraph import (OptimizeConfig, graph_error, optimize, se2_exp,
-                                        se2_log, se3_exp, se3_log)
+from loctool.pipeline.posegraph import (
+    OptimizeConfig,
+    graph_error,
+    optimize,
+    se2_exp,
+    se2_log,
+    se3_exp,
+    se3_log,
+)
 
 gtsam = pytest.importorskip("gtsam", reason="gtsam is in the test extra")
 
@@ -162,8 +168,7 @@ def test_relative_covariance_of_a_chain_matches_monte_carlo():
     relative pose when each edge's measurement is drawn from its noise (a chain: the
     posterior is the composition), and the block-wise inverse does not depend on the
     block size (a loop edge added)."""
-    from loctool.pipeline.posegraph import (PoseGraph, relative_covariances, se2_between,
-                                            se2_compose)
+    from loctool.pipeline.posegraph import PoseGraph, relative_covariances, se2_between, se2_compose
 
     rng = np.random.default_rng(3)
     K = 12

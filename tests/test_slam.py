@@ -6,16 +6,14 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
-
 from loctool.formats.gridmap import read_grid_map
 from loctool.formats.trajectory import read_tum
 from loctool.pipeline.slam2d import IcpConfig, Target, icp, transform
-
-from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -55,9 +53,8 @@ def test_correlative_search_is_exhaustive():
     """Branch and bound returns the same best offset as scoring every offset of the
     window (the coarse blocks' maxima bound every offset in them), and recovers a pose
     2 m and 0.3 rad from the guess."""
-    from scipy import ndimage
-
     from loctool.pipeline.slam2d import correlative_search
+    from scipy import ndimage
 
     true = np.array([2.3, 1.1, 0.3])
     room, src = _room_scan(true)

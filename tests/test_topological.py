@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from loctool.pipeline.topological import Node, node_likelihood, progress, side_likelihood
 
 

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from loctool.formats.logs import open_log
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.records import Scan
@@ -60,11 +59,10 @@ def _counts(rep: dict) -> dict[str, int]:
 
 def _laser_bag(path: Path, compression: str | None = None, n: int = N_SCANS) -> Path:
     """LaserScan and Odometry messages in chunks of a few messages each (rosbags' Writer)."""
-    from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     from loctool.formats.rosmsg import odometry_msg, scan_msg
     from loctool.pipeline.records import Odometry
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC)
     w = Writer(path)
@@ -355,10 +353,9 @@ def test_mcap_without_trailing_magic_or_cut_in_summary_warns_and_strict_fails(lo
 
 
 def test_mcap_json_channel_is_skipped_and_counted(loctool, tmp_path):
+    from loctool.formats.rosmsg import scan_msg
     from mcap.writer import Writer
     from rosbags.typesys import Stores, get_typestore
-
-    from loctool.formats.rosmsg import scan_msg
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     path = tmp_path / "json.mcap"
@@ -389,13 +386,12 @@ def test_mcap_json_channel_is_skipped_and_counted(loctool, tmp_path):
 
 def test_mcap_lying_sequence_length_of_nested_messages_is_undecodable(tmp_path):
     """A TFMessage whose transforms count says a million: rejected and counted."""
-    from mcap.writer import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     from loctool.formats.dataset import ingest_log
     from loctool.formats.logs import ReadOptions
     from loctool.formats.rosmsg import tf_msg
     from loctool.pipeline.records import Transform
+    from mcap.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     good = bytes(ts.serialize_cdr(tf_msg(ts, [Transform(5, "odom", "base_link", np.zeros(3),

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from loctool.formats.runfolder import clear_stale, is_run_folder, output_lock
 from loctool.pipeline.errors import UsageError
+
 from tests.logs_helpers import simulate
 
 LOCTOOL = str(Path(sys.executable).with_name("loctool"))
