@@ -16,10 +16,14 @@ import tempfile
 from pathlib import Path
 
 import yaml
+from mcap.reader import make_reader
+from rosbags.rosbag1 import Reader as Ros1BagReader
+
+from loctool.cli.main import run
+from loctool.formats.logs import open_log
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import side_by_side
-from loctool.cli.main import run
 
 RATES = ["--set", "simulate.imu.rate_hz=200", "--set", "simulate.odometry_rate_hz=100",
          "--set", "simulate.ground_truth_rate_hz=100"]
@@ -47,9 +51,9 @@ def simulate(tmp: Path, laps: int, fmt: str) -> Path:
 
 
 def count(path: Path) -> int:
-    from loctool.formats.logs import open_log
-
-    return sum(i.count or 0 for i in open_log(path).topics().values())
+    """Messages in a log, from its summary or index."""
+    with open_log(path) as reader:
+        return sum(i.count or 0 for i in reader.topics().values())
 
 
 def ingest_once(log: Path, tmp: Path) -> None:
@@ -58,17 +62,15 @@ def ingest_once(log: Path, tmp: Path) -> None:
 
 
 def bare_mcap(log: Path) -> None:
-    from mcap.reader import make_reader
-
+    """Every message of an MCAP through mcap's own reader, default options."""
     with open(log, "rb") as f:
         for _ in make_reader(f).iter_messages():
             pass
 
 
 def bare_ros1(log: Path) -> None:
-    from rosbags.rosbag1 import Reader
-
-    with Reader(log) as r:
+    """Every message of a ROS 1 bag through rosbags' own reader."""
+    with Ros1BagReader(log) as r:
         for _ in r.messages():
             pass
 

@@ -13,10 +13,12 @@ rosbags. A test checks the result against rosbags field by field.
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 _BASE = {"bool": ("u1", 1), "byte": ("u1", 1), "char": ("u1", 1), "int8": ("i1", 1),
          "uint8": ("u1", 1), "int16": ("i2", 2), "uint16": ("u2", 2), "int32": ("i4", 4),
@@ -189,75 +191,123 @@ class NotHot(Exception):
     """No vectorised decoder for this type/kind (use the generic path)."""
 
 
+_Stamps = Callable[[str], NDArray[np.int64]]  # stamps of a header prefix, per row
+
+
 def columns_of(msgtype: str, kind: str, lay: Layout, rows: np.ndarray, log_ns: np.ndarray,
                use_log_time: bool, joints: tuple[str, str] = ("", "")) -> Columns:
     """Stream columns from viewed rows, exactly as rosmsg.convert + record_row produce them."""
-    def stamps(prefix: str = "header") -> np.ndarray:
+    def stamps(prefix: str) -> NDArray[np.int64]:
         return np.asarray(log_ns, np.int64) if use_log_time else _stamps(rows, prefix)
 
+    decode = _DECODERS.get((msgtype, kind))
+    if decode is None:
+        raise NotHot(f"{msgtype} as {kind}")
+    return decode(lay, rows, stamps, joints)
+
+
+def _laser_scan(lay: Layout, rows: np.ndarray, stamps: _Stamps, joints: tuple[str, str]
+                ) -> Columns:
+    ranges = np.asarray(rows["ranges"], np.float32)
+    inten = np.asarray(rows["intensities"], np.float32)
+    if inten.shape != ranges.shape:
+        inten = np.full(ranges.shape, np.nan, np.float32)
+    f = {k: rows[k].astype(np.float64) for k in ("angle_min", "angle_increment",
+                                                  "range_min", "range_max")}
+    return Columns(stamps("header"), f, {"ranges": ranges, "intensities": inten},
+                   lay.strings.get("header.frame_id", ""))
+
+
+def _odometry(lay: Layout, rows: np.ndarray, stamps: _Stamps, joints: tuple[str, str]
+              ) -> Columns:
+    f = {"position": _xyz(rows, "pose.pose.position"),
+         "orientation": _xyzw(rows, "pose.pose.orientation"),
+         "linear": _xyz(rows, "twist.twist.linear"),
+         "angular": _xyz(rows, "twist.twist.angular"),
+         "pose_covariance": _cov(rows, "pose.covariance", 6),
+         "twist_covariance": _cov(rows, "twist.covariance", 6)}
+    return Columns(stamps("header"), f, {}, lay.strings.get("header.frame_id", ""),
+                   lay.strings.get("child_frame_id", ""))
+
+
+def _odometry_truth(lay: Layout, rows: np.ndarray, stamps: _Stamps, joints: tuple[str, str]
+                    ) -> Columns:
+    f = {"position": _xyz(rows, "pose.pose.position"),
+         "orientation": _xyzw(rows, "pose.pose.orientation"),
+         "covariance": _cov(rows, "pose.covariance", 6)}
+    return Columns(stamps("header"), f, {}, lay.strings.get("header.frame_id", ""),
+                   lay.strings.get("child_frame_id", ""))
+
+
+def _imu(lay: Layout, rows: np.ndarray, stamps: _Stamps, joints: tuple[str, str]) -> Columns:
+    f = {"orientation": _xyzw(rows, "orientation"),
+         "angular_velocity": _xyz(rows, "angular_velocity"),
+         "linear_acceleration": _xyz(rows, "linear_acceleration"),
+         "orientation_covariance": _cov(rows, "orientation_covariance", 3),
+         "angular_velocity_covariance": _cov(rows, "angular_velocity_covariance", 3),
+         "linear_acceleration_covariance": _cov(rows, "linear_acceleration_covariance", 3)}
+    return Columns(stamps("header"), f, {}, lay.strings.get("header.frame_id", ""))
+
+
+def _wheels(lay: Layout, rows: np.ndarray, stamps: _Stamps, joints: tuple[str, str]
+            ) -> Columns:
+    n = int(lay.sample["#len:name"][0])
+    names = [lay.strings.get(f"name[{i}]", "") for i in range(n)]
+    if joints[0] not in names or joints[1] not in names:
+        raise NotHot(f"joints {joints[0]!r}/{joints[1]!r} not in {names}")
+    il, ir = names.index(joints[0]), names.index(joints[1])
+    pos = np.asarray(rows["position"], np.float64)
+    vel = np.asarray(rows["velocity"], np.float64)
+    if pos.shape[1] != n:
+        raise NotHot("positions do not match names")
+    v = vel[:, [il, ir]] if vel.shape[1] == n else np.full((rows.size, 2), np.nan)
+    return Columns(stamps("header"), {"position": pos[:, [il, ir]], "velocity": v}, {},
+                   lay.strings.get("header.frame_id", ""))
+
+
+def _pose_stamped(lay: Layout, rows: np.ndarray, stamps: _Stamps, joints: tuple[str, str]
+                  ) -> Columns:
+    f = {"position": _xyz(rows, "pose.position"),
+         "orientation": _xyzw(rows, "pose.orientation"),
+         "covariance": np.full((rows.size, 6, 6), np.nan)}
+    return Columns(stamps("header"), f, {}, lay.strings.get("header.frame_id", ""))
+
+
+def _pose_with_covariance(lay: Layout, rows: np.ndarray, stamps: _Stamps,
+                          joints: tuple[str, str]) -> Columns:
+    f = {"position": _xyz(rows, "pose.pose.position"),
+         "orientation": _xyzw(rows, "pose.pose.orientation"),
+         "covariance": _cov(rows, "pose.covariance", 6)}
+    return Columns(stamps("header"), f, {}, lay.strings.get("header.frame_id", ""))
+
+
+def _tf(lay: Layout, rows: np.ndarray, stamps: _Stamps, joints: tuple[str, str]) -> Columns:
+    """The k transforms of every message as k rows each (slot order), with their frames."""
     s = lay.strings
-    if msgtype == "sensor_msgs/msg/LaserScan" and kind == "scan":
-        ranges = np.asarray(rows["ranges"], np.float32)
-        inten = np.asarray(rows["intensities"], np.float32)
-        if inten.shape != ranges.shape:
-            inten = np.full(ranges.shape, np.nan, np.float32)
-        f = {k: rows[k].astype(np.float64) for k in ("angle_min", "angle_increment",
-                                                      "range_min", "range_max")}
-        return Columns(stamps(), f, {"ranges": ranges, "intensities": inten},
-                       s.get("header.frame_id", ""))
-    if msgtype == "nav_msgs/msg/Odometry" and kind in ("odometry", "ground_truth"):
-        pos = _xyz(rows, "pose.pose.position")
-        quat = _xyzw(rows, "pose.pose.orientation")
-        pcov = _cov(rows, "pose.covariance", 6)
-        if kind == "ground_truth":
-            f = {"position": pos, "orientation": quat, "covariance": pcov}
-        else:
-            f = {"position": pos, "orientation": quat, "linear": _xyz(rows, "twist.twist.linear"),
-                 "angular": _xyz(rows, "twist.twist.angular"), "pose_covariance": pcov,
-                 "twist_covariance": _cov(rows, "twist.covariance", 6)}
-        return Columns(stamps(), f, {}, s.get("header.frame_id", ""), s.get("child_frame_id", ""))
-    if msgtype == "sensor_msgs/msg/Imu" and kind == "imu":
-        f = {"orientation": _xyzw(rows, "orientation"),
-             "angular_velocity": _xyz(rows, "angular_velocity"),
-             "linear_acceleration": _xyz(rows, "linear_acceleration"),
-             "orientation_covariance": _cov(rows, "orientation_covariance", 3),
-             "angular_velocity_covariance": _cov(rows, "angular_velocity_covariance", 3),
-             "linear_acceleration_covariance": _cov(rows, "linear_acceleration_covariance", 3)}
-        return Columns(stamps(), f, {}, s.get("header.frame_id", ""))
-    if msgtype == "sensor_msgs/msg/JointState" and kind == "wheels":
-        n = int(lay.sample["#len:name"][0])
-        names = [s.get(f"name[{i}]", "") for i in range(n)]
-        if joints[0] not in names or joints[1] not in names:
-            raise NotHot(f"joints {joints[0]!r}/{joints[1]!r} not in {names}")
-        il, ir = names.index(joints[0]), names.index(joints[1])
-        pos = np.asarray(rows["position"], np.float64)
-        vel = np.asarray(rows["velocity"], np.float64)
-        if pos.shape[1] != n:
-            raise NotHot("positions do not match names")
-        v = vel[:, [il, ir]] if vel.shape[1] == n else np.full((rows.size, 2), np.nan)
-        return Columns(stamps(), {"position": pos[:, [il, ir]], "velocity": v}, {},
-                       s.get("header.frame_id", ""))
-    if msgtype == "geometry_msgs/msg/PoseStamped" and kind == "ground_truth":
-        f = {"position": _xyz(rows, "pose.position"), "orientation": _xyzw(rows, "pose.orientation"),
-             "covariance": np.full((rows.size, 6, 6), np.nan)}
-        return Columns(stamps(), f, {}, s.get("header.frame_id", ""))
-    if msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped" and kind == "ground_truth":
-        f = {"position": _xyz(rows, "pose.pose.position"),
-             "orientation": _xyzw(rows, "pose.pose.orientation"),
-             "covariance": _cov(rows, "pose.covariance", 6)}
-        return Columns(stamps(), f, {}, s.get("header.frame_id", ""))
-    if msgtype in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage") and kind == "tf":
-        k = int(lay.sample["#len:transforms"][0])
-        if k == 0:
-            return Columns(np.zeros(0, np.int64), {}, {}, None)
-        st = np.stack([np.asarray(log_ns, np.int64) if use_log_time else
-                       _stamps(rows, f"transforms[{i}].header") for i in range(k)], axis=1)
-        tr = np.stack([_xyz(rows, f"transforms[{i}].transform.translation") for i in range(k)],
-                      axis=1)
-        rot = np.stack([_xyzw(rows, f"transforms[{i}].transform.rotation") for i in range(k)],
-                       axis=1)
-        pairs = tuple((s.get(f"transforms[{i}].header.frame_id", "").lstrip("/"),
-                       s.get(f"transforms[{i}].child_frame_id", "").lstrip("/")) for i in range(k))
-        return Columns(st.reshape(-1), {"translation": tr.reshape(-1, 3),
-                                        "rotation": rot.reshape(-1, 4)}, {}, None, "", pairs)
-    raise NotHot(f"{msgtype} as {kind}")
+    k = int(lay.sample["#len:transforms"][0])
+    if k == 0:
+        return Columns(np.zeros(0, np.int64), {}, {}, None)
+    st = np.stack([stamps(f"transforms[{i}].header") for i in range(k)], axis=1)
+    tr = np.stack([_xyz(rows, f"transforms[{i}].transform.translation") for i in range(k)],
+                  axis=1)
+    rot = np.stack([_xyzw(rows, f"transforms[{i}].transform.rotation") for i in range(k)],
+                   axis=1)
+    pairs = tuple((s.get(f"transforms[{i}].header.frame_id", "").lstrip("/"),
+                   s.get(f"transforms[{i}].child_frame_id", "").lstrip("/")) for i in range(k))
+    return Columns(st.reshape(-1), {"translation": tr.reshape(-1, 3),
+                                    "rotation": rot.reshape(-1, 4)}, {}, None, "", pairs)
+
+
+#: the vectorised decoder of each (message type, stream kind) that has one
+_DECODERS: dict[tuple[str, str], Callable[[Layout, np.ndarray, _Stamps, tuple[str, str]],
+                                          Columns]] = {
+    ("sensor_msgs/msg/LaserScan", "scan"): _laser_scan,
+    ("nav_msgs/msg/Odometry", "odometry"): _odometry,
+    ("nav_msgs/msg/Odometry", "ground_truth"): _odometry_truth,
+    ("sensor_msgs/msg/Imu", "imu"): _imu,
+    ("sensor_msgs/msg/JointState", "wheels"): _wheels,
+    ("geometry_msgs/msg/PoseStamped", "ground_truth"): _pose_stamped,
+    ("geometry_msgs/msg/PoseWithCovarianceStamped", "ground_truth"): _pose_with_covariance,
+    ("tf2_msgs/msg/TFMessage", "tf"): _tf,
+    ("tf/msg/tfMessage", "tf"): _tf,
+}

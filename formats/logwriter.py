@@ -7,6 +7,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Literal
 
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
@@ -85,9 +87,6 @@ class LogWriter:
 
 def _repack(src: Path, dst: Path, compression: str) -> None:
     """Rewrite an MCAP with compressed chunks (mcap's own writer), keeping every record."""
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
-
     comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
     with open(src, "rb") as fi, open(dst, "wb") as fo:
         reader = make_reader(fi)
@@ -97,12 +96,12 @@ def _repack(src: Path, dst: Path, compression: str) -> None:
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
         for schema, channel, message in reader.iter_messages(log_time_order=False):
-            if schema.id not in schemas:
+            if schema is not None and schema.id not in schemas:
                 schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channels:
                 channels[channel.id] = w.register_channel(
-                    channel.topic, channel.message_encoding, schemas[schema.id],
-                    dict(channel.metadata))
+                    channel.topic, channel.message_encoding,
+                    schemas[schema.id] if schema is not None else 0, dict(channel.metadata))
             w.add_message(channels[channel.id], message.log_time, message.data,
                           message.publish_time, message.sequence)
         w.finish()

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from loctool.pipeline.records import (
     GroundTruth,
     Imu,
@@ -15,6 +17,9 @@ from loctool.pipeline.records import (
     Transform,
     WheelEncoders,
 )
+
+#: a 3- or 4-vector as given: a sequence of floats or a float array
+Vec = Sequence[float] | NDArray[np.float64]
 
 
 def _time(ts: Any, stamp_ns: int) -> Any:
@@ -29,20 +34,20 @@ def _header(ts: Any, stamp_ns: int, frame_id: str, seq: int = 0) -> Any:
     return H(stamp=_time(ts, stamp_ns), frame_id=frame_id)
 
 
-def _vec3(ts: Any, v: Sequence[float]) -> Any:
+def _vec3(ts: Any, v: Vec) -> Any:
     return ts.types["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
 
-def _point(ts: Any, v: Sequence[float]) -> Any:
+def _point(ts: Any, v: Vec) -> Any:
     return ts.types["geometry_msgs/msg/Point"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
 
-def _quat(ts: Any, q: Sequence[float]) -> Any:
+def _quat(ts: Any, q: Vec) -> Any:
     return ts.types["geometry_msgs/msg/Quaternion"](
         x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
 
 
-def _pose(ts: Any, p: Sequence[float], q: Sequence[float]) -> Any:
+def _pose(ts: Any, p: Vec, q: Vec) -> Any:
     return ts.types["geometry_msgs/msg/Pose"](position=_point(ts, p), orientation=_quat(ts, q))
 
 
@@ -124,9 +129,10 @@ def pointcloud2_msg(ts: Any, r: PointCloud) -> Any:
     PF = ts.types["sensor_msgs/msg/PointField"]
     pts = np.ascontiguousarray(r.points)
     dt = pts.dtype
-    fields = [PF(name=name, offset=int(dt.fields[name][1]),
-                 datatype=_NP_TO_PF[dt.fields[name][0].str.lstrip("<>|=")], count=1)
-              for name in dt.names]
+    layout: Mapping[str, Any] = dt.fields or {}
+    fields = [PF(name=name, offset=int(layout[name][1]),
+                 datatype=_NP_TO_PF[layout[name][0].str.lstrip("<>|=")], count=1)
+              for name in dt.names or ()]
     return ts.types["sensor_msgs/msg/PointCloud2"](
         header=_header(ts, r.stamp_ns, r.frame_id), height=1, width=int(pts.size),
         fields=fields, is_bigendian=False, point_step=int(dt.itemsize),
@@ -202,57 +208,101 @@ class MissingJoints(ValueError):
     """A JointState without the configured wheel joints."""
 
 
+_StampOf = Callable[[Any], int]  # a message header → the record's stamp (ns)
+
+
 def convert(msgtype: str, msg: Any, log_ns: int, use_log_time: bool, static: bool = False,
             left_joint: str = "", right_joint: str = "") -> Any:
     """A decoded ROS message as a record (or a list of Transforms); None if not a stream type.
 
     Raises ValueError when the message cannot stand for its record (e.g. missing joints).
     """
+    to_record = _RECORDS.get(msgtype)
+    if to_record is None:
+        return None
+
     def stamp(h: Any) -> int:
         return log_ns if use_log_time else stamp_ns(h.stamp)
 
-    if msgtype == "sensor_msgs/msg/LaserScan":
-        inten = np.asarray(msg.intensities, np.float32)
-        ranges = np.asarray(msg.ranges, np.float32)
-        return Scan(stamp(msg.header), msg.header.frame_id, float(msg.angle_min),
-                    float(msg.angle_increment), float(msg.range_min), float(msg.range_max),
-                    ranges, inten if inten.size == ranges.size else None)
-    if msgtype == "nav_msgs/msg/Odometry":
-        return Odometry(stamp(msg.header), msg.header.frame_id, msg.child_frame_id,
-                        _v3(msg.pose.pose.position), _q(msg.pose.pose.orientation),
-                        _v3(msg.twist.twist.linear), _v3(msg.twist.twist.angular),
-                        np.asarray(msg.pose.covariance, np.float64).reshape(6, 6),
-                        np.asarray(msg.twist.covariance, np.float64).reshape(6, 6))
-    if msgtype == "sensor_msgs/msg/Imu":
-        return Imu(stamp(msg.header), msg.header.frame_id, _q(msg.orientation),
-                   _v3(msg.angular_velocity), _v3(msg.linear_acceleration),
-                   np.asarray(msg.orientation_covariance, np.float64).reshape(3, 3),
-                   np.asarray(msg.angular_velocity_covariance, np.float64).reshape(3, 3),
-                   np.asarray(msg.linear_acceleration_covariance, np.float64).reshape(3, 3))
-    if msgtype == "sensor_msgs/msg/JointState":
-        names = list(msg.name)
-        if left_joint not in names or right_joint not in names:
-            raise MissingJoints(f"joints {left_joint!r}/{right_joint!r} not in {names}")
-        il, ir = names.index(left_joint), names.index(right_joint)
-        vel = np.asarray(msg.velocity, np.float64)
-        return WheelEncoders(stamp(msg.header), float(msg.position[il]), float(msg.position[ir]),
-                             float(vel[il]) if vel.size == len(names) else float("nan"),
-                             float(vel[ir]) if vel.size == len(names) else float("nan"))
-    if msgtype in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"):
-        return [Transform(stamp(t.header), t.header.frame_id.lstrip("/"),
-                          t.child_frame_id.lstrip("/"), _v3(t.transform.translation),
-                          _q(t.transform.rotation), static) for t in msg.transforms]
-    if msgtype == "geometry_msgs/msg/PoseStamped":
-        return GroundTruth(stamp(msg.header), msg.header.frame_id, _v3(msg.pose.position),
-                           _q(msg.pose.orientation))
-    if msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped":
-        return GroundTruth(stamp(msg.header), msg.header.frame_id, _v3(msg.pose.pose.position),
-                           _q(msg.pose.pose.orientation),
-                           np.asarray(msg.pose.covariance, np.float64).reshape(6, 6))
-    if msgtype == "sensor_msgs/msg/PointCloud2":
-        return PointCloud(stamp(msg.header), msg.header.frame_id, pointcloud2_points(msg))
-    return None
+    return to_record(msg, stamp, static, (left_joint, right_joint))
 
 
-_WRITERS = {Scan: scan_msg, Odometry: odometry_msg, Imu: imu_msg, GroundTruth: pose_stamped_msg,
-            PointCloud: pointcloud2_msg}
+def _scan(msg: Any, stamp: _StampOf, static: bool, joints: tuple[str, str]) -> Scan:
+    inten = np.asarray(msg.intensities, np.float32)
+    ranges = np.asarray(msg.ranges, np.float32)
+    return Scan(stamp(msg.header), msg.header.frame_id, float(msg.angle_min),
+                float(msg.angle_increment), float(msg.range_min), float(msg.range_max),
+                ranges, inten if inten.size == ranges.size else None)
+
+
+def _odometry(msg: Any, stamp: _StampOf, static: bool, joints: tuple[str, str]) -> Odometry:
+    return Odometry(stamp(msg.header), msg.header.frame_id, msg.child_frame_id,
+                    _v3(msg.pose.pose.position), _q(msg.pose.pose.orientation),
+                    _v3(msg.twist.twist.linear), _v3(msg.twist.twist.angular),
+                    np.asarray(msg.pose.covariance, np.float64).reshape(6, 6),
+                    np.asarray(msg.twist.covariance, np.float64).reshape(6, 6))
+
+
+def _imu(msg: Any, stamp: _StampOf, static: bool, joints: tuple[str, str]) -> Imu:
+    return Imu(stamp(msg.header), msg.header.frame_id, _q(msg.orientation),
+               _v3(msg.angular_velocity), _v3(msg.linear_acceleration),
+               np.asarray(msg.orientation_covariance, np.float64).reshape(3, 3),
+               np.asarray(msg.angular_velocity_covariance, np.float64).reshape(3, 3),
+               np.asarray(msg.linear_acceleration_covariance, np.float64).reshape(3, 3))
+
+
+def _wheels(msg: Any, stamp: _StampOf, static: bool, joints: tuple[str, str]
+            ) -> WheelEncoders:
+    names = list(msg.name)
+    if joints[0] not in names or joints[1] not in names:
+        raise MissingJoints(f"joints {joints[0]!r}/{joints[1]!r} not in {names}")
+    il, ir = names.index(joints[0]), names.index(joints[1])
+    vel = np.asarray(msg.velocity, np.float64)
+    return WheelEncoders(stamp(msg.header), float(msg.position[il]), float(msg.position[ir]),
+                         float(vel[il]) if vel.size == len(names) else float("nan"),
+                         float(vel[ir]) if vel.size == len(names) else float("nan"))
+
+
+def _tf(msg: Any, stamp: _StampOf, static: bool, joints: tuple[str, str]) -> list[Transform]:
+    return [Transform(stamp(t.header), t.header.frame_id.lstrip("/"),
+                      t.child_frame_id.lstrip("/"), _v3(t.transform.translation),
+                      _q(t.transform.rotation), static) for t in msg.transforms]
+
+
+def _pose_stamped(msg: Any, stamp: _StampOf, static: bool, joints: tuple[str, str]
+                  ) -> GroundTruth:
+    return GroundTruth(stamp(msg.header), msg.header.frame_id, _v3(msg.pose.position),
+                       _q(msg.pose.orientation))
+
+
+def _pose_with_covariance(msg: Any, stamp: _StampOf, static: bool, joints: tuple[str, str]
+                          ) -> GroundTruth:
+    return GroundTruth(stamp(msg.header), msg.header.frame_id, _v3(msg.pose.pose.position),
+                       _q(msg.pose.pose.orientation),
+                       np.asarray(msg.pose.covariance, np.float64).reshape(6, 6))
+
+
+def _pointcloud(msg: Any, stamp: _StampOf, static: bool, joints: tuple[str, str]
+                ) -> PointCloud:
+    return PointCloud(stamp(msg.header), msg.header.frame_id, pointcloud2_points(msg))
+
+
+#: the record each message type of a stream becomes
+_RECORDS: dict[str, Callable[[Any, _StampOf, bool, tuple[str, str]], Any]] = {
+    "sensor_msgs/msg/LaserScan": _scan,
+    "nav_msgs/msg/Odometry": _odometry,
+    "sensor_msgs/msg/Imu": _imu,
+    "sensor_msgs/msg/JointState": _wheels,
+    "tf2_msgs/msg/TFMessage": _tf,
+    "tf/msg/tfMessage": _tf,
+    "geometry_msgs/msg/PoseStamped": _pose_stamped,
+    "geometry_msgs/msg/PoseWithCovarianceStamped": _pose_with_covariance,
+    "sensor_msgs/msg/PointCloud2": _pointcloud,
+}
+#: the message types loctool turns into records (the others are skipped and counted)
+RECORD_TYPES = frozenset(_RECORDS)
+
+
+_WRITERS: dict[type, Callable[[Any, Any], Any]] = {
+    Scan: scan_msg, Odometry: odometry_msg, Imu: imu_msg, GroundTruth: pose_stamped_msg,
+    PointCloud: pointcloud2_msg}

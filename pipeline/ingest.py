@@ -4,11 +4,13 @@ sorting by stamp, dropping exact duplicates, finding gaps and time jumps."""
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
+from .errors import DataError
 from .schema import param, section
 
 
@@ -83,40 +85,56 @@ def clean_stamps(stamps_ns: np.ndarray, keys: np.ndarray | None = None,
     in_file = stamps if file_order is None else stamps[file_order]
     steps = np.diff(in_file)
     out_of_order = int(np.count_nonzero(steps < 0))
-    dup_count = 0
     if out_of_order == 0:
         # the common case, already in time order: no N-long sort, only equal-stamp runs
         order = np.arange(n, dtype=np.int64) if file_order is None else file_order
-        tied = np.nonzero(steps == 0)[0]
-        if keys is not None and tied.size:
-            k = np.asarray(keys)[order]
-            cand = np.unique(np.concatenate([tied, tied + 1]))
-            sub = np.lexsort((cand, k[cand], in_file[cand]))
-            c = cand[sub]
-            dup = np.zeros(c.size, bool)
-            dup[1:] = (in_file[c[1:]] == in_file[c[:-1]]) & (k[c[1:]] == k[c[:-1]])
-            dup_count = int(dup.sum())
-            if dup_count:
-                keep = np.ones(n, bool)
-                keep[c[dup]] = False
-                order = order[keep]
+        order, dup_count = _drop_tied_duplicates(order, in_file, steps, keys)
     else:
-        order = np.lexsort((seq, stamps))
-        if keys is not None:
-            k = np.asarray(keys)
-            by_key = np.lexsort((seq, k, stamps))
-            s, kk = stamps[by_key], k[by_key]
-            dup = np.zeros(n, bool)
-            dup[1:] = (s[1:] == s[:-1]) & (kk[1:] == kk[:-1])
-            dup_count = int(dup.sum())
-            if dup_count:
-                is_dup = np.zeros(n, bool)
-                is_dup[by_key[dup]] = True
-                order = order[~is_dup[order]]
+        order, dup_count = _sort_dropping_duplicates(stamps, seq, keys)
     st = stamps[order]
     idx = np.nonzero(np.diff(st) > gap_ns)[0]
     gaps = [(int(st[i]), int(st[i + 1])) for i in idx]
     return StampCleanup(order.astype(np.int64), out_of_order, dup_count, gaps)
+
+
+def _drop_tied_duplicates(order: np.ndarray, in_file: np.ndarray, steps: np.ndarray,
+                          keys: np.ndarray | None) -> tuple[np.ndarray, int]:
+    """``order`` (time order already) without the later of two records with the same stamp
+    and key; only the runs of equal stamps are looked at."""
+    tied = np.nonzero(steps == 0)[0]
+    if keys is None or not tied.size:
+        return order, 0
+    k = np.asarray(keys)[order]
+    cand = np.unique(np.concatenate([tied, tied + 1]))
+    c = cand[np.lexsort((cand, k[cand], in_file[cand]))]
+    dup = np.zeros(c.size, bool)
+    dup[1:] = (in_file[c[1:]] == in_file[c[:-1]]) & (k[c[1:]] == k[c[:-1]])
+    dup_count = int(dup.sum())
+    if dup_count:
+        keep = np.ones(order.size, bool)
+        keep[c[dup]] = False
+        order = order[keep]
+    return order, dup_count
+
+
+def _sort_dropping_duplicates(stamps: np.ndarray, seq: np.ndarray, keys: np.ndarray | None
+                              ) -> tuple[np.ndarray, int]:
+    """The stable stamp order (ties by ``seq``) without the later of two records with the
+    same stamp and key."""
+    order = np.lexsort((seq, stamps))
+    if keys is None:
+        return order, 0
+    k = np.asarray(keys)
+    by_key = np.lexsort((seq, k, stamps))
+    s, kk = stamps[by_key], k[by_key]
+    dup = np.zeros(stamps.size, bool)
+    dup[1:] = (s[1:] == s[:-1]) & (kk[1:] == kk[:-1])
+    dup_count = int(dup.sum())
+    if dup_count:
+        is_dup = np.zeros(stamps.size, bool)
+        is_dup[by_key[dup]] = True
+        order = order[~is_dup[order]]
+    return order, dup_count
 
 
 #: message types accepted for each stream kind
@@ -139,8 +157,6 @@ HINTS: dict[str, tuple[str, ...]] = {
 
 
 def _has_hint(topic: str, kind: str) -> bool:
-    import re
-
     name = topic.lower()
     tokens = set(re.split(r"[^a-z0-9]+", name))
     return any((h in tokens) if len(h) <= 3 else (h in name) for h in HINTS.get(kind, ()))
@@ -167,8 +183,6 @@ def select_topics(topics: dict[str, tuple[str, int | None]], overrides: Topics
     (``scan``, ``odom``, ``imu``, ``ground_truth``/``gt``, ...), then the most messages, then
     the name. tf topics are all read (one merged tf stream).
     """
-    from .errors import DataError
-
     kinds = {t: topic_kind(t, mt) for t, (mt, _) in topics.items()}
     selected: dict[str, str] = {}
     for kind in ("scan", "pointcloud", "odometry", "wheels", "imu", "ground_truth"):

@@ -7,7 +7,6 @@ Stamps are int64 nanoseconds; positions in metres, angles in radians, quaternion
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Union
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,7 +34,8 @@ class Scan:
     @property
     def angles(self) -> F64:
         """Beam angles in the sensor frame (rad)."""
-        return self.angle_min + self.angle_increment * np.arange(self.ranges.size)
+        return self.angle_min + self.angle_increment * np.arange(self.ranges.size,
+                                                                 dtype=np.float64)
 
     @property
     def valid(self) -> NDArray[np.bool_]:
@@ -123,7 +123,7 @@ class GroundTruth:
     covariance: F64 | None = None
 
 
-Record = Union[Scan, PointCloud, Odometry, WheelEncoders, Imu, Transform, GroundTruth]
+Record = Scan | PointCloud | Odometry | WheelEncoders | Imu | Transform | GroundTruth
 
 #: Record kind names, as used in stream names, topic overrides and manifests.
 KINDS: dict[type, str] = {

@@ -8,7 +8,7 @@ concatenated array plus ``offsets`` (N + 1): record i is ``data[offsets[i]:offse
 from __future__ import annotations
 
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from .errors import DataError
-from .records import GroundTruth, Imu, Odometry, PointCloud, Scan, Transform, WheelEncoders
+from .records import GroundTruth, Imu, Odometry, Scan, WheelEncoders
 
 F64 = NDArray[np.float64]
 
@@ -43,15 +43,12 @@ COLUMNS: dict[str, dict[str, tuple[str, tuple[int, ...]]]] = {
 RAGGED: dict[str, tuple[str, ...]] = {"scan": ("ranges", "intensities"),
                                       "pointcloud": ("points",)}
 
-KIND_OF_RECORD = {Scan: "scan", PointCloud: "pointcloud", Odometry: "odometry",
-                  WheelEncoders: "wheels", Imu: "imu", GroundTruth: "ground_truth",
-                  Transform: "tf"}
-
 _NAN66 = np.full((6, 6), np.nan)
 
 
 def record_row(kind: str, rec: Any, frames: dict[str, int] | None = None) -> dict[str, Any]:
-    """One record as its fixed columns, its ragged columns, and a payload digest."""
+    """One record as its fixed columns, its ragged columns, and a payload digest (tf rows
+    take their frames' indices from ``frames``, adding the new ones)."""
     if kind == "scan":
         inten = rec.intensities if rec.intensities is not None else np.full(
             rec.ranges.shape, np.nan, np.float32)
@@ -62,35 +59,53 @@ def record_row(kind: str, rec: Any, frames: dict[str, int] | None = None) -> dic
                 "_digest": zlib.crc32(np.asarray(rec.ranges, np.float32).tobytes())}
     if kind == "pointcloud":
         return {"points": rec.points, "_digest": zlib.crc32(rec.points.tobytes()[:4096])}
-    if kind == "odometry" and isinstance(rec, Odometry):
-        row = {"position": rec.position, "orientation": rec.orientation, "linear": rec.linear,
-               "angular": rec.angular, "pose_covariance": rec.pose_covariance,
-               "twist_covariance": rec.twist_covariance}
-    elif kind == "ground_truth":
-        if isinstance(rec, Odometry):
-            cov = rec.pose_covariance
-        else:
-            cov = rec.covariance if rec.covariance is not None else _NAN66
-        row = {"position": rec.position, "orientation": rec.orientation, "covariance": cov}
-    elif kind == "wheels":
-        row = {"position": np.array([rec.left_position, rec.right_position]),
-               "velocity": np.array([rec.left_velocity, rec.right_velocity])}
-    elif kind == "imu":
-        row = {"orientation": rec.orientation, "angular_velocity": rec.angular_velocity,
-               "linear_acceleration": rec.linear_acceleration,
-               "orientation_covariance": rec.orientation_covariance,
-               "angular_velocity_covariance": rec.angular_velocity_covariance,
-               "linear_acceleration_covariance": rec.linear_acceleration_covariance}
-    elif kind == "tf":
-        assert frames is not None
+    if kind == "tf":
+        if frames is None:  # pragma: no cover - a caller's bug, not an input's
+            raise ValueError("tf rows need the frame index")
         row = {"translation": rec.translation, "rotation": rec.rotation, "static": rec.static,
                "parent": frames.setdefault(rec.parent, len(frames)),
                "child": frames.setdefault(rec.child, len(frames))}
+    elif kind in _FIXED_ROWS and (kind != "odometry" or isinstance(rec, Odometry)):
+        row = _FIXED_ROWS[kind](rec)
     else:  # pragma: no cover - callers pass known kinds
         raise ValueError(kind)
-    digest = zlib.crc32(b"".join(np.asarray(v, np.float64).tobytes() for v in row.values()))
-    row["_digest"] = digest
+    row["_digest"] = zlib.crc32(b"".join(np.asarray(v, np.float64).tobytes()
+                                         for v in row.values()))
     return row
+
+
+def _odometry_row(rec: Odometry) -> dict[str, Any]:
+    return {"position": rec.position, "orientation": rec.orientation, "linear": rec.linear,
+            "angular": rec.angular, "pose_covariance": rec.pose_covariance,
+            "twist_covariance": rec.twist_covariance}
+
+
+def _ground_truth_row(rec: GroundTruth | Odometry) -> dict[str, Any]:
+    if isinstance(rec, Odometry):  # an Odometry topic read as the ground truth
+        cov = rec.pose_covariance
+    else:
+        cov = rec.covariance if rec.covariance is not None else _NAN66
+    return {"position": rec.position, "orientation": rec.orientation, "covariance": cov}
+
+
+def _wheels_row(rec: WheelEncoders) -> dict[str, Any]:
+    return {"position": np.array([rec.left_position, rec.right_position]),
+            "velocity": np.array([rec.left_velocity, rec.right_velocity])}
+
+
+def _imu_row(rec: Imu) -> dict[str, Any]:
+    return {"orientation": rec.orientation, "angular_velocity": rec.angular_velocity,
+            "linear_acceleration": rec.linear_acceleration,
+            "orientation_covariance": rec.orientation_covariance,
+            "angular_velocity_covariance": rec.angular_velocity_covariance,
+            "linear_acceleration_covariance": rec.linear_acceleration_covariance}
+
+
+#: the fixed columns of a record of each kind (digested as float64)
+_FIXED_ROWS: dict[str, Callable[[Any], dict[str, Any]]] = {
+    "odometry": _odometry_row, "ground_truth": _ground_truth_row, "wheels": _wheels_row,
+    "imu": _imu_row,
+}
 
 
 @dataclass(frozen=True)
@@ -232,7 +247,8 @@ class TfBuffer:
         """(stamps, translations, rotations) of one dynamic edge (sliced on demand)."""
         p, c = self._dynamic[(parent, child)]
         s = self.stream
-        assert s is not None
+        if s is None:  # pragma: no cover - only edges of a stream are dynamic
+            raise KeyError((parent, child))
         m = (s["parent"] == p) & (s["child"] == c) & ~np.asarray(s["static"], bool)
         return s.stamps[m], np.asarray(s["translation"][m]), np.asarray(s["rotation"][m])
 

@@ -2,18 +2,27 @@
 
 from __future__ import annotations
 
+import bz2
 from pathlib import Path
 
 import numpy as np
 import yaml
+
 from loctool.cli.main import run
+from loctool.formats.dataset import ingest_log
+from loctool.formats.logs import Item, ReadOptions
+from loctool.formats.logwriter import LogWriter
+from loctool.formats.rosmsg import record_msg
+from loctool.pipeline.geometry import yaw_to_quat
+from loctool.pipeline.records import Odometry, Scan, Transform
 
 TINY_WORLD = {
     "segments": [[-1, -1, 4, -1], [4, -1, 4, 3], [4, 3, -1, 3], [-1, 3, -1, -1],
                  [1.5, 1.0, 2.0, 1.0]],
     "beacons": [{"x": 3.5, "y": 2.5, "radius": 0.05}],
 }
-SMALL = ["--set", "simulate.laser.beams=90", "--set", "simulate.laser.range_max=3.0", "--set", "simulate.laser.dropout=0.05",
+SMALL = ["--set", "simulate.laser.beams=90", "--set", "simulate.laser.range_max=3.0",
+         "--set", "simulate.laser.dropout=0.05",
          "--set", "simulate.imu.rate_hz=50", "--set", "simulate.odometry_rate_hz=20",
          "--set", "simulate.ground_truth_rate_hz=20"]
 
@@ -49,3 +58,97 @@ def write_carmen(path: Path, n: int = 20, with_odom: bool = True, timed: bool = 
         if with_odom:
             lines.append(f"ODOM {x:.6f} {y:.6f} {th:.6f} 0.25 0.05 0.0 {t + 0.1:.6f} nohost 0")
     path.write_text("\n".join(lines) + "\n")
+
+
+# ------------------------------------------------------------------------------------------
+# the contract logs: the same frozen records in every log kind the readers take
+
+T0 = 1_700_000_000_000_000_000
+MOUNT = (0.25, 0.0)            # the laser in base_link (x, y), no rotation
+N_BEAMS, ANGLE_MIN, INCREMENT, RANGE_MAX = 13, -1.5, 0.25, 10.0  # float32-exact geometry
+
+
+def _odometry_pose(k: int) -> tuple[float, float, float, float, float]:
+    """x, y, theta, tv, rv of odometry record k."""
+    return 0.125 * k, 0.0625 * k, 0.03125 * k, 0.5, 0.25
+
+
+def contract_records() -> list[tuple[str, int, Item]]:
+    """(topic, log time ns, record) in time order: the laser mounting on /tf_static, 10
+    scans (an invalid beam each: range_max) and 20 odometry poses, every value exactly
+    representable in every format (float32 geometry, binary fractions, ns stamps)."""
+    out: list[tuple[str, int, Item]] = [("/tf_static", T0, [Transform(
+        T0, "base_link", "laser", np.array([*MOUNT, 0.0]), yaw_to_quat(0.0), static=True)])]
+    for k in range(20):
+        t = T0 + k * 50_000_000
+        if k % 2 == 0:
+            ranges = (1.0 + 0.125 * ((np.arange(N_BEAMS) + k) % 16)).astype(np.float32)
+            ranges[k % N_BEAMS] = np.inf
+            out.append(("/scan", t, Scan(t, "laser", ANGLE_MIN, INCREMENT, 0.0, RANGE_MAX,
+                                         ranges)))
+        x, y, th, tv, rv = _odometry_pose(k)
+        out.append(("/odom", t + 1000, Odometry(
+            t + 1000, "odom", "base_link", np.array([x, y, 0.0]), yaw_to_quat(th),
+            np.array([tv, 0.0, 0.0]), np.array([0.0, 0.0, rv]))))
+    return out
+
+
+def write_ros_log(path: Path, fmt: str, records: list[tuple[str, int, Item]]) -> Path:
+    """``records`` through rosbags' writers (loctool's LogWriter) in format ``fmt``."""
+    with LogWriter(path, fmt) as w:
+        for topic, log_ns, rec in records:
+            w.write(topic, log_ns, record_msg(w.typestore, rec), latching=topic == "/tf_static")
+    return path
+
+
+def _stamp(ns: int) -> str:
+    return f"{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}"
+
+
+def write_carmen_records(path: Path, records: list[tuple[str, int, Item]]) -> Path:
+    """The contract records as a CARMEN log: ROBOTLASER1 lines (which carry the beam
+    geometry and, from the laser's and robot's poses, the mounting) and ODOM lines."""
+    lines = ["# CARMEN log written by loctool's tests"]
+    k = 0
+    for _, _, rec in records:
+        if isinstance(rec, Scan):
+            ranges = " ".join(repr(float(min(r, RANGE_MAX))) for r in rec.ranges)
+            fov = INCREMENT * (N_BEAMS - 1)
+            s = _stamp(rec.stamp_ns)
+            lines.append(f"ROBOTLASER1 0 {ANGLE_MIN!r} {fov!r} {INCREMENT!r} {RANGE_MAX!r} "
+                         f"0.01 0 {N_BEAMS} {ranges} 0 {MOUNT[0]!r} {MOUNT[1]!r} 0.0 "
+                         f"0.0 0.0 0.0 0 0 0 0 0 {s} testhost {s}")
+        elif isinstance(rec, Odometry):
+            x, y, th, tv, rv = _odometry_pose(k)
+            k += 1
+            s = _stamp(rec.stamp_ns)
+            lines.append(f"ODOM {x!r} {y!r} {th!r} {tv!r} {rv!r} 0.0 {s} testhost {s}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def write_contract_logs(folder: Path) -> dict[str, list[Path]]:
+    """The contract records in every registered log kind (each kind: its logs), written
+    by the libraries' own writers (rosbags, mcap through rosbags, loctool's ingest)."""
+    recs = contract_records()
+    folder.mkdir(parents=True, exist_ok=True)
+    mcap = write_ros_log(folder / "log.mcap", "mcap", recs)
+    split = folder / "split"
+    split.mkdir()
+    half = recs[0][1] + 500_000_000
+    write_ros_log(split / "a.mcap", "mcap", [r for r in recs if r[1] < half])
+    write_ros_log(split / "b.mcap", "mcap", [r for r in recs if r[1] >= half])
+    carmen = write_carmen_records(folder / "log.clf", recs)
+    (folder / "log.clf.bz2").write_bytes(bz2.compress(carmen.read_bytes()))
+    dataset = folder / "dataset"
+    dataset.mkdir()
+    ingest_log(mcap, dataset, ReadOptions())
+    return {
+        "mcap": [mcap],
+        "mcap-folder": [split],
+        "ros1": [write_ros_log(folder / "log.bag", "ros1", recs)],
+        "ros2": [write_ros_log(folder / "sqlite", "ros2", recs),
+                 write_ros_log(folder / "ros2mcap", "ros2-mcap", recs)],
+        "carmen": [carmen, folder / "log.clf.bz2"],
+        "dataset": [dataset],
+    }

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rosbags.typesys import Stores, get_typestore
+
 from loctool.formats.cdrview import LayoutError, layout_of, view_batch
 from loctool.formats.dataset import ingest_log, read_dataset
 from loctool.formats.logs import ReadOptions
-from rosbags.typesys import Stores, get_typestore
 
 from .logs_helpers import simulate
 

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import bz2
+import contextlib
 import dataclasses
+import gzip
+import json
 import shutil
 import struct
 from pathlib import Path
@@ -10,11 +14,30 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from mcap.reader import make_reader
+from mcap.writer import IndexType, Writer
+from rosbags.rosbag1 import Reader as Ros1BagReader
+from rosbags.rosbag1 import Writer as Ros1BagWriter
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Ros2BagWriter
+from rosbags.typesys import Stores, get_typestore
+
+from loctool.cli.main import run
 from loctool.formats.config import load_config
-from loctool.formats.dataset import ingest_log, load_dataset
-from loctool.formats.logs import ReadOptions, open_log
+from loctool.formats.dataset import (
+    LogReport,
+    ingest_log,
+    load_dataset,
+    log_report,
+    read_string_topic,
+)
+from loctool.formats.logs import READERS, ReadOptions, log_kind, open_log
+from loctool.formats.logwriter import LogWriter
+from loctool.formats.rosmsg import odometry_msg, scan_msg
+from loctool.formats.trajectory import read_tum, write_tum
 from loctool.formats.worldio import load_scenario
-from loctool.pipeline.errors import DataError
+from loctool.pipeline.errors import DataError, FormatError
+from loctool.pipeline.ingest import IngestConfig, Topics
 from loctool.pipeline.records import (
     GroundTruth,
     Imu,
@@ -24,10 +47,17 @@ from loctool.pipeline.records import (
     Transform,
     WheelEncoders,
 )
-from loctool.pipeline.simulate import sim_records, simulate_run
+from loctool.pipeline.simulate import CLOUD_DTYPE, sim_records, simulate_run
 from loctool.pipeline.stages import SimulateStage
 
-from .logs_helpers import SMALL, simulate, tiny_scenario, write_carmen
+from .logs_helpers import (
+    SMALL,
+    contract_records,
+    simulate,
+    tiny_scenario,
+    write_carmen,
+    write_contract_logs,
+)
 
 FORMATS = ["mcap", "ros1", "ros2", "ros2-mcap"]
 
@@ -72,43 +102,59 @@ def test_simulate_ingest_returns_streams_exactly(logs, fmt, tmp_path):
                            "imu": "/imu", "ground_truth": "/ground_truth"}
 
 
-ALLOWED = (Scan, PointCloud, Odometry, WheelEncoders, Imu, GroundTruth)
+ALLOWED = (Scan, PointCloud, Odometry, WheelEncoders, Imu, GroundTruth, Transform)
 
 
-def _reader_paths(logs, tmp_path: Path) -> dict[str, Path]:
-    carmen = tmp_path / "a.clf"
-    write_carmen(carmen)
-    split = tmp_path / "split"
-    split.mkdir()
-    shutil.copy(logs["mcap"], split / "part_0.mcap")
-    ingested = tmp_path / "ds"
-    ingested.mkdir()
-    ingest_log(logs["mcap"], ingested, ReadOptions())
-    return {**{f: logs[f] for f in FORMATS}, "carmen": carmen, "mcap-folder": split,
-            "dataset": ingested}
+@pytest.fixture(scope="module")
+def contract_logs(tmp_path_factory) -> dict[str, list[Path]]:
+    return write_contract_logs(tmp_path_factory.mktemp("contract"))
 
 
-def test_reader_contract(logs, tmp_path):
-    """Every reader yields (topic, int log time, frozen record) and says what it holds."""
-    for kind, path in _reader_paths(logs, tmp_path).items():
-        reader = open_log(path)
-        topics = reader.topics()
-        assert topics, kind
-        n = 0
-        seen = set()
-        for topic, log_ns, rec in reader.messages():
-            assert isinstance(topic, str) and isinstance(log_ns, int), kind
-            items = rec if isinstance(rec, list) else [rec]
-            for r in items:
-                assert isinstance(r, (*ALLOWED, Transform)), (kind, type(r))
-                assert isinstance(r.stamp_ns, int), kind
-                with pytest.raises(dataclasses.FrozenInstanceError):
-                    r.stamp_ns = 0  # type: ignore[misc]
-                seen.add(type(r))
-            n += 1
-        reader.close()
-        assert Scan in seen and Odometry in seen, kind
-        assert n > 10, kind
+def _plain(rec: object) -> tuple:
+    """A record as comparable plain data: every field, arrays with their dtype."""
+    def value(v: object) -> object:
+        return (v.dtype.str, v.tolist()) if isinstance(v, np.ndarray) else v
+    return (type(rec).__name__, *(value(getattr(rec, f.name)) for f in dataclasses.fields(rec)))
+
+
+def _by_type(items) -> dict[str, list[tuple]]:
+    out: dict[str, list[tuple]] = {}
+    for _, _, rec in items:
+        for r in rec if isinstance(rec, list) else [rec]:
+            out.setdefault(type(r).__name__, []).append(_plain(r))
+    return out
+
+
+def test_contract_logs_cover_every_registered_reader(contract_logs):
+    assert set(contract_logs) == set(READERS)
+
+
+@pytest.mark.parametrize("kind", list(READERS))
+def test_every_reader_yields_the_same_frozen_records(contract_logs, kind):
+    """The contract (rosbags' test style): the same records written in every log kind with
+    the libraries' own writers come back the same from every registered reader, counted
+    as its topics() says, frozen, with int stamps; raw payloads where the reader has them."""
+    want = _by_type(contract_records())
+    for path in contract_logs[kind]:
+        assert log_kind(path) == kind, path
+        with open_log(path) as reader:
+            items = list(reader.messages())
+            assert _by_type(items) == want, (kind, path)
+            counts: dict[str, int] = {}
+            for topic, log_ns, rec in items:
+                assert isinstance(topic, str) and isinstance(log_ns, int), kind
+                for r in rec if isinstance(rec, list) else [rec]:
+                    assert isinstance(r, ALLOWED) and isinstance(r.stamp_ns, int), kind
+                    with pytest.raises(dataclasses.FrozenInstanceError):
+                        r.stamp_ns = 0  # type: ignore[misc]
+                counts[topic] = counts.get(topic, 0) + 1
+            assert {t: i.count for t, i in reader.topics().items()} == counts, kind
+            assert not [f for f in reader.findings if f.severity != "note"], kind
+            if reader.raw_payloads:
+                assert sum(1 for _ in reader.raw()) == sum(counts.values()), kind
+            else:
+                with pytest.raises(FormatError, match="holds records"):
+                    next(iter(reader.raw()))
 
 
 def test_topics_counts_from_summary_match_messages(logs):
@@ -132,8 +178,6 @@ def test_sniff_by_content_not_extension(logs, tmp_path):
 
 
 def test_missing_stream_lists_topics_of_right_type(logs):
-    from loctool.pipeline.ingest import IngestConfig, Topics
-
     opts = ReadOptions(ingest=IngestConfig(topics=Topics(odometry="/nope")))
     with pytest.raises(DataError, match=r"ingest.topics.odometry: topic '/nope' does not exist; "
                                         r"topics of type nav_msgs/msg/Odometry: /odom"):
@@ -198,9 +242,6 @@ def test_truncated_ros2_mcap_bag_counts_lost_messages(logs, tmp_path):
 
 
 def _rewrite_mcap_without_summary(src: Path, dst: Path) -> None:
-    from mcap.reader import make_reader
-    from mcap.writer import IndexType, Writer
-
     with open(src, "rb") as fi, open(dst, "wb") as fo:
         r = make_reader(fi)
         w = Writer(fo, index_types=IndexType.NONE, use_chunking=False, use_statistics=False,
@@ -246,9 +287,6 @@ def test_ros1_bag_with_malformed_index_falls_back_to_chunks(logs, tmp_path):
 
 def _mcap_with(tmp_path: Path, topics: list[tuple[str, str, bytes]]) -> Path:
     """An MCAP with the given (topic, msgtype, payload) messages, schemas from rosbags."""
-    from mcap.writer import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     ts = get_typestore(Stores.ROS2_HUMBLE)
     path = tmp_path / "custom.mcap"
     with open(path, "wb") as fo:
@@ -266,9 +304,6 @@ def _mcap_with(tmp_path: Path, topics: list[tuple[str, str, bytes]]) -> Path:
 
 
 def _scan_cdr(n: int = 8) -> bytes:
-    from loctool.formats.rosmsg import scan_msg
-    from rosbags.typesys import Stores, get_typestore
-
     ts = get_typestore(Stores.ROS2_HUMBLE)
     rec = Scan(5, "laser", -1.0, 0.1, 0.1, 10.0, np.arange(n, dtype=np.float32) + 1,
                np.zeros(n, np.float32))
@@ -276,8 +311,6 @@ def _scan_cdr(n: int = 8) -> bytes:
 
 
 def test_unknown_types_skipped_and_counted_undecodable_reported(tmp_path):
-    from rosbags.typesys import Stores, get_typestore
-
     ts = get_typestore(Stores.ROS2_HUMBLE)
     s = ts.types["std_msgs/msg/String"](data="hello")
     hello = bytes(ts.serialize_cdr(s, "std_msgs/msg/String"))
@@ -317,8 +350,6 @@ def test_ingest_command_writes_dataset_and_accepts_it_back(loctool, logs, tmp_pa
 
 
 def test_info_json(loctool, logs):
-    import json
-
     r = loctool("info", logs["mcap"], "--json")
     assert r.code == 0
     rep = json.loads(r.out)
@@ -359,9 +390,6 @@ def test_carmen_odometry_from_laser_lines_and_untimed_lines(tmp_path):
 
 
 def test_carmen_bz2_and_gz(tmp_path):
-    import bz2
-    import gzip
-
     f = tmp_path / "x.clf"
     write_carmen(f)
     (tmp_path / "x.clf.bz2").write_bytes(bz2.compress(f.read_bytes()))
@@ -381,8 +409,6 @@ def test_carmen_malformed_line(tmp_path):
 
 
 def test_ground_truth_from_a_tum_file(loctool, logs, tmp_path):
-    from loctool.formats.trajectory import read_tum, write_tum
-
     tum = tmp_path / "gt.tum"
     write_tum(tum, np.array([1_700_000_000_123456789, 1_700_000_001_000000000]),
               np.array([[1.0, 2, 0], [1.5, 2, 0]]), np.array([[0, 0, 0, 1.0]] * 2))
@@ -394,6 +420,7 @@ def test_ground_truth_from_a_tum_file(loctool, logs, tmp_path):
     assert r.code == 0, r
     ds = load_dataset(out)
     assert ds.selected["ground_truth"] == "tum:gt.tum"
+    assert "tum:gt.tum" not in ds.info["skipped"]  # the file's poses are no skipped messages
     np.testing.assert_array_equal(ds.require("ground_truth")["position"], pos)
     bad = tmp_path / "bad.tum"
     bad.write_text("1.0 2.0 3.0\n")
@@ -403,9 +430,6 @@ def test_ground_truth_from_a_tum_file(loctool, logs, tmp_path):
 
 def test_lidar3d_pointclouds_round_trip(tmp_path):
     """A 3D world gives PointCloud2 sweeps (x y z intensity t ring), and no LaserScan."""
-    from loctool.cli.main import run
-    from loctool.pipeline.simulate import CLOUD_DTYPE
-
     sc = tmp_path / "box3d.yaml"
     sc.write_text(yaml.safe_dump({"world": {"segments": [[-3, -3, 6, -3], [6, -3, 6, 3],
                                                           [6, 3, -3, 3], [-3, 3, -3, -3]],
@@ -437,9 +461,6 @@ def test_lidar3d_pointclouds_round_trip(tmp_path):
 
 def test_mcap_with_ros1_encoding(tmp_path, logs):
     """An MCAP whose messages are ROS 1 serialised (ros1msg schemas) reads like the bag."""
-    from mcap.writer import Writer
-    from rosbags.rosbag1 import Reader as Ros1BagReader
-
     path = tmp_path / "ros1.mcap"
     with Ros1BagReader(logs["ros1"]) as bag, open(path, "wb") as fo:
         w = Writer(fo)
@@ -459,8 +480,108 @@ def test_mcap_with_ros1_encoding(tmp_path, logs):
 
 
 def test_log_time_instead_of_header_time(logs):
-    from loctool.pipeline.ingest import IngestConfig
-
     ds = load_dataset(logs["mcap"], ReadOptions(ingest=IngestConfig(time_source="log")))
     s = ds.require("scan")
     np.testing.assert_array_equal(s.stamps, s.log_stamps)
+
+
+# ------------------------------------------------------------------------------------------
+# the registry, the definitions a log carries, info as a library call
+
+def test_unknown_format_names_every_registered_kind(tmp_path):
+    f = tmp_path / "x.bin"
+    f.write_bytes(b"\x00\x01garbage" * 10)
+    with pytest.raises(FormatError, match="unknown log format") as err:
+        open_log(f)
+    assert all(f"{kind}: {entry.what}" in str(err.value) for kind, entry in READERS.items())
+
+
+T = 1_700_000_000_000_000_000
+
+
+def _scan(k: int) -> Scan:
+    return Scan(T + k * 100_000_000, "laser", -1.0, 0.25, 0.1, 10.0,
+                np.full(8, 1.0 + k, np.float32), None)
+
+
+def test_ros1_definition_contradicting_the_builtin_type_is_a_finding(tmp_path):
+    """A bag whose LaserScan definition rosbags cannot register was passed over in silence
+    (`except Exception: pass`); now it is a finding, and the scans are still decoded with
+    the built-in definition."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    path = tmp_path / "odd.bag"
+    with Ros1BagWriter(path) as w:
+        c = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", msgdef="int32 x\n",
+                             md5sum="0" * 32)
+        for k in range(3):
+            w.write(c, T + k, ts.serialize_ros1(scan_msg(ts, _scan(k)),
+                                                "sensor_msgs/msg/LaserScan"))
+    out = tmp_path / "ds"
+    out.mkdir()
+    res = ingest_log(path, out, ReadOptions())
+    found = [str(f) for f in res.findings]
+    assert any("definition of sensor_msgs/msg/LaserScan cannot be used" in f and
+               "built-in definition" in f for f in found), found
+    assert res.manifest["streams"]["/scan"]["count"] == 3
+
+
+def test_ros2_definition_that_does_not_parse_is_a_finding(tmp_path):
+    """A rosbag2 type whose definition does not parse was passed over in silence; now the
+    topic's finding says its messages cannot be decoded."""
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    bag = tmp_path / "bag"
+    with Ros2BagWriter(bag, version=8, storage_plugin=StoragePlugin.SQLITE3) as w:
+        c = w.add_connection("/thing", "custom_msgs/msg/Thing", msgdef="int32 x\nint32 x",
+                             rihs01="RIHS01_" + "0" * 64)
+        w.write(c, T, b"\x00\x01\x00\x00\x01\x00\x00\x00")
+        s = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", typestore=ts)
+        w.write(s, T, bytes(ts.serialize_cdr(scan_msg(ts, _scan(0)),
+                                             "sensor_msgs/msg/LaserScan")))
+    rep = log_report(bag)
+    assert any(f.startswith("warning: /thing: the bag's message definition of "
+                            "custom_msgs/msg/Thing cannot be parsed") for f in rep.findings), \
+        rep.findings
+    assert rep.skipped == {"/thing": 1}
+
+
+def test_topics_whose_names_share_a_prefix_keep_their_streams(tmp_path):
+    """/odom and /odom.filtered: finishing the stream "odom" removed the part files of
+    "odom.filtered" too (a glob on the prefix), and ingest failed."""
+    path = tmp_path / "two.mcap"
+    with LogWriter(path, "mcap") as w:
+        for k in range(5):
+            for topic in ("/odom", "/odom.filtered"):
+                o = Odometry(T + k * 100_000_000, "odom", "base_link", np.array([k, 0, 0.0]),
+                             np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros(3))
+                w.write(topic, o.stamp_ns, odometry_msg(w.typestore, o))
+    ds = load_dataset(path)
+    assert len(ds.streams["/odom"]) == len(ds.streams["/odom.filtered"]) == 5
+    np.testing.assert_array_equal(ds.streams["/odom.filtered"]["position"][:, 0], range(5))
+
+
+def test_info_report_is_one_library_call_with_progress_per_batch(logs):
+    bars: list[tuple[str, int | None, list[int]]] = []
+
+    @contextlib.contextmanager
+    def progress(label: str, total: int | None = None):
+        bars.append((label, total, []))
+        yield lambda n=1, **counters: bars[-1][2].append(n)
+
+    rep = log_report(logs["mcap"], progress=progress)
+    assert isinstance(rep, LogReport) and rep.kind == "mcap"
+    total = sum(r.count or 0 for r in rep.topics)
+    assert [(label, n) for label, n, _ in bars] == [("reading", total)]
+    assert sum(bars[0][2]) == total
+    assert list(rep.as_dict()) == ["log", "kind", "topics", "selected", "frames",
+                                   "static_transforms", "skipped", "undecodable", "findings"]
+    assert rep.lines()[0] == f"{logs['mcap']}  (mcap)"
+
+
+def test_string_topic_of_a_dataset_is_a_format_error(logs, tmp_path):
+    """A dataset holds records, not the raw messages a String topic needs: one error line
+    (it was an AttributeError, an internal error)."""
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    ingest_log(logs["mcap"], ds, ReadOptions())
+    with pytest.raises(FormatError, match="holds records, not raw ROS messages"):
+        read_string_topic(ds, "/scan")

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+
 from loctool.formats.dataset import load_dataset
 from loctool.formats.logs import open_log
 

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
 from loctool.pipeline.errors import DataError
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.ingest import Topics, clean_stamps, select_topics
 from loctool.pipeline.streams import Stream, TfBuffer, interpolate_poses, sensor_mount
-from scipy.spatial.transform import Rotation
 
 
 def test_interpolation_linear_and_slerp():

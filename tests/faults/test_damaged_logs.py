@@ -15,9 +15,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from loctool.formats.logs import open_log
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from rosbags.rosbag1 import Writer as Ros1BagWriter
+from rosbags.typesys import Stores, get_typestore
+
+from loctool.formats.dataset import ingest_log
+from loctool.formats.logs import ReadOptions, open_log
+from loctool.formats.rosmsg import odometry_msg, scan_msg, tf_msg
 from loctool.pipeline.errors import FormatError
-from loctool.pipeline.records import Scan
+from loctool.pipeline.ingest import IngestConfig
+from loctool.pipeline.records import Odometry, Scan, Transform
 
 from ..logs_helpers import simulate, write_carmen
 
@@ -59,18 +67,13 @@ def _counts(rep: dict) -> dict[str, int]:
 
 def _laser_bag(path: Path, compression: str | None = None, n: int = N_SCANS) -> Path:
     """LaserScan and Odometry messages in chunks of a few messages each (rosbags' Writer)."""
-    from loctool.formats.rosmsg import odometry_msg, scan_msg
-    from loctool.pipeline.records import Odometry
-    from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     ts = get_typestore(Stores.ROS1_NOETIC)
-    w = Writer(path)
+    w = Ros1BagWriter(path)
     w.chunk_threshold = 4000
     if compression == "bz2":
-        w.set_compression(Writer.CompressionFormat.BZ2)
+        w.set_compression(Ros1BagWriter.CompressionFormat.BZ2)
     elif compression == "lz4":
-        w.set_compression(Writer.CompressionFormat.LZ4)
+        w.set_compression(Ros1BagWriter.CompressionFormat.LZ4)
     rng = np.random.default_rng(0)
     with w:
         scan = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", typestore=ts)
@@ -234,11 +237,8 @@ def test_ros1_truncated_bag_reads_every_whole_chunk_and_strict_fails(loctool, ba
 
 
 def test_ros1_bag_without_messages_is_a_data_error(loctool, tmp_path):
-    from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     path = tmp_path / "empty.bag"
-    with Writer(path) as w:
+    with Ros1BagWriter(path) as w:
         w.add_connection("/scan", "sensor_msgs/msg/LaserScan",
                          typestore=get_typestore(Stores.ROS1_NOETIC))
     _one_error_line(loctool("info", path), "empty.bag", "no message could be read")
@@ -252,9 +252,6 @@ def test_ros1_bag_without_messages_is_a_data_error(loctool, tmp_path):
 
 def _rewrite_mcap(src: Path, dst: Path, compression: str) -> Path:
     """The same messages through mcap's own Writer: chunks of 32 KiB with CRCs."""
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
-
     comp = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}[compression]
     with open(src, "rb") as fi, open(dst, "wb") as fo:
         w = Writer(fo, compression=comp, chunk_size=32 * 1024)
@@ -284,8 +281,6 @@ def mcaps(tmp_path_factory) -> dict[str, Path]:
 
 
 def _chunks(path: Path) -> list:
-    from mcap.reader import make_reader
-
     with open(path, "rb") as fh:
         return sorted(make_reader(fh).get_summary().chunk_indexes,
                       key=lambda c: c.chunk_start_offset)
@@ -353,10 +348,6 @@ def test_mcap_without_trailing_magic_or_cut_in_summary_warns_and_strict_fails(lo
 
 
 def test_mcap_json_channel_is_skipped_and_counted(loctool, tmp_path):
-    from loctool.formats.rosmsg import scan_msg
-    from mcap.writer import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     ts = get_typestore(Stores.ROS2_HUMBLE)
     path = tmp_path / "json.mcap"
     with open(path, "wb") as fo:
@@ -386,13 +377,6 @@ def test_mcap_json_channel_is_skipped_and_counted(loctool, tmp_path):
 
 def test_mcap_lying_sequence_length_of_nested_messages_is_undecodable(tmp_path):
     """A TFMessage whose transforms count says a million: rejected and counted."""
-    from loctool.formats.dataset import ingest_log
-    from loctool.formats.logs import ReadOptions
-    from loctool.formats.rosmsg import tf_msg
-    from loctool.pipeline.records import Transform
-    from mcap.writer import Writer
-    from rosbags.typesys import Stores, get_typestore
-
     ts = get_typestore(Stores.ROS2_HUMBLE)
     good = bytes(ts.serialize_cdr(tf_msg(ts, [Transform(5, "odom", "base_link", np.zeros(3),
                                                         np.array([0, 0, 0, 1.0]))]),
@@ -527,9 +511,6 @@ def test_carmen_garbage_nan_and_absurd_beam_counts_are_malformed_lines(loctool, 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory, mcaps) -> Path:
-    from loctool.formats.dataset import ingest_log
-    from loctool.formats.logs import ReadOptions
-
     out = tmp_path_factory.mktemp("ds") / "ds"
     out.mkdir()
     ingest_log(mcaps["none"], out, ReadOptions())
@@ -565,10 +546,6 @@ def test_damaged_dataset_folder_is_one_line_naming_the_file(loctool, dataset, tm
 
 def test_reader_strict_errors_are_format_errors(bags, tmp_path):
     """The library raises FormatError (not a bare exception) under ingest.strict."""
-    from loctool.formats.dataset import ingest_log
-    from loctool.formats.logs import ReadOptions
-    from loctool.pipeline.ingest import IngestConfig
-
     def edit(data: bytearray, recs: list[_Rec]) -> None:
         third = [r for r in recs if r.op == 0x05][2]
         data[third.data + 20] ^= 0xFF

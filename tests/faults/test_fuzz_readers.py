@@ -21,6 +21,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
 from loctool.cli.main import run
 
 from ..logs_helpers import TINY_WORLD, write_carmen

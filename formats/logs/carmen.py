@@ -14,22 +14,44 @@ import bz2
 import gzip
 import math
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import IO, TypeVar
 
 import numpy as np
+
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.records import Odometry, Scan, Transform
 
-from .logs import Finding, ReaderBase, ReadOptions, TopicInfo
+from .base import Finding, Item, ReaderBase, ReadOptions, TopicInfo, read_head
+
+_R = TypeVar("_R", Scan, Odometry)
 
 SCAN_TOPIC = "/scan"
 ODOM_TOPIC = "/odom"
+#: the message kinds of CARMEN lines (what the first word of a line may be)
+_WORDS = ("#", "FLASER", "ODOM", "PARAM", "ROBOTLASER1", "RLASER", "SYNC", "TRUEPOS",
+          "RAWLASER1", "NEWLASER")
 
 
-def _open_text(path: Path) -> Any:
+def sniff(path: Path) -> bool:
+    """A CARMEN log: bzip2 or gzip data, or text whose first word is a CARMEN message kind."""
+    head = read_head(path)
+    return head.startswith((b"BZh", b"\x1f\x8b")) or _looks_carmen(head)
+
+
+def _looks_carmen(head: bytes) -> bool:
+    try:
+        text = head.decode("ascii")
+    except UnicodeDecodeError:
+        return False
+    word = text.lstrip().split(" ", 1)[0].split("\n", 1)[0]
+    return word in _WORDS or text.startswith("#")
+
+
+def _open_text(path: Path) -> IO[str]:
     with open(path, "rb") as fh:
         head = fh.read(3)
     if head.startswith(b"BZh"):
@@ -90,103 +112,106 @@ class CarmenReader(ReaderBase):
     kind = "carmen"
 
     def __init__(self, path: Path, opts: ReadOptions):
-        self.path = path
-        self.opts = opts
-        self.findings: list[Finding] = []
+        super().__init__(path, opts)
         self.params: dict[str, str] = {}
         self._scans: list[Scan] = []
         self._odom_lines: list[Odometry] = []
         self._laser_odom: list[Odometry] = []
         self._mount: Transform | None = None
         self._file_order: list[tuple[int, int]] = []  # (0 scan | 1 ODOM line, index)
-        self.skipped: dict[str, int] = {}
-        self.undecodable: dict[str, int] = {}
         self._parse()
 
+    # ---------------------------------------------------------------------------- parsing
+
     def _parse(self) -> None:
-        c = self.opts.ingest.carmen
-        untimed = 0
-        bad = 0
+        """Every line into records; malformed lines counted, the rest checked after."""
+        untimed = bad = 0
         first_bad = None
         lines, cut = _read_lines(self.path)
         for lineno, line in enumerate(lines, 1):
             tok = line.split()
             if not tok or tok[0].startswith("#"):
                 continue
-            kind = tok[0]
             try:
-                if kind == "FLASER":
-                    n = int(tok[1])
-                    if not 2 <= n <= len(tok):
-                        raise ValueError(f"beam count {n} is impossible")
-                    ranges = _ranges(tok[2:2 + n])
-                    if ranges.size != n or len(tok) < 8 + n:
-                        raise ValueError("fewer fields than its beam count says")
-                    odo = _finite([float(v) for v in tok[5 + n:8 + n]], "odometry")
-                    if len(tok) >= 11 + n:
-                        stamp = _ns(tok[8 + n])
-                    else:
-                        stamp = None
-                        untimed += 1
-                    inc = c.fov / (n - 1) if n % 2 == 1 else c.fov / n
-                    self._add_scan(stamp, c.angle_min, inc, c.max_range, ranges, odo)
-                elif kind == "ROBOTLASER1":
-                    start, fov, res, max_range = _finite(
-                        [float(v) for v in tok[2:6]], "laser parameters")
-                    n = int(tok[8])
-                    if not 1 <= n <= len(tok):
-                        raise ValueError(f"beam count {n} is impossible")
-                    ranges = _ranges(tok[9:9 + n])
-                    nrem = int(tok[9 + n])
-                    if ranges.size != n or nrem < 0:
-                        raise ValueError("fewer fields than its beam count says")
-                    j = 10 + n + nrem
-                    laser = _finite([float(v) for v in tok[j:j + 3]], "laser pose")
-                    robot = _finite([float(v) for v in tok[j + 3:j + 6]], "robot pose")
-                    if len(robot) != 3:
-                        raise ValueError("fewer fields than its beam count says")
-                    stamp = _ns(tok[j + 11]) if len(tok) > j + 11 else None
-                    if stamp is None:
-                        untimed += 1
-                    if self._mount is None:
-                        self._mount = _mount_from(robot, laser, stamp or 0)
-                    self._add_scan(stamp, start, res, max_range, ranges, robot)
-                elif kind == "ODOM":
-                    x, y, th, tv, rv = _finite([float(v) for v in tok[1:6]], "odometry")
-                    stamp = _ns(tok[7]) if len(tok) >= 10 else None
-                    if stamp is None:
-                        untimed += 1
-                    self._file_order.append((1, len(self._odom_lines)))
-                    self._odom_lines.append(_odom(stamp, x, y, th, tv, rv))
-                elif kind == "PARAM":
-                    self.params[tok[1]] = tok[2] if len(tok) > 2 else ""
-                elif kind.isascii() and kind.replace("_", "").isalnum() and len(kind) <= 40:
-                    self.skipped[kind] = self.skipped.get(kind, 0) + 1
-                else:  # binary garbage, not a message kind
-                    raise ValueError("not a CARMEN line")
+                untimed += self._line(tok)
             except (ValueError, IndexError) as err:
                 bad += 1
-                self.undecodable[kind] = self.undecodable.get(kind, 0) + 1
+                self.undecodable[tok[0]] = self.undecodable.get(tok[0], 0) + 1
                 if first_bad is None:
-                    first_bad = f"line {lineno} ({kind[:20]!r}): {err}"
+                    first_bad = f"line {lineno} ({tok[0][:20]!r}): {err}"
         if bad:
             self.findings.append(Finding("warning", None, f"{bad} malformed line(s) skipped, "
                                          f"first at {first_bad}"))
         self._check_offset()
-        if cut is not None:
-            if not self._scans and not self._odom_lines:
-                raise FormatError(f"{self.path}: the compressed stream is damaged before the "
-                                  f"first laser or odometry line ({cut})")
-            self.damaged(f"{self.path.name}: the compressed stream is damaged after line "
-                         f"{len(lines)} ({cut}); the lines before it were read")
+        self._check_end(len(lines), cut)
         if untimed:
-            rate = c.nominal_rate_hz
+            rate = self.opts.ingest.carmen.nominal_rate_hz
             self.findings.append(Finding(
                 "warning", None, f"{untimed} line(s) without timestamps: stamped at the "
                 f"nominal {rate:g} Hz (ingest.carmen.nominal_rate_hz)"))
             self._stamp_untimed(rate)
         if not self._scans and not self._odom_lines:
             raise FormatError(f"{self.path} holds no FLASER, ROBOTLASER1 or ODOM lines")
+
+    def _line(self, tok: list[str]) -> int:
+        """One line into its record; 1 when it carries no timestamp, else 0."""
+        kind = tok[0]
+        handler = _HANDLERS.get(kind)
+        if handler is not None:
+            return handler(self, tok)
+        if kind.isascii() and kind.replace("_", "").isalnum() and len(kind) <= 40:
+            self.skipped[kind] = self.skipped.get(kind, 0) + 1
+            return 0
+        raise ValueError("not a CARMEN line")  # binary garbage, not a message kind
+
+    def _flaser(self, tok: list[str]) -> int:
+        """FLASER n ranges... x y theta odom_x odom_y odom_theta [ipc_timestamp host ts]."""
+        c = self.opts.ingest.carmen
+        n = int(tok[1])
+        if not 2 <= n <= len(tok):
+            raise ValueError(f"beam count {n} is impossible")
+        ranges = _ranges(tok[2:2 + n])
+        if ranges.size != n or len(tok) < 8 + n:
+            raise ValueError("fewer fields than its beam count says")
+        odo = _finite([float(v) for v in tok[5 + n:8 + n]], "odometry")
+        stamp = _ns(tok[8 + n]) if len(tok) >= 11 + n else None
+        inc = c.fov / (n - 1) if n % 2 == 1 else c.fov / n
+        self._add_scan(stamp, c.angle_min, inc, c.max_range, ranges, odo)
+        return stamp is None
+
+    def _robotlaser1(self, tok: list[str]) -> int:
+        """ROBOTLASER1 with its own beam geometry and the laser's and robot's poses."""
+        start, _, res, max_range = _finite([float(v) for v in tok[2:6]], "laser parameters")
+        n = int(tok[8])
+        if not 1 <= n <= len(tok):
+            raise ValueError(f"beam count {n} is impossible")
+        ranges = _ranges(tok[9:9 + n])
+        nrem = int(tok[9 + n])
+        if ranges.size != n or nrem < 0:
+            raise ValueError("fewer fields than its beam count says")
+        j = 10 + n + nrem
+        laser = _finite([float(v) for v in tok[j:j + 3]], "laser pose")
+        robot = _finite([float(v) for v in tok[j + 3:j + 6]], "robot pose")
+        if len(robot) != 3:
+            raise ValueError("fewer fields than its beam count says")
+        stamp = _ns(tok[j + 11]) if len(tok) > j + 11 else None
+        if self._mount is None:
+            self._mount = _mount_from(robot, laser, stamp or 0)
+        self._add_scan(stamp, start, res, max_range, ranges, robot)
+        return stamp is None
+
+    def _odom(self, tok: list[str]) -> int:
+        """ODOM x y theta tv rv accel [ipc_timestamp host ts]."""
+        x, y, th, tv, rv = _finite([float(v) for v in tok[1:6]], "odometry")
+        stamp = _ns(tok[7]) if len(tok) >= 10 else None
+        self._file_order.append((1, len(self._odom_lines)))
+        self._odom_lines.append(_odometry(stamp, x, y, th, tv, rv))
+        return stamp is None
+
+    def _param(self, tok: list[str]) -> int:
+        """PARAM name value."""
+        self.params[tok[1]] = tok[2] if len(tok) > 2 else ""
+        return 0
 
     def _check_offset(self) -> None:
         """Drop a PARAM robot_frontlaser_offset that is no finite number, with a finding."""
@@ -201,29 +226,39 @@ class CarmenReader(ReaderBase):
                 f"PARAM robot_frontlaser_offset {off[:30]!r} is not a number: ignored (the "
                 "robot profile's laser mounting applies)")))
 
+    def _check_end(self, n_lines: int, cut: str | None) -> None:
+        """A compressed stream damaged after ``n_lines``: damage, or an error before any
+        record."""
+        if cut is None:
+            return
+        if not self._scans and not self._odom_lines:
+            raise FormatError(f"{self.path}: the compressed stream is damaged before the "
+                              f"first laser or odometry line ({cut})")
+        self.damaged(f"{self.path.name}: the compressed stream is damaged after line "
+                     f"{n_lines} ({cut}); the lines before it were read")
+
     def _add_scan(self, stamp: int | None, amin: float, inc: float, max_range: float,
                   ranges: np.ndarray, odo: list[float]) -> None:
         ranges = np.where(ranges >= max_range, np.float32(np.inf), ranges)
         s = -1 if stamp is None else stamp
         self._file_order.append((0, len(self._scans)))
         self._scans.append(Scan(s, "laser", amin, inc, 0.0, max_range, ranges))
-        self._laser_odom.append(_odom(s, odo[0], odo[1], odo[2], math.nan, math.nan))
+        self._laser_odom.append(_odometry(s, odo[0], odo[1], odo[2], math.nan, math.nan))
 
     def _stamp_untimed(self, rate: float) -> None:
+        """Records without a stamp (-1) get their index times the nominal period."""
         step = int(round(1e9 / rate))
-        for lst in (self._scans, self._laser_odom, self._odom_lines):
-            for i, r in enumerate(lst):
-                if r.stamp_ns < 0:
-                    object.__setattr__(r, "stamp_ns", i * step)
+        self._scans = _stamped(self._scans, step)
+        self._laser_odom = _stamped(self._laser_odom, step)
+        self._odom_lines = _stamped(self._odom_lines, step)
 
-    @property
-    def odometry_source(self) -> str:
-        return "ODOM lines" if self._odom_lines else "laser lines' odometry fields"
+    # ---------------------------------------------------------------------------- reading
 
     def _odometry(self) -> list[Odometry]:
         return self._odom_lines or self._laser_odom
 
     def topics(self) -> dict[str, TopicInfo]:
+        """/scan, /odom and /tf_static (the laser mounting) with their counts."""
         out = {}
         if self._scans:
             out[SCAN_TOPIC] = TopicInfo(SCAN_TOPIC, "sensor_msgs/msg/LaserScan", len(self._scans))
@@ -242,7 +277,7 @@ class CarmenReader(ReaderBase):
                               yaw_to_quat(0.0), static=True)]
         return []
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Item]]:
         """Records in file order (ingest sorts them and reports what was out of order)."""
         wanted = set(topics) if topics is not None else None
         static = self._static()
@@ -261,8 +296,21 @@ class CarmenReader(ReaderBase):
                 yield ODOM_TOPIC, self._odom_lines[i].stamp_ns, self._odom_lines[i]
 
 
+#: the parser of each line kind loctool reads
+_HANDLERS: dict[str, Callable[[CarmenReader, list[str]], int]] = {
+    "FLASER": CarmenReader._flaser, "ROBOTLASER1": CarmenReader._robotlaser1,
+    "ODOM": CarmenReader._odom, "PARAM": CarmenReader._param,
+}
 
-def _odom(stamp: int | None, x: float, y: float, th: float, tv: float, rv: float) -> Odometry:
+
+def _stamped(records: Sequence[_R], step: int) -> list[_R]:
+    """``records`` with each missing stamp (-1) set to its index times ``step``."""
+    return [replace(r, stamp_ns=i * step) if r.stamp_ns < 0 else r
+            for i, r in enumerate(records)]
+
+
+def _odometry(stamp: int | None, x: float, y: float, th: float, tv: float, rv: float
+              ) -> Odometry:
     s = -1 if stamp is None else stamp
     return Odometry(s, "odom", "base_link", np.array([x, y, 0.0]), yaw_to_quat(th),
                     np.array([tv, 0.0, 0.0]), np.array([0.0, 0.0, rv]))
