@@ -6,6 +6,13 @@ import statistics
 import time
 from collections.abc import Callable
 
+import numpy as np
+
+from loctool.formats import ReadOptions, load_dataset
+from loctool.formats.config import load_config
+from loctool.pipeline.odometry import relative_motion
+from loctool.pipeline.sensors import motion_increments_of, truth_at
+
 
 def best_of(fn: Callable[[], object], repeat: int = 5) -> float:
     """Median wall time of ``fn`` over ``repeat`` runs, in seconds."""
@@ -40,17 +47,11 @@ def side_by_side(a: Callable[[], object], b: Callable[[], object], repeat: int =
 def load_run(log, stage_cls):
     """A log's scan stream, scan stamps, odometry between scans, true planar poses at the
     scans (None without ground truth) and the odometry increments, as the commands see
-    them."""
-    import numpy as np
-    from loctool.cli.localize_cmd import _increments, _truth_fn
-    from loctool.formats import ReadOptions, load_dataset
-    from loctool.formats.config import load_config
-    from loctool.pipeline.odometry import relative_motion
-
+    them (`odometry.source` honoured, pipeline.sensors' rules)."""
     cfg = load_config(stage_cls, [], [])
     ds = load_dataset(log, ReadOptions(cfg.ingest, cfg.robot))
     scans = ds.require("scan")
     stamps = np.array(scans.stamps)
-    inc = _increments(ds, cfg)
+    inc = motion_increments_of(ds, cfg.robot, cfg.odometry.source)
     deltas, _ = relative_motion(inc, stamps)
-    return scans, stamps, deltas, _truth_fn(ds)(stamps), inc
+    return scans, stamps, deltas, truth_at(ds, stamps), inc

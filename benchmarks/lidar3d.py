@@ -18,11 +18,18 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from loctool.cli.build_map_lidar import lidar_mount, truth_base_poses
+
+from loctool.cli.main import run
 from loctool.formats import ReadOptions, load_dataset
-from loctool.formats.dataset import cloud_frames
-from loctool.pipeline.lidar3d import kiss_config, lidar_odometry, run_slam3d, transform_poses
+from loctool.pipeline.lidar3d import (
+    cloud_frames,
+    kiss_config,
+    lidar_odometry,
+    run_slam3d,
+    transform_poses,
+)
 from loctool.pipeline.metrics import rmse, umeyama
+from loctool.pipeline.sensors import lidar_mount, truth_base_poses
 from loctool.pipeline.stages import BuildMapStage
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -34,29 +41,15 @@ MAX_RANGE = 40.0          # the simulated sensor's range
 
 
 def ape(P, ref):
+    """APE of poses P (SE(3)-aligned to the reference first), as evo's --align."""
     return rmse(umeyama(P[:, :3, 3], ref[:, :3, 3]).apply(P[:, :3, 3]) - ref[:, :3, 3])
 
 
-def main() -> None:
-    from loctool.cli.main import run
+def speed(frames, times, cfg, n: int = 600) -> None:
+    """(1) loctool's odometry against kiss-icp's own loop, on the first n frames, three
+    interleaved rounds."""
+    from kiss_icp.kiss_icp import KissICP  # lazily: the heavy dependency
 
-    tmp = Path(tempfile.mkdtemp())
-    assert run(["-q", "simulate", "lidar3d", "-o", str(tmp / "sim")]) == 0
-    log = tmp / "sim" / "run_000" / "log.mcap"
-    stage = BuildMapStage()
-    cfg = dataclasses.replace(stage.lidar3d, kiss=dataclasses.replace(
-        stage.lidar3d.kiss, max_range=MAX_RANGE))
-    ds = load_dataset(log, ReadOptions(stage.ingest, stage.robot))
-    pc = ds.get("pointcloud")
-    frames, times, _ = cloud_frames(pc)
-    stamps = np.array(pc.stamps, np.int64)
-    M = lidar_mount(ds, stage, pc.frame_id)
-    ref = truth_base_poses(ds, stamps)
-
-    # (1) speed, on the first 600 frames, three interleaved rounds
-    from kiss_icp.kiss_icp import KissICP
-
-    n = 600
     fr, ti = frames[:n], times[:n]
 
     def bare():
@@ -69,16 +62,12 @@ def main() -> None:
           f"frames/s, KissICP.register_frame {n / t_kiss:.0f} frames/s, "
           f"ratio {1 / r:.3f} (target >= 0.9)")
 
-    # (2) accuracy with loop closure
-    res = run_slam3d(frames, times, cfg)
-    ours = ape(transform_poses(M, res.poses), ref)
-    odo = ape(transform_poses(M, res.odometry.poses), ref)
-    acc = sum(c.accepted for c in res.closures)
-    print(f"loctool: APE {ours:.4f} m after {acc} closures (kiss-icp odometry alone "
-          f"{odo:.4f} m), {sum(res.times.values()):.1f} s")
+
+def peer(tmp: Path, frames, times, M, ref) -> float | None:
+    """(2b) KISS-SLAM's best APE over its two splitting distances (None: not installed)."""
     if not PEER.is_file():
         print(f"KISS-SLAM: not run ({PEER} missing; `make bench-peers` creates it)")
-        return
+        return None
     off = np.r_[0, np.cumsum([len(f) for f in frames])]
     np.savez(tmp / "clouds.npz", points=np.vstack(frames), offsets=off,
              times=np.concatenate(times))
@@ -94,7 +83,32 @@ def main() -> None:
         print(f"KISS-SLAM splitting_distance {split:.0f} m: APE {e:.4f} m, "
               f"{int(d['closures'])} closures, {float(d['time_s']):.1f} s")
         best = e if best is None else min(best, e)
-    print(f"loctool / KISS-SLAM best APE: {ours / best:.3f} (below 1: loctool lower)")
+    return best
+
+
+def main() -> None:
+    tmp = Path(tempfile.mkdtemp())
+    assert run(["-q", "simulate", "lidar3d", "-o", str(tmp / "sim")]) == 0
+    log = tmp / "sim" / "run_000" / "log.mcap"
+    stage = BuildMapStage()
+    cfg = dataclasses.replace(stage.lidar3d, kiss=dataclasses.replace(
+        stage.lidar3d.kiss, max_range=MAX_RANGE))
+    ds = load_dataset(log, ReadOptions(stage.ingest, stage.robot))
+    pc = ds.require("pointcloud")
+    frames, times, _ = cloud_frames(pc)
+    M = lidar_mount(ds, stage.robot, pc.frame_id)
+    ref = truth_base_poses(ds, np.array(pc.stamps, np.int64))
+    speed(frames, times, cfg)
+    # (2) accuracy with loop closure
+    res = run_slam3d(frames, times, cfg)
+    ours = ape(transform_poses(M, res.poses), ref)
+    odo = ape(transform_poses(M, res.odometry.poses), ref)
+    acc = sum(c.accepted for c in res.closures)
+    print(f"loctool: APE {ours:.4f} m after {acc} closures (kiss-icp odometry alone "
+          f"{odo:.4f} m), {sum(res.times.values()):.1f} s")
+    best = peer(tmp, frames, times, M, ref)
+    if best is not None:
+        print(f"loctool / KISS-SLAM best APE: {ours / best:.3f} (below 1: loctool lower)")
 
 
 if __name__ == "__main__":

@@ -11,11 +11,13 @@ loctool/GTSAM ≤ 2.
 from __future__ import annotations
 
 import os
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from loctool.formats.graphio import read_graph
+
+from loctool.formats.graphio import read_graph, write_graph
 from loctool.pipeline.posegraph import OptimizeConfig, graph_error, optimize
 
 GRAPHS = (("intel.g2o", False), ("CSAIL.g2o", False), ("manhattan.g2o", False),
@@ -33,7 +35,7 @@ def data_dir() -> Path:
 
 
 def run_gtsam(path: Path, is3d: bool):
-    import gtsam
+    import gtsam  # an optional peer (the test extra)
 
     graph, initial = gtsam.readG2o(str(path), is3d)
     if is3d:
@@ -51,10 +53,7 @@ def run_gtsam(path: Path, is3d: bool):
 def run_g2o(g):
     """g2o from the same initial values: the graph as loctool read it (a file without
     vertices gets the composed ones), written with %.17g and loaded by g2o."""
-    import tempfile
-
-    import g2opy
-    from loctool.formats.graphio import write_graph
+    import g2opy  # an optional peer (the bench extra)
 
     opt = g2opy.SparseOptimizer()
     opt.set_algorithm(g2opy.OptimizationAlgorithmLevenberg(

@@ -15,9 +15,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from loctool.pipeline.geometry import chain2
+from loctool.pipeline.linemap import scan_beams
 from loctool.pipeline.posegraph import se2_between, se2_compose
-from loctool.pipeline.slam2d import LoopConfig, SlamConfig, run_slam, scan_points
+from loctool.pipeline.slam2d import LoopConfig, SlamConfig, run_slam, stream_scan_points
 from loctool.pipeline.stages import BuildMapStage
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -38,31 +40,39 @@ def ate(p, t):
 
 
 def front_ends() -> None:
+    """(1) loctool's front end against Karto's scan matcher on the same keyframes."""
     scans, stamps, deltas, truth = load(LOG)
-    off = np.asarray(scans["offsets"])
-    amin, ainc = np.asarray(scans["angle_min"]), np.asarray(scans["angle_increment"])
-    rmax = float(np.asarray(scans["range_max"])[0])
-    R = scans["ranges"]
-    ranges = [np.asarray(R[off[k]:off[k + 1]], float) for k in range(len(stamps))]
-    angles = [amin[k] + ainc[k] * np.arange(len(ranges[k])) for k in range(len(stamps))]
     sc = SlamConfig(loop=LoopConfig(rounds=1, search_radius=1e-6))
-    pts = [scan_points(r, a, MOUNT, sc.range_min, rmax - 1e-3, sc.voxel)
-           for r, a in zip(ranges, angles)]
+    pts = stream_scan_points(scans, np.arange(len(stamps)), MOUNT, sc)
     t0 = time.perf_counter()
     res = run_slam(deltas, pts, sc)
     t_ours = time.perf_counter() - t0
     kf = res.keyframes
     ours = ate(res.kf_front, truth[kf])
     try:
-        import karto_scanmatcher as K
+        import karto_scanmatcher as K  # an optional peer (the bench extra)
     except ImportError:
         print(f"front end: loctool ATE {ours:.4f} m; karto-scanmatcher not installed")
         return
-    cfg = K.ScanMatcherConfig()
+    est, t_k = karto_front_end(K, scans, stamps, deltas, kf, sc.submap_keyframes)
+    theirs = ate(est, truth[kf])
+    odo_ate = ate(chain2(deltas)[kf], truth[kf])
+    print(f"front end on {LOG.parent.name}/{LOG.name} ({len(kf)} keyframes, no loop closure): "
+          f"loctool ATE {ours:.4f} m, {1e3 * res.times['front_end_s'] / len(kf):.2f} ms per "
+          f"keyframe; Karto ATE {theirs:.4f} m, {1e3 * t_k / max(len(kf) - 1, 1):.2f} ms per "
+          f"match; odometry {odo_ate:.3f} m (loctool total {t_ours:.1f} s)")
+
+
+def karto_front_end(K, scans, stamps, deltas, kf, submap: int):
+    """Karto's matcher over the same keyframes, each seeded by odometry from the previous
+    match and matched to the last ``submap`` scans: the base poses and the time matching."""
+    amin, ainc = np.asarray(scans["angle_min"]), np.asarray(scans["angle_increment"])
+    rmax = float(np.asarray(scans["range_max"])[0])
+    beams = scan_beams(scans)                     # (angles, ranges) of each scan
     # (min_angle, max_angle, angular_resolution, min_range, max_range, range_threshold)
-    lc = K.LaserScanConfig(float(amin[0]), float(angles[0][-1]), float(ainc[0]), 0.1, rmax,
+    lc = K.LaserScanConfig(float(amin[0]), float(beams[0][0][-1]), float(ainc[0]), 0.1, rmax,
                            rmax, "laser")
-    wrap = K.Wrapper(cfg)
+    wrap = K.Wrapper(K.ScanMatcherConfig())
     cum = chain2(deltas)
     mount = np.array(MOUNT)
     prev, est = [], np.zeros((len(kf), 3))
@@ -71,25 +81,18 @@ def front_ends() -> None:
         odo = se2_compose(cum[k], mount)              # Karto works on the sensor's pose
         seed = odo if m == 0 else se2_compose(
             se2_compose(est[m - 1], se2_between(cum[kf[m - 1]], cum[k])), mount)
-        r = np.where(np.isfinite(ranges[k]), ranges[k], rmax).tolist()
+        r = np.where(np.isfinite(beams[k][1]), beams[k][1], rmax).tolist()
         scan = K.LocalizedRangeScan(lc, r, K.Pose2(*odo), K.Pose2(*seed), m, float(stamps[k]))
+        sensor = seed
         if prev:
             t1 = time.perf_counter()
-            mr = wrap.match_scan(scan, prev[-sc.submap_keyframes:], True, True)
+            bp = wrap.match_scan(scan, prev[-submap:], True, True).best_pose
             t_k += time.perf_counter() - t1
-            bp = mr.best_pose
             scan.corrected_pose = K.Pose2(bp.x, bp.y, bp.yaw)
             sensor = np.array([bp.x, bp.y, bp.yaw])
-        else:
-            sensor = seed
         est[m] = se2_compose(sensor, se2_between(mount, np.zeros(3)))
         prev.append(scan)
-    theirs = ate(est, truth[kf])
-    odo_ate = ate(cum[kf], truth[kf])
-    print(f"front end on {LOG.parent.name}/{LOG.name} ({len(kf)} keyframes, no loop closure): "
-          f"loctool ATE {ours:.4f} m, {1e3 * res.times['front_end_s'] / len(kf):.2f} ms per "
-          f"keyframe; Karto ATE {theirs:.4f} m, {1e3 * t_k / max(len(kf) - 1, 1):.2f} ms per "
-          f"match; odometry {odo_ate:.3f} m (loctool total {t_ours:.1f} s)")
+    return est, t_k
 
 
 def intel() -> None:

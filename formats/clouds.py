@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from loctool.pipeline.errors import FormatError
 
 log = logging.getLogger("loctool")
@@ -108,11 +110,19 @@ def _check_pcd(path: Path, size: int) -> int:
     return points
 
 
-def _check_ply(path: Path, size: int) -> int:
-    """The vertex count a PLY header claims, once the file is known to be large enough to
-    hold every element it declares (list properties counted at their shortest)."""
-    lines, offset = _header_lines(path, b"ply", b"end_header")
-    fmt, elements = "", []                 # elements: [name, count, bytes a row at least]
+@dataclass
+class _PlyElement:
+    """An `element` line of a PLY header: its name, row count and bytes a row at least
+    (list properties counted at their shortest)."""
+
+    name: str
+    count: int
+    row_bytes: int = 0
+
+
+def _ply_elements(lines: list[str], path: Path) -> tuple[str, list[_PlyElement]]:
+    """The format and the elements a PLY header declares, their property types checked."""
+    fmt, elements = "", []
     for ln in lines:
         tok = ln.split()
         if not tok:
@@ -120,29 +130,37 @@ def _check_ply(path: Path, size: int) -> int:
         if tok[0] == "format" and len(tok) > 1:
             fmt = tok[1]
         elif tok[0] == "element" and len(tok) == 3:
-            elements.append([tok[1], _count(tok[2], path, f"element {tok[1]}"), 0, 0])
+            elements.append(_PlyElement(tok[1], _count(tok[2], path, f"element {tok[1]}")))
         elif tok[0] == "property" and elements:
             typ = tok[2] if tok[1] == "list" and len(tok) > 2 else tok[1]
             if typ not in _PLY_SIZES:
                 raise FormatError(f"{path}: PLY property type {typ!r} unknown ({ln!r})")
-            elements[-1][2] += _PLY_SIZES[typ]
-            elements[-1][3] += 1
-    vertex = next((e for e in elements if e[0] == "vertex"), None)
+            elements[-1].row_bytes += _PLY_SIZES[typ]
+    return fmt, elements
+
+
+def _check_ply(path: Path, size: int) -> int:
+    """The vertex count a PLY header claims, once the file is known to be large enough to
+    hold every element it declares (list properties counted at their shortest)."""
+    lines, offset = _header_lines(path, b"ply", b"end_header")
+    fmt, elements = _ply_elements(lines, path)
+    vertex = next((e for e in elements if e.name == "vertex"), None)
     if vertex is None:
         raise FormatError(f"{path}: the PLY header declares no `element vertex`")
     if fmt.startswith("binary"):
-        need = sum(count * row for _, count, row, _ in elements)
+        need = sum(e.count * e.row_bytes for e in elements)
     else:                       # ascii: a line per element row
-        rows = sum(count for _, count, _, _ in elements)
-        claim = f"{vertex[1]} vertices" + (f" ({rows} rows in all)" if rows != vertex[1] else "")
+        rows = sum(e.count for e in elements)
+        claim = f"{vertex.count} vertices" + (f" ({rows} rows in all)"
+                                              if rows != vertex.count else "")
         _check_lines(path, offset, rows, claim)
         need = 0
     left = size - offset
     if need > left:
-        raise FormatError(f"{path}: the header claims {vertex[1]} vertices ({fmt or 'ascii'}"
+        raise FormatError(f"{path}: the header claims {vertex.count} vertices ({fmt or 'ascii'}"
                           f", at least {need} bytes) but only {left} bytes follow it: "
                           "the file is truncated or its header is wrong")
-    return int(vertex[1])
+    return vertex.count
 
 
 def _finite_points(pts: np.ndarray, path: Path) -> np.ndarray:
@@ -180,7 +198,7 @@ def read_cloud(path: Path) -> np.ndarray:
 
     # open3d's own warnings would be extra stderr lines; its failures are reported below
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pc = o3d.io.read_point_cloud(str(path))
+        pc = o3d.io.read_point_cloud(path)
     pts = np.asarray(pc.points, float)
     if len(pts) == 0:
         raise FormatError(f"{path}: open3d read no points (not a valid {suffix[1:].upper()} "
@@ -199,15 +217,13 @@ def write_kitti_bin(path: Path, points: np.ndarray) -> None:
     p.astype(np.float32).tofile(path)
 
 
-def write_ply(path: Path, points: np.ndarray, voxel: float = 0.0) -> int:
+def write_ply(path: Path, points: np.ndarray) -> int:
     """(N, 3) points as a binary PLY through open3d (Open3D, CloudCompare, Foxglove and
-    PCL read it), thinned to one per voxel first when voxel > 0; returns the count."""
+    PCL read it); returns the count. Thinning is the stage's choice, made before."""
     import open3d as o3d  # lazily
 
     pc = o3d.geometry.PointCloud()
     pc.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
-    if voxel > 0:
-        pc = pc.voxel_down_sample(voxel)
-    if not o3d.io.write_point_cloud(str(path), pc, write_ascii=False):
+    if not o3d.io.write_point_cloud(Path(path), pc, write_ascii=False):
         raise FormatError(f"{path}: open3d could not write the point cloud")
     return len(pc.points)

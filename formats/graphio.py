@@ -15,14 +15,15 @@ import math
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.posegraph import PoseGraph, se2_compose
-from scipy.spatial.transform import Rotation
 
 _TRI6 = np.triu_indices(6)
 
 
-def _info_from_tri(vals, n: int) -> np.ndarray:
+def _info_from_tri(vals: list[float], n: int) -> np.ndarray:
     M = np.zeros((n, n))
     M[np.triu_indices(n)] = vals
     return M + np.triu(M, 1).T
@@ -89,24 +90,21 @@ def _parse_line(tok: list[str], path: Path, lineno: int
         return "edge", a, b, v[:3], M
     if tag == "EDGE_SE3:QUAT":
         v = _numbers(tok, 3, 28, path, lineno)
-        z = v[:3] + _unit_quat(v[3:7], path, lineno, tag)
-        return "edge", a, b, z, _swap_blocks(_info_from_tri(v[7:28], 6))
+        pose = v[:3] + _unit_quat(v[3:7], path, lineno, tag)
+        return "edge", a, b, pose, _swap_blocks(_info_from_tri(v[7:28], 6))
     v = _numbers(tok, 3, 27, path, lineno)                    # EDGE3
     x, y, z, ro, pi, ya = v[:6]
     q = Rotation.from_euler("ZYX", [ya, pi, ro]).as_quat()
     return "edge", a, b, [x, y, z, *q], _swap_blocks(_info_from_tri(v[6:27], 6))
 
 
+Edge = tuple[int, int, list[float], np.ndarray]
+
+
 def read_graph(path: Path) -> PoseGraph:
     """A g2o or TORO file as a PoseGraph (2D or 3D by its lines). Refused with the line:
     non-finite values, zero quaternions, a vertex id given twice, and (when the file has
     vertex lines) an edge or EQUIV naming a vertex the file does not have."""
-    verts: dict[int, list[float]] = {}
-    vert_line: dict[int, int] = {}
-    edges: list[tuple[int, int, list[float], np.ndarray]] = []
-    edge_line: list[int] = []
-    equiv: list[tuple[int, int, int]] = []
-    dim = None
     try:
         text = Path(path).read_text(encoding="utf-8")
     except UnicodeDecodeError as err:
@@ -114,30 +112,7 @@ def read_graph(path: Path) -> PoseGraph:
                           "text): check the path") from err
     except OSError as err:
         raise FormatError(f"cannot read {path}: {err.strerror}") from err
-    for lineno, line in enumerate(text.splitlines(), 1):
-        tok = line.split()
-        if not tok or tok[0].startswith("#"):
-            continue
-        tag = tok[0]
-        try:
-            if tag in _TAGS:
-                dim = _dim(dim, _TAGS[tag][0], path, lineno)
-                kind, a, b, vals, M = _parse_line(tok, path, lineno)
-                if kind == "vertex":
-                    if a in verts:
-                        raise FormatError(f"{path} line {lineno}: vertex {a} is defined "
-                                          f"again (first on line {vert_line[a]}); give each "
-                                          "vertex id once")
-                    verts[a], vert_line[a] = vals, lineno
-                else:
-                    edges.append((a, int(b), vals, M))      # type: ignore[arg-type]
-                    edge_line.append(lineno)
-            elif tag == "EQUIV":
-                equiv.append((int(tok[1]), int(tok[2]), lineno))
-            else:
-                continue        # FIX, PARAMS_SE3OFFSET, landmarks: not pose-graph edges
-        except (IndexError, ValueError) as err:
-            raise FormatError(f"{path} line {lineno}: malformed {tag} line ({err})") from err
+    dim, verts, edges, edge_line, equiv = _parse(text, path)
     if dim is None or not edges:
         raise FormatError(f"{path}: no pose-graph edges (EDGE_SE2, EDGE_SE3:QUAT, EDGE2, "
                           "EDGE3) found")
@@ -155,8 +130,43 @@ def read_graph(path: Path) -> PoseGraph:
     return _graph(dim, verts, edges)
 
 
+def _parse(text: str, path: Path) -> tuple[int | None, dict[int, list[float]], list[Edge],
+                                           list[int], list[tuple[int, int, int]]]:
+    """The file's dimension, vertices, edges (with their line numbers) and EQUIV lines."""
+    verts: dict[int, list[float]] = {}
+    vert_line: dict[int, int] = {}
+    edges: list[Edge] = []
+    edge_line: list[int] = []
+    equiv: list[tuple[int, int, int]] = []
+    dim = None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        tok = line.split()
+        if not tok or tok[0].startswith("#"):
+            continue
+        tag = tok[0]
+        try:
+            if tag in _TAGS:
+                dim = _dim(dim, _TAGS[tag][0], path, lineno)
+                kind, a, b, vals, M = _parse_line(tok, path, lineno)
+                if kind == "vertex":
+                    if a in verts:
+                        raise FormatError(f"{path} line {lineno}: vertex {a} is defined "
+                                          f"again (first on line {vert_line[a]}); give each "
+                                          "vertex id once")
+                    verts[a], vert_line[a] = vals, lineno
+                elif b is not None and M is not None:           # an edge has both
+                    edges.append((a, b, vals, M))
+                    edge_line.append(lineno)
+            elif tag == "EQUIV":
+                equiv.append((int(tok[1]), int(tok[2]), lineno))
+            # anything else (FIX, PARAMS_SE3OFFSET, landmarks) is no pose-graph edge
+        except (IndexError, ValueError) as err:
+            raise FormatError(f"{path} line {lineno}: malformed {tag} line ({err})") from err
+    return dim, verts, edges, edge_line, equiv
+
+
 def _check_references(path: Path, verts: dict[int, list[float]],
-                      edges: list[tuple[int, int, list[float], np.ndarray]],
+                      edges: list[Edge],
                       edge_line: list[int], equiv: list[tuple[int, int, int]]) -> None:
     """With vertex lines, every edge and EQUIV must name vertices the file defines (an
     unknown id would silently become a new pose); without them, EQUIV names edge ends."""
@@ -177,7 +187,7 @@ def _check_references(path: Path, verts: dict[int, list[float]],
 
 
 def _graph(dim: int, verts: dict[int, list[float]],
-           edges: list[tuple[int, int, list[float], np.ndarray]]) -> PoseGraph:
+           edges: list[Edge]) -> PoseGraph:
     """The PoseGraph of parsed vertices and edges (poses composed where vertices lack)."""
     ids = sorted(set(verts) | {e[0] for e in edges} | {e[1] for e in edges})
     index = {v: k for k, v in enumerate(ids)}
@@ -204,7 +214,7 @@ def _graph(dim: int, verts: dict[int, list[float]],
     return g
 
 
-def _dim(cur, new, path, lineno):
+def _dim(cur: int | None, new: int, path: Path, lineno: int) -> int:
     if cur is not None and cur != new:
         raise FormatError(f"{path} line {lineno}: mixes 2D and 3D poses")
     return new
@@ -245,7 +255,7 @@ def write_graph(path: Path, g: PoseGraph) -> None:
     lines = []
     if g.dim == 2:
         for v, p in zip(g.ids, g.poses):
-            lines.append("VERTEX_SE2 %d " % v + " ".join(f % x for x in p))
+            lines.append(f"VERTEX_SE2 {v} " + " ".join(f % x for x in p))
         iu = np.triu_indices(3)
         for a, b, z, M in zip(g.i, g.j, g.z, g.info):
             lines.append(f"EDGE_SE2 {g.ids[a]} {g.ids[b]} " + " ".join(f % x for x in z) + " "
@@ -253,7 +263,7 @@ def write_graph(path: Path, g: PoseGraph) -> None:
     else:
         q = Rotation.from_matrix(g.R).as_quat()
         for v, t, qq in zip(g.ids, g.t, q):
-            lines.append("VERTEX_SE3:QUAT %d " % v + " ".join(f % x for x in (*t, *qq)))
+            lines.append(f"VERTEX_SE3:QUAT {v} " + " ".join(f % x for x in (*t, *qq)))
         zq = Rotation.from_matrix(g.zR).as_quat()
         P = np.r_[3:6, 0:3]
         for a, b, t, qq, M in zip(g.i, g.j, g.zt, zq, g.info):

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from PIL import Image
+
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.gridmap import (
     FREE,
@@ -28,10 +30,12 @@ from loctool.pipeline.gridmap import (
     resample_grid,
 )
 
+from .config import read_yaml, short_repr
+from .maps import read_line_map
+from .worldio import read_world
+
 __all__ = ["read_grid_map", "write_grid_map", "save_map_png", "grid_from_map_file",
            "resample_grid", "check_grid_size", "MAX_GRID_CELLS"]
-
-from .config import read_yaml, short_repr
 
 _REQUIRED = ("image", "resolution", "origin")
 
@@ -95,14 +99,12 @@ def read_grid_map(path: Path) -> OccupancyGrid:
     cells = np.full(a.shape, UNKNOWN, np.int8)
     cells[p > occ_t] = OCCUPIED
     cells[p < free_t] = FREE
-    return OccupancyGrid(np.ascontiguousarray(cells[::-1]), res, origin)  # type: ignore
+    return OccupancyGrid(np.ascontiguousarray(cells[::-1]), res, origin)
 
 
 def _read_image(path: Path, img_path: Path) -> np.ndarray:
     """The image's grey values (H, W) as map_server sees them (colour averaged, 16 bit
     scaled to 8), its size checked from the header before the pixels are decoded."""
-    from PIL import Image
-
     try:
         with warnings.catch_warnings():
             # PIL's own decompression-bomb warning would be a second stderr line: the size
@@ -138,8 +140,6 @@ def _image(grid: OccupancyGrid) -> np.ndarray:
 
 def save_map_png(path: Path, grid: OccupancyGrid) -> None:
     """The map as a PNG image (map_saver's grey levels, top row = largest y)."""
-    from PIL import Image
-
     Image.fromarray(_image(grid)).save(path)
 
 
@@ -147,8 +147,6 @@ def write_grid_map(yaml_path: Path, grid: OccupancyGrid, image_name: str = "map.
                    ) -> None:
     """map.yaml + its image (PGM or PNG by ``image_name``'s suffix), map_saver's trinary
     values. A `format_version` key is added; map_server ignores keys it does not know."""
-    from PIL import Image
-
     Image.fromarray(_image(grid)).save(yaml_path.parent / image_name)
     doc = {"image": image_name, "mode": "trinary", "resolution": float(grid.resolution),
            "origin": [float(v) for v in grid.origin], "negate": 0,
@@ -162,12 +160,8 @@ def grid_from_map_file(path: Path, kind: str, resolution: float) -> OccupancyGri
     if kind == "grid":
         return read_grid_map(path)
     if kind == "world":
-        from .worldio import read_world
-
         return _rasterise(read_world(path).segments, resolution, path)
     if kind == "lines":
-        from .maps import read_line_map
-
         m, _, _ = read_line_map(path)
         seg = np.column_stack([m.p0, m.p1])
         seg = seg[np.all(np.isfinite(seg), axis=1)]

@@ -11,17 +11,25 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from .geometry import se3_inv
+from .metrics import rmse, umeyama
 from .posegraph import OptimizeConfig, PoseGraph, optimize
+from .progress import Progress, no_progress
 from .register3d import RegisterConfig, register, set_open3d_threads
 from .schema import check_interval, check_items, check_levels, check_order, param, section
+from .streams import Stream
 
 F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+#: the per-point time fields deskewing looks for, in this order
+TIME_FIELDS = ("t", "time", "timestamp")
 
 
 @dataclass(frozen=True)
@@ -116,9 +124,36 @@ class Lidar3dConfig:
         check_interval(self, "obstacle_band")
 
 
+# -- the clouds ----------------------------------------------------------------------------
+
+def cloud_frames(stream: Stream) -> tuple[list[F64], list[F64] | None, str]:
+    """A pointcloud stream's clouds as (N, 3) float64 arrays of their finite points, the
+    per-point times when the clouds have a t, time or timestamp field (else None), and that
+    field's name ('' without one): every cloud converted in one pass, then split."""
+    off = np.asarray(stream.columns["offsets"], np.int64)
+    if len(off) < 2:
+        return [], None, ""
+    pts = np.asarray(stream.columns["points"])[off[0]:off[-1]]
+    names = pts.dtype.names or ()
+    tname = next((n for n in TIME_FIELDS if n in names), "")
+    xyz = np.column_stack([pts["x"], pts["y"], pts["z"]]).astype(np.float64)
+    t = np.asarray(pts[tname], np.float64) if tname else None
+    cuts = off[1:-1] - off[0]
+    # a point's sum is finite unless a coordinate is NaN or inf (the sum of three float32
+    # values cannot overflow a float64), and one sum is cheaper than three tests
+    ok = np.isfinite(xyz.sum(axis=1))
+    if not ok.all():
+        owner = np.repeat(np.arange(len(off) - 1), np.diff(off))
+        cuts = np.cumsum(np.bincount(owner[ok], minlength=len(off) - 1))[:-1]
+        xyz = xyz[ok]
+        t = None if t is None else t[ok]
+    frames = np.split(xyz, cuts)
+    return frames, (None if t is None else np.split(t, cuts)), tname
+
+
 # -- odometry ------------------------------------------------------------------------------
 
-def kiss_config(cfg: KissConfig):
+def kiss_config(cfg: KissConfig) -> Any:
     """kiss-icp's KISSConfig from ours (an unset voxel: kiss-icp's rule, max_range / 100)."""
     from kiss_icp.config import KISSConfig
     from kiss_icp.config.config import (
@@ -139,6 +174,8 @@ def kiss_config(cfg: KissConfig):
 
 @dataclass
 class Odometry3d:
+    """kiss-icp's run: a pose per frame, the keyframes and their clouds."""
+
     poses: F64                     # (F, 4, 4) sensor in the first frame
     keyframes: NDArray[np.int64]   # frame index of each keyframe
     clouds: list[F64]              # keyframe clouds (deskewed, thinned), sensor frame
@@ -146,9 +183,10 @@ class Odometry3d:
     voxel_size: float = 0.0        # the voxel kiss-icp ran with
 
 
-def lidar_odometry(frames, times, cfg: Lidar3dConfig, progress=None) -> Odometry3d:
+def lidar_odometry(frames: list[F64], times: list[F64] | None, cfg: Lidar3dConfig,
+                   progress: Progress = no_progress) -> Odometry3d:
     """kiss-icp over the frames; keyframes every keyframe_distance with their deskewed
-    clouds thinned to keyframe_voxel (kiss-icp's own voxel filter)."""
+    clouds thinned to keyframe_voxel (kiss-icp's own voxel filter). Bar: the frames."""
     from kiss_icp.kiss_icp import KissICP
     from kiss_icp.voxelization import voxel_down_sample
 
@@ -156,22 +194,23 @@ def lidar_odometry(frames, times, cfg: Lidar3dConfig, progress=None) -> Odometry
     odo = KissICP(kcfg)
     F = len(frames)
     poses = np.zeros((F, 4, 4))
-    kfs, clouds = [], []
+    kfs: list[int] = []
+    clouds: list[F64] = []
     last = None
     empty = np.zeros(0)
     t0 = time.perf_counter()
-    for k in range(F):
-        ts = times[k] if (times is not None and times[k] is not None and cfg.kiss.deskew) \
-            else empty
-        frame, _ = odo.register_frame(frames[k], ts)
-        poses[k] = odo.last_pose
-        p = poses[k, :3, 3]
-        if last is None or np.linalg.norm(p - last) >= cfg.keyframe_distance:
-            kfs.append(k)
-            clouds.append(voxel_down_sample(frame, cfg.keyframe_voxel))
-            last = p.copy()
-        if progress:
-            progress(1)
+    with progress("lidar odometry", F) as tick:
+        for k in range(F):
+            ts = times[k] if (times is not None and times[k] is not None and
+                              cfg.kiss.deskew) else empty
+            frame, _ = odo.register_frame(frames[k], ts)
+            poses[k] = odo.last_pose
+            p = poses[k, :3, 3]
+            if last is None or np.linalg.norm(p - last) >= cfg.keyframe_distance:
+                kfs.append(k)
+                clouds.append(voxel_down_sample(frame, cfg.keyframe_voxel))
+                last = p.copy()
+            tick(1, keyframes=len(kfs))
     return Odometry3d(poses, np.array(kfs, np.int64), clouds, time.perf_counter() - t0,
                       float(kcfg.mapping.voxel_size))
 
@@ -214,6 +253,8 @@ def context_distance(A: F64, B: F64) -> tuple[float, int]:
 
 @dataclass
 class Closure3d:
+    """A loop-closure candidate between keyframes a (later) and b, and its verdict."""
+
     a: int
     b: int                  # keyframe indices, a later
     T: F64                  # pose of a in b's frame
@@ -226,6 +267,9 @@ class Closure3d:
 
 @dataclass
 class Slam3dResult:
+    """The 3D SLAM run: the odometry, the optimised keyframes, a pose per frame, every
+    closure candidate and the graph."""
+
     odometry: Odometry3d
     kf_poses: F64                      # optimised keyframe poses (K, 4, 4)
     poses: F64                         # every frame (F, 4, 4)
@@ -236,6 +280,7 @@ class Slam3dResult:
 
 
 def _submap(odo: Odometry3d, K: F64, b: int, n: int) -> F64:
+    """The clouds of keyframe b and its n neighbours on each side, in b's frame."""
     lo, hi = max(0, b - n), min(len(K), b + n + 1)
     Tb = se3_inv(K[b])
     parts = []
@@ -245,9 +290,14 @@ def _submap(odo: Odometry3d, K: F64, b: int, n: int) -> F64:
     return np.vstack(parts)
 
 
-def find_loops(odo: Odometry3d, cfg: Lidar3dConfig) -> list[Closure3d]:
+Candidate = tuple[int, F64, str]        # keyframe b, the initial relative pose, found by
+
+
+def find_loops(odo: Odometry3d, cfg: Lidar3dConfig, progress: Progress = no_progress
+               ) -> list[Closure3d]:
     """Candidates by distance (within the accumulated uncertainty of the odometry) and by
-    scan context; each verified by GICP onto the candidate's submap."""
+    scan context; each verified by GICP onto the candidate's submap. Bar: the keyframes
+    searched from, with the candidates verified and the closures accepted."""
     lc = cfg.loop
     K = odo.poses[odo.keyframes]
     p = K[:, :3, 3]
@@ -258,45 +308,64 @@ def find_loops(odo: Odometry3d, cfg: Lidar3dConfig) -> list[Closure3d]:
     rcfg = RegisterConfig(voxels=lc.voxels, max_correspondence=lc.max_correspondence)
     out: list[Closure3d] = []
     tree = cKDTree(p)
-    for a in range(len(K)):
-        older = dist[a] - dist >= lc.min_separation
-        older[a:] = False
-        if not older.any():
-            continue
-        cands: list[tuple[int, F64, str]] = []
-        near = [b for b in tree.query_ball_point(p[a], lc.search_radius + 3 * lc.drift *
-                                                 dist[a]) if older[b]]
-        if near:
-            gap = np.linalg.norm(p[near] - p[a], axis=1)
-            radius = lc.search_radius + 3 * lc.drift * (dist[a] - dist[near])
-            ok = [b for b, g, r in zip(near, gap, radius) if g <= r]
-            if ok:
-                b = min(ok, key=lambda q: np.linalg.norm(p[q] - p[a]))
-                cands.append((b, se3_inv(K[b]) @ K[a], "distance"))
-        # the place descriptor: nearest ring keys among the older keyframes, then the full
-        # distance with its yaw
-        idx = np.nonzero(older)[0]
-        kk = min(5, len(idx))
-        order = idx[np.argsort(np.linalg.norm(ring_key[idx] - ring_key[a], axis=1))[:kk]]
-        best = min(((context_distance(desc[a], desc[b]), b) for b in order),
-                   key=lambda e: e[0][0])
-        (dd, shift), b = best
-        if dd <= lc.max_descriptor_distance and not any(c[0] == b for c in cands):
-            yaw = -2 * np.pi * shift / lc.sectors
-            T = np.eye(4)
-            T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
-            cands.append((b, T, "descriptor"))
-        for b, init, src in cands:
-            gate = lc.search_radius + 3 * lc.drift * (dist[a] - dist[b])
-            c = _verify(odo, K, a, b, init, src, rcfg, lc, se3_inv(K[b]) @ K[a], gate)
-            out.append(c)
-            if c.accepted:
-                break
+    with progress("loop candidates", len(K)) as tick:
+        for a in range(len(K)):
+            older = dist[a] - dist >= lc.min_separation
+            older[a:] = False
+            if older.any():
+                cands = _distance_candidates(a, K, dist, older, tree, lc)
+                cands += _descriptor_candidates(a, desc, ring_key, older, lc, cands)
+                for b, init, src in cands:
+                    gate = lc.search_radius + 3 * lc.drift * (dist[a] - dist[b])
+                    c = _verify(odo, K, a, b, init, src, rcfg, lc, se3_inv(K[b]) @ K[a], gate)
+                    out.append(c)
+                    if c.accepted:
+                        break
+            tick(1, candidates=len(out), closures=sum(c.accepted for c in out))
     return out
 
 
-def _verify(odo, K, a, b, init, src, rcfg, lc: Loop3dConfig, estimate: F64,
-            gate: float) -> Closure3d:
+def _distance_candidates(a: int, K: F64, dist: F64, older: NDArray[np.bool_], tree: cKDTree,
+                         lc: Loop3dConfig) -> list[Candidate]:
+    """The nearest older keyframe within the search radius grown by the drift along the
+    path since it, at the odometry's relative pose (none when no keyframe is that near)."""
+    p = K[:, :3, 3]
+    near = [b for b in tree.query_ball_point(p[a], lc.search_radius + 3 * lc.drift *
+                                             dist[a]) if older[b]]
+    if not near:
+        return []
+    gap = np.linalg.norm(p[near] - p[a], axis=1)
+    radius = lc.search_radius + 3 * lc.drift * (dist[a] - dist[near])
+    ok = [b for b, g, r in zip(near, gap, radius) if g <= r]
+    if not ok:
+        return []
+    b = min(ok, key=lambda q: np.linalg.norm(p[q] - p[a]))
+    return [(b, se3_inv(K[b]) @ K[a], "distance")]
+
+
+def _descriptor_candidates(a: int, desc: list[F64], ring_key: F64, older: NDArray[np.bool_],
+                           lc: Loop3dConfig, taken: list[Candidate]) -> list[Candidate]:
+    """The place descriptor's candidate: among the five older keyframes of nearest ring
+    key, the one of least scan-context distance, at the yaw of its best column shift, when
+    that distance is small enough and the keyframe is not a candidate already."""
+    idx = np.nonzero(older)[0]
+    kk = min(5, len(idx))
+    order = idx[np.argsort(np.linalg.norm(ring_key[idx] - ring_key[a], axis=1))[:kk]]
+    best = min(((context_distance(desc[a], desc[b]), b) for b in order),
+               key=lambda e: e[0][0])
+    (dd, shift), b = best
+    if dd > lc.max_descriptor_distance or any(c[0] == b for c in taken):
+        return []
+    yaw = -2 * np.pi * shift / lc.sectors
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    return [(int(b), T, "descriptor")]
+
+
+def _verify(odo: Odometry3d, K: F64, a: int, b: int, init: F64, src: str,
+            rcfg: RegisterConfig, lc: Loop3dConfig, estimate: F64, gate: float) -> Closure3d:
+    """GICP of keyframe a onto b's submap from ``init``; accepted when it fits (fitness,
+    RMSE) and moves a by no more than ``gate`` from the odometry's ``estimate``."""
     target = _submap(odo, K, b, lc.submap)
     try:
         r = register(odo.clouds[a], target, rcfg, init)
@@ -316,10 +385,12 @@ def _verify(odo, K, a, b, init, src, rcfg, lc: Loop3dConfig, estimate: F64,
 
 
 def _edge_info(sig_t: float, sig_r: float) -> F64:
+    """A loop edge's information from its translation and rotation std."""
     return np.diag([1 / sig_r ** 2] * 3 + [1 / sig_t ** 2] * 3)   # GTSAM: rotation first
 
 
-def odometry_information(odo: Odometry3d, rel: F64, cfg: Lidar3dConfig) -> F64:
+def odometry_information(odo: Odometry3d, rel: F64, cfg: Lidar3dConfig,
+                         progress: Progress = no_progress) -> F64:
     """Information of each odometry edge: the geometry's own (open3d's information matrix
     of the pair of keyframe clouds at the odometry's relative pose, point noise
     `point_sigma`), which is weak along a plain corridor where scan matching slides, plus
@@ -334,37 +405,34 @@ def odometry_information(odo: Odometry3d, rel: F64, cfg: Lidar3dConfig) -> F64:
         pc = o3d.geometry.PointCloud()
         pc.points = o3d.utility.Vector3dVector(c)
         pcs.append(pc)
-    for k in range(len(rel)):
-        d = float(np.linalg.norm(rel[k, :3, 3])) + 0.1
-        floor = np.diag([(sr * d) ** 2] * 3 + [(st * d) ** 2] * 3)
-        G = np.asarray(reg.get_information_matrix_from_point_clouds(
-            pcs[k + 1], pcs[k], cfg.point_pairing, rel[k])) / cfg.point_sigma ** 2
-        cov = np.linalg.pinv(G + 1e-9 * np.eye(6)) + floor
-        out[k] = np.linalg.inv(0.5 * (cov + cov.T))
+    with progress("odometry edges", len(rel)) as tick:
+        for k in range(len(rel)):
+            d = float(np.linalg.norm(rel[k, :3, 3])) + 0.1
+            floor = np.diag([(sr * d) ** 2] * 3 + [(st * d) ** 2] * 3)
+            G = np.asarray(reg.get_information_matrix_from_point_clouds(
+                pcs[k + 1], pcs[k], cfg.point_pairing, rel[k])) / cfg.point_sigma ** 2
+            cov = np.linalg.pinv(G + 1e-9 * np.eye(6)) + floor
+            out[k] = np.linalg.inv(0.5 * (cov + cov.T))
+            tick(1)
     return out
 
 
-def run_slam3d(frames, times, cfg: Lidar3dConfig, progress=None) -> Slam3dResult:
+def run_slam3d(frames: list[F64], times: list[F64] | None, cfg: Lidar3dConfig,
+               progress: Progress = no_progress) -> Slam3dResult:
+    """kiss-icp odometry, loop closures, the SE(3) graph of the keyframes (optimised when a
+    closure was accepted), and every frame's pose corrected with its keyframe's."""
     set_open3d_threads(cfg.kiss.threads)
     odo = lidar_odometry(frames, times, cfg, progress)
     t1 = time.perf_counter()
-    closures = find_loops(odo, cfg)
+    closures = find_loops(odo, cfg, progress)
     t2 = time.perf_counter()
     K = odo.poses[odo.keyframes]
-    n = len(K)
     rel = se3_inv(K[:-1]) @ K[1:]
-    info = list(odometry_information(odo, rel, cfg))
-    acc = [c for c in closures if c.accepted]
-    i = np.r_[np.arange(n - 1), [c.b for c in acc]].astype(np.int64)
-    j = np.r_[np.arange(1, n), [c.a for c in acc]].astype(np.int64)
-    Z = np.concatenate([rel] + [c.T[None] for c in acc]) if acc else rel
-    info += [_edge_info(*cfg.loop.sigma) for _ in acc]
-    g = PoseGraph(3, np.arange(n), R=K[:, :3, :3].copy(), t=K[:, :3, 3].copy(), i=i, j=j,
-                  zR=Z[:, :3, :3].copy(), zt=Z[:, :3, 3].copy(), info=np.array(info))
+    g = _keyframe_graph(K, rel, odometry_information(odo, rel, cfg, progress), closures, cfg)
     final_error = 0.0
     kf_poses = K.copy()
-    if acc:
-        res = optimize(g, cfg.backend)
+    if any(c.accepted for c in closures):
+        res = optimize(g, cfg.backend, progress)
         g = res.graph
         kf_poses[:, :3, :3], kf_poses[:, :3, 3] = g.R, g.t
         final_error = res.final_error
@@ -377,6 +445,19 @@ def run_slam3d(frames, times, cfg: Lidar3dConfig, progress=None) -> Slam3dResult
     return Slam3dResult(odo, kf_poses, poses, closures, g, final_error,
                         {"odometry_s": odo.time_s, "loop_closure_s": t2 - t1,
                          "back_end_s": t3 - t2})
+
+
+def _keyframe_graph(K: F64, rel: F64, odo_info: F64, closures: list[Closure3d],
+                    cfg: Lidar3dConfig) -> PoseGraph:
+    """The keyframes' SE(3) graph: the odometry chain and the accepted closures."""
+    n = len(K)
+    acc = [c for c in closures if c.accepted]
+    i = np.r_[np.arange(n - 1), [c.b for c in acc]].astype(np.int64)
+    j = np.r_[np.arange(1, n), [c.a for c in acc]].astype(np.int64)
+    Z = np.concatenate([rel] + [c.T[None] for c in acc]) if acc else rel
+    info = list(odo_info) + [_edge_info(*cfg.loop.sigma) for _ in acc]
+    return PoseGraph(3, np.arange(n), R=K[:, :3, :3].copy(), t=K[:, :3, 3].copy(), i=i, j=j,
+                     zR=Z[:, :3, :3].copy(), zt=Z[:, :3, 3].copy(), info=np.array(info))
 
 
 def transform_poses(M: F64, P: F64) -> F64:
@@ -407,19 +488,26 @@ def obstacle_scans(clouds: list[F64], kf_base: F64, M: F64, band: tuple[float, f
     return poses, pts
 
 
-def _aligned_rmse(est: F64, ref: F64) -> float:
-    from .metrics import rmse, umeyama
+def thin_cloud(points: F64, voxel: float) -> F64:
+    """The points thinned to one per voxel by open3d (its voxel_down_sample: the mean of
+    each voxel's points)."""
+    import open3d as o3d  # lazily: it takes a second to import
 
+    pc = o3d.geometry.PointCloud()
+    pc.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
+    return np.asarray(pc.voxel_down_sample(voxel).points, np.float64)
+
+
+def _aligned_rmse(est: F64, ref: F64) -> float:
     return rmse(umeyama(est, ref).apply(est) - ref)
 
 
-def slam3d_truth_metrics(res: Slam3dResult, base: F64, odo_base: F64, ref: F64) -> dict:
+def slam3d_truth_metrics(res: Slam3dResult, base: F64, odo_base: F64, ref: F64
+                         ) -> dict[str, float]:
     """ATE (SE(3)-aligned, as evo's APE with --align) of the SLAM and of kiss-icp's
     odometry alone, the same anchored at the first pose, and the drift the loop closures
     found: the odometry's error on each accepted closure's relative pose, before and
     after the graph."""
-    from .metrics import rmse
-
     out = {"ate_rmse_m": _aligned_rmse(base[:, :3, 3], ref[:, :3, 3]),
            "ate_rmse_odometry_m": _aligned_rmse(odo_base[:, :3, 3], ref[:, :3, 3]),
            "ate_rmse_anchored_m": rmse(base[:, :3, 3] - ref[:, :3, 3]),
@@ -431,7 +519,7 @@ def slam3d_truth_metrics(res: Slam3dResult, base: F64, odo_base: F64, ref: F64) 
         b = np.array([kf[c.b] for c in acc])
         truth = se3_inv(ref[b]) @ ref[a]
 
-        def err(P):
+        def err(P: F64) -> float:
             return float(np.mean(np.linalg.norm((se3_inv(truth) @ (se3_inv(P[b]) @ P[a]))[:, :3, 3],
                                                 axis=1)))
         out["loop_drift_before_m"] = err(odo_base)

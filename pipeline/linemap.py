@@ -19,7 +19,9 @@ from scipy.stats import chi2
 
 from .geometry import wrap_angle
 from .lines import Lines
+from .progress import Progress, no_progress
 from .schema import param
+from .streams import Stream
 
 F64 = NDArray[np.float64]
 
@@ -70,6 +72,27 @@ class LineMap:
     def __len__(self) -> int:
         return int(self.alpha.size)
 
+    def select(self, keep: NDArray[np.bool_]) -> LineMap:
+        """The features where ``keep`` is true."""
+        return LineMap(self.alpha[keep], self.r[keep], self.cov[keep], self.p0[keep],
+                       self.p1[keep], self.n_s[keep], self.n_u[keep])
+
+
+def scan_beams(scans: Stream) -> list[tuple[F64, F64]]:
+    """Every scan's (beam angles, ranges) of a scan stream, for the visibility prediction:
+    all beams computed in one pass over the ragged columns, then split per scan."""
+    off = np.asarray(scans["offsets"], np.int64)
+    n = np.diff(off)
+    if not len(n):
+        return []
+    owner = np.repeat(np.arange(len(n)), n)
+    beam = np.arange(off[-1] - off[0]) - np.repeat(off[:-1] - off[0], n)
+    angles = np.asarray(scans["angle_min"])[owner] + \
+        np.asarray(scans["angle_increment"])[owner] * beam
+    ranges = np.asarray(scans["ranges"])[off[0]:off[-1]].astype(float)
+    cuts = np.cumsum(n)[:-1]
+    return list(zip(np.split(angles, cuts), np.split(ranges, cuts)))
+
 
 def to_map(lines: Lines, sel: NDArray[np.int64], pose: F64, sxy: float, sth: float
            ) -> tuple[F64, F64, F64, F64, F64]:
@@ -102,56 +125,60 @@ def to_map(lines: Lines, sel: NDArray[np.int64], pose: F64, sxy: float, sth: flo
 
 
 def build_line_map(lines: Lines, sensor_poses: F64, scan_ranges: list[tuple[F64, F64]],
-                   cfg: LineMapConfig) -> tuple[LineMap, F64]:
+                   cfg: LineMapConfig, progress: Progress = no_progress
+                   ) -> tuple[LineMap, F64]:
     """Fuse the lines of every scan (``lines.scan`` indexes ``sensor_poses``).
 
     ``scan_ranges[k]`` = (beam angles, ranges) of scan k, for the visibility prediction.
-    Returns the map with every feature and the credibility of each.
+    Returns the map with every feature and the credibility of each. Bar: the scans.
     """
     gate = chi2.ppf(cfg.match_chi2, 2)
-    A = np.zeros(0)
-    Rr = np.zeros(0)
-    P = np.zeros((0, 2, 2))
-    Q0 = np.zeros((0, 2))
-    Q1 = np.zeros((0, 2))
-    ns = np.zeros(0, np.int64)
-    nu = np.zeros(0, np.int64)
+    fm = LineMap(np.zeros(0), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 2)),
+                 np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64))
     order = np.argsort(lines.scan, kind="stable")
     bounds = np.searchsorted(lines.scan[order], np.arange(len(sensor_poses) + 1))
-    for k in range(len(sensor_poses)):
-        sel = order[bounds[k]:bounds[k + 1]]
-        pose = sensor_poses[k]
-        n_before = A.size
-        matched_f = np.zeros(A.size, bool)
-        if sel.size:
-            a, r, cov, p0, p1 = to_map(lines, sel, pose, cfg.pose_sigma_xy,
-                                       cfg.pose_sigma_theta)
-            # one line at a time, so that pieces of a wall new in this scan join each other
-            for i in range(sel.size):
-                j, sign = _best_match(a[i], r[i], cov[i], p0[i], p1[i], A, Rr, P, Q0, Q1, gate,
-                                      cfg.overlap_margin)
-                if j < 0:
-                    A = np.append(A, a[i])
-                    Rr = np.append(Rr, r[i])
-                    P = np.concatenate([P, cov[i][None]])
-                    Q0 = np.concatenate([Q0, p0[i][None]])
-                    Q1 = np.concatenate([Q1, p1[i][None]])
-                    ns = np.append(ns, 1)
-                    nu = np.append(nu, 0)
-                    matched_f = np.append(matched_f, True)
-                    continue
-                _fuse(A, Rr, P, Q0, Q1, j, a[i], r[i], cov[i], p0[i], p1[i], sign)
-                if not matched_f[j]:
-                    if j < n_before:
-                        ns[j] += 1
-                    matched_f[j] = True
-        old = np.arange(A.size) < n_before
-        unseen = old & ~matched_f
-        if unseen.any() and scan_ranges:
-            nu[unseen] += _predicted(Q0[unseen], Q1[unseen], A[unseen], Rr[unseen], pose,
-                                     scan_ranges[k], cfg)
-    m = _consolidate(LineMap(A, Rr, P, Q0, Q1, ns, nu), gate, cfg.overlap_margin)
+    with progress("line map", len(sensor_poses)) as tick:
+        for k in range(len(sensor_poses)):
+            n_before = len(fm)
+            fm, matched = _add_scan_lines(fm, lines, order[bounds[k]:bounds[k + 1]],
+                                          sensor_poses[k], cfg, gate)
+            unseen = (np.arange(len(fm)) < n_before) & ~matched
+            if unseen.any() and scan_ranges:
+                fm.n_u[unseen] += _predicted(fm.p0[unseen], fm.p1[unseen], fm.alpha[unseen],
+                                             fm.r[unseen], sensor_poses[k], scan_ranges[k],
+                                             cfg)
+            tick(1, features=len(fm))
+    m = _consolidate(fm, gate, cfg.overlap_margin)
     return m, m.credibility(cfg.credibility_a, cfg.credibility_b)
+
+
+def _add_scan_lines(fm: LineMap, lines: Lines, sel: NDArray[np.int64], pose: F64,
+                    cfg: LineMapConfig, gate: float) -> tuple[LineMap, NDArray[np.bool_]]:
+    """One scan's lines (``sel``, seen from sensor ``pose``) fused into the features they
+    match or added as new ones, one line at a time so that pieces of a wall new in this
+    scan join each other. Returns the map and which features the scan matched."""
+    n_before = len(fm)
+    matched = np.zeros(n_before, bool)
+    if not sel.size:
+        return fm, matched
+    a, r, cov, p0, p1 = to_map(lines, sel, pose, cfg.pose_sigma_xy, cfg.pose_sigma_theta)
+    for i in range(sel.size):
+        j, sign = _best_match(a[i], r[i], cov[i], p0[i], p1[i], fm.alpha, fm.r, fm.cov, fm.p0,
+                              fm.p1, gate, cfg.overlap_margin)
+        if j < 0:
+            fm = LineMap(np.append(fm.alpha, a[i]), np.append(fm.r, r[i]),
+                         np.concatenate([fm.cov, cov[i][None]]),
+                         np.concatenate([fm.p0, p0[i][None]]),
+                         np.concatenate([fm.p1, p1[i][None]]), np.append(fm.n_s, 1),
+                         np.append(fm.n_u, 0))
+            matched = np.append(matched, True)
+            continue
+        _fuse(fm.alpha, fm.r, fm.cov, fm.p0, fm.p1, j, a[i], r[i], cov[i], p0[i], p1[i], sign)
+        if not matched[j]:
+            if j < n_before:
+                fm.n_s[j] += 1
+            matched[j] = True
+    return fm, matched
 
 
 def _fuse(A: F64, Rr: F64, P: F64, Q0: F64, Q1: F64, j: int, a: float, r: float, cov: F64,

@@ -13,16 +13,18 @@ Cauchy) reweight each edge's information by its Mahalanobis distance.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import splu
+from scipy.sparse.linalg import splu, spsolve
+from scipy.spatial.transform import Rotation
 
 from .errors import DataError
+from .progress import Progress, no_progress
 from .schema import param
 
 F64 = NDArray[np.float64]
@@ -47,41 +49,122 @@ class OptimizeConfig:
         "MIT); or start from the file's poses")
 
 
-@dataclass
 class PoseGraph:
-    """Poses and between edges. 2D: ``poses`` (N, 3) x, y, θ. 3D: ``R`` (N, 3, 3), ``t``
-    (N, 3). Edges: ``i``, ``j`` (E,), measurement (E, 3) or (E, 3, 3) + (E, 3),
-    information (E, d, d) in GTSAM's tangent order."""
+    """Poses and between edges, 2D or 3D. 2D: ``poses`` (N, 3) x, y, θ and measurements
+    ``z`` (E, 3). 3D: rotations ``R`` (N, 3, 3), translations ``t`` (N, 3) and measurements
+    ``zR`` (E, 3, 3), ``zt`` (E, 3). Edges ``i`` → ``j`` (E,) index the poses; ``info``
+    (E, d, d) is each edge's information in GTSAM's tangent order. The fields of the other
+    dimension do not exist: reading or setting them raises, so a 2D caller can never be
+    handed a 3D graph's missing poses as None."""
 
-    dim: int                          # 2 or 3
-    ids: NDArray[np.int64]            # file ids of the poses, in order
-    poses: F64 | None = None
-    R: F64 | None = None
-    t: F64 | None = None
-    i: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
-    j: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
-    z: F64 | None = None              # 2D measurements (E, 3)
-    zR: F64 | None = None             # 3D measurements
-    zt: F64 | None = None
-    info: F64 | None = None
+    def __init__(self, dim: int, ids: NDArray[np.int64], poses: F64 | None = None,
+                 R: F64 | None = None, t: F64 | None = None,
+                 i: NDArray[np.int64] | None = None, j: NDArray[np.int64] | None = None,
+                 z: F64 | None = None, zR: F64 | None = None, zt: F64 | None = None,
+                 info: F64 | None = None) -> None:
+        if dim not in (2, 3):
+            raise ValueError(f"a pose graph is 2D or 3D, not {dim}D")
+        self.dim = dim
+        self.ids = np.asarray(ids, np.int64)
+        self.i = np.zeros(0, np.int64) if i is None else np.asarray(i, np.int64)
+        self.j = np.zeros(0, np.int64) if j is None else np.asarray(j, np.int64)
+        d = 3 if dim == 2 else 6
+        self.info: F64 = np.zeros((0, d, d)) if info is None else np.asarray(info, float)
+        self._fields: dict[str, F64] = {}
+        for name, value in (("poses", poses), ("z", z), ("R", R), ("t", t), ("zR", zR),
+                            ("zt", zt)):
+            if value is not None:
+                self._set(name, value)
+
+    def _check(self, name: str) -> None:
+        if (name in _FIELDS_2D) != (self.dim == 2):
+            have = ", ".join(_FIELDS_2D if self.dim == 2 else _FIELDS_3D)
+            raise AttributeError(f"a {self.dim}D pose graph has no `{name}` (it has {have})")
+
+    def _get(self, name: str) -> F64:
+        self._check(name)
+        if name not in self._fields:
+            raise AttributeError(f"the pose graph's `{name}` is not set yet")
+        return self._fields[name]
+
+    def _set(self, name: str, value: F64) -> None:
+        self._check(name)
+        self._fields[name] = np.asarray(value, float)
+
+    @property
+    def poses(self) -> F64:
+        """2D: the poses (N, 3) x, y, θ."""
+        return self._get("poses")
+
+    @poses.setter
+    def poses(self, value: F64) -> None:
+        self._set("poses", value)
+
+    @property
+    def z(self) -> F64:
+        """2D: the edges' measured relative poses (E, 3)."""
+        return self._get("z")
+
+    @z.setter
+    def z(self, value: F64) -> None:
+        self._set("z", value)
+
+    @property
+    def R(self) -> F64:
+        """3D: the poses' rotations (N, 3, 3)."""
+        return self._get("R")
+
+    @R.setter
+    def R(self, value: F64) -> None:
+        self._set("R", value)
+
+    @property
+    def t(self) -> F64:
+        """3D: the poses' translations (N, 3)."""
+        return self._get("t")
+
+    @t.setter
+    def t(self, value: F64) -> None:
+        self._set("t", value)
+
+    @property
+    def zR(self) -> F64:
+        """3D: the edges' measured relative rotations (E, 3, 3)."""
+        return self._get("zR")
+
+    @zR.setter
+    def zR(self, value: F64) -> None:
+        self._set("zR", value)
+
+    @property
+    def zt(self) -> F64:
+        """3D: the edges' measured relative translations (E, 3)."""
+        return self._get("zt")
+
+    @zt.setter
+    def zt(self, value: F64) -> None:
+        self._set("zt", value)
 
     @property
     def n(self) -> int:
+        """The number of poses."""
         return len(self.ids)
 
     def copy(self) -> PoseGraph:
-        c = PoseGraph(self.dim, self.ids.copy(), i=self.i, j=self.j, z=self.z, zR=self.zR,
-                      zt=self.zt, info=self.info)
-        if self.dim == 2:
-            c.poses = self.poses.copy()
-        else:
-            c.R, c.t = self.R.copy(), self.t.copy()
+        """A graph with copies of the poses (the edges are shared: nothing changes them)."""
+        c = PoseGraph(self.dim, self.ids.copy(), i=self.i, j=self.j, info=self.info)
+        c._fields = {k: (v.copy() if k in ("poses", "R", "t") else v)
+                     for k, v in self._fields.items()}
         return c
+
+
+_FIELDS_2D = ("poses", "z")
+_FIELDS_3D = ("R", "t", "zR", "zt")
 
 
 # -- SE(2) ---------------------------------------------------------------------------------
 
-def _wrap(a):
+def _wrap(a: F64) -> F64:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -93,6 +176,7 @@ def se2_between(a: F64, b: F64) -> F64:
 
 
 def se2_compose(a: F64, b: F64) -> F64:
+    """a · b for (…, 3) poses."""
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     return np.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1],
                      a[..., 1] + s * b[..., 0] + c * b[..., 1], _wrap(a[..., 2] + b[..., 2])],
@@ -162,15 +246,12 @@ def _skew(w: F64) -> F64:
 
 def so3_log(R: F64) -> F64:
     """Rotation vectors of (…, 3, 3) rotations (GTSAM's Rot3::Logmap, incl. near π)."""
-    from scipy.spatial.transform import Rotation
-
     shp = R.shape[:-2]
     return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(shp + (3,))
 
 
 def so3_exp(w: F64) -> F64:
-    from scipy.spatial.transform import Rotation
-
+    """Rotations (…, 3, 3) of rotation vectors (…, 3): GTSAM's Rot3::Expmap."""
     shp = w.shape[:-1]
     return Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(shp + (3, 3))
 
@@ -265,6 +346,8 @@ def _weights(m: F64, kernel: str, k: float) -> F64:
 
 @dataclass
 class OptimizeResult:
+    """The optimised graph, its errors (GTSAM's definition) and how the iterations went."""
+
     graph: PoseGraph
     initial_error: float            # at the given poses
     start_error: float              # where the iterations started (after initialisation)
@@ -280,17 +363,17 @@ class _Pattern:
     """The normal equations' sparsity, found once: where each edge block's entries land in
     the CSC data array, and where the diagonal is (first pose left out)."""
 
-    def __init__(self, g: PoseGraph, d: int):
+    def __init__(self, g: PoseGraph, d: int) -> None:
         n = g.n - 1
         self.N, self.d = n * d, d
-        rows, cols = [], []
+        row_parts, col_parts = [], []
         for a, b in ((g.i, g.i), (g.i, g.j), (g.j, g.i), (g.j, g.j)):
             rr = (a[:, None, None] - 1) * d + np.arange(d)[None, :, None]
             cc = (b[:, None, None] - 1) * d + np.arange(d)[None, None, :]
             rr, cc = np.broadcast_arrays(rr, cc)
-            rows.append(rr.ravel())
-            cols.append(cc.ravel())
-        rows, cols = np.concatenate(rows), np.concatenate(cols)
+            row_parts.append(rr.ravel())
+            col_parts.append(cc.ravel())
+        rows, cols = np.concatenate(row_parts), np.concatenate(col_parts)
         self.keep = (rows >= 0) & (cols >= 0)
         r, c = rows[self.keep], cols[self.keep]
         diag = np.arange(self.N)
@@ -307,30 +390,30 @@ class _Pattern:
                                      (g.j[:, None] * d + np.arange(d)).ravel()]) - d
 
     def matrix(self, vals: F64, lam: float) -> sparse.csc_matrix:
-        data = np.bincount(self.pos, weights=vals[self.keep], minlength=self.nnz)
+        """The normal equations' matrix of the edge blocks ``vals``, damped by ``lam``."""
+        # bincount with weights sums in float64 (numpy's stubs say int)
+        data = np.bincount(self.pos, weights=vals[self.keep], minlength=self.nnz).astype(
+            np.float64, copy=False)
         data[self.diag_pos] += lam
         return sparse.csc_matrix((data, self.indices, self.indptr), shape=(self.N, self.N))
 
     def vector(self, bi: F64, bj: F64) -> F64:
+        """The right-hand side of the edges' blocks ``bi`` (at i) and ``bj`` (at j)."""
         v = np.concatenate([bi.ravel(), bj.ravel()])
         ok = self.b_idx >= 0
-        return np.bincount(self.b_idx[ok], weights=v[ok], minlength=self.N)
+        return np.bincount(self.b_idx[ok], weights=v[ok], minlength=self.N).astype(
+            np.float64, copy=False)
 
 
-def optimize(g: PoseGraph, cfg: OptimizeConfig = OptimizeConfig()) -> OptimizeResult:
-    """Levenberg–Marquardt on the graph (first pose fixed); returns a new graph."""
+def optimize(g: PoseGraph, cfg: OptimizeConfig = OptimizeConfig(),
+             progress: Progress = no_progress) -> OptimizeResult:
+    """Levenberg–Marquardt on the graph (first pose fixed); returns a new graph. The
+    ``progress`` bar ("back end") ticks once per iteration with the error reached."""
     if g.n < 2 or len(g.i) == 0:
         raise DataError("the pose graph needs at least two poses and one edge")
     check_connected(g)
     t_start = time.perf_counter()
-    g = g.copy()
-    e_given = graph_error(g, cfg.robust, cfg.robust_width)
-    g.info, n_fixed = nearest_psd(g.info)
-    if cfg.initialization == "rotations":
-        init = g.copy()
-        (initialize_rotations_2d if g.dim == 2 else initialize_rotations_3d)(init)
-        if graph_error(init, cfg.robust, cfg.robust_width) < e_given:
-            g = init                      # else the given poses are the better start
+    g, e_given, n_fixed = _starting_graph(g, cfg)
     d = 3 if g.dim == 2 else 6
     pat = _Pattern(g, d)
     lam = cfg.lambda_initial
@@ -339,56 +422,84 @@ def optimize(g: PoseGraph, cfg: OptimizeConfig = OptimizeConfig()) -> OptimizeRe
     history = [err]
     it = 0
     converged = False
-    while it < cfg.max_iterations:
-        it += 1
-        if g.dim == 2:
-            r = _residuals_2d(g, g.poses)
-            Ji, Jj = _jacobians_2d(g, g.poses, r)
-        else:
-            r, Rr, tr = _residuals_3d(g, g.R, g.t)
-            Jinv = np.eye(6) + 0.5 * _se3_ad(r)
-            RrT = np.swapaxes(Rr, -1, -2)
-            Ji = -Jinv @ _se3_adjoint(RrT, -np.einsum("...ij,...j->...i", RrT, tr))
-            Jj = Jinv
-        m = np.einsum("ei,eij,ej->e", r, g.info, r)
-        W = g.info * _weights(m, cfg.robust, cfg.robust_width)[:, None, None]
-        JiW = np.swapaxes(Ji, -1, -2) @ W
-        JjW = np.swapaxes(Jj, -1, -2) @ W
-        Hii, Hij, Hjj = JiW @ Ji, JiW @ Jj, JjW @ Jj
-        bi = -np.einsum("eij,ej->ei", JiW, r)
-        bj = -np.einsum("eij,ej->ei", JjW, r)
-        vals = np.concatenate([Hii, Hij, np.swapaxes(Hij, -1, -2), Hjj]).ravel()
-        b = pat.vector(bi, bj)
-        accepted = False
-        while True:
-            Hd = pat.matrix(vals, lam)
-            try:
-                lu = splu(Hd, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                          options={"SymmetricMode": True})
-                dx = lu.solve(b)
-            except RuntimeError:
-                dx = None
-            if dx is not None and np.all(np.isfinite(dx)):
-                trial = _retract(g, dx, d)
-                new_err = graph_error(trial, cfg.robust, cfg.robust_width)
-                if new_err < err:
-                    accepted = True
-                    break
-            lam *= cfg.lambda_factor
-            if lam > 1e10:
+    with progress("back end", None) as tick:
+        while it < cfg.max_iterations:
+            it += 1
+            vals, b = _normal_equations(g, pat, cfg)
+            trial, new_err, lam = _damped_step(g, pat, vals, b, lam, err, cfg)
+            if trial is None:
+                converged = True
                 break
-        if not accepted:
-            converged = True
-            break
-        g, prev = trial, err
-        err = new_err
-        history.append(err)
-        lam = max(lam / cfg.lambda_factor, 1e-12)
-        if prev - err < cfg.absolute_tolerance or (prev - err) < cfg.relative_tolerance * prev:
-            converged = True
-            break
+            g, prev = trial, err
+            err = new_err
+            history.append(err)
+            tick(1, error=err)
+            lam = max(lam / cfg.lambda_factor, 1e-12)
+            if prev - err < cfg.absolute_tolerance or (prev - err) < cfg.relative_tolerance * prev:
+                converged = True
+                break
     return OptimizeResult(g, e_given, e0, err, it, time.perf_counter() - t_start, converged,
                           history, n_fixed)
+
+
+def _starting_graph(g: PoseGraph, cfg: OptimizeConfig) -> tuple[PoseGraph, float, int]:
+    """A copy of the graph to iterate on: its information matrices made PSD, its poses
+    the rotation initialisation's when that starts lower; the given error and how many
+    information matrices needed fixing."""
+    g = g.copy()
+    e_given = graph_error(g, cfg.robust, cfg.robust_width)
+    g.info, n_fixed = nearest_psd(g.info)
+    if cfg.initialization == "rotations":
+        init = g.copy()
+        (initialize_rotations_2d if g.dim == 2 else initialize_rotations_3d)(init)
+        if graph_error(init, cfg.robust, cfg.robust_width) < e_given:
+            g = init                      # else the given poses are the better start
+    return g, e_given, n_fixed
+
+
+def _normal_equations(g: PoseGraph, pat: _Pattern, cfg: OptimizeConfig) -> tuple[F64, F64]:
+    """The Gauss–Newton blocks (the pattern's values) and right-hand side at the graph's
+    poses, each edge's information reweighted by the robust kernel."""
+    if g.dim == 2:
+        r = _residuals_2d(g, g.poses)
+        Ji, Jj = _jacobians_2d(g, g.poses, r)
+    else:
+        r, Rr, tr = _residuals_3d(g, g.R, g.t)
+        Jinv = np.eye(6) + 0.5 * _se3_ad(r)
+        RrT = np.swapaxes(Rr, -1, -2)
+        Ji = -Jinv @ _se3_adjoint(RrT, -np.einsum("...ij,...j->...i", RrT, tr))
+        Jj = Jinv
+    m = np.einsum("ei,eij,ej->e", r, g.info, r)
+    W = g.info * _weights(m, cfg.robust, cfg.robust_width)[:, None, None]
+    JiW = np.swapaxes(Ji, -1, -2) @ W
+    JjW = np.swapaxes(Jj, -1, -2) @ W
+    Hii, Hij, Hjj = JiW @ Ji, JiW @ Jj, JjW @ Jj
+    bi = -np.einsum("eij,ej->ei", JiW, r)
+    bj = -np.einsum("eij,ej->ei", JjW, r)
+    vals = np.concatenate([Hii, Hij, np.swapaxes(Hij, -1, -2), Hjj]).ravel()
+    return vals, pat.vector(bi, bj)
+
+
+def _damped_step(g: PoseGraph, pat: _Pattern, vals: F64, b: F64, lam: float, err: float,
+                 cfg: OptimizeConfig) -> tuple[PoseGraph | None, float, float]:
+    """One Levenberg–Marquardt step: the damping raised until the step lowers the error.
+    Returns the new graph (None: no damping up to 1e10 helps), its error and the damping."""
+    d = 3 if g.dim == 2 else 6
+    while True:
+        try:
+            lu = splu(pat.matrix(vals, lam), permc_spec="MMD_AT_PLUS_A",
+                      diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            dx = lu.solve(b)
+        except RuntimeError:
+            dx = None
+        if dx is not None and np.all(np.isfinite(dx)):
+            trial = _retract(g, dx, d)
+            new_err = graph_error(trial, cfg.robust, cfg.robust_width)
+            if new_err < err:
+                return trial, new_err, lam
+        lam *= cfg.lambda_factor
+        if lam > 1e10:
+            return None, err, lam
 
 
 def check_connected(g: PoseGraph) -> None:
@@ -440,7 +551,7 @@ def initialize_rotations_2d(g: PoseGraph) -> None:
     cz, sz = np.cos(g.z[:, 2]), np.sin(g.z[:, 2])
     E = len(g.i)
     rows, cols, vals = [], [], []
-    for k, (a, b, val) in enumerate(((0, 0, -cz), (0, 1, sz), (1, 0, -sz), (1, 1, -cz))):
+    for a, b, val in ((0, 0, -cz), (0, 1, sz), (1, 0, -sz), (1, 1, -cz)):
         rows.append(2 * np.arange(E) + a)
         cols.append(2 * g.i + b)
         vals.append(val * w)
@@ -453,7 +564,7 @@ def initialize_rotations_2d(g: PoseGraph) -> None:
     fixed = np.array([np.cos(th0), np.sin(th0)])
     rhs = -A[:, :2] @ fixed
     A1 = A[:, 2:]
-    cs = sparse.linalg.spsolve((A1.T @ A1).tocsc(), A1.T @ rhs)
+    cs = spsolve((A1.T @ A1).tocsc(), A1.T @ rhs)
     cs = np.concatenate([fixed, cs]).reshape(n, 2)
     theta = np.arctan2(cs[:, 1], cs[:, 0])
     # translations: t_j − t_i = R_i z_t, weighted by the translation information's diagonal
@@ -468,7 +579,7 @@ def initialize_rotations_2d(g: PoseGraph) -> None:
     xy[0] = g.poses[0, :2]
     for c in range(2):
         rhs = dxy[:, c] * wt - B[:, :1] @ xy[:1, c]
-        xy[1:, c] = sparse.linalg.spsolve(M, B1.T @ rhs)
+        xy[1:, c] = spsolve(M, B1.T @ rhs)
     g.poses = np.column_stack([xy, theta])
 
 
@@ -504,6 +615,14 @@ def initialize_rotations_3d(g: PoseGraph) -> None:
     D = np.ones((n - 1, 3))
     D[:, 2] = np.sign(np.linalg.det(U @ Vt))
     R[1:] = (U * D[:, None, :]) @ Vt
+    g.R, g.t = R, _translations_3d(g, R)
+
+
+def _translations_3d(g: PoseGraph, R: F64) -> F64:
+    """The translations that best fit the rotations R: t_j − t_i = R_i z_t in least
+    squares, weighted by the translation information's trace; the first stays."""
+    n, E = g.n, len(g.i)
+    e_idx = np.arange(E)
     wt = np.sqrt(np.maximum(np.trace(g.info[:, 3:, 3:], axis1=1, axis2=2) / 3.0, 1e-12))
     d = np.einsum("eij,ej->ei", R[g.i], g.zt) * wt[:, None]
     B = sparse.csr_matrix((np.concatenate([-wt, wt]), (np.concatenate([e_idx] * 2),
@@ -515,7 +634,7 @@ def initialize_rotations_3d(g: PoseGraph) -> None:
     t[0] = g.t[0]
     for c in range(3):
         t[1:, c] = lu.solve(B1.T @ (d[:, c] - B0 @ t[:1, c]))
-    g.R, g.t = R, t
+    return t
 
 
 def relative_covariances(g: PoseGraph, a: NDArray[np.int64], b: NDArray[np.int64],
@@ -529,6 +648,19 @@ def relative_covariances(g: PoseGraph, a: NDArray[np.int64], b: NDArray[np.int64
     if g.dim != 2:
         raise ValueError("relative_covariances: 2D graphs only")
     a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
+    diag, cross = _marginal_blocks(g, a, b, robust, width, chunk_columns)
+    # ξ_rel = ξ_a − Ad(rel⁻¹) ξ_b
+    Ad = _se2_adjoint(se2_between(g.poses[a], g.poses[b]))
+    AdT = np.swapaxes(Ad, -1, -2)
+    cross_ab = np.swapaxes(cross, -1, -2)
+    S = diag[a] - cross_ab @ AdT - Ad @ cross + Ad @ diag[b] @ AdT
+    return 0.5 * (S + np.swapaxes(S, -1, -2))
+
+
+def _marginal_blocks(g: PoseGraph, a: NDArray[np.int64], b: NDArray[np.int64], robust: str,
+                     width: float, chunk_columns: int) -> tuple[F64, F64]:
+    """The 3 × 3 blocks of H⁻¹ the pairs need: every pose's own (N, 3, 3) and Σ_{bₖ aₖ}
+    (K, 3, 3) (zero for the fixed first pose)."""
     d = 3
     pat = _Pattern(g, d)
     r = _residuals_2d(g, g.poses)
@@ -559,9 +691,4 @@ def relative_covariances(g: PoseGraph, a: NDArray[np.int64], b: NDArray[np.int64
             rb = (b[sel, None] - 1) * d + np.arange(d)
             ca = (a[sel, None] - n0) * d + np.arange(d)
             cross[sel] = X[rb[:, :, None], ca[:, None, :]]
-    # ξ_rel = ξ_a − Ad(rel⁻¹) ξ_b
-    Ad = _se2_adjoint(se2_between(g.poses[a], g.poses[b]))
-    AdT = np.swapaxes(Ad, -1, -2)
-    cross_ab = np.swapaxes(cross, -1, -2)
-    S = diag[a] - cross_ab @ AdT - Ad @ cross + Ad @ diag[b] @ AdT
-    return 0.5 * (S + np.swapaxes(S, -1, -2))
+    return diag, cross

@@ -8,11 +8,26 @@ import json
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import pytest
+
+from loctool.cli.main import run
+from loctool.formats import ReadOptions, load_dataset
+from loctool.formats.config import load_config
 from loctool.formats.graphio import read_graph
 from loctool.formats.gridmap import read_grid_map
 from loctool.formats.trajectory import read_tum
-from loctool.pipeline.lidar3d import KissConfig, context_distance, kiss_config, scan_context
+from loctool.pipeline.lidar3d import (
+    KissConfig,
+    cloud_frames,
+    context_distance,
+    kiss_config,
+    run_slam3d,
+    scan_context,
+)
+from loctool.pipeline.stages import BuildMapStage
+
+from .test_slam import Bars
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -20,8 +35,6 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def lidar_run(tmp_path_factory):
     """The simulated lidar3d run mapped with build-map's automatic choice (no --lidar)."""
-    from loctool.cli.main import run
-
     base = tmp_path_factory.mktemp("lidar3d")
     assert run(["-q", "simulate", "lidar3d", "-o", str(base / "sim")]) == 0
     out = base / "map"
@@ -46,8 +59,6 @@ def test_loop_closed_map_is_accurate(lidar_run):
 
 
 def test_outputs_other_tools_read(lidar_run):
-    import open3d as o3d
-
     _, out = lidar_run
     m = json.loads((out / "metrics.json").read_text())
     pc = o3d.io.read_point_cloud(str(out / "map.ply"))
@@ -88,7 +99,7 @@ def test_scan_context_finds_the_yaw_between_two_views():
     rng = np.random.default_rng(0)
     # an irregular room: boxes of different heights around the sensor
     pts = []
-    for k in range(40):
+    for _ in range(40):
         a, r = rng.uniform(-np.pi, np.pi), rng.uniform(3, 25)
         h = rng.uniform(0.5, 4)
         for z in np.linspace(0, h, 8):
@@ -102,3 +113,46 @@ def test_scan_context_finds_the_yaw_between_two_views():
     assert d < 0.1 and shift == 12
     other = scan_context(P[:, [1, 0, 2]] * [1.7, 0.6, 1.0], 20, 60, 30.0)
     assert context_distance(A, other)[0] > d + 0.1
+
+
+@pytest.fixture(scope="module")
+def lidar_clouds(lidar_run):
+    """The simulated run's pointcloud stream and its clouds as the 3D runner takes them."""
+    base, _ = lidar_run
+    cfg = load_config(BuildMapStage, [], ["lidar3d.kiss.max_range=40"])
+    ds = load_dataset(base / "sim" / "run_000" / "log.mcap", ReadOptions(cfg.ingest, cfg.robot))
+    pc = ds.require("pointcloud")
+    return cfg, pc, cloud_frames(pc)
+
+
+def test_clouds_at_once_equal_each_cloud_alone(lidar_clouds):
+    """The stream's clouds converted in one pass are, bit for bit, each cloud's finite
+    points and per-point times read alone."""
+    _, pc, (frames, times, tname) = lidar_clouds
+    assert tname == "t" and len(frames) == len(times) == len(pc)
+    for i in range(0, len(pc), 97):
+        p = np.asarray(pc.ragged("points", i))
+        xyz = np.column_stack([p["x"], p["y"], p["z"]]).astype(np.float64)
+        ok = np.all(np.isfinite(xyz), axis=1)
+        assert np.array_equal(frames[i], xyz[ok])
+        assert np.array_equal(times[i], np.asarray(p["t"], np.float64)[ok])
+
+
+def test_every_3d_stage_has_a_bar_that_ends_full(lidar_clouds):
+    """The odometry over its frames, the loop search over the keyframes (candidates and
+    closures beside it), the odometry edges' information over the edges: each bar ends
+    exactly at its total."""
+    cfg, _, (frames, times, _) = lidar_clouds
+    bars = Bars()
+    n = 120
+    res = run_slam3d(frames[:n], times[:n], cfg.lidar3d, bars)
+    k = len(res.odometry.keyframes)
+    got = {b["label"]: b for b in bars.bars}
+    assert list(got)[:3] == ["lidar odometry", "loop candidates", "odometry edges"]
+    assert got["lidar odometry"]["total"] == got["lidar odometry"]["done"] == n
+    assert got["lidar odometry"]["counters"]["keyframes"] == k > 3
+    assert got["loop candidates"]["total"] == got["loop candidates"]["done"] == k
+    assert got["loop candidates"]["counters"] == {"candidates": len(res.closures),
+                                                  "closures": sum(c.accepted
+                                                                  for c in res.closures)}
+    assert got["odometry edges"]["total"] == got["odometry edges"]["done"] == k - 1

@@ -9,11 +9,16 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from loctool.formats.graphio import read_graph, write_graph
 from loctool.pipeline.posegraph import (
     OptimizeConfig,
+    PoseGraph,
     graph_error,
     optimize,
+    relative_covariances,
+    se2_between,
+    se2_compose,
     se2_exp,
     se2_log,
     se3_exp,
@@ -142,8 +147,6 @@ def test_bad_graph_files(loctool, tmp_path):
 
 def test_robust_kernel_resists_a_false_loop():
     """A wrong loop edge drags the plain least-squares solution; Cauchy mostly ignores it."""
-    from loctool.pipeline.posegraph import PoseGraph
-
     n = 20
     truth = np.column_stack([np.arange(n, dtype=float), np.zeros(n), np.zeros(n)])
     i = np.r_[np.arange(n - 1), 0]
@@ -155,7 +158,6 @@ def test_robust_kernel_resists_a_false_loop():
     plain = optimize(g, OptimizeConfig(initialization="file")).graph.poses
     robust = optimize(g, OptimizeConfig(initialization="file", robust="cauchy",
                                         robust_width=1.0)).graph.poses
-    from loctool.pipeline.posegraph import se2_between
 
     def odo_dev(p):     # how far the chain's steps are bent away from the odometry
         return np.abs(se2_between(p[:-1], p[1:]) - [1.0, 0.0, 0.0]).max()
@@ -168,8 +170,6 @@ def test_relative_covariance_of_a_chain_matches_monte_carlo():
     relative pose when each edge's measurement is drawn from its noise (a chain: the
     posterior is the composition), and the block-wise inverse does not depend on the
     block size (a loop edge added)."""
-    from loctool.pipeline.posegraph import PoseGraph, relative_covariances, se2_between, se2_compose
-
     rng = np.random.default_rng(3)
     K = 12
     z = np.column_stack([np.full(K - 1, 1.0), rng.normal(0, 0.2, K - 1),
@@ -200,3 +200,30 @@ def test_relative_covariance_of_a_chain_matches_monte_carlo():
     S2 = relative_covariances(g, a, b)
     assert np.trace(S2[0]) < 0.5 * np.trace(S[0])
     assert np.allclose(S2, relative_covariances(g, a, b, chunk_columns=3), atol=1e-12)
+
+
+def test_a_graph_has_the_fields_of_its_dimension_only():
+    """A 2D graph's poses and a 3D graph's rotations and translations are always arrays;
+    asking a graph for the other dimension's fields (or for ones never set) raises, where
+    it used to hand out None for the caller to fail on later."""
+    g2 = PoseGraph(2, np.arange(3), poses=np.zeros((3, 3)), i=np.arange(2), j=np.arange(1, 3),
+                   z=np.tile([1.0, 0.0, 0.0], (2, 1)), info=np.tile(np.eye(3), (2, 1, 1)))
+    R = np.tile(np.eye(3), (3, 1, 1))
+    g3 = PoseGraph(3, np.arange(3), R=R, t=np.zeros((3, 3)))
+    for name in ("R", "t", "zR", "zt"):
+        with pytest.raises(AttributeError, match=f"a 2D pose graph has no `{name}`"):
+            getattr(g2, name)
+    for name in ("poses", "z"):
+        with pytest.raises(AttributeError, match=f"a 3D pose graph has no `{name}`"):
+            getattr(g3, name)
+    with pytest.raises(AttributeError, match="a 3D pose graph has no `poses`"):
+        g3.poses = np.zeros((3, 3))
+    with pytest.raises(AttributeError, match="`zR` is not set"):
+        _ = g3.zR
+    with pytest.raises(ValueError, match="2D or 3D"):
+        PoseGraph(4, np.arange(2))
+    assert g3.info.shape == (0, 6, 6) and g3.i.dtype == np.int64
+    # a copy's poses are its own, its edges shared
+    c = g2.copy()
+    c.poses[1, 0] = 5.0
+    assert g2.poses[1, 0] == 0.0 and c.z is g2.z
