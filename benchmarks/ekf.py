@@ -13,6 +13,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import best_of
+
 from loctool.cli.main import run
 from loctool.formats import load_dataset
 from loctool.formats.maps import read_line_map

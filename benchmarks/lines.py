@@ -14,7 +14,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import best_of
-from loctool.pipeline.lines import LinesConfig, extract_lines
+
+from loctool.pipeline.lines import LinesConfig, lines_of_ranges
 from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import LaserSim, SimulateConfig, simulate_run
 from loctool.pipeline.worlds import office
@@ -35,10 +36,11 @@ def main() -> None:
         B = R.shape[0]
         rmax = np.full(B, 12.0)
         with np.errstate(invalid="ignore"):
-            floor = best_of(lambda: (R * np.cos(A), R * np.sin(A)), 5)
+            floor = best_of(lambda R=R, A=A: (R * np.cos(A), R * np.sin(A)), 5)
         for ex in ("split_and_merge", "incremental", "ransac"):
             cfg = LinesConfig(extractor=ex)
-            t = best_of(lambda: extract_lines(R, A, rmax, cfg, np.random.default_rng(0)), 3)
+            t = best_of(lambda R=R, A=A, rmax=rmax, cfg=cfg: lines_of_ranges(
+                R, A, rmax, cfg, np.random.default_rng(0)), 3)
             target = " (target >= 2000)" if ex == "split_and_merge" and beams == 360 else ""
             print(f"lines {ex:16s} {beams:5d} beams: {B / t:8.0f} scans/s{target}, "
                   f"{t / floor:6.1f}x the polar->Cartesian floor ({B / floor:.0f} scans/s)")

@@ -6,12 +6,14 @@ import difflib
 from pathlib import Path
 
 import click
-from loctool.formats.config import build, read_yaml, render_yaml
-from loctool.pipeline.errors import ConfigError, UsageError
+
+from loctool.formats.config import build, read_yaml, render_yaml, validate_sections
+from loctool.pipeline.errors import UsageError
 from loctool.pipeline.stages import SECTIONS, STAGES
 
 
 def _stage_cls(stage: str) -> type:
+    """The root config class of a stage named on the command line (a typo gets a hint)."""
     if stage not in STAGES:
         close = difflib.get_close_matches(stage, list(STAGES), n=1)
         hint = f"; did you mean `{close[0]}`?" if close else ""
@@ -42,15 +44,5 @@ def validate(file: Path, stage: str | None) -> None:
     if stage is not None:
         build(_stage_cls(stage), data, source=str(file))
     else:
-        if data is None:
-            data = {}
-        if not isinstance(data, dict):
-            raise ConfigError(f"{file} must be a mapping of config sections")
-        for key, value in data.items():
-            if key not in SECTIONS:
-                close = difflib.get_close_matches(str(key), list(SECTIONS), n=1)
-                hint = f"; did you mean `{close[0]}`?" if close else (
-                    f"; valid sections: {', '.join(SECTIONS)}")
-                raise ConfigError(f"unknown key `{key}` in {file}{hint}")
-            build(SECTIONS[key], value, path=str(key), source=str(file))
+        validate_sections(data, SECTIONS, str(file))
     click.echo(f"{file}: valid" + (f" for stage {stage}" if stage else ""))

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Literal, Union
 
 import yaml
+
 from loctool.pipeline.errors import ConfigError
 from loctool.pipeline.schema import to_plain
 
@@ -75,48 +76,73 @@ def _type_name(tp: Any) -> str:
 
 
 def _convert(tp: Any, value: Any, path: str, source: str, meta: Mapping[str, Any]) -> Any:
+    """``value`` checked against the schema type ``tp`` (a ConfigError naming ``path`` in
+    ``source`` when it does not fit)."""
     origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
         return build(tp, value, path, source)
     if origin in (Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _convert(a, value, path, source, meta)
-            except ConfigError as err:
-                errors.append(err)
+        return _convert_union(tp, value, path, source, meta)
+    if origin is Literal:
+        return _convert_literal(tp, value, path, source)
+    if origin is tuple:
+        return _convert_tuple(tp, value, path, source)
+    if tp in (bool, int, float, str):
+        return _convert_scalar(tp, value, path, source, meta)
+    raise TypeError(f"unsupported config type {tp!r} at {path}")  # a schema bug, not user error
+
+
+def _convert_union(tp: Any, value: Any, path: str, source: str, meta: Mapping[str, Any]
+                   ) -> Any:
+    """The first member type of an Optional/Union that ``value`` fits."""
+    args = typing.get_args(tp)
+    if value is None and type(None) in args:
+        return None
+    for a in args:
+        if a is type(None):
+            continue
+        try:
+            return _convert(a, value, path, source, meta)
+        except ConfigError:
+            pass                        # try the next member; none fits: one error below
+    raise ConfigError(f"{_where(path, source)} "
+                      f"must be {_type_name(tp)}, got {short_repr(value)}")
+
+
+def _convert_literal(tp: Any, value: Any, path: str, source: str) -> Any:
+    """One of a Literal's choices (the closest one suggested otherwise)."""
+    choices = typing.get_args(tp)
+    if value not in choices:
+        close = difflib.get_close_matches(_clip(str(value)), [str(c) for c in choices], n=1)
+        hint = f"; did you mean `{close[0]}`?" if close else ""
+        raise ConfigError(
+            f"{_where(path, source)} must be {_type_name(tp)}, got {short_repr(value)}{hint}"
+        )
+    return value
+
+
+def _convert_tuple(tp: Any, value: Any, path: str, source: str) -> tuple[Any, ...]:
+    """A YAML list as a tuple: ``tuple[X, ...]`` of any length, else exactly its items."""
+    args = typing.get_args(tp)
+    if not isinstance(value, (list, tuple)):
         raise ConfigError(f"{_where(path, source)} "
                           f"must be {_type_name(tp)}, got {short_repr(value)}")
-    if origin is Literal:
-        choices = typing.get_args(tp)
-        if value not in choices:
-            close = difflib.get_close_matches(_clip(str(value)), [str(c) for c in choices], n=1)
-            hint = f"; did you mean `{close[0]}`?" if close else ""
-            raise ConfigError(
-                f"{_where(path, source)} must be {_type_name(tp)}, got {short_repr(value)}{hint}"
-            )
-        return value
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{_where(path, source)} "
-                              f"must be {_type_name(tp)}, got {short_repr(value)}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(
-                _convert(args[0], v, f"{path}[{i}]", source, {}) for i, v in enumerate(value)
-            )
-        if len(value) != len(args):
-            raise ConfigError(
-                f"{_where(path, source)} must be {_type_name(tp)}, got {len(value)} values"
-            )
+    if len(args) == 2 and args[1] is Ellipsis:
         return tuple(
-            _convert(a, v, f"{path}[{i}]", source, {}) for i, (a, v) in enumerate(zip(args, value))
+            _convert(args[0], v, f"{path}[{i}]", source, {}) for i, v in enumerate(value)
         )
+    if len(value) != len(args):
+        raise ConfigError(
+            f"{_where(path, source)} must be {_type_name(tp)}, got {len(value)} values"
+        )
+    return tuple(
+        _convert(a, v, f"{path}[{i}]", source, {}) for i, (a, v) in enumerate(zip(args, value))
+    )
+
+
+def _convert_scalar(tp: type, value: Any, path: str, source: str, meta: Mapping[str, Any]
+                    ) -> Any:
+    """A bool, int, float (finite, within the field's range) or str (one of its choices)."""
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{_where(path, source)} "
@@ -136,17 +162,15 @@ def _convert(tp: Any, value: Any, path: str, source: str, meta: Mapping[str, Any
         if not math.isfinite(value):
             raise ConfigError(f"{_where(path, source)} must be finite, got {short_repr(value)}")
         return _check_range(float(value), path, source, meta)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{_where(path, source)} must be a string, got {short_repr(value)}")
-        choices = meta.get("choices")
-        if choices and value not in choices:
-            raise ConfigError(
-                f"{_where(path, source)} "
-                f"must be one of {', '.join(choices)}, got {short_repr(value)}"
-            )
-        return value
-    raise TypeError(f"unsupported config type {tp!r} at {path}")  # a schema bug, not user error
+    if not isinstance(value, str):
+        raise ConfigError(f"{_where(path, source)} must be a string, got {short_repr(value)}")
+    allowed = meta.get("choices")
+    if allowed and value not in allowed:
+        raise ConfigError(
+            f"{_where(path, source)} "
+            f"must be one of {', '.join(allowed)}, got {short_repr(value)}"
+        )
+    return value
 
 
 _FLOAT_LITERAL = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
@@ -169,7 +193,7 @@ class _CrossFieldError(ConfigError):
     """Two values of one section disagree (``detail`` says how); a later file or --set may
     still settle it, so load_config judges it on the merged configuration."""
 
-    def __init__(self, message: str, detail: str):
+    def __init__(self, message: str, detail: str) -> None:
         super().__init__(message)
         self.detail = detail
 
@@ -216,11 +240,12 @@ class _StrictLoader(yaml.SafeLoader):
     keep the last value)."""
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> Any:
+        """The mapping of ``node``, refused when one of its keys is given twice."""
         seen: set[Any] = set()
         for key_node, _ in node.value:
             if key_node.tag == "tag:yaml.org,2002:merge":
                 continue                # `<<: *anchor` keys may be overridden explicitly
-            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            key = self.construct_object(key_node, deep=deep)
             try:
                 again = key in seen
             except TypeError:           # unhashable: the base class reports it
@@ -313,6 +338,22 @@ def load_config(
         return build(cls, merged, source="the merged configuration")
     except _CrossFieldError as err:
         raise next((e for e in alone if e.detail == err.detail), err) from None
+
+
+def validate_sections(data: Any, sections: Mapping[str, type], source: str) -> None:
+    """Check a config file that may hold any of ``sections`` (name → config class), each
+    strictly at every depth; an unknown section is named with the closest valid one."""
+    if data is None:
+        return
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source} must be a mapping of config sections")
+    for key, value in data.items():
+        if key not in sections:
+            close = difflib.get_close_matches(str(key), list(sections), n=1)
+            hint = f"; did you mean `{close[0]}`?" if close else (
+                f"; valid sections: {', '.join(sections)}")
+            raise ConfigError(f"unknown key `{key}` in {source}{hint}")
+        build(sections[key], value, path=str(key), source=source)
 
 
 def render_yaml(obj: Any, indent: int = 0) -> str:

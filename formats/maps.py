@@ -1,13 +1,16 @@
-"""Map files: line maps (`map_lines.yaml`)."""
+"""Map files: line maps (`map_lines.yaml`), beacon maps and topological maps."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
+
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.linemap import LINE_MAP_FORMAT_VERSION, LineMap
+from loctool.pipeline.topological import TYPES, Node, TopoMap
 
 from .config import read_yaml, short_repr
 
@@ -128,31 +131,42 @@ def map_kind(path: Path) -> str:
                       "segments)")
 
 
-def read_topological_map(path: Path):
+def read_topological_map(path: Path) -> TopoMap:
     """A topological map: `nodes` (name, left, right as a type or {type: probability},
     optional x, y, heading) and `edges` ({from, to, length, heading}); names unique,
     numbers finite, lengths > 0, probabilities in [0, 1] summing to 1."""
-    from loctool.pipeline.topological import TYPES, Node, TopoMap
-
     data = read_yaml(path)
     if not isinstance(data, dict) or "nodes" not in data:
         raise FormatError(f"{path} is not a topological map (needs a `nodes` list)")
-    nodes, xy, hd, index = [], [], [], {}
+    nodes, xy, hd, index = _topo_nodes(path, data)
+    edges = _topo_edges(path, data, index)
+    return TopoMap(tuple(nodes), np.array(xy, float).reshape(-1, 2), np.array(hd, float),
+                   tuple(edges))
 
-    def side(v, where):
-        d = {v: 1.0} if isinstance(v, str) else v
-        if not isinstance(d, dict) or not d or not all(t in TYPES for t in d):
-            raise FormatError(f"{path}: {where} must be one of {', '.join(TYPES)} or a "
-                              f"mapping of them to probabilities, not {short_repr(v)}")
-        probs = {t: float(_finite(p, 1, f"{path}: {where}.{t}")[0]) for t, p in d.items()}
-        if any(not 0.0 <= p <= 1.0 for p in probs.values()):
-            raise FormatError(f"{path}: {where} probabilities must be in [0, 1], got "
-                              f"{short_repr(v)}")
-        total = sum(probs.values())
-        if abs(total - 1.0) > 1e-6:
-            raise FormatError(f"{path}: {where} probabilities sum to {total:g}, not 1")
-        return probs
 
+def _topo_side(path: Path, v: Any, where: str) -> dict[str, float]:
+    """What a node shows on one side: a type, or types with probabilities summing to 1."""
+    d = {v: 1.0} if isinstance(v, str) else v
+    if not isinstance(d, dict) or not d or not all(t in TYPES for t in d):
+        raise FormatError(f"{path}: {where} must be one of {', '.join(TYPES)} or a "
+                          f"mapping of them to probabilities, not {short_repr(v)}")
+    probs = {t: float(_finite(p, 1, f"{path}: {where}.{t}")[0]) for t, p in d.items()}
+    if any(not 0.0 <= p <= 1.0 for p in probs.values()):
+        raise FormatError(f"{path}: {where} probabilities must be in [0, 1], got "
+                          f"{short_repr(v)}")
+    total = sum(probs.values())
+    if abs(total - 1.0) > 1e-6:
+        raise FormatError(f"{path}: {where} probabilities sum to {total:g}, not 1")
+    return probs
+
+
+def _topo_nodes(path: Path, data: dict[str, Any]
+                ) -> tuple[list[Node], list[list[float]], list[float], dict[str, int]]:
+    """The nodes, their optional x, y (NaN when unknown), headings, and index by name."""
+    nodes: list[Node] = []
+    xy: list[list[float]] = []
+    hd: list[float] = []
+    index: dict[str, int] = {}
     for i, n in enumerate(_entries(data, "nodes", path)):
         if not isinstance(n, dict) or "name" not in n:
             raise FormatError(f"{path}: nodes[{i}] needs a name (and left, right), got "
@@ -161,13 +175,19 @@ def read_topological_map(path: Path):
         if name in index:
             raise FormatError(f"{path}: nodes[{i}] repeats the name {name!r} of "
                               f"nodes[{index[name]}]; node names must be unique")
-        nodes.append(Node(name, side(n.get("left", "wall"), f"nodes[{i}].left"),
-                          side(n.get("right", "wall"), f"nodes[{i}].right")))
+        nodes.append(Node(name, _topo_side(path, n.get("left", "wall"), f"nodes[{i}].left"),
+                          _topo_side(path, n.get("right", "wall"), f"nodes[{i}].right")))
         # x, y are optional (NaN when unknown); given ones must be numbers
         xy.append([_optional(n, "x", f"{path}: nodes[{i}].x"),
                    _optional(n, "y", f"{path}: nodes[{i}].y")])
         hd.append(float(_finite(n.get("heading", 0.0), 1, f"{path}: nodes[{i}].heading")[0]))
         index[name] = i
+    return nodes, xy, hd, index
+
+
+def _topo_edges(path: Path, data: dict[str, Any], index: dict[str, int]
+                ) -> list[tuple[int, int, float, float]]:
+    """The edges (from, to, length > 0, heading) between known nodes."""
     edges = []
     for i, e in enumerate(_entries(data, "edges", path) if "edges" in data else []):
         where = f"{path}: edges[{i}]"
@@ -184,11 +204,10 @@ def read_topological_map(path: Path):
             raise FormatError(f"{where}.length must be > 0 (metres), got {length:g}")
         heading = float(_finite(e.get("heading", 0.0), 1, f"{where}.heading")[0])
         edges.append((ends[0], ends[1], length, heading))
-    return TopoMap(tuple(nodes), np.array(xy, float).reshape(-1, 2), np.array(hd, float),
-                   tuple(edges))
+    return edges
 
 
-def _optional(node: dict, key: str, where: str) -> float:
+def _optional(node: dict[str, Any], key: str, where: str) -> float:
     """An optional coordinate: NaN when absent (or null), else a finite number."""
     if node.get(key) is None:
         return float("nan")

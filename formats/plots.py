@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
+
 from loctool.pipeline.results import Figure
 
 
-def _plt():
+def _plt() -> Any:
+    """matplotlib's pyplot on the Agg backend (imported on first use: it is slow to load)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -206,8 +210,8 @@ def plot_pose_graph(path: Path, before: np.ndarray, after: np.ndarray, edges: np
         if len(loops):
             seg = np.stack([xy[loops[:, 0]], xy[loops[:, 1]]], axis=1)
             from matplotlib.collections import LineCollection
-            ax.add_collection(LineCollection(seg, colors="tab:orange", linewidths=0.3,
-                                             alpha=0.4))
+            ax.add_collection(LineCollection(cast(Any, seg), colors="tab:orange",
+                                             linewidths=0.3, alpha=0.4))
         ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:blue", lw=0.7)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(name)
@@ -218,7 +222,7 @@ def plot_pose_graph(path: Path, before: np.ndarray, after: np.ndarray, edges: np
     plt.close(fig)
 
 
-def plot_slam(path: Path, grid, traj_xy: np.ndarray, closures: np.ndarray,
+def plot_slam(path: Path, grid: Any, traj_xy: np.ndarray, closures: np.ndarray,
               truth_xy: np.ndarray | None, title: str) -> None:
     """The built map with the trajectory and the accepted loop closures."""
     plt = _plt()
@@ -268,7 +272,7 @@ def plot_evaluation(path: Path, est_xyz: np.ndarray, ref_xyz: np.ndarray, t: np.
 
 
 #: Figure.kind → its drawing (the keyword arguments are the Figure's args)
-DRAWINGS = {
+DRAWINGS: dict[str, Callable[..., None]] = {
     "trajectory": plot_trajectory, "square_path": plot_square_path, "lines": plot_lines,
     "line_map": plot_line_map, "belief": plot_belief, "topological": plot_topological,
     "pose_graph": plot_pose_graph, "slam": plot_slam, "evaluation": plot_evaluation,

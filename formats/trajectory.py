@@ -7,8 +7,11 @@ import math
 from pathlib import Path
 
 import numpy as np
-from loctool.pipeline.errors import FormatError
+
+from loctool.pipeline.errors import FormatError, LoctoolError
 from loctool.pipeline.geometry import pose_matrices
+
+from .graphio import read_graph
 
 log = logging.getLogger("loctool")
 
@@ -224,42 +227,50 @@ def read_trajectory(path: Path, fmt: str = "auto", times: Path | None = None,
         st, pos, quat = read_tum(path, keep_duplicates)
         return st / 1e9, pose_matrices(pos, quat), fmt
     if fmt == "euroc":
-        a, lines = _numbers(path, "EuRoC trajectory")
-        if a.shape[1] < 8:
-            raise FormatError(f"{path}: an EuRoC CSV needs timestamp, p x y z, q w x y z")
-        order = _time_order(path, a[:, 0], a[:, 1:8], lines, keep_duplicates, "ns")
-        a, lines = a[order], lines[order]
-        quat = _unit_quaternions(path, a[:, [5, 6, 7, 4]], lines)
-        return a[:, 0] / 1e9, pose_matrices(a[:, 1:4], quat), fmt
-    if fmt == "kitti":
-        a, lines = _numbers(path, "KITTI trajectory")
-        if a.shape[1] != 12:
-            raise FormatError(f"{path}: KITTI poses have 12 numbers a row, found {a.shape[1]}")
-        T = np.tile(np.eye(4), (len(a), 1, 1))
-        T[:, :3, :] = a.reshape(-1, 3, 4)
-        _check_rotations(path, T[:, :3, :3], lines)
-        st = np.arange(len(a), dtype=float)
+        st_s, T = _read_euroc(path, keep_duplicates)
+        return st_s, T, fmt
+    if fmt in ("kitti", "g2o"):
+        T, ids = _read_kitti(path) if fmt == "kitti" else _read_g2o_vertices(path)
         if times is None:
-            return st, T, fmt
-        st, T = _with_times(Path(times), T, path, keep_duplicates)
-        return st, T, fmt
-    if fmt == "g2o":
-        from .graphio import read_graph
-
-        g = read_graph(path)
-        T = np.tile(np.eye(4), (g.n, 1, 1))
-        if g.dim == 2:
-            c, s_ = np.cos(g.poses[:, 2]), np.sin(g.poses[:, 2])
-            T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s_, s_, c
-            T[:, :2, 3] = g.poses[:, :2]
-        else:
-            T[:, :3, :3], T[:, :3, 3] = g.R, g.t
-        st = np.asarray(g.ids, float)
-        if times is None:
-            return st, T, fmt
-        st, T = _with_times(Path(times), T, path, keep_duplicates)
-        return st, T, fmt
+            return ids, T, fmt
+        st_s, T = _with_times(Path(times), T, path, keep_duplicates)
+        return st_s, T, fmt
     raise FormatError(f"unknown trajectory format {fmt!r} (tum, kitti, euroc, g2o)")
+
+
+def _read_euroc(path: Path, keep_duplicates: bool) -> tuple[np.ndarray, np.ndarray]:
+    """An EuRoC ground-truth CSV: stamps (s) and poses from its ns stamps, p and q w x y z."""
+    a, lines = _numbers(path, "EuRoC trajectory")
+    if a.shape[1] < 8:
+        raise FormatError(f"{path}: an EuRoC CSV needs timestamp, p x y z, q w x y z")
+    order = _time_order(path, a[:, 0], a[:, 1:8], lines, keep_duplicates, "ns")
+    a, lines = a[order], lines[order]
+    quat = _unit_quaternions(path, a[:, [5, 6, 7, 4]], lines)
+    return a[:, 0] / 1e9, pose_matrices(a[:, 1:4], quat)
+
+
+def _read_kitti(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """KITTI poses (12 numbers a row, checked rigid) and their indices as stamps."""
+    a, lines = _numbers(path, "KITTI trajectory")
+    if a.shape[1] != 12:
+        raise FormatError(f"{path}: KITTI poses have 12 numbers a row, found {a.shape[1]}")
+    T = np.tile(np.eye(4), (len(a), 1, 1))
+    T[:, :3, :] = a.reshape(-1, 3, 4)
+    _check_rotations(path, T[:, :3, :3], lines)
+    return T, np.arange(len(a), dtype=float)
+
+
+def _read_g2o_vertices(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A pose graph's vertices as poses (in id order) and their ids as stamps."""
+    g = read_graph(path)
+    T = np.tile(np.eye(4), (g.n, 1, 1))
+    if g.dim == 2:
+        c, s_ = np.cos(g.poses[:, 2]), np.sin(g.poses[:, 2])
+        T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s_, s_, c
+        T[:, :2, 3] = g.poses[:, :2]
+    else:
+        T[:, :3, :3], T[:, :3, 3] = g.R, g.t
+    return T, np.asarray(g.ids, float)
 
 
 def _sniff(path: Path) -> str:
@@ -308,10 +319,15 @@ def read_relations(path: Path) -> np.ndarray:
     return a
 
 
-def write_errors_csv(path: Path, stamps_s: np.ndarray, *columns: np.ndarray) -> None:
-    """evaluate's errors.csv: stamp (s) and the per-pose APE and RPE columns (RPE empty as
-    nan where a pose starts no pair)."""
-    names = ["stamp_s", "ape_translation_m", "ape_rotation_deg", "rpe_translation_m",
-             "rpe_rotation_deg"]
-    np.savetxt(path, np.column_stack([stamps_s, *columns]), delimiter=",",
-               fmt=["%.9f"] + ["%.9g"] * len(columns), header=",".join(names), comments="")
+def read_rigid_transform(path: Path, where: str, error: type[LoctoolError] = FormatError
+                         ) -> np.ndarray:
+    """A 4 × 4 rigid transform from a text file of 16 numbers (rows of the matrix); not
+    16 numbers, non-finite values or a last row other than 0 0 0 1 are raised as ``error``
+    naming ``where`` (the option or file that gave it)."""
+    try:
+        T = np.loadtxt(path).reshape(4, 4)
+    except ValueError as err:
+        raise error(f"{where}: needs 16 numbers (a 4×4 matrix)") from err
+    if not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise error(f"{where}: needs a finite rigid 4×4 transform (last row 0 0 0 1)")
+    return T

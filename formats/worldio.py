@@ -1,4 +1,5 @@
-"""World files (`world.yaml`) and scenario files for `loctool simulate`."""
+"""World files (`world.yaml`), scenario files for `loctool simulate`, and the run folders it
+writes (each run's log and truth.yaml)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,10 @@ from typing import Any
 
 import numpy as np
 import yaml
+
 from loctool.pipeline.errors import ConfigError, FormatError, LoctoolError
+from loctool.pipeline.robot import RobotProfile
+from loctool.pipeline.simulate import SimulatedRun
 from loctool.pipeline.worlds import (
     BUILTIN_SCENARIOS,
     WORLD_FORMAT_VERSION,
@@ -19,6 +23,8 @@ from loctool.pipeline.worlds import (
 )
 
 from .config import read_yaml, short_repr
+from .logwriter import LOG_NAMES, LogFormat, LogWriter
+from .rosmsg import record_msg
 
 
 def world_to_dict(world: World) -> dict[str, Any]:
@@ -37,6 +43,19 @@ def write_world(path: Path, world: World) -> None:
     """world.yaml: wall segments [x0, y0, x1, y1] and beacons {x, y, radius}, metres."""
     path.write_text(yaml.safe_dump(world_to_dict(world), sort_keys=False,
                                    default_flow_style=None))
+
+
+def write_simulated_run(folder: Path, fmt: LogFormat, run: SimulatedRun, robot: RobotProfile,
+                        compression: str = "none") -> None:
+    """A simulated run's folder: its log (``fmt``: mcap, ros1, ros2, ros2-mcap; MCAP chunks
+    compressed as ``compression``) and truth.yaml."""
+    folder.mkdir()
+    path = folder / LOG_NAMES[fmt]
+    with LogWriter(path, fmt, compression if fmt == "mcap" else "none") as w:
+        for stamp, topic, rec, static in run.records:
+            msg = record_msg(w.typestore, rec, robot.left_wheel_joint, robot.right_wheel_joint)
+            w.write(topic, stamp, msg, latching=static)
+    (folder / "truth.yaml").write_text(yaml.safe_dump(run.truth, sort_keys=False))
 
 
 def _finite(values: Any, n: int | None, where: str, error: type[LoctoolError]) -> list[float]:

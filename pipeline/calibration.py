@@ -13,17 +13,28 @@ y_ccw = 2L(α−β), which the four estimates below invert.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Iterable
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares, minimize
 
 from .errors import DataError
-from .geometry import wrap_angle
-from .odometry import _from_wheels, integrate, propagate
+from .geometry import quat_to_yaw, wrap_angle
+from .odometry import (
+    Increments,
+    _from_wheels,
+    integrate,
+    propagate_segments,
+    wheel_increments,
+)
+from .progress import Progress, no_progress
+from .results import Figure, StageResult
 from .robot import RobotProfile
 from .schema import param
+from .streams import Dataset, interpolate_poses
 
 F64 = NDArray[np.float64]
 
@@ -124,17 +135,9 @@ def umbmark(L: float, wheelbase: float, wheel_diameter: float, cw: F64, ccw: F64
     D = wheel_diameter
     alpha, beta = 0.5 * (ax + ay), 0.5 * (bx + by)
     if refine:
-        target = np.array([xc, yc, xa, ya])
-
-        def res(p: F64) -> F64:
-            return np.concatenate([square_return(p[0], p[1], L, -1),
-                                   square_return(p[0], p[1], L, 1)]) - target
-
-        sol = least_squares(res, [alpha, beta], xtol=1e-14, ftol=1e-14)
-        alpha, beta = float(sol.x[0]), float(sol.x[1])
+        alpha, beta = _exact_square(alpha, beta, L, np.array([xc, yc, xa, ya]))
         Eb = _e_b(alpha)
         Ed = 1.0 if abs(beta) < 1e-15 else ((L / beta + b / 2) / (L / beta - b / 2))
-    if refine:
         model_cw, model_ccw = square_return(alpha, beta, L, -1), square_return(alpha, beta, L, 1)
     else:
         model_cw = np.array([-2 * L * (alpha + beta), -2 * L * (alpha + beta)])
@@ -147,7 +150,19 @@ def umbmark(L: float, wheelbase: float, wheel_diameter: float, cw: F64, ccw: F64
         2 * D / (Ed + 1), 2 * D / (1 / Ed + 1), b * Eb, after, Ed_f, Eb_f, refine)
 
 
-def unidirectional(errors: F64) -> dict:
+def _exact_square(alpha: float, beta: float, L: float, target: F64) -> tuple[float, float]:
+    """α, β whose exact square geometry returns the centroids ``target`` (x_cw, y_cw,
+    x_ccw, y_ccw), solved from the first-order estimates."""
+
+    def res(p: F64) -> F64:
+        return np.concatenate([square_return(p[0], p[1], L, -1),
+                               square_return(p[0], p[1], L, 1)]) - target
+
+    sol = least_squares(res, [alpha, beta], xtol=1e-14, ftol=1e-14)
+    return float(sol.x[0]), float(sol.x[1])
+
+
+def unidirectional(errors: F64) -> dict[str, Any]:
     """What one direction allows: the centroid and its distance, nothing separated."""
     e = np.asarray(errors, float).reshape(-1, 2)
     c = e.mean(axis=0)
@@ -203,89 +218,42 @@ def _relative(poses: F64, idx: NDArray[np.int64]) -> F64:
     return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[:, 2] - a[:, 2])], axis=1)
 
 
-def calibrate_odometry(runs: list[CalibrationRun], nominal: RobotProfile, window_m: float
-                       ) -> OdometryCalibration:
+@dataclass(frozen=True)
+class _Windows:
+    """The runs cut into windows of travel: each run's window bounds and the ground truth's
+    relative pose over each window."""
+
+    runs: list[CalibrationRun]
+    bounds: list[NDArray[np.int64]]
+    truth: list[F64]
+
+    @property
+    def count(self) -> int:
+        """How many windows the runs hold."""
+        return sum(len(w) - 1 for w in self.bounds)
+
+
+def fit_odometry(runs: list[CalibrationRun], nominal: RobotProfile, window_m: float
+                 ) -> OdometryCalibration:
     """Least squares (scipy) for D_L, D_R, b on windowed relative poses, then k_r, k_l by
     maximum likelihood of the window residuals under the chapter's error model."""
     if not runs:
         raise DataError("calibrate odometry needs at least one run with wheel encoders and "
                         "ground truth")
-    wins = [_windows(r, nominal.wheelbase, window_m) for r in runs]
-    gt_rel = [_relative(r.truth, w) for r, w in zip(runs, wins)]
-    n_win = sum(len(w) - 1 for w in wins)
-    if n_win < 6:
-        raise DataError(f"only {n_win} windows of {window_m} m: drive further or shorten "
+    bounds = [_windows(r, nominal.wheelbase, window_m) for r in runs]
+    win = _Windows(runs, bounds, [_relative(r.truth, w) for r, w in zip(runs, bounds)])
+    if win.count < 6:
+        raise DataError(f"only {win.count} windows of {window_m} m: drive further or shorten "
                         "calibrate.window_m")
-
-    def chain(p: F64, r: CalibrationRun, k_r: float = 0.0, k_l: float = 0.0):
-        d = np.diff(r.wheel_angles, axis=0)
-        prof = RobotProfile(wheel_diameter_left=p[0], wheel_diameter_right=p[1],
-                            wheelbase=p[2], k_r=k_r, k_l=k_l)
-        inc = _from_wheels(r.stamps, d[:, 1] * p[1] / 2, d[:, 0] * p[0] / 2, prof, "cal")
-        return inc, integrate(inc, start=r.truth[0]).poses
-
-    def residuals(p: F64, whiten: list[F64] | None = None) -> F64:
-        out = []
-        for i, (r, w, g) in enumerate(zip(runs, wins, gt_rel)):
-            _, poses = chain(p, r)
-            e = _relative(poses, w) - g
-            e[:, 2] = wrap_angle(e[:, 2])
-            if whiten is not None:
-                e = np.einsum("nij,nj->ni", whiten[i], e)
-            else:
-                e[:, 2] *= 1.0  # metres and radians: same order over ~2 m windows
-            out.append(e.reshape(-1))
-        return np.concatenate(out)
-
     p0 = np.array([nominal.wheel_diameter_left, nominal.wheel_diameter_right, nominal.wheelbase])
-    fit = least_squares(residuals, p0, x_scale=p0, method="lm")
-    p = fit.x
-
-    # window covariances per unit k_r and per unit k_l (linear in k: P = k_r A + k_l B)
-    A, B, E = [], [], []
-    for r, w, g in zip(runs, wins, gt_rel):
-        for k_r, k_l, sink in ((1.0, 0.0, A), (0.0, 1.0, B)):
-            inc, poses = chain(p, r, k_r, k_l)
-            th = poses[:-1, 2] + inc.u[:, 1] / 2
-            for i0, i1 in zip(w[:-1], w[1:]):
-                # covariance of the window's relative pose, in the window's start frame
-                ds = inc.u[i0:i1, 0]
-                m = th[i0:i1] - poses[i0, 2]
-                P = propagate(ds, np.cos(m), np.sin(m), inc.cov[i0:i1], np.zeros((3, 3)))[-1]
-                sink.append(P)
-        _, poses = chain(p, r)
-        e = _relative(poses, w) - g
-        e[:, 2] = wrap_angle(e[:, 2])
-        E.append(e)
-    A_, B_, E_ = np.array(A), np.array(B), np.concatenate(E)
-    jitter = np.eye(3) * 1e-12
-
-    def nll(logk: F64) -> float:
-        kr, kl = np.exp(logk)
-        P = kr * A_ + kl * B_ + jitter
-        sign, logdet = np.linalg.slogdet(P)
-        quad = np.einsum("ni,ni->n", E_, np.linalg.solve(P, E_[..., None])[..., 0])
-        return float(0.5 * np.sum(logdet + quad))
-
-    start = np.log([max(nominal.k_r, 1e-9), max(nominal.k_l, 1e-9)])
-    ml = minimize(nll, start, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6})
-    k_r, k_l = np.exp(ml.x)
-    # standard deviations: k from the numerical Hessian of the NLL in log k
-    h = 1e-3
-    H = np.zeros((2, 2))
-    for i in range(2):
-        for j in range(2):
-            ei, ej = np.eye(2)[i] * h, np.eye(2)[j] * h
-            H[i, j] = (nll(ml.x + ei + ej) - nll(ml.x + ei - ej) - nll(ml.x - ei + ej)
-                       + nll(ml.x - ei - ej)) / (4 * h * h)
-    cov_logk = np.linalg.inv(H) if np.linalg.det(H) > 0 else np.full((2, 2), np.nan)
+    p = least_squares(lambda q: _residuals(q, win), p0, x_scale=p0, method="lm").x
+    A, B, E = _window_covariances(p, win)
+    k_r, k_l, cov_logk = _noise_fit(A, B, E, nominal)
     # geometry: whitened Gauss-Newton covariance at the solution with the fitted k
-    Pw = k_r * A_ + k_l * B_ + jitter
-    L = np.linalg.cholesky(np.linalg.inv(Pw))
+    L = np.linalg.cholesky(np.linalg.inv(k_r * A + k_l * B + _JITTER))
     W = np.transpose(L, (0, 2, 1))
-    splits = np.cumsum([len(w) - 1 for w in wins])[:-1]
-    wl = np.split(W, splits)
-    fit_w = least_squares(lambda q: residuals(q, wl), p, x_scale=p0, method="lm")
+    wl = np.split(W, np.cumsum([len(w) - 1 for w in win.bounds])[:-1])
+    fit_w = least_squares(lambda q: _residuals(q, win, wl), p, x_scale=p0, method="lm")
     J = fit_w.jac
     cov_p = np.linalg.inv(J.T @ J)
     p = fit_w.x
@@ -293,6 +261,259 @@ def calibrate_odometry(runs: list[CalibrationRun], nominal: RobotProfile, window
            "wheel_diameter_right": float(np.sqrt(cov_p[1, 1])),
            "wheelbase": float(np.sqrt(cov_p[2, 2])),
            "k_r": float(k_r * np.sqrt(cov_logk[0, 0])), "k_l": float(k_l * np.sqrt(cov_logk[1, 1]))}
-    rms = np.sqrt(np.mean(E_ ** 2, axis=0))
+    rms = np.sqrt(np.mean(E ** 2, axis=0))
     return OdometryCalibration(float(p[0]), float(p[1]), float(p[2]), float(k_r), float(k_l),
-                               std, n_win, rms)
+                               std, win.count, rms)
+
+
+#: added to each window covariance: the windows of a start known exactly are singular
+_JITTER = np.eye(3) * 1e-12
+
+
+def _chain(p: F64, r: CalibrationRun, k_r: float = 0.0, k_l: float = 0.0
+           ) -> tuple[Increments, F64]:
+    """The run's increments and dead-reckoned poses (from its true start) for the geometry
+    ``p`` = (D_L, D_R, b) and the error constants k_r, k_l."""
+    d = np.diff(r.wheel_angles, axis=0)
+    prof = RobotProfile(wheel_diameter_left=p[0], wheel_diameter_right=p[1],
+                        wheelbase=p[2], k_r=k_r, k_l=k_l)
+    inc = _from_wheels(r.stamps, d[:, 1] * p[1] / 2, d[:, 0] * p[0] / 2, prof, "cal")
+    return inc, integrate(inc, start=r.truth[0]).poses
+
+
+def _window_errors(p: F64, r: CalibrationRun, w: NDArray[np.int64], g: F64) -> F64:
+    """Odometry minus truth over each window of a run (x, y, θ wrapped)."""
+    _, poses = _chain(p, r)
+    e = _relative(poses, w) - g
+    e[:, 2] = wrap_angle(e[:, 2])
+    return e
+
+
+def _residuals(p: F64, win: _Windows, whiten: list[F64] | None = None) -> F64:
+    """Every window's error, stacked; whitened by ``whiten`` (each window's Pᵀᐟ²) when
+    given (metres and radians are of the same order over ~2 m windows otherwise)."""
+    out = []
+    for i, (r, w, g) in enumerate(zip(win.runs, win.bounds, win.truth)):
+        e = _window_errors(p, r, w, g)
+        if whiten is not None:
+            e = np.einsum("nij,nj->ni", whiten[i], e)
+        out.append(e.reshape(-1))
+    return np.concatenate(out)
+
+
+def _window_covariances(p: F64, win: _Windows) -> tuple[F64, F64, F64]:
+    """Each window's covariance per unit k_r (A) and per unit k_l (B) — the covariance is
+    linear in k: P = k_r A + k_l B — and each window's error E, at the geometry ``p``."""
+    A: list[F64] = []
+    B: list[F64] = []
+    E: list[F64] = []
+    for r, w, g in zip(win.runs, win.bounds, win.truth):
+        for k_r, k_l, sink in ((1.0, 0.0, A), (0.0, 1.0, B)):
+            inc, poses = _chain(p, r, k_r, k_l)
+            th = poses[:-1, 2] + inc.u[:, 1] / 2
+            # each window's relative pose covariance, in the window's start frame
+            m = th[w[0]:w[-1]] - np.repeat(poses[w[:-1], 2], np.diff(w))
+            steps = slice(w[0], w[-1])
+            sink.append(propagate_segments(inc.u[steps, 0], np.cos(m), np.sin(m),
+                                           inc.cov[steps], w[:-1] - w[0], w[1:] - w[0]))
+        E.append(_window_errors(p, r, w, g))
+    return np.concatenate(A), np.concatenate(B), np.concatenate(E)
+
+
+def _nll(logk: F64, A: F64, B: F64, E: F64) -> float:
+    """The negative log-likelihood of the window errors E for k = exp(logk)."""
+    kr, kl = np.exp(logk)
+    P = kr * A + kl * B + _JITTER
+    sign, logdet = np.linalg.slogdet(P)
+    quad = np.einsum("ni,ni->n", E, np.linalg.solve(P, E[..., None])[..., 0])
+    return float(0.5 * np.sum(logdet + quad))
+
+
+def _noise_fit(A: F64, B: F64, E: F64, nominal: RobotProfile) -> tuple[float, float, F64]:
+    """k_r, k_l by maximum likelihood (Nelder–Mead in log k from the nominal ones) and the
+    covariance of log k from the NLL's numerical Hessian."""
+    start = np.log([max(nominal.k_r, 1e-9), max(nominal.k_l, 1e-9)])
+    ml = minimize(_nll, start, args=(A, B, E), method="Nelder-Mead",
+                  options={"xatol": 1e-4, "fatol": 1e-6})
+    k_r, k_l = np.exp(ml.x)
+    h = 1e-3
+    H = np.zeros((2, 2))
+    for i in range(2):
+        for j in range(2):
+            ei, ej = np.eye(2)[i] * h, np.eye(2)[j] * h
+            H[i, j] = (_nll(ml.x + ei + ej, A, B, E) - _nll(ml.x + ei - ej, A, B, E)
+                       - _nll(ml.x - ei + ej, A, B, E) + _nll(ml.x - ei - ej, A, B, E)
+                       ) / (4 * h * h)
+    cov_logk = np.linalg.inv(H) if np.linalg.det(H) > 0 else np.full((2, 2), np.nan)
+    return float(k_r), float(k_l), np.asarray(cov_logk, np.float64)
+
+
+# -----------------------------------------------------------------------------------------
+# the `loctool calibrate square-path` and `loctool calibrate odometry` stages
+
+@dataclass(frozen=True)
+class SquareRuns:
+    """A square-path experiment: the side L, wheelbase b and wheel diameter D (m) it is
+    judged with, the return errors (n, 2), absolute − odometric in m, of its clockwise and
+    counter-clockwise runs, and notes on where they came from."""
+
+    square_side: float
+    wheelbase: float
+    wheel_diameter: float
+    cw: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    ccw: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class CalibrationLog:
+    """A log to calibrate from: its ``name`` (in messages), its streams, and the direction
+    (cw, ccw) of a square-path run when the run's truth records one."""
+
+    name: str
+    ds: Dataset
+    direction: str | None = None
+
+
+def nominal_square(cfg: CalibrateConfig, robot: RobotProfile) -> SquareRuns:
+    """The experiment's geometry as configured (the profile's wheelbase and mean wheel
+    diameter), no runs yet: what a measurement file's missing keys default to."""
+    return SquareRuns(cfg.square_side, robot.wheelbase,
+                      0.5 * (robot.wheel_diameter_left + robot.wheel_diameter_right))
+
+
+def return_error(log: CalibrationLog, robot: RobotProfile) -> tuple[str, F64]:
+    """A square-path log's direction and return error (absolute − odometric, in the start
+    frame): the odometry's final position (else the wheels dead-reckoned) against the
+    ground truth's."""
+    ds = log.ds
+    gt = ds.require("ground_truth", " (UMBmark from logs needs the absolute position)")
+    odo = ds.get("odometry")
+    if odo is not None:
+        final = np.array(odo["position"][-1, :2])
+    else:
+        w = ds.require("wheels")
+        final = integrate(wheel_increments(np.array(w.stamps), np.array(w["position"]),
+                                           robot)).poses[-1, :2]
+    yaw0 = float(quat_to_yaw(np.array(gt["orientation"][0])))
+    e = square_path_error(np.array(gt["position"])[:, :2], yaw0, final)
+    direction = log.direction
+    if direction not in ("cw", "ccw"):       # no truth says: the way the odometry turned
+        yaw = quat_to_yaw(np.array(ds.require("odometry")["orientation"]))
+        direction = "ccw" if np.sum(wrap_angle(np.diff(yaw))) > 0 else "cw"
+    return direction, e
+
+
+def square_runs_from_logs(logs: Iterable[CalibrationLog], nominal: SquareRuns,
+                          robot: RobotProfile, total: int | None = None,
+                          progress: Progress = no_progress) -> SquareRuns:
+    """The experiment's return errors computed from its logs' ground truth, with a note per
+    log (its direction and error); ``progress`` ticks per log."""
+    cw: list[F64] = []
+    ccw: list[F64] = []
+    notes = []
+    with progress("logs", total) as tick:
+        for log in logs:
+            d, e = return_error(log, robot)
+            (cw if d == "cw" else ccw).append(e)
+            notes.append(f"{log.name}: {d} run, return error ({e[0]:.4f}, {e[1]:.4f}) m")
+            tick(1, cw=len(cw), ccw=len(ccw))
+    return replace(nominal, cw=np.array(cw).reshape(-1, 2), ccw=np.array(ccw).reshape(-1, 2),
+                   notes=tuple(notes))
+
+
+def calibrate_square_path(runs: SquareRuns, cfg: CalibrateConfig) -> StageResult:
+    """`loctool calibrate square-path`: Borenstein's UMBmark from both directions' return
+    errors (calibration.yaml, E_d, E_b, the predicted error after); one direction only is
+    reported without calibrating (a warning says why)."""
+    cw, ccw = runs.cw.reshape(-1, 2), runs.ccw.reshape(-1, 2)
+    if len(cw) == 0 or len(ccw) == 0:
+        res = _unidirectional(cw, ccw)
+        res.notes[:0] = runs.notes
+        return res
+    u = umbmark(runs.square_side, runs.wheelbase, runs.wheel_diameter, cw, ccw,
+                refine=cfg.umbmark_refine)
+    frag = {"robot": {"wheel_diameter_left": u.wheel_diameter_left,
+                      "wheel_diameter_right": u.wheel_diameter_right,
+                      "wheelbase": u.wheelbase}}
+    metrics = {
+        "E_d": u.E_d, "E_b": u.E_b, "E_d_x": u.E_d_x, "E_d_y": u.E_d_y, "E_b_x": u.E_b_x,
+        "E_b_y": u.E_b_y, "E_d_formula": u.E_d_formula, "E_b_formula": u.E_b_formula,
+        "refined": u.refined, "alpha_x_rad": u.alpha_x, "beta_x_rad": u.beta_x,
+        "alpha_y_rad": u.alpha_y, "beta_y_rad": u.beta_y, "centroid_cw_m": u.centroid_cw,
+        "centroid_ccw_m": u.centroid_ccw, "r_cg_cw_m": u.r_cg_cw, "r_cg_ccw_m": u.r_cg_ccw,
+        "e_max_syst_m": u.e_max_syst,
+        "e_max_syst_predicted_after_m": u.e_max_syst_predicted_after,
+        "runs_cw": len(cw), "runs_ccw": len(ccw), "square_side_m": runs.square_side,
+        "calibrated": True, "wheel_diameter_left_m": u.wheel_diameter_left,
+        "wheel_diameter_right_m": u.wheel_diameter_right, "wheelbase_m": u.wheelbase}
+    figure = Figure("square_path", {
+        "cw": cw, "ccw": ccw, "c_cw": u.centroid_cw, "c_ccw": u.centroid_ccw,
+        "title": f"UMBmark: E_d = {u.E_d:.5f}, E_b = {u.E_b:.5f}\n"
+                 f"E_max,syst = {1000 * u.e_max_syst:.1f} mm"})
+    summary = (f"E_d = {u.E_d:.5f}, E_b = {u.E_b:.5f}; E_max,syst {1000 * u.e_max_syst:.1f} mm"
+               f" → {1000 * u.e_max_syst_predicted_after:.1f} mm predicted")
+    return StageResult(metrics, summary, documents={"calibration.yaml": (
+        "loctool calibrate square-path: apply with --config calibration.yaml", frag)},
+        figures={"square_path.png": figure}, notes=list(runs.notes))
+
+
+def _unidirectional(cw: F64, ccw: F64) -> StageResult:
+    """One direction's runs: the return error's centroid, no calibration."""
+    one = cw if len(cw) else ccw
+    if len(one) == 0:
+        raise DataError("no square-path runs in the input")
+    u = unidirectional(one)
+    figure = Figure("square_path", {
+        "cw": cw, "ccw": ccw, "c_cw": u["centroid"] if len(cw) else None,
+        "c_ccw": u["centroid"] if len(ccw) else None, "title": "UMBmark (unidirectional)"})
+    metrics = {"direction": "cw" if len(cw) else "ccw", "runs": len(one),
+               "centroid_m": u["centroid"], "r_cg_m": u["r_cg"], "calibrated": False}
+    return StageResult(
+        metrics, f"unidirectional: return error centroid {np.round(u['centroid'], 4)} m, "
+        "no calibration (see the warning)", figures={"square_path.png": figure},
+        warnings=["unidirectional experiment: a wheel-diameter error and a wheelbase error "
+                  "can cancel in one direction (both shift the return position along the "
+                  "same line), so the two cannot be told apart; drive both directions to "
+                  "calibrate. Reporting the return error only."])
+
+
+def calibration_run(log: CalibrationLog, max_diff_s: float) -> CalibrationRun:
+    """A log's wheel angles and the ground truth (x, y, yaw) at each encoder stamp (the
+    encoder stamps the truth covers)."""
+    ds = log.ds
+    w = ds.require("wheels", " (calibrate odometry needs wheel encoders)")
+    gt = ds.require("ground_truth", " (calibrate odometry needs ground truth)")
+    a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
+                          np.array(gt["orientation"]), np.array(w.stamps),
+                          int(max_diff_s * 1e9 * 20))
+    ok = a.valid
+    if ok.sum() < 10:
+        raise DataError(f"{log.name}: wheel encoders and ground truth do not overlap in time")
+    truth = np.column_stack([a.position[ok, :2], quat_to_yaw(a.orientation[ok])])
+    return CalibrationRun(np.array(w.stamps)[ok], np.array(w["position"])[ok], truth)
+
+
+def calibrate_odometry(logs: Iterable[CalibrationLog], cfg: CalibrateConfig,
+                       robot: RobotProfile, total: int | None = None,
+                       progress: Progress = no_progress) -> StageResult:
+    """`loctool calibrate odometry`: least-squares wheel diameters and wheelbase, and k_r,
+    k_l by maximum likelihood, from logs with wheel encoders and ground truth
+    (calibration.yaml); ``progress`` ticks per log read."""
+    runs = []
+    with progress("logs", total) as tick:
+        for log in logs:
+            runs.append(calibration_run(log, cfg.max_diff_s))
+            tick(1)
+    c = fit_odometry(runs, robot, cfg.window_m)
+    frag = {"robot": {"wheel_diameter_left": c.wheel_diameter_left,
+                      "wheel_diameter_right": c.wheel_diameter_right,
+                      "wheelbase": c.wheelbase, "k_r": c.k_r, "k_l": c.k_l}}
+    metrics = {"wheel_diameter_left_m": c.wheel_diameter_left,
+               "wheel_diameter_right_m": c.wheel_diameter_right, "wheelbase_m": c.wheelbase,
+               "k_r_m": c.k_r, "k_l_m": c.k_l, "std": {f"{k}_m": v for k, v in c.std.items()},
+               "windows": c.windows, "residual_rms": c.residual_rms, "logs": len(runs)}
+    summary = (f"D_L {c.wheel_diameter_left:.6f} m, D_R {c.wheel_diameter_right:.6f} m, "
+               f"b {c.wheelbase:.6f} m, k_r {c.k_r:.3g} m, k_l {c.k_l:.3g} m")
+    return StageResult(metrics, summary, documents={"calibration.yaml": (
+        "loctool calibrate odometry: apply with --config calibration.yaml", frag)})

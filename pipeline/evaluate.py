@@ -8,15 +8,18 @@ Poses are 4 × 4 arrays (N, 4, 4); stamps are float seconds.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation, Slerp
 
 from .errors import DataError
 from .geometry import se3_inv
-from .metrics import umeyama
+from .metrics import consistency, nees, umeyama
+from .results import Figure, StageResult, Table
 from .schema import param, require
 
 F64 = NDArray[np.float64]
@@ -149,8 +152,6 @@ def statistics(e: F64) -> dict[str, float]:
 def rotation_angle(R: F64) -> F64:
     """The angle (rad) of each rotation matrix, through scipy's rotation vector (as evo:
     the nearest rotation of a matrix that files have rounded)."""
-    from scipy.spatial.transform import Rotation
-
     return np.linalg.norm(Rotation.from_matrix(R).as_rotvec(), axis=-1)
 
 
@@ -177,7 +178,8 @@ def rpe_pairs_by_path(est: F64, delta: float, all_pairs: bool = False,
     step = np.r_[0.0, np.linalg.norm(np.diff(est[:, :3, 3], axis=0), axis=1)]
     if all_pairs:
         d = np.cumsum(step)
-        i_out, j_out = [], []
+        i_out: list[int] = []
+        j_out: list[int] = []
         for i in range(len(d) - 1):
             rest = d[i + 1:] - d[i]
             k = int(np.argmin(np.abs(rest - delta)))
@@ -215,8 +217,6 @@ def rpe(est: F64, ref: F64, delta: float = 1, all_pairs: bool = False, unit: str
 def interpolate_se3(stamps: F64, poses: F64, t: F64) -> F64:
     """Poses at times t: positions linear, rotations slerped; clamped to the first and last
     pose outside the trajectory (as Cartographer's relations lookup)."""
-    from scipy.spatial.transform import Rotation, Slerp
-
     st = np.asarray(stamps, float)
     tc = np.clip(np.asarray(t, float), st[0], st[-1])
     out = np.tile(np.eye(4), (len(tc), 1, 1))
@@ -227,13 +227,11 @@ def interpolate_se3(stamps: F64, poses: F64, t: F64) -> F64:
 
 
 def relations_metric(stamps: F64, poses: F64, relations: F64,
-                     order: str = "expected_first") -> dict:
+                     order: str = "expected_first") -> dict[str, Any]:
     """Kümmerle et al.'s relations metric: for each relation (t1, t2, expected) the error
     expected⁻¹ · (pose₁⁻¹ · pose₂) (order "expected_last": (pose₁⁻¹ · pose₂) · expected⁻¹,
     the composition in Cartographer's current source; the angle is the same); mean ± std
     (n − 1, as Cartographer prints them) of its translation norm and angle."""
-    from scipy.spatial.transform import Rotation
-
     if len(relations) < 2:
         raise DataError("the relations metric needs at least two relations")
     p1 = interpolate_se3(stamps, poses, relations[:, 0])
@@ -247,7 +245,7 @@ def relations_metric(stamps: F64, poses: F64, relations: F64,
     r = np.degrees(rotation_angle(err[:, :3, :3]))
     outside = int(np.sum((relations[:, :2] < stamps[0]) | (relations[:, :2] > stamps[-1])))
 
-    def ms(v):
+    def ms(v: F64) -> dict[str, float]:
         return {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1))}
     return {"relations": int(len(relations)), "stamps_outside_trajectory": outside,
             "order": order, "translation_m": ms(t), "translation_squared_m2": ms(t ** 2),
@@ -257,14 +255,17 @@ def relations_metric(stamps: F64, poses: F64, relations: F64,
 KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 
 
-def kitti_drift(est: F64, ref: F64, lengths=KITTI_LENGTHS, step: int = 10) -> dict | None:
+def kitti_drift(est: F64, ref: F64, lengths: Sequence[float] = KITTI_LENGTHS, step: int = 10
+                ) -> dict[str, Any] | None:
     """The KITTI odometry benchmark's drift (its devkit's evaluation): from every step-th
     frame, over each segment length of the reference's path, the error of the relative
     pose ((ref_i⁻¹ ref_j)⁻¹ (est_i⁻¹ est_j)) divided by the length; means of translation
     (%) and rotation (deg/m) over all segments. None when the path is shorter than the
     shortest length."""
     d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1))]
-    t_err, r_err, per = [], [], {}
+    t_err: list[F64] = []
+    r_err: list[F64] = []
+    per: dict[str, Any] = {}
     for L in lengths:
         i = np.arange(0, len(ref), step)
         j = np.searchsorted(d, d[i] + L, side="right")   # first frame beyond L (devkit)
@@ -289,14 +290,16 @@ def kitti_drift(est: F64, ref: F64, lengths=KITTI_LENGTHS, step: int = 10) -> di
             "per_length": per}
 
 
-def planar_nees(est: F64, ref: F64, cov: F64, level: float = 0.95) -> dict:
+def _matrix_yaw(T: F64) -> F64:
+    """The heading of (N, 4, 4) poses from their rotation's first column."""
+    return np.arctan2(T[:, 1, 0], T[:, 0, 0])
+
+
+def planar_nees(est: F64, ref: F64, cov: F64, level: float = 0.95) -> dict[str, Any]:
     """NEES of planar estimates against their (x, y, θ) covariances: eᵀ P⁻¹ e with e the
     estimate minus the reference (θ wrapped), mean and share inside the χ²₃ interval."""
-    from .metrics import consistency, nees
-
-    yaw = lambda T: np.arctan2(T[:, 1, 0], T[:, 0, 0])
     e = np.column_stack([est[:, 0, 3] - ref[:, 0, 3], est[:, 1, 3] - ref[:, 1, 3],
-                         np.angle(np.exp(1j * (yaw(est) - yaw(ref))))])
+                         np.angle(np.exp(1j * (_matrix_yaw(est) - _matrix_yaw(ref))))])
     # a singular covariance (a start known exactly) has no NEES: such poses are left out
     scale = np.maximum(np.abs(cov).max(axis=(1, 2)), 1e-300)
     ok = np.linalg.eigvalsh(cov).min(axis=1) > 1e-12 * scale
@@ -304,3 +307,98 @@ def planar_nees(est: F64, ref: F64, cov: F64, level: float = 0.95) -> dict:
         return {"poses": 0, "singular_covariances": int(ok.size)}
     out = consistency(nees(e[ok], cov[ok])[None], 3, level)
     return {**out, "poses": int(ok.sum()), "singular_covariances": int((~ok).sum())}
+
+
+# ----------------------------------------------------------------------------------------
+# the `loctool evaluate` stage as one call
+
+@dataclass(frozen=True)
+class PoseTrack:
+    """A trajectory to evaluate: stamps (s) and poses (N, 4, 4), the ``path`` it was read
+    from and ``origin``, how (a file format, or a log's topic or tf edge)."""
+
+    path: str
+    name: str
+    stamps: F64
+    poses: F64
+    origin: str
+
+    def describe(self) -> dict[str, Any]:
+        """What metrics.json says of it: path, format and pose count."""
+        return {"path": self.path, "format": self.origin, "poses": len(self.poses)}
+
+
+def evaluate(est: PoseTrack, ref: PoseTrack | None, cfg: EvaluateConfig,
+             relations: F64 | None = None, covariances: F64 | None = None) -> StageResult:
+    """`loctool evaluate`: the relations metric of ``est`` (with ``relations``, rows t1 t2
+    x y z roll pitch yaw) and/or, against ``ref``, evo's association, alignment, APE and
+    RPE, the KITTI drift and (with (N, 3, 3) ``covariances`` of est's poses) the NEES;
+    errors.csv per associated pose and the evaluation figure."""
+    metrics: dict[str, Any] = {}
+    warnings: list[str] = []
+    line = ""
+    if relations is not None:
+        rel = relations_metric(est.stamps, est.poses, relations, cfg.relations_order)
+        metrics["relations"] = rel
+        line = (f"relations: {rel['translation_m']['mean']:.5f} +/- "
+                f"{rel['translation_m']['std']:.5f} m, {rel['rotation_deg']['mean']:.5f} "
+                f"+/- {rel['rotation_deg']['std']:.5f} deg ({rel['relations']})")
+        if rel["stamps_outside_trajectory"]:
+            warnings.append(f"{rel['stamps_outside_trajectory']} relation stamps lie outside "
+                            f"{est.path}'s time range (the nearest end pose is used)")
+    metrics["estimate"] = est.describe()
+    if ref is None:
+        return StageResult(metrics, line, warnings=warnings)
+    res = _against_reference(est, ref, cfg, covariances)
+    res.metrics = {**metrics, **res.metrics}
+    res.summary = f"{line}; {res.summary}" if line else res.summary
+    res.warnings[:0] = warnings
+    return res
+
+
+def _against_reference(est: PoseTrack, ref: PoseTrack, cfg: EvaluateConfig,
+                       covariances: F64 | None) -> StageResult:
+    """APE, RPE, drift and NEES of ``est`` against ``ref`` (see :func:`evaluate`)."""
+    pair = associate(est.stamps, est.poses, ref.stamps, ref.poses, cfg.max_diff, cfg.offset)
+    warnings = []
+    n_short = min(len(est.poses), len(ref.poses))
+    if len(pair.est) < 0.5 * n_short:
+        warnings.append(f"only {len(pair.est)} of {n_short} poses associated within "
+                        f"{cfg.max_diff} s")
+    aligned, scale = align(pair.est, pair.ref, cfg.align, cfg.align_n)
+    t_err, r_err = ape(aligned, pair.ref)
+    rt, rr, ri = rpe(aligned, pair.ref, cfg.rpe_delta, cfg.rpe_all_pairs, cfg.rpe_delta_unit)
+    m: dict[str, Any] = {
+        "reference": ref.describe(), "associated": int(len(pair.est)), "align": cfg.align,
+        "scale": scale, "ape_translation_m": statistics(t_err),
+        "ape_rotation_deg": statistics(np.degrees(r_err)),
+        "rpe_delta": cfg.rpe_delta, "rpe_delta_unit": cfg.rpe_delta_unit,
+        "rpe_translation_m": statistics(rt), "rpe_rotation_deg": statistics(np.degrees(rr))}
+    m["ate_rmse_m"] = m["ape_translation_m"]["rmse"]
+    if covariances is not None and pair.est_index is not None:
+        m["consistency"] = planar_nees(aligned, pair.ref, covariances[pair.est_index])
+    drift = kitti_drift(aligned, pair.ref)
+    if drift is not None:
+        m["kitti_drift"] = drift
+    figure = Figure("evaluation", {
+        "est_xyz": aligned[:, :3, 3], "ref_xyz": pair.ref[:, :3, 3], "t": pair.stamps,
+        "err": t_err, "title": f"{est.name} vs {ref.name}"})
+    summary = (f"{len(pair.est)} poses associated; APE RMSE {m['ate_rmse_m']:.6g} m, RPE RMSE "
+               f"{m['rpe_translation_m']['rmse']:.6g} m / {cfg.rpe_delta:g} "
+               f"{cfg.rpe_delta_unit}")
+    return StageResult(m, summary, tables={"errors.csv": _errors_table(pair, t_err, r_err,
+                                                                       rt, rr, ri)},
+                       figures={"evaluate.png": figure}, warnings=warnings)
+
+
+def _errors_table(pair: Pair, t_err: F64, r_err: F64, rt: F64, rr: F64, ri: NDArray
+                  ) -> Table:
+    """errors.csv: each associated pose's stamp (s), APE, and the RPE of the pair it starts
+    (nan where it starts none)."""
+    rpe_t = np.full(len(t_err), np.nan)
+    rpe_r = np.full(len(t_err), np.nan)
+    rpe_t[ri], rpe_r[ri] = rt, np.degrees(rr)
+    columns = {"stamp_s": pair.stamps, "ape_translation_m": t_err,
+               "ape_rotation_deg": np.degrees(r_err), "rpe_translation_m": rpe_t,
+               "rpe_rotation_deg": rpe_r}
+    return Table(columns, {name: "%.9f" if name == "stamp_s" else "%.9g" for name in columns})

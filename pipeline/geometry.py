@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 F64 = NDArray[np.float64]
 
@@ -24,10 +25,10 @@ def yaw_to_quat(yaw: F64 | float) -> F64:
 
 
 def quat_to_yaw(q: F64) -> F64:
-    """Yaw (rad) of (N, 4) quaternions (x, y, z, w), ZYX convention."""
-    q = np.asarray(q, dtype=np.float64)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    """Yaw (rad) of quaternions (x, y, z, w), (4,) or (N, 4): the first ZYX Euler angle, as
+    scipy computes it (the one definition every stage uses; it normalises the quaternion)."""
+    return np.asarray(Rotation.from_quat(np.asarray(q, np.float64)).as_euler("ZYX")[..., 0],
+                      np.float64)
 
 
 def rpy_to_quat(roll: float, pitch: float, yaw: float) -> F64:
@@ -106,8 +107,6 @@ def se3_inv(T: F64) -> F64:
 
 def pose_matrices(pos: F64, quat_xyzw: F64) -> F64:
     """(N, 4, 4) rigid transforms from positions (N, 3) and quaternions x, y, z, w."""
-    from scipy.spatial.transform import Rotation
-
     pos = np.asarray(pos, float).reshape(-1, 3)
     T = np.tile(np.eye(4), (len(pos), 1, 1))
     T[:, :3, :3] = Rotation.from_quat(np.asarray(quat_xyzw, float).reshape(-1, 4)).as_matrix()

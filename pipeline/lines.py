@@ -22,7 +22,9 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from .geometry import wrap_angle
+from .progress import Progress, no_progress
 from .schema import param
+from .streams import Stream
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -86,20 +88,15 @@ def _segment_bounds(ranges: F64, angles: F64, valid: NDArray[np.bool_], cfg: Lin
         jump = np.abs(np.diff(r, axis=1)) > cfg.discontinuity + 0.05 * np.fmin(r[:, 1:], r[:, :-1])
     brk = np.ones((B, n + 1), bool)  # brk[:, j]: a boundary before beam j
     brk[:, 1:n] = jump | ~valid[:, 1:] | ~valid[:, :-1]
-    flat_valid = valid.reshape(-1)
-    starts, stops = [], []
     # a run starts at a valid beam with a boundary before it, ends at the next boundary
     b_idx, j_idx = np.nonzero(brk[:, :n] & valid)
     run_start = b_idx * n + j_idx
-    nxt = np.ones((B, n + 1), bool)
-    nxt[:, :n] = brk[:, :n]
     # end of each run: the next boundary position after its start
     bounds_b, bounds_j = np.nonzero(brk[:, 1:])
     ends_flat = bounds_b * n + bounds_j + 1       # exclusive stop of a run ending at a boundary
     pos = np.searchsorted(ends_flat, run_start, side="right")
     run_stop = ends_flat[np.minimum(pos, ends_flat.size - 1)]
     keep = (run_stop - run_start) >= cfg.min_points
-    del flat_valid, starts, stops, nxt
     return b_idx[keep], run_start[keep], run_stop[keep]
 
 
@@ -321,8 +318,8 @@ def _merge(alpha: F64, r: F64, cov: F64, seg_scan: I64, s: I64, e: I64, cfg: Lin
     return s, e, group
 
 
-def extract_lines(ranges: F64, angles: F64, range_max: F64, cfg: LinesConfig,
-                  rng: np.random.Generator | None = None) -> Lines:
+def lines_of_ranges(ranges: F64, angles: F64, range_max: F64, cfg: LinesConfig,
+                    rng: np.random.Generator | None = None) -> Lines:
     """Lines of B scans of n beams: ranges (B, n), beam angles (B, n) in the laser frame."""
     ranges = np.asarray(ranges, float)
     angles = np.asarray(angles, float)
@@ -448,27 +445,31 @@ def score_lines(lines: Lines, segments: F64, sensor_poses: F64, visible: list[se
                      np.array(ne), matched, n, seen_walls)
 
 
-def lines_of_scans(stream, cfg: LinesConfig, rng: np.random.Generator | None = None,
-                   batch: int = 2048) -> Lines:
-    """Lines of every scan of a scan Stream (scans grouped by beam count, batched)."""
+def lines_of_scans(stream: Stream, cfg: LinesConfig, rng: np.random.Generator | None = None,
+                   batch: int = 2048, progress: Progress = no_progress) -> Lines:
+    """Lines of every scan of a scan Stream (scans grouped by beam count, batched; the
+    ``progress`` bar "lines" ticks per batch of scans, with the lines found so far)."""
     off = np.asarray(stream["offsets"])
     nbeams = np.diff(off)
     amin = np.asarray(stream["angle_min"], float)
     inc = np.asarray(stream["angle_increment"], float)
     rmax = np.asarray(stream["range_max"], float)
     ranges_all = stream["ranges"]
-    parts = []
-    for nb in np.unique(nbeams):
-        if nb < cfg.min_points:
-            continue
-        scans = np.nonzero(nbeams == nb)[0]
-        for i in range(0, scans.size, batch):
-            k = scans[i:i + batch]
-            pos = off[k][:, None] + np.arange(nb)[None, :]
-            R = np.asarray(ranges_all[pos.reshape(-1)], float).reshape(k.size, nb)
-            A = amin[k, None] + inc[k, None] * np.arange(nb)[None, :]
-            L = extract_lines(R, A, rmax[k], cfg, rng)
-            parts.append(Lines(k[L.scan], L.alpha, L.r, L.cov, L.p0, L.p1, L.n_points))
+    parts: list[Lines] = []
+    with progress("lines", len(nbeams)) as tick:
+        for nb in np.unique(nbeams):
+            scans = np.nonzero(nbeams == nb)[0]
+            if nb < cfg.min_points:
+                tick(scans.size, lines=sum(map(len, parts)))
+                continue
+            for i in range(0, scans.size, batch):
+                k = scans[i:i + batch]
+                pos = off[k][:, None] + np.arange(nb)[None, :]
+                R = np.asarray(ranges_all[pos.reshape(-1)], float).reshape(k.size, nb)
+                A = amin[k, None] + inc[k, None] * np.arange(nb)[None, :]
+                L = lines_of_ranges(R, A, rmax[k], cfg, rng)
+                parts.append(Lines(k[L.scan], L.alpha, L.r, L.cov, L.p0, L.p1, L.n_points))
+                tick(k.size, lines=sum(map(len, parts)))
     if not parts:
         z = np.zeros(0)
         return Lines(np.zeros(0, np.int64), z, z, np.zeros((0, 2, 2)), np.zeros((0, 2)),

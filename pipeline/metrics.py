@@ -9,10 +9,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
+
+from .geometry import wrap_angle
 
 F64 = NDArray[np.float64]
 
@@ -118,10 +121,10 @@ def planar_errors(est_ns: NDArray[np.int64], est_poses: F64, ref_ns: NDArray[np.
     return i_e, d
 
 
-def localization_metrics(err: F64, cov: F64) -> dict[str, float]:
+def localization_metrics(err: F64, cov: F64) -> dict[str, Any]:
     """ate_rmse_m (no alignment), and the NEES of (x, y, θ) with the share inside its 95%
     χ²(3) interval, over the poses whose covariance is known."""
-    out = {"ate_rmse_m": rmse(err[:, :2]), "matched_poses": int(err.shape[0])}
+    out: dict[str, Any] = {"ate_rmse_m": rmse(err[:, :2]), "matched_poses": int(err.shape[0])}
     ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
     if ok.any():
         v = nees(err[ok], cov[ok])
@@ -143,12 +146,11 @@ def nis_share_inside(nis: F64, dof: NDArray[np.int64], level: float = 0.95) -> f
 
 def pose_errors(poses: F64, truth: F64) -> F64:
     """(S, 3) estimate − truth: x, y and the wrapped heading."""
-    from .geometry import wrap_angle
-
     return np.column_stack([poses[:, :2] - truth[:, :2], wrap_angle(poses[:, 2] - truth[:, 2])])
 
 
-def filter_metrics(method: str, res, stamps, dist: F64, err: F64 | None, unit: str) -> dict:
+def filter_metrics(method: str, res: Any, stamps: NDArray[np.int64], dist: F64,
+                   err: F64 | None, unit: str) -> dict[str, Any]:
     """metrics.json of a grid or MCL run (a FilterResult): convergence in time and
     distance, recoveries, work per update, rates; with errors against the truth, the first
     scan from which the estimate stays within 20 cm and 5°, and the ATE after convergence."""
@@ -156,7 +158,7 @@ def filter_metrics(method: str, res, stamps, dist: F64, err: F64 | None, unit: s
     conv = np.nonzero(res.converged)[0]
     k0 = int(conv[0]) if conv.size else None
     upd = res.updated
-    m = {
+    m: dict[str, Any] = {
         "method": method, "scans": int(stamps.size), "updates": int(upd.sum()),
         "converged_at_s": float(t[k0]) if k0 is not None else None,
         "converged_after_m": float(dist[k0]) if k0 is not None else None,

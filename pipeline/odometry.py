@@ -14,14 +14,16 @@ only the 3×3 covariance recursion loops.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from .errors import DataError
-from .geometry import wrap_angle, yaw_to_quat
+from .geometry import quat_to_yaw, wrap_angle, yaw_to_quat
+from .metrics import associate, chi2_interval, nees, rmse, umeyama
+from .results import Figure, StageResult, Trajectory
 from .robot import RobotProfile
 from .schema import check_items, param
 from .streams import Dataset, Stream, interpolate_poses
@@ -190,11 +192,7 @@ def propagate(ds: F64, c: F64, s: F64, u_cov: F64, P0: F64) -> F64:
     F_u = [[cos m, −Δs/2 sin m], [sin m, Δs/2 cos m], [0, 1]] with m = θ + Δθ/2.
     """
     n = ds.size
-    Fu = np.zeros((n, 3, 2))
-    Fu[:, 0, 0], Fu[:, 0, 1] = c, -0.5 * ds * s
-    Fu[:, 1, 0], Fu[:, 1, 1] = s, 0.5 * ds * c
-    Fu[:, 2, 1] = 1.0
-    Q = Fu @ u_cov @ np.transpose(Fu, (0, 2, 1))        # (n, 3, 3), vectorised
+    Q = _motion_noise(ds, c, s, u_cov)                   # (n, 3, 3), vectorised
     a, bq = -ds * s, ds * c                              # the non-trivial column of F_p
     out = np.empty((n + 1, 3, 3))
     P = np.array(P0, float)
@@ -210,6 +208,70 @@ def propagate(ds: F64, c: F64, s: F64, u_cov: F64, P0: F64) -> F64:
         P12 = p12 + bk * p22
         P = np.array([[P00, P01, P02], [P01, P11, P12], [P02, P12, p22]]) + Q[k]
         out[k + 1] = P
+    return out
+
+
+def _motion_noise(ds: F64, c: F64, s: F64, u_cov: F64) -> F64:
+    """F_u Σ_u F_uᵀ of every step (vectorised), F_u as in :func:`propagate`."""
+    n = ds.size
+    Fu = np.zeros((n, 3, 2))
+    Fu[:, 0, 0], Fu[:, 0, 1] = c, -0.5 * ds * s
+    Fu[:, 1, 0], Fu[:, 1, 1] = s, 0.5 * ds * c
+    Fu[:, 2, 1] = 1.0
+    return Fu @ u_cov @ np.transpose(Fu, (0, 2, 1))
+
+
+def _covariance_step(P: F64, a: F64, b: F64, Q: F64) -> F64:
+    """One step of :func:`propagate` for many covariances at once: F P Fᵀ + Q with
+    F = I + (a, b, 0) in the θ column, written out (the same arithmetic, to the bit)."""
+    p02, p12, p22 = P[:, 0, 2], P[:, 1, 2], P[:, 2, 2]
+    P00 = P[:, 0, 0] + 2 * a * p02 + a * a * p22
+    P01 = P[:, 0, 1] + a * p12 + b * p02 + a * b * p22
+    P11 = P[:, 1, 1] + 2 * b * p12 + b * b * p22
+    P02 = p02 + a * p22
+    P12 = p12 + b * p22
+    return np.stack([np.stack([P00, P01, P02], -1), np.stack([P01, P11, P12], -1),
+                     np.stack([P02, P12, p22], -1)], -2) + Q
+
+
+def propagate_segments(ds: F64, c: F64, s: F64, u_cov: F64, start: NDArray[np.int64],
+                       stop: NDArray[np.int64]) -> F64:
+    """For each segment [start, stop) of the steps, the covariance reached by propagating
+    its steps from zero: ``propagate(ds[a:b], c[a:b], s[a:b], u_cov[a:b], 0)[-1]`` for all
+    segments at once (the recursion runs over the position within the segments, every
+    segment in step). An empty segment has zero covariance."""
+    Q = _motion_noise(ds, c, s, u_cov)
+    a_all, b_all = -ds * s, ds * c
+    lens = np.maximum(np.asarray(stop, np.int64) - start, 0)
+    out = np.zeros((lens.size, 3, 3))
+    for j in range(int(lens.max()) if lens.size else 0):
+        seg = np.nonzero(lens > j)[0]
+        k = start[seg] + j
+        out[seg] = _covariance_step(out[seg], a_all[k], b_all[k], Q[k])
+    return out
+
+
+def _interval_covariances(inc: Increments, start: NDArray[np.int64], stop: NDArray[np.int64]
+                          ) -> F64:
+    """The covariance of the motion over each interval of steps [start, stop), propagated
+    from zero in the interval's own frame (its heading summed from the interval's first
+    step, in order, as np.cumsum would); intervals may overlap. All intervals at once,
+    the loop running over the position within them."""
+    ds, dth = inc.u[:, 0], inc.u[:, 1]
+    lens = np.maximum(np.asarray(stop, np.int64) - start, 0)
+    out = np.zeros((lens.size, 3, 3))
+    rel = np.zeros(lens.size)           # the heading reached before step j of each interval
+    for j in range(int(lens.max()) if lens.size else 0):
+        seg = np.nonzero(lens > j)[0]
+        k = start[seg] + j
+        if j == 1:
+            rel[seg] = dth[k - 1]           # cumsum's first partial sum is Δθ itself
+        elif j > 1:
+            rel[seg] = rel[seg] + dth[k - 1]
+        m = (rel[seg] if j else 0.0) + dth[k] / 2
+        c, s = np.cos(m), np.sin(m)
+        Q = _motion_noise(ds[k], c, s, inc.cov[k])
+        out[seg] = _covariance_step(out[seg], -ds[k] * s, ds[k] * c, Q)
     return out
 
 
@@ -275,7 +337,7 @@ class OdometryResult:
     @property
     def yaw(self) -> F64:
         """Heading of each pose (rad)."""
-        return Rotation.from_quat(self.orientations).as_euler("ZYX")[:, 0]
+        return quat_to_yaw(self.orientations)
 
 
 #: the order ``odometry.source: auto`` tries (see :func:`motion_source`)
@@ -317,13 +379,13 @@ def motion_increments(ds: Dataset, robot: RobotProfile, source: str) -> Incremen
     o = ds.require("odometry")
     stamps = np.asarray(o.stamps)
     if source == "pose":
-        yaw = Rotation.from_quat(np.asarray(o["orientation"])).as_euler("ZYX")[:, 0]
+        yaw = quat_to_yaw(np.asarray(o["orientation"]))
         return pose_increments(stamps, np.asarray(o["position"])[:, :2], yaw, robot)
     return twist_increments(stamps, np.asarray(o["linear"])[:, 0],
                             np.asarray(o["angular"])[:, 2], robot)
 
 
-def dead_reckon(ds, cfg: OdometryConfig, robot: RobotProfile,
+def dead_reckon(ds: Dataset, cfg: OdometryConfig, robot: RobotProfile,
                 imu_mount_rotation: F64 | None = None) -> OdometryResult:
     """Dead reckoning from a Dataset's streams as configured (see OdometryConfig)."""
     notes: list[str] = []
@@ -366,7 +428,9 @@ def dead_reckon(ds, cfg: OdometryConfig, robot: RobotProfile,
     return OdometryResult(dr.stamps, pos, quat, dr.covariances, "2d", inc.source, tuple(notes))
 
 
-def _dead_reckon_3d(ds, source, imu, cfg, robot, mount_q, notes) -> OdometryResult:
+def _dead_reckon_3d(ds: Dataset, source: str, imu: Stream, cfg: OdometryConfig,
+                    robot: RobotProfile, mount_q: F64 | None, notes: list[str]
+                    ) -> OdometryResult:
     if source != "twist":   # body velocity from the wheels' or the poses' increments
         inc = motion_increments(ds, robot, source)
         dt = np.diff(inc.stamps) * 1e-9
@@ -400,14 +464,12 @@ def _dead_reckon_3d(ds, source, imu, cfg, robot, mount_q, notes) -> OdometryResu
 
 
 def compare_with_truth(res: OdometryResult, gt_stamps: NDArray[np.int64], gt_pos: F64,
-                       gt_quat: F64, max_diff_ns: int = 50_000_000) -> dict:
+                       gt_quat: F64, max_diff_ns: int = 50_000_000) -> dict[str, Any]:
     """Metrics against ground truth expressed in the odometry's frame (its start pose).
 
     final position error, drift in % of the travelled distance, ATE after SE(2) alignment,
     and (2D) the NEES of (x, y, theta) with the share inside the 95% chi2(3) interval.
     """
-    from .metrics import associate, chi2_interval, nees, rmse, umeyama
-
     i_e, i_g = associate(res.stamps, np.asarray(gt_stamps, np.int64), max_diff_ns)
     if i_e.size < 2:
         raise DataError("odometry and ground truth share fewer than two stamps; check the "
@@ -423,11 +485,12 @@ def compare_with_truth(res: OdometryResult, gt_stamps: NDArray[np.int64], gt_pos
     length = float(np.linalg.norm(np.diff(rel_pos, axis=0), axis=1).sum())
     final = float(np.linalg.norm(err[-1]))
     al = umeyama(est_pos[:, :dims], rel_pos[:, :dims])
-    out = {"matched_poses": int(i_e.size), "ground_truth_length_m": length,
-           "final_position_error_m": final,
-           "drift_percent": 100.0 * final / length if length > 0 else float("nan"),
-           "ate_aligned_rmse_m": rmse(al.apply(est_pos[:, :dims]) - rel_pos[:, :dims]),
-           "ate_start_aligned_rmse_m": rmse(err)}
+    out: dict[str, Any] = {
+        "matched_poses": int(i_e.size), "ground_truth_length_m": length,
+        "final_position_error_m": final,
+        "drift_percent": 100.0 * final / length if length > 0 else float("nan"),
+        "ate_aligned_rmse_m": rmse(al.apply(est_pos[:, :dims]) - rel_pos[:, :dims]),
+        "ate_start_aligned_rmse_m": rmse(err)}
     if res.mode == "2d" and i_e[0] == 0:
         yaw_e = wrap_angle(res.yaw[i_e] - res.yaw[i_e[0]])
         yaw_g = rel_rot.as_euler("ZYX")[:, 0]
@@ -463,14 +526,8 @@ def relative_motion(inc: Increments, query_ns: NDArray[np.int64]) -> tuple[F64, 
     deltas[1:, 2] = wrap_angle(th[1:] - th[:-1])
     covs = np.zeros((q.size, 3, 3))
     step = np.searchsorted(t, q, side="left")   # increments k cover (t[k], t[k+1]]
-    for k in range(1, q.size):
-        a, b = step[k - 1], step[k]
-        if b <= a:
-            continue
-        ds = inc.u[a:b, 0]
-        rel = np.concatenate([[0.0], np.cumsum(inc.u[a:b, 1])])
-        m = rel[:-1] + inc.u[a:b, 1] / 2
-        covs[k] = propagate(ds, np.cos(m), np.sin(m), inc.cov[a:b], np.zeros((3, 3)))[-1]
+    if q.size > 1:
+        covs[1:] = _interval_covariances(inc, step[:-1], step[1:])
     return deltas, covs
 
 
@@ -480,3 +537,41 @@ def truth_in_odometry_frame(res: OdometryResult, gt_pos: F64, gt_quat: F64) -> F
     g0 = Rotation.from_quat(gt_quat[0])
     e0 = Rotation.from_quat(res.orientations[0])
     return e0.apply(g0.inv().apply(gt_pos - gt_pos[0])) + res.positions[0]
+
+
+# ----------------------------------------------------------------------------------------
+# the `loctool odometry` stage as one call
+
+def odometry(ds: Dataset, cfg: OdometryConfig, robot: RobotProfile,
+             imu_mount: F64 | None = None) -> StageResult:
+    """`loctool odometry`: dead reckoning (``imu_mount``: the IMU's rotation in base_link,
+    x y z w, for --fuse imu), compared with the log's ground truth when it has one, and the
+    trajectory figure with 3σ ellipses."""
+    res = dead_reckon(ds, cfg, robot, imu_mount)
+    steps = np.linalg.norm(np.diff(res.positions, axis=0), axis=1)
+    metrics: dict[str, Any] = {
+        "mode": res.mode, "source": res.source, "poses": int(res.stamps.size),
+        "path_length_m": float(steps.sum()), "final_position_m": res.positions[-1].tolist()}
+    gt = ds.get("ground_truth")
+    truth_xy = None
+    if gt is not None and len(gt) > 1:
+        gt_pos, gt_quat = np.asarray(gt["position"]), np.asarray(gt["orientation"])
+        metrics.update(compare_with_truth(res, np.asarray(gt.stamps), gt_pos, gt_quat))
+        truth_xy = truth_in_odometry_frame(res, gt_pos, gt_quat)[:, :2]
+    figure = Figure("trajectory", {
+        "est_xy": res.positions[:, :2], "covs": res.covariances[:, :2, :2],
+        "truth_xy": truth_xy, "every_m": cfg.ellipse_every_m,
+        "title": f"odometry ({res.source}, {res.mode})"})
+    return StageResult(
+        metrics, _odometry_summary(metrics),
+        trajectory=Trajectory(res.stamps, res.positions, res.orientations),
+        covariances=res.covariances, figures={"odometry.png": figure}, notes=list(res.notes))
+
+
+def _odometry_summary(m: dict[str, Any]) -> str:
+    """The line `loctool odometry` prints: poses, path length and the drift when known."""
+    line = f"odometry: {m['poses']} poses, {m['path_length_m']:.2f} m"
+    if "final_position_error_m" in m:
+        line += (f", final error {m['final_position_error_m']:.3f} m "
+                 f"({m['drift_percent']:.2f}% of distance)")
+    return line

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .errors import DataError
+from .results import StageResult
 from .schema import check_levels, param
 
 F64 = NDArray[np.float64]
@@ -52,11 +53,13 @@ def set_open3d_threads(n: int) -> None:
 
 @dataclass
 class Registration:
+    """The transform found, how well the clouds then overlap, and each level's figures."""
+
     T: F64                      # 4 × 4, T_target_source
     fitness: float              # share of source points with a partner (last level)
     inlier_rmse: float          # m
     correspondences: int
-    levels: list[dict]
+    levels: list[dict[str, Any]]
     time_s: float
 
 
@@ -80,7 +83,7 @@ def register(source: F64, target: F64, cfg: RegisterConfig = RegisterConfig(),
         pc.points = o3d.utility.Vector3dVector(pts)
         clouds.append(pc)
     T = np.eye(4) if init is None else np.asarray(init, float)
-    levels = []
+    levels: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     r = None
     for v, d in zip(cfg.voxels, cfg.max_correspondence):
@@ -99,9 +102,41 @@ def register(source: F64, target: F64, cfg: RegisterConfig = RegisterConfig(),
         levels.append({"voxel_m": v, "max_correspondence_m": d, "fitness": float(r.fitness),
                        "inlier_rmse_m": float(r.inlier_rmse), "source_points": len(s.points),
                        "target_points": len(t.points)})
+    if r is None:
+        raise DataError("register: no level to register at; give register.voxels and "
+                        "register.max_correspondence one value each at least")
     return Registration(T, float(r.fitness), float(r.inlier_rmse),
                         int(len(np.asarray(r.correspondence_set))), levels,
                         time.perf_counter() - t0)
+
+
+def register_clouds(source: F64, target: F64, cfg: RegisterConfig, init: F64 | None = None,
+                    names: tuple[str, str] = ("source", "target")) -> StageResult:
+    """`loctool register`: ``source`` onto ``target`` (their file ``names`` in messages);
+    transform.txt (T_target_source), the fitness and each level's figures."""
+    for name, pts in zip(names, (source, target)):
+        check_extent(name, pts, cfg.voxels)
+    res = register(source, target, cfg, init)
+    metrics = {"fitness": res.fitness, "inlier_rmse_m": res.inlier_rmse,
+               "correspondences": res.correspondences, "levels": res.levels,
+               "time_s": res.time_s, "T_target_source": res.T.tolist(),
+               "source_points": len(source), "target_points": len(target)}
+    rows = "\n".join(" ".join(f"{v: .6f}" for v in row) for row in res.T)
+    summary = (f"T_target_source =\n{rows}\nfitness {res.fitness:.3f}, inlier RMSE "
+               f"{res.inlier_rmse:.3f} m")
+    return StageResult(metrics, summary, arrays={"transform.txt": res.T},
+                       notes=[f"{names[0]}: {len(source)} points; {names[1]}: {len(target)} "
+                              "points"])
+
+
+def check_extent(name: str, pts: F64, voxels: tuple[float, ...]) -> None:
+    """open3d indexes voxels with 32-bit integers: a cloud spanning more than 2^31 voxels
+    (corrupt coordinates, or millimetres read as metres) fails inside it."""
+    finest = min((v for v in voxels if v > 0), default=0.0)
+    span = float(np.ptp(pts, axis=0).max())
+    if finest > 0 and span / finest >= 2**31:
+        raise DataError(f"{name}: the points span {span:.3g} m, more than 2^31 voxels of "
+                        f"{finest:g} m; check the file's coordinates and units")
 
 
 def transform_error(T: F64, ref: F64) -> tuple[float, float]:

@@ -11,15 +11,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .errors import DataError
-from .geometry import wrap_angle
+from .geometry import rpy_to_quat, wrap_angle, yaw_to_quat
+from .progress import Progress, no_progress
+from .records import GroundTruth, Imu, Odometry, PointCloud, Scan, Transform, WheelEncoders
+from .results import StageResult
 from .robot import RobotProfile
-from .schema import check_order, param, section
-from .worlds import RunPlan, World
+from .schema import check_order, param, section, to_plain
+from .worlds import RunPlan, Scenario, World
 
 F64 = NDArray[np.float64]
 
@@ -222,7 +226,7 @@ def raycast(world: World, origins: F64, angles: F64, range_max: float,
 class _Controller:
     """Turn on the spot to face each waypoint, then drive to it (trapezoidal profiles)."""
 
-    def __init__(self, plan: RunPlan, motion: MotionSim, dt: float):
+    def __init__(self, plan: RunPlan, motion: MotionSim, dt: float) -> None:
         self.goals = list(plan.waypoints)
         self.final_heading = plan.final_heading
         self.m = motion
@@ -235,6 +239,7 @@ class _Controller:
 
     @property
     def done(self) -> bool:
+        """Whether the last waypoint (and the final heading) has been reached."""
         return self.phase == "done"
 
     def _turn_rate(self, err: float) -> float:
@@ -302,79 +307,147 @@ def _midpoint(pose: F64, ds_r: float, ds_l: float, b: float) -> F64:
                      float(wrap_angle(pose[2] + dth))])
 
 
+@dataclass(frozen=True)
+class _Drive:
+    """The physics loop's record, one row per physics step (the final pose included)."""
+
+    true_pose: F64
+    true_twist: F64
+    wheel_angle: F64
+    wheel_rate: F64
+    odom_pose: F64
+    odom_twist: F64
+    kidnap_index: int | None
+
+
 def simulate_run(world: World, plan: RunPlan, cfg: SimulateConfig, nominal: RobotProfile,
-                 rng: np.random.Generator, max_duration_s: float = 3600.0) -> SimRun:
-    """Drive ``plan`` through ``world`` and record every sensor (see the module doc)."""
-    true = TrueRobot.from_errors(nominal, cfg.errors)
-    dt = 1.0 / cfg.physics_rate_hz
-    ticks = nominal.encoder_ticks_per_rev
-    rn, ln = nominal.wheel_diameter_right / 2, nominal.wheel_diameter_left / 2
-    rt, lt = true.d_right / 2, true.d_left / 2
-    bn = nominal.wheelbase
-    ctrl = _Controller(plan, cfg.motion, dt)
-    pose = np.array(plan.start, dtype=float)
-    odom = np.zeros(3)
-    belief_odom = np.zeros(3)  # from the exact commanded wheel angles (the motor controller's)
-    phi = np.zeros(2)  # true cumulative wheel angles (l, r)
-    meas_prev = np.zeros(2)
-    poses, twists, angles, rates, odoms, otw = [], [], [], [], [], []
-    kidnap_index = None
-    waypoint = 0
-    n_max = int(max_duration_s / dt)
-    k = 0
-    while True:
-        belief = belief_odom if plan.controller == "odometry" else pose
-        v, w, reached = ctrl.command(belief)
-        if reached:
-            waypoint += 1
-            if plan.kidnap is not None and kidnap_index is None and \
-                    waypoint == plan.kidnap.after_waypoint + 1:
-                pose = np.array(plan.kidnap.to, dtype=float)
-                kidnap_index = k
+                 rng: np.random.Generator, max_duration_s: float = 3600.0,
+                 progress: Progress = no_progress) -> SimRun:
+    """Drive ``plan`` through ``world`` and record every sensor (see the module doc). The
+    draws from ``rng`` come in one order: the slip of each physics step, the LiDAR (3D
+    worlds), the laser, the IMU."""
+    drive = _drive(plan, cfg, nominal, rng, max_duration_s, progress)
+    n = len(drive.true_pose)
+    t0 = int(round(cfg.start_time_s * 1e9))
+    step_ns = int(round(1.0 / cfg.physics_rate_hz * 1e9))
+    t_ns = t0 + step_ns * np.arange(n, dtype=np.int64)
+    clouds, cloud_idx = None, None
+    if world.wall_height > 0:
+        clouds, cloud_idx = _lidar_sweeps(world, drive.true_pose, cfg, rng, progress)
+    scan_idx, ranges, inten, amin, inc = _laser_scans(world, drive.true_pose, cfg, nominal, rng)
+    imu_idx, gyro, accel, imu_yaw = _imu(drive.true_twist, plan, cfg, rng)
+    return SimRun(
+        t_ns=t_ns, true_pose=drive.true_pose, true_twist=drive.true_twist,
+        wheel_angle=drive.wheel_angle, wheel_rate=drive.wheel_rate,
+        odom_pose=drive.odom_pose, odom_twist=drive.odom_twist,
+        scan_idx=scan_idx, ranges=ranges, intensities=inten,
+        imu_idx=imu_idx, gyro=gyro, accel=accel, imu_yaw=imu_yaw,
+        kidnap_index=drive.kidnap_index, angle_min=amin, angle_increment=inc,
+        clouds=clouds, cloud_idx=cloud_idx,
+    )
+
+
+class _Wheels:
+    """The robot's wheels stepped at the physics rate: the true robot (true geometry, slip
+    with variance k·|ds| per wheel, the chapter's Σ_Δ), the encoders (quantised true wheel
+    angles), the robot's odometry from them and its belief from the commanded angles (the
+    motor controller's); every step's state is recorded."""
+
+    def __init__(self, plan: RunPlan, cfg: SimulateConfig, nominal: RobotProfile) -> None:
+        self.true = TrueRobot.from_errors(nominal, cfg.errors)
+        self.errors = cfg.errors
+        self.dt = 1.0 / cfg.physics_rate_hz
+        self.ticks = nominal.encoder_ticks_per_rev
+        self.rn, self.ln = nominal.wheel_diameter_right / 2, nominal.wheel_diameter_left / 2
+        self.rt, self.lt = self.true.d_right / 2, self.true.d_left / 2
+        self.bn = nominal.wheelbase
+        self.pose = np.array(plan.start, dtype=float)
+        self.odom = np.zeros(3)
+        self.belief_odom = np.zeros(3)
+        self.phi = np.zeros(2)          # true cumulative wheel angles (l, r)
+        self.meas_prev = np.zeros(2)
+        self.rows: tuple[list, ...] = ([], [], [], [], [], [])
+
+    def step(self, v: float, w: float, rng: np.random.Generator) -> None:
+        """Command (v, ω) for one physics step and record the state before it."""
+        dt, rn, ln, bn = self.dt, self.rn, self.ln, self.bn
         wr = (v + w * bn / 2) / rn
         wl = (v - w * bn / 2) / ln
         dphi = np.array([wl, wr]) * dt
-        phi = phi + dphi
-        meas = np.round(phi / (2 * np.pi) * ticks) * (2 * np.pi) / ticks
-        # true travel: true radii plus slip noise with variance k*|ds| (chapter's Sigma_Delta)
-        ds_l, ds_r = dphi[0] * lt, dphi[1] * rt
-        ds_l += rng.normal() * math.sqrt(cfg.errors.k_l * abs(ds_l))
-        ds_r += rng.normal() * math.sqrt(cfg.errors.k_r * abs(ds_r))
-        new_pose = _midpoint(pose, ds_r, ds_l, true.wheelbase)
-        dm = meas - meas_prev
-        new_odom = _midpoint(odom, dm[1] * rn, dm[0] * ln, bn)
-        belief_odom = _midpoint(belief_odom, dphi[1] * rn, dphi[0] * ln, bn)
-        poses.append(pose)
-        odoms.append(odom)
-        twists.append(((ds_r + ds_l) / 2 / dt, (ds_r - ds_l) / true.wheelbase / dt))
-        otw.append(((dm[1] * rn + dm[0] * ln) / 2 / dt, (dm[1] * rn - dm[0] * ln) / bn / dt))
-        angles.append(meas_prev.copy())
-        rates.append((wl, wr))
-        pose, odom, meas_prev = new_pose, new_odom, meas
-        k += 1
-        if ctrl.done:
-            break
-        if k >= n_max:
-            raise DataError(f"simulated run did not reach its last waypoint within "
-                            f"{max_duration_s:.0f} s; check the route against the world")
-    # one more sample after the last step so the final pose is recorded
-    poses.append(pose)
-    odoms.append(odom)
-    twists.append((0.0, 0.0))
-    otw.append((0.0, 0.0))
-    angles.append(meas_prev.copy())
-    rates.append((0.0, 0.0))
-    n = len(poses)
-    t0 = int(round(cfg.start_time_s * 1e9))
-    step_ns = int(round(dt * 1e9))
-    t_ns = t0 + step_ns * np.arange(n, dtype=np.int64)
-    true_pose = np.array(poses)
-    true_twist = np.array(twists)
-    clouds, cloud_idx = None, None
-    if world.wall_height > 0:
-        clouds, cloud_idx = _lidar_sweeps(world, true_pose, cfg, rng)
-    # laser
+        self.phi = self.phi + dphi
+        meas = np.round(self.phi / (2 * np.pi) * self.ticks) * (2 * np.pi) / self.ticks
+        ds_l, ds_r = dphi[0] * self.lt, dphi[1] * self.rt
+        ds_l += rng.normal() * math.sqrt(self.errors.k_l * abs(ds_l))
+        ds_r += rng.normal() * math.sqrt(self.errors.k_r * abs(ds_r))
+        new_pose = _midpoint(self.pose, ds_r, ds_l, self.true.wheelbase)
+        dm = meas - self.meas_prev
+        new_odom = _midpoint(self.odom, dm[1] * rn, dm[0] * ln, bn)
+        self.belief_odom = _midpoint(self.belief_odom, dphi[1] * rn, dphi[0] * ln, bn)
+        b = self.true.wheelbase
+        self._record(((ds_r + ds_l) / 2 / dt, (ds_r - ds_l) / b / dt),
+                     ((dm[1] * rn + dm[0] * ln) / 2 / dt, (dm[1] * rn - dm[0] * ln) / bn / dt),
+                     (wl, wr))
+        self.pose, self.odom, self.meas_prev = new_pose, new_odom, meas
+
+    def _record(self, twist: tuple[float, float], odom_twist: tuple[float, float],
+                rate: tuple[float, float]) -> None:
+        poses, twists, angles, rates, odoms, otw = self.rows
+        poses.append(self.pose)
+        odoms.append(self.odom)
+        twists.append(twist)
+        otw.append(odom_twist)
+        angles.append(self.meas_prev.copy())
+        rates.append(rate)
+
+    def finish(self, kidnap_index: int | None) -> _Drive:
+        """One more sample after the last step (so the final pose is recorded), as arrays."""
+        self._record((0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+        poses, twists, angles, rates, odoms, otw = (np.array(r) for r in self.rows)
+        return _Drive(poses, twists, angles, rates, odoms, otw, kidnap_index)
+
+
+def _drive(plan: RunPlan, cfg: SimulateConfig, nominal: RobotProfile,
+           rng: np.random.Generator, max_duration_s: float, progress: Progress) -> _Drive:
+    """The physics loop: the controller steers on the true pose or on the robot's belief,
+    the wheels step (see :class:`_Wheels`), a kidnapping carries the robot away (the one
+    sequential loop: each step needs the last)."""
+    wheels = _Wheels(plan, cfg, nominal)
+    ctrl = _Controller(plan, cfg.motion, wheels.dt)
+    kidnap_index = None
+    waypoint = 0
+    n_max = int(max_duration_s / wheels.dt)
+    per_second = max(1, int(round(cfg.physics_rate_hz)))
+    k = 0
+    with progress("driving", None) as tick:
+        while True:
+            belief = wheels.belief_odom if plan.controller == "odometry" else wheels.pose
+            v, w, reached = ctrl.command(belief)
+            if reached:
+                waypoint += 1
+                if plan.kidnap is not None and kidnap_index is None and \
+                        waypoint == plan.kidnap.after_waypoint + 1:
+                    wheels.pose = np.array(plan.kidnap.to, dtype=float)
+                    kidnap_index = k
+            wheels.step(v, w, rng)
+            k += 1
+            if k % per_second == 0:
+                tick(1, waypoints=waypoint)         # one simulated second
+            if ctrl.done:
+                break
+            if k >= n_max:
+                raise DataError(f"simulated run did not reach its last waypoint within "
+                                f"{max_duration_s:.0f} s; check the route against the world")
+    return wheels.finish(kidnap_index)
+
+
+def _laser_scans(world: World, true_pose: F64, cfg: SimulateConfig, nominal: RobotProfile,
+                 rng: np.random.Generator
+                 ) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.float32],
+                            float, float]:
+    """The planar laser at its rate from the true poses: (physics indices of the scans,
+    ranges, intensities, angle_min, angle_increment); noise, range limits and dropouts."""
     lz = cfg.laser
+    n = len(true_pose)
     scan_every = max(1, int(round(cfg.physics_rate_hz / lz.rate_hz)))
     scan_idx = np.arange(0, n, scan_every, dtype=np.int64)
     if lz.fov >= 2 * math.pi - 1e-9:
@@ -392,7 +465,7 @@ def simulate_run(world: World, plan: RunPlan, cfg: SimulateConfig, nominal: Robo
     world_angles = (p[:, 2] + mount.yaw)[:, None] + beam[None, :]
     ranges = np.empty((len(scan_idx), lz.beams), np.float32)
     inten = np.empty((len(scan_idx), lz.beams), np.float32)
-    chunk = 64
+    chunk = 64                      # scans per raycast: bounds the (chunk, beams, walls) arrays
     for i in range(0, len(scan_idx), chunk):
         r, hit_beacon = raycast(world, origin[i:i + chunk], world_angles[i:i + chunk],
                                 lz.range_max)
@@ -404,8 +477,16 @@ def simulate_run(world: World, plan: RunPlan, cfg: SimulateConfig, nominal: Robo
         ranges[i:i + chunk] = noisy
         inten[i:i + chunk] = np.where(hit_beacon, lz.beacon_intensity,
                                       np.where(np.isfinite(r), lz.wall_intensity, 0.0))
-    # IMU
+    return scan_idx, ranges, inten, amin, inc
+
+
+def _imu(true_twist: F64, plan: RunPlan, cfg: SimulateConfig, rng: np.random.Generator
+         ) -> tuple[NDArray[np.int64], F64, F64, F64]:
+    """The IMU at its rate: (physics indices, gyro (I, 3) with bias and noise, accelerometer
+    (I, 3) with gravity and noise, the yaw integrated from the gyro)."""
     im = cfg.imu
+    dt = 1.0 / cfg.physics_rate_hz
+    n = len(true_twist)
     imu_every = max(1, int(round(cfg.physics_rate_hz / im.rate_hz)))
     imu_idx = np.arange(0, n, imu_every, dtype=np.int64)
     w_true = true_twist[imu_idx, 1]
@@ -419,16 +500,9 @@ def simulate_run(world: World, plan: RunPlan, cfg: SimulateConfig, nominal: Robo
     accel[:, 2] = 9.80665
     accel += im.accel_noise * rng.standard_normal(accel.shape)
     dt_imu = imu_every * dt
-    imu_yaw = wrap_angle(plan.start[2] + np.concatenate([[0.0], np.cumsum(gyro[:-1, 2]) * dt_imu]))
-    return SimRun(
-        t_ns=t_ns, true_pose=true_pose, true_twist=true_twist,
-        wheel_angle=np.array(angles), wheel_rate=np.array(rates),
-        odom_pose=np.array(odoms), odom_twist=np.array(otw),
-        scan_idx=scan_idx, ranges=ranges, intensities=inten,
-        imu_idx=imu_idx, gyro=gyro, accel=accel, imu_yaw=imu_yaw,
-        kidnap_index=kidnap_index, angle_min=amin, angle_increment=inc,
-        clouds=clouds, cloud_idx=cloud_idx,
-    )
+    imu_yaw = wrap_angle(plan.start[2] + np.concatenate([[0.0], np.cumsum(gyro[:-1, 2])
+                                                         * dt_imu]))
+    return imu_idx, gyro, accel, imu_yaw
 
 
 CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "ring"],
@@ -437,7 +511,8 @@ CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "t", "ring"],
 
 
 def _lidar_sweeps(world: World, true_pose: F64, cfg: SimulateConfig,
-                  rng: np.random.Generator) -> tuple[list[np.ndarray], NDArray[np.int64]]:
+                  rng: np.random.Generator, progress: Progress = no_progress
+                  ) -> tuple[list[np.ndarray], NDArray[np.int64]]:
     """Sweeps of a spinning LiDAR; each column is measured at its own time and pose.
 
     A 3D ray over vertical walls factors into the 2D ray of its azimuth: horizontal range
@@ -448,43 +523,54 @@ def _lidar_sweeps(world: World, true_pose: F64, cfg: SimulateConfig,
     lz = cfg.lidar3d
     dt = 1.0 / cfg.physics_rate_hz
     every = max(1, int(round(cfg.physics_rate_hz / lz.rate_hz)))
+    idx = np.arange(0, len(true_pose) - every, every, dtype=np.int64)
+    col_t = np.arange(lz.azimuth_steps) / lz.azimuth_steps * (every * dt)  # column times
+    clouds = []
+    with progress("LiDAR sweeps", len(idx)) as tick:
+        for i in idx:
+            clouds.append(_sweep(world, true_pose, int(i), col_t, cfg, rng))
+            tick(1)
+    return clouds, idx
+
+
+def _sweep(world: World, true_pose: F64, i: int, col_t: F64, cfg: SimulateConfig,
+           rng: np.random.Generator) -> np.ndarray:
+    """One sweep starting at physics step ``i``: the points (CLOUD_DTYPE) of every ring and
+    column, each column from the true pose at its own instant ``col_t``."""
+    lz = cfg.lidar3d
+    dt = 1.0 / cfg.physics_rate_hz
     n = len(true_pose)
-    idx = np.arange(0, n - every, every, dtype=np.int64)
     A, Rn = lz.azimuth_steps, lz.rings
     az = -np.pi + 2 * np.pi * np.arange(A) / A
     el = np.linspace(lz.elevation_min, lz.elevation_max, Rn)
-    col_t = np.arange(A) / A * (every * dt)          # time of each column in the sweep
-    clouds = []
     H, z0 = world.wall_height, lz.height
-    for i in idx:
-        # true pose at each column's instant (linear between physics steps; yaw unwrapped)
-        f = i + col_t / dt
-        lo = np.minimum(f.astype(int), n - 2)
-        w = (f - lo)[:, None]
-        a, b = true_pose[lo], true_pose[lo + 1]
-        d = b - a
-        d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
-        p = a + w * d
-        rh, _ = raycast(world, p[:, :2], (p[:, 2] + az)[:, None], 1e9)  # one ray per column
-        rh = rh[:, 0][None, :]                          # (1, A) horizontal range to walls
-        ce, se = np.cos(el)[:, None], np.sin(el)[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z_hit = z0 + rh * (se / ce)
-            r = np.where((z_hit >= 0) & (z_hit <= H), rh / ce,
-                         np.where(se < 0, -z0 / se, (H - z0) / se))
-        r = r + lz.sigma * rng.standard_normal(r.shape)
-        ok = np.isfinite(r) & (r > 0.1) & (r < lz.range_max)
-        pts = np.zeros(int(ok.sum()), CLOUD_DTYPE)
-        azg = np.broadcast_to(az[None, :], r.shape)[ok]
-        rr = r[ok]
-        pts["x"] = rr * np.broadcast_to(ce, r.shape)[ok] * np.cos(azg)
-        pts["y"] = rr * np.broadcast_to(ce, r.shape)[ok] * np.sin(azg)
-        pts["z"] = rr * np.broadcast_to(se, r.shape)[ok]
-        pts["intensity"] = 100.0
-        pts["t"] = np.broadcast_to(col_t[None, :], r.shape)[ok]
-        pts["ring"] = np.broadcast_to(np.arange(Rn)[:, None], r.shape)[ok]
-        clouds.append(pts)
-    return clouds, idx
+    # true pose at each column's instant (linear between physics steps; yaw unwrapped)
+    f = i + col_t / dt
+    lo = np.minimum(f.astype(int), n - 2)
+    w = (f - lo)[:, None]
+    a, b = true_pose[lo], true_pose[lo + 1]
+    d = b - a
+    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+    p = a + w * d
+    rh, _ = raycast(world, p[:, :2], (p[:, 2] + az)[:, None], 1e9)  # one ray per column
+    rh = rh[:, 0][None, :]                          # (1, A) horizontal range to walls
+    ce, se = np.cos(el)[:, None], np.sin(el)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_hit = z0 + rh * (se / ce)
+        r = np.where((z_hit >= 0) & (z_hit <= H), rh / ce,
+                     np.where(se < 0, -z0 / se, (H - z0) / se))
+    r = r + lz.sigma * rng.standard_normal(r.shape)
+    ok = np.isfinite(r) & (r > 0.1) & (r < lz.range_max)
+    pts = np.zeros(int(ok.sum()), CLOUD_DTYPE)
+    azg = np.broadcast_to(az[None, :], r.shape)[ok]
+    rr = r[ok]
+    pts["x"] = rr * np.broadcast_to(ce, r.shape)[ok] * np.cos(azg)
+    pts["y"] = rr * np.broadcast_to(ce, r.shape)[ok] * np.sin(azg)
+    pts["z"] = rr * np.broadcast_to(se, r.shape)[ok]
+    pts["intensity"] = 100.0
+    pts["t"] = np.broadcast_to(col_t[None, :], r.shape)[ok]
+    pts["ring"] = np.broadcast_to(np.arange(Rn)[:, None], r.shape)[ok]
+    return pts
 
 
 def sim_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list[tuple]:
@@ -493,18 +579,28 @@ def sim_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list
     Odometry starts at the identity of the ``odom`` frame (the robot's start); ground truth
     is the pose of ``base_link`` in the world frame.
     """
-    from .geometry import rpy_to_quat, yaw_to_quat
-    from .records import GroundTruth, Imu, Odometry, PointCloud, Scan, Transform, WheelEncoders
-
-    out: list[tuple] = []
-    base = nominal.base_frame
     t = run.t_ns
+    base = nominal.base_frame
     # static mountings first, latched, at the first stamp
-    mounts = []
-    for m in (nominal.laser, nominal.imu):
-        mounts.append(Transform(int(t[0]), base, m.frame_id, np.array([m.x, m.y, m.z]),
-                                rpy_to_quat(m.roll, m.pitch, m.yaw), static=True))
-    out.append((int(t[0]), "/tf_static", mounts, True))
+    mounts = [Transform(int(t[0]), base, m.frame_id, np.array([m.x, m.y, m.z]),
+                        rpy_to_quat(m.roll, m.pitch, m.yaw), static=True)
+              for m in (nominal.laser, nominal.imu)]
+    out: list[tuple] = [(int(t[0]), "/tf_static", mounts, True)]
+    out += _odometry_records(run, cfg, base)
+    out += _truth_records(run, cfg)
+    if run.clouds is not None and run.cloud_idx is not None:
+        out += _cloud_records(run.t_ns, run.clouds, run.cloud_idx, cfg, base)
+    if run.clouds is None:
+        out += _scan_records(run, cfg, nominal)
+    out += _imu_records(run, cfg, nominal)
+    out.sort(key=lambda e: e[0])  # stable: same-stamp messages keep their order
+    return out
+
+
+def _odometry_records(run: SimRun, cfg: SimulateConfig, base: str) -> list[tuple]:
+    """Odometry, JointState and odom → base_link at the odometry rate."""
+    t = run.t_ns
+    out: list[tuple] = []
     odo_every = max(1, int(round(cfg.physics_rate_hz / cfg.odometry_rate_hz)))
     q_odom = yaw_to_quat(run.odom_pose[:, 2])
     cov_twist = np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-3])
@@ -518,62 +614,64 @@ def sim_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list
             s, float(run.wheel_angle[i, 0]), float(run.wheel_angle[i, 1]),
             float(run.wheel_rate[i, 0]), float(run.wheel_rate[i, 1])), False))
         out.append((s, "/tf", [Transform(s, "odom", base, pos, q_odom[i])], False))
+    return out
+
+
+def _truth_records(run: SimRun, cfg: SimulateConfig) -> list[tuple]:
+    """The true pose of base_link in the world frame at the ground-truth rate."""
+    t = run.t_ns
     gt_every = max(1, int(round(cfg.physics_rate_hz / cfg.ground_truth_rate_hz)))
     q_true = yaw_to_quat(run.true_pose[:, 2])
-    for i in range(0, len(t), gt_every):
+    return [(int(t[i]), cfg.ground_truth_topic, GroundTruth(
+        int(t[i]), "world", np.array([run.true_pose[i, 0], run.true_pose[i, 1], 0.0]),
+        q_true[i]), False) for i in range(0, len(t), gt_every)]
+
+
+def _cloud_records(t: NDArray[np.int64], clouds: list[np.ndarray], idx: NDArray[np.int64],
+                   cfg: SimulateConfig, base: str) -> list[tuple]:
+    """The LiDAR's mounting (latched) and its sweeps as PointCloud2."""
+    lz3 = cfg.lidar3d
+    out: list[tuple] = [(int(t[0]), "/tf_static", [Transform(
+        int(t[0]), base, lz3.frame_id, np.array([0.0, 0.0, lz3.height]),
+        rpy_to_quat(0.0, 0.0, 0.0), static=True)], True)]
+    for k, i in enumerate(idx):
         s = int(t[i])
-        out.append((s, cfg.ground_truth_topic, GroundTruth(
-            s, "world", np.array([run.true_pose[i, 0], run.true_pose[i, 1], 0.0]), q_true[i]),
-            False))
-    if run.clouds is not None and run.cloud_idx is not None:
-        lz3 = cfg.lidar3d
-        out.append((int(t[0]), "/tf_static", [Transform(
-            int(t[0]), base, lz3.frame_id, np.array([0.0, 0.0, lz3.height]),
-            rpy_to_quat(0.0, 0.0, 0.0), static=True)], True))
-        for k, i in enumerate(run.cloud_idx):
-            s = int(t[i])
-            out.append((s, cfg.points_topic, PointCloud(s, lz3.frame_id, run.clouds[k]), False))
+        out.append((s, cfg.points_topic, PointCloud(s, lz3.frame_id, clouds[k]), False))
+    return out
+
+
+def _scan_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list[tuple]:
+    """The planar laser's scans."""
     lz = cfg.laser
-    for k, i in enumerate(run.scan_idx if run.clouds is None else []):
-        s = int(t[i])
-        out.append((s, cfg.scan_topic, Scan(
-            s, nominal.laser.frame_id, run.angle_min, run.angle_increment, lz.range_min,
-            lz.range_max, run.ranges[k], run.intensities[k]), False))
+    return [(int(run.t_ns[i]), cfg.scan_topic, Scan(
+        int(run.t_ns[i]), nominal.laser.frame_id, run.angle_min, run.angle_increment,
+        lz.range_min, lz.range_max, run.ranges[k], run.intensities[k]), False)
+        for k, i in enumerate(run.scan_idx)]
+
+
+def _imu_records(run: SimRun, cfg: SimulateConfig, nominal: RobotProfile) -> list[tuple]:
+    """The IMU's messages: orientation from the integrated gyro, rates, accelerations."""
     q_imu = yaw_to_quat(run.imu_yaw)
     im = cfg.imu
     ocov = np.diag([1e-6, 1e-6, 1e-3])
     gcov = np.eye(3) * im.gyro_noise ** 2
     acov = np.eye(3) * im.accel_noise ** 2
-    for k, i in enumerate(run.imu_idx):
-        s = int(t[i])
-        out.append((s, cfg.imu_topic, Imu(s, nominal.imu.frame_id, q_imu[k], run.gyro[k],
-                                          run.accel[k], ocov, gcov, acov), False))
-    out.sort(key=lambda e: e[0])  # stable: same-stamp messages keep their order
-    return out
+    return [(int(run.t_ns[i]), cfg.imu_topic, Imu(
+        int(run.t_ns[i]), nominal.imu.frame_id, q_imu[k], run.gyro[k], run.accel[k], ocov,
+        gcov, acov), False) for k, i in enumerate(run.imu_idx)]
 
 
 def truth_summary(run: SimRun, plan: RunPlan, cfg: SimulateConfig, nominal: RobotProfile,
-                  rng: np.random.Generator) -> dict:
+                  rng: np.random.Generator) -> dict[str, Any]:
     """truth.yaml's content: true parameters, start, events, final poses, return error."""
     true = TrueRobot.from_errors(nominal, cfg.errors)
     start = np.array(plan.start, float)
-    final = run.true_pose[-1]
-    c, s = math.cos(start[2]), math.sin(start[2])
-    d = final[:2] - start[:2]
-    final_in_start = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-    odo = run.odom_pose[-1]
-    err = final_in_start - odo[:2]
+    err = _return_error(run, start)
     measured = err + cfg.return_position_noise * rng.standard_normal(2)
     steps = np.diff(run.true_pose[:, :2], axis=0)
     jumps = np.zeros(len(steps), bool)
     if run.kidnap_index is not None:
         jumps[run.kidnap_index - 1] = True
-    events = []
-    if run.kidnap_index is not None:
-        k = run.kidnap_index
-        events.append({"type": "kidnap", "stamp_ns": int(run.t_ns[k]),
-                       "from": [float(v) for v in run.true_pose[k - 1]],
-                       "to": [float(v) for v in run.true_pose[k]]})
     return {
         "format_version": 1,
         "label": plan.label,
@@ -590,9 +688,87 @@ def truth_summary(run: SimRun, plan: RunPlan, cfg: SimulateConfig, nominal: Robo
         "laser": {"sigma": cfg.laser.sigma, "beams": cfg.laser.beams,
                   "range_max": cfg.laser.range_max, "dropout": cfg.laser.dropout},
         "imu": {"gyro_bias": cfg.imu.gyro_bias, "gyro_noise": cfg.imu.gyro_noise},
-        "events": events,
-        "final_true_pose": [float(v) for v in final],
-        "final_odometry_pose": [float(v) for v in odo],
+        "events": _events(run),
+        "final_true_pose": [float(v) for v in run.true_pose[-1]],
+        "final_odometry_pose": [float(v) for v in run.odom_pose[-1]],
         "return_error": [float(v) for v in err],
         "return_error_measured": [float(v) for v in measured],
     }
+
+
+def _return_error(run: SimRun, start: F64) -> F64:
+    """Borenstein's return error: the true final position in the start frame minus the
+    odometry's final position (absolute − odometric)."""
+    c, s = math.cos(start[2]), math.sin(start[2])
+    d = run.true_pose[-1, :2] - start[:2]
+    final_in_start = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    return final_in_start - run.odom_pose[-1, :2]
+
+
+def _events(run: SimRun) -> list[dict[str, Any]]:
+    """The run's events (a kidnapping: when, from where, to where)."""
+    if run.kidnap_index is None:
+        return []
+    k = run.kidnap_index
+    return [{"type": "kidnap", "stamp_ns": int(run.t_ns[k]),
+             "from": [float(v) for v in run.true_pose[k - 1]],
+             "to": [float(v) for v in run.true_pose[k]]}]
+
+
+# ----------------------------------------------------------------------------------------
+# the `loctool simulate` stage: each run one call, the summary of all one StageResult
+
+@dataclass(frozen=True)
+class SimulatedRun:
+    """One run as its folder holds it: the log's messages in time order (see
+    :func:`sim_records`) and truth.yaml's content."""
+
+    records: list[tuple]
+    truth: dict[str, Any]
+
+
+def scenario_plans(sc: Scenario, runs: int = 0) -> list[RunPlan]:
+    """The runs to simulate: the scenario's own, or ``runs`` of them taken in turn."""
+    plans = list(sc.runs)
+    return [plans[i % len(plans)] for i in range(runs)] if runs else plans
+
+
+def run_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator of run ``index`` of a simulation seeded ``seed`` (each run its own
+    stream, so one run can be re-made alone)."""
+    return np.random.default_rng([seed, index])
+
+
+def simulated_run(sc: Scenario, index: int, plan: RunPlan, run: SimRun, cfg: SimulateConfig,
+                  robot: RobotProfile, rng: np.random.Generator, *, seed: int, fmt: str,
+                  log_name: str) -> SimulatedRun:
+    """Run ``index`` of the scenario as its folder holds it: the log's messages and the
+    truth, which names the scenario, the seed, the log's ``fmt`` and ``log_name`` and the
+    nominal profile. ``rng`` is the one :func:`simulate_run` drew from: the tape
+    measurement's noise comes next in it."""
+    truth = truth_summary(run, plan, cfg, robot, rng)
+    truth.update(scenario=sc.name, run=index, seed=[seed, index], format=fmt, log=log_name,
+                 nominal_robot=to_plain(robot))
+    return SimulatedRun(sim_records(run, cfg, robot), truth)
+
+
+def simulate_plan(sc: Scenario, index: int, plan: RunPlan, cfg: SimulateConfig,
+                  robot: RobotProfile, seed: int, fmt: str, log_name: str,
+                  progress: Progress = no_progress) -> SimulatedRun:
+    """Run ``index`` of the scenario in one call (what `loctool simulate` does per run)."""
+    rng = run_rng(seed, index)
+    run = simulate_run(sc.world, plan, cfg, robot, rng, progress=progress)
+    return simulated_run(sc, index, plan, run, cfg, robot, rng, seed=seed, fmt=fmt,
+                         log_name=log_name)
+
+
+def simulation_result(sc: Scenario, truths: list[dict[str, Any]], fmt: str) -> StageResult:
+    """What `loctool simulate` reports over its runs (their truths): the count, the
+    simulated time, the format; the scenario's topological map as topological.yaml."""
+    total_s = sum(t["duration_s"] for t in truths)
+    notes = [f"run_{t['run']:03d}: {t['duration_s']:.1f} s, {t['distance_m']:.1f} m"
+             for t in truths]
+    docs = {"topological.yaml": ("", sc.topology)} if sc.topology is not None else {}
+    return StageResult({"runs": len(truths), "simulated_time_s": round(total_s, 3),
+                        "format": fmt}, f"simulated {len(truths)} run(s) of {sc.name}",
+                       documents=docs, notes=notes)

@@ -208,5 +208,5 @@ def parallel() -> Scenario:
     return Scenario("parallel", World(np.array(seg, dtype=float)), (run,))
 
 
-BUILTIN_SCENARIOS = {"corridor": corridor, "parallel": parallel, "square-path": square_path, "office": office, "kidnap": kidnap,
-                     "lidar3d": lidar3d}
+BUILTIN_SCENARIOS = {"corridor": corridor, "parallel": parallel, "square-path": square_path,
+                     "office": office, "kidnap": kidnap, "lidar3d": lidar3d}

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 import yaml
-from loctool.pipeline.calibration import CalibrationRun, calibrate_odometry, square_return, umbmark
+
+from loctool.pipeline.calibration import CalibrationRun, fit_odometry, square_return, umbmark
 from loctool.pipeline.errors import DataError
 from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import LaserSim, SimulateConfig, TrueErrors, TrueRobot, simulate_run
@@ -112,8 +113,8 @@ def test_calibrate_odometry_on_ten_minutes_of_driving():
     run = simulate_run(office_world(), plan, cfg, nominal, np.random.default_rng(3))
     assert (run.t_ns[-1] - run.t_ns[0]) * 1e-9 > 600
     idx = np.arange(0, len(run.t_ns), 2)  # 50 Hz encoders
-    c = calibrate_odometry([CalibrationRun(run.t_ns[idx], run.wheel_angle[idx],
-                                           run.true_pose[idx])], nominal, 1.0)
+    c = fit_odometry([CalibrationRun(run.t_ns[idx], run.wheel_angle[idx],
+                                     run.true_pose[idx])], nominal, 1.0)
     true = TrueRobot.from_errors(nominal, cfg.errors)
     assert abs(c.wheel_diameter_left / true.d_left - 1) < 1e-3
     assert abs(c.wheel_diameter_right / true.d_right - 1) < 1e-3
@@ -136,3 +137,43 @@ def test_calibrate_odometry_command(loctool, tmp_path):
     assert {"k_r", "k_l", "wheelbase"} <= set(frag["robot"])
     # the fragment is a valid robot profile for every stage
     assert loctool("config", "validate", out / "calibration.yaml").code == 0
+
+
+def test_damaged_truth_yaml_of_a_simulated_run(loctool, tmp_path):
+    """calibrate square-path reads each simulated run's direction from its truth.yaml: a
+    damaged one was yaml's ScannerError (an internal error), a list an AttributeError."""
+    from .logs_helpers import simulate
+
+    log = simulate(tmp_path, "mcap")
+    truth = log.parent / "truth.yaml"
+    for text, words in (("direction: [cw\n", ["truth.yaml line", "not valid YAML"]),
+                        ("- cw\n", ["truth.yaml is not a simulated run's truth"])):
+        truth.write_text(text)
+        out = tmp_path / "cal"
+        r = loctool("calibrate", "square-path", log.parent.parent, "-o", out)
+        lines = r.err.strip().splitlines()
+        assert r.code == 1 and len(lines) == 1, r
+        assert "Traceback" not in r.err and "internal error" not in r.err
+        assert all(w in lines[0] for w in words) and "delete it" in lines[0], lines[0]
+        assert not out.exists()
+
+
+def test_square_path_runner_is_a_library_call():
+    """The stage is one call on measured errors: no run folder, the fragment as a document
+    with its comment line, the figure as a description."""
+    from loctool.pipeline.calibration import CalibrateConfig, SquareRuns, calibrate_square_path
+
+    L = 4.0
+    cw = np.tile(square_return(0.002, -0.001, L, -1), (3, 1))
+    ccw = np.tile(square_return(0.002, -0.001, L, 1), (3, 1))
+    res = calibrate_square_path(SquareRuns(L, 0.34, 0.15, cw, ccw), CalibrateConfig())
+    comment, frag = res.documents["calibration.yaml"]
+    assert comment.startswith("loctool calibrate square-path")
+    assert set(frag["robot"]) == {"wheel_diameter_left", "wheel_diameter_right", "wheelbase"}
+    assert res.metrics["calibrated"] and res.metrics["runs_cw"] == 3
+    assert res.figures["square_path.png"].kind == "square_path"
+    assert res.summary.startswith("E_d = ")
+    one = calibrate_square_path(SquareRuns(L, 0.34, 0.15, cw), CalibrateConfig())
+    assert one.metrics["calibrated"] is False and "cannot be told apart" in one.warnings[0]
+    with pytest.raises(DataError, match="no square-path runs"):
+        calibrate_square_path(SquareRuns(L, 0.34, 0.15), CalibrateConfig())

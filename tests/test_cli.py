@@ -195,6 +195,7 @@ def test_wheel_layout(tmp_path):
 def test_builtin_scenarios_run(name):
     """Every built-in scenario drives its routes to the end (no wall blocks a route)."""
     import numpy as np
+
     from loctool.pipeline.robot import RobotProfile
     from loctool.pipeline.simulate import LaserSim, Lidar3dSim, SimulateConfig, simulate_run
     from loctool.pipeline.worlds import BUILTIN_SCENARIOS
@@ -215,3 +216,35 @@ def test_builtin_scenarios_run(name):
         if plan.kidnap is not None:
             assert run.kidnap_index is not None
             assert np.allclose(run.true_pose[run.kidnap_index], plan.kidnap.to)
+
+
+def test_simulate_ticks_its_runs_physics_and_lidar():
+    """simulate_plan reports the physics loop (a tick per simulated second) and, in a 3D
+    world, the LiDAR sweeps through the progress convention."""
+    import contextlib
+
+    import numpy as np
+
+    from loctool.pipeline.robot import RobotProfile
+    from loctool.pipeline.simulate import Lidar3dSim, SimulateConfig, scenario_plans, simulate_plan
+    from loctool.pipeline.worlds import BUILTIN_SCENARIOS
+
+    ticks: dict[str, int] = {}
+
+    @contextlib.contextmanager
+    def record(label, total=None):
+        def tick(n=1, **counters):
+            ticks[label] = ticks.get(label, 0) + n
+        yield tick
+
+    sc = BUILTIN_SCENARIOS["lidar3d"]()
+    plan = scenario_plans(sc, 1)[0]
+    cfg = SimulateConfig(physics_rate_hz=50.0,
+                         lidar3d=Lidar3dSim(azimuth_steps=16, rings=2, rate_hz=1.0))
+    run = simulate_plan(sc, 0, plan, cfg, RobotProfile(), 0, "mcap", "log.mcap", record)
+    assert ticks["driving"] == int(run.truth["duration_s"])
+    assert ticks["LiDAR sweeps"] >= int(run.truth["duration_s"]) - 1
+    assert run.truth["seed"] == [0, 0] and run.truth["log"] == "log.mcap"
+    stamps = [r[0] for r in run.records]
+    assert stamps == sorted(stamps) and any(r[1] == "/points" for r in run.records)
+    assert np.isfinite(run.truth["distance_m"])

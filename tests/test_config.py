@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+
 from loctool.formats.config import build, load_config, parse_override, render_yaml
 from loctool.pipeline.errors import ConfigError
 from loctool.pipeline.schema import to_plain
@@ -104,7 +105,8 @@ def test_shipped_config_files_equal_the_defaults(name):
     path = REPO / "configs" / f"{name}.yaml"
     data = yaml.safe_load(path.read_text())
     assert list(data) == [name]
-    assert to_plain(build(SECTIONS[name], data[name], name, str(path))) == to_plain(SECTIONS[name]())
+    built = build(SECTIONS[name], data[name], name, str(path))
+    assert to_plain(built) == to_plain(SECTIONS[name]())
 
 
 def test_configs_ship_as_package_data():

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+
 from loctool.pipeline.evaluate import associate_nearest
 
 CASES = {
@@ -116,9 +117,10 @@ def test_relations_metric(loctool, tmp_path, order):
     """Relations taken from the true trajectory with a known error added: the metric gives
     that error back (0.1 m and 2°, every relation), mean ± std as Cartographer prints them;
     relations of the truth itself give zero."""
+    from scipy.spatial.transform import Rotation
+
     from loctool.formats.trajectory import read_trajectory
     from loctool.pipeline.evaluate import interpolate_se3, se3_inv
-    from scipy.spatial.transform import Rotation
 
     t = np.arange(200) * 0.1
     pos = np.column_stack([np.cos(t / 3) * 5, np.sin(t / 3) * 5, 0.01 * t])
@@ -275,3 +277,31 @@ def test_g2o_vertices_and_se2_alignment(loctool, tmp_path, shared_data):
         assert m["associated"] == g.n and (m["ate_rmse_m"] < 1e-9) == small
         if small:
             assert m["ape_rotation_deg"]["max"] < 1e-6
+
+
+def test_evaluate_stage_is_a_library_call():
+    """`evaluate(est, ref, cfg)` on trajectories in memory: errors.csv as a table (the
+    stamp to 9 decimals, the errors to 9 digits, nan where a pose starts no RPE pair), the
+    figure as a description; relations alone give their summary without a reference."""
+    from loctool.pipeline.evaluate import EvaluateConfig, PoseTrack, evaluate
+
+    n = 50
+    t = np.arange(n) * 0.1
+    ref = np.tile(np.eye(4), (n, 1, 1))
+    ref[:, 0, 3] = t
+    est = ref.copy()
+    est[:, 1, 3] = 0.01
+    cfg = EvaluateConfig(rpe_delta=2)
+    res = evaluate(PoseTrack("e.tum", "e.tum", t, est, "tum"),
+                   PoseTrack("r.tum", "r.tum", t, ref, "tum"), cfg)
+    assert res.metrics["associated"] == n
+    assert res.metrics["ate_rmse_m"] == pytest.approx(0.01)
+    table = res.tables["errors.csv"]
+    assert list(table.columns) == ["stamp_s", "ape_translation_m", "ape_rotation_deg",
+                                   "rpe_translation_m", "rpe_rotation_deg"]
+    assert table.formats["stamp_s"] == "%.9f" and table.formats["rpe_rotation_deg"] == "%.9g"
+    assert np.isnan(table.columns["rpe_translation_m"][1])      # pairs start every 2nd pose
+    assert res.figures["evaluate.png"].args["title"] == "e.tum vs r.tum"
+    rel = np.column_stack([t[:10], t[10:20], np.full(10, 1.0), np.zeros((10, 5))])
+    only = evaluate(PoseTrack("e.tum", "e.tum", t, est, "tum"), None, cfg, relations=rel)
+    assert only.summary.startswith("relations: ") and only.metrics["estimate"]["poses"] == n

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from loctool.pipeline.lines import LinesConfig, extract_lines, score_lines
+
+from loctool.pipeline.lines import LinesConfig, lines_of_ranges, score_lines
 from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import SimulateConfig, raycast, simulate_run
 from loctool.pipeline.worlds import office
@@ -67,8 +68,8 @@ def office_scans():
 def test_lines_match_the_walls(office_scans, extractor, min_pr):
     world, run, sensor, beam, rmax = office_scans
     cfg = LinesConfig(extractor=extractor)
-    L = extract_lines(run.ranges, np.broadcast_to(beam, run.ranges.shape),
-                      np.full(len(sensor), rmax), cfg, np.random.default_rng(1))
+    L = lines_of_ranges(run.ranges, np.broadcast_to(beam, run.ranges.shape),
+                        np.full(len(sensor), rmax), cfg, np.random.default_rng(1))
     score = score_lines(L, world.segments, sensor, _visible_walls(world, sensor, beam, cfg, rmax))
     assert score.precision >= min_pr and score.recall >= min_pr, score
     assert math.degrees(score.mean_abs_alpha_error_rad) < 0.5
@@ -86,7 +87,7 @@ def test_covariance_matches_monte_carlo():
     true_r = 3.0 / np.cos(ang - 0.2)        # a wall at alpha 0.2, r 3
     rng = np.random.default_rng(4)
     R = true_r[None, :] + 0.01 * rng.standard_normal((4000, ang.size))
-    L = extract_lines(R, np.broadcast_to(ang, R.shape), np.full(4000, 20.0), cfg)
+    L = lines_of_ranges(R, np.broadcast_to(ang, R.shape), np.full(4000, 20.0), cfg)
     # a 4-sigma point now and then splits the wall, and the 3-sigma trim drops an end point
     single = np.bincount(L.scan, minlength=4000)[L.scan] == 1
     whole = single & (L.n_points >= 55)
@@ -104,7 +105,7 @@ def test_canonical_form_and_invalid_beams():
     r = 2.0 / np.cos(ang - np.pi)           # a wall behind the laser: alpha = pi
     r[10] = np.nan                          # invalid beams split, never join a fit
     r[30] = np.inf
-    L = extract_lines(r[None, :], ang[None, :], np.array([10.0]), cfg)
+    L = lines_of_ranges(r[None, :], ang[None, :], np.array([10.0]), cfg)
     assert np.all(L.r >= 0) and np.all((L.alpha > -np.pi) & (L.alpha <= np.pi))
     assert np.allclose(np.abs(L.alpha), np.pi, atol=1e-6) and np.allclose(L.r, 2.0)
     assert L.n_points.sum() <= 48
@@ -140,6 +141,7 @@ def test_lines_command_on_a_simulated_log(loctool, tmp_path):
 def test_line_map_from_ground_truth_matches_the_world(loctool, tmp_path):
     """build-map --type lines on the bundled office sample reproduces the world's walls."""
     import yaml
+
     from loctool.formats.maps import read_line_map
     from loctool.formats.worldio import read_world
     from loctool.pipeline.lines import Lines
@@ -157,13 +159,13 @@ def test_line_map_from_ground_truth_matches_the_world(loctool, tmp_path):
     # walls the run saw well enough (from the true poses of its scans)
     truth = yaml.safe_load((sample / "truth.yaml").read_text())
     from loctool.formats import load_dataset
-    from scipy.spatial.transform import Rotation
+    from loctool.pipeline.geometry import quat_to_yaw
 
     ds = load_dataset(sample / "log.mcap")
     gt, scans = ds.require("ground_truth"), ds.require("scan")
     idx = np.searchsorted(gt.stamps, scans.stamps).clip(0, len(gt) - 1)
     pos = np.array(gt["position"])[idx]
-    yaw = Rotation.from_quat(np.array(gt["orientation"])[idx]).as_euler("ZYX")[:, 0]
+    yaw = quat_to_yaw(np.array(gt["orientation"])[idx])
     sensor = np.stack([pos[:, 0] + 0.1 * np.cos(yaw), pos[:, 1] + 0.1 * np.sin(yaw), yaw], 1)
     beam = scans.scan(0).angles
     seen = set().union(*_visible_walls(world, sensor, beam, LinesConfig(),
@@ -195,3 +197,47 @@ def test_credibility_drops_features_that_disappear():
     assert cred[0] < cfg.min_credibility
     m2, cred2 = build_line_map(L, poses[:3], ranges[:3], cfg)
     assert cred2[0] > 0.7  # seen every time it could be
+
+
+def test_lines_stage_keeps_the_csv_bytes(tmp_path):
+    """lines.csv comes from the stage's Table through the one CSV writer, byte for byte what
+    the command's own loop wrote ("%.9g" numbers, integer stamps and counts, "\\n" rows)."""
+    from loctool.formats import load_dataset
+    from loctool.formats.results import write_table
+    from loctool.pipeline.features import extract_lines
+
+    ds = load_dataset(REPO / "samples/office/run_000/log.mcap")
+    res = extract_lines(ds, LinesConfig(), np.random.default_rng(0))
+    write_table(tmp_path / "lines.csv", res.tables["lines.csv"])
+    scans = ds.require("scan")
+    L = res.tables["lines.csv"].columns
+    n = res.metrics["lines"]
+    assert n > 100 and res.metrics["scans"] == len(scans)
+    old = ["stamp_ns,alpha,r,cov_aa,cov_ar,cov_rr,x0,y0,x1,y1,n_points\n"]
+    for k in range(n):
+        row = [L[c][k] for c in ("alpha", "r", "cov_aa", "cov_ar", "cov_rr", "x0", "y0",
+                                 "x1", "y1")]
+        old.append(f"{int(L['stamp_ns'][k])}," + ",".join(f"{v:.9g}" for v in row)
+                   + f",{int(L['n_points'][k])}\n")
+    assert (tmp_path / "lines.csv").read_bytes() == "".join(old).encode()
+    assert res.figures["lines.png"].kind == "lines" and len(res.figures["lines.png"].args[
+        "scans"]) == 4
+
+
+def test_lines_progress_ticks_every_scan():
+    """lines_of_scans ticks the progress bar per batch until every scan is counted."""
+    import contextlib
+
+    from loctool.formats import load_dataset
+    from loctool.pipeline.lines import lines_of_scans
+
+    ticks: list[tuple[str, int | None, int, dict]] = []
+
+    @contextlib.contextmanager
+    def record(label, total=None):
+        yield lambda n=1, **c: ticks.append((label, total, n, c))
+
+    scans = load_dataset(REPO / "samples/office/run_000/log.mcap").require("scan")
+    L = lines_of_scans(scans, LinesConfig(), batch=100, progress=record)
+    assert {t[0] for t in ticks} == {"lines"} and ticks[0][1] == len(scans)
+    assert sum(t[2] for t in ticks) == len(scans) and ticks[-1][3]["lines"] == len(L)

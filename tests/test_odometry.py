@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+
 from loctool.formats import load_dataset
 from loctool.pipeline.metrics import chi2_interval, consistency, nees
 from loctool.pipeline.odometry import integrate, wheel_increments
@@ -113,7 +114,8 @@ def test_odometry_without_motion_streams_names_the_topics(loctool, tmp_path):
                                    "std_msgs/msg/String"))
     log = _mcap_with(tmp_path, [("/chatter", "std_msgs/msg/String", hello)])
     r = loctool("odometry", log, "-o", tmp_path / "o")
-    assert r.code == 1 and "no odometry stream (nor wheel encoders)" in r.err and "/chatter" in r.err
+    assert r.code == 1 and "no odometry stream (nor wheel encoders)" in r.err
+    assert "/chatter" in r.err
     assert not (tmp_path / "o").exists()
 
 
@@ -137,13 +139,77 @@ def test_husky_matches_robot_localization(loctool, shared_data, tmp_path):
 
 
 def test_pose_increments_reproduce_the_poses(tmp_path):
+    from loctool.pipeline.geometry import quat_to_yaw
     from loctool.pipeline.odometry import pose_increments
-    from scipy.spatial.transform import Rotation
 
     ds = load_dataset(simulate(tmp_path, "mcap"))
     o = ds.require("odometry")
-    yaw = Rotation.from_quat(np.array(o["orientation"])).as_euler("ZYX")[:, 0]
+    yaw = quat_to_yaw(np.array(o["orientation"]))
     xy = np.array(o["position"])[:, :2]
     dr = integrate(pose_increments(np.array(o.stamps), xy, yaw, RobotProfile()),
                    start=np.array([xy[0, 0], xy[0, 1], yaw[0]]))
     np.testing.assert_allclose(dr.poses[:, :2], xy, atol=0.01)
+
+
+def test_quat_to_yaw_is_the_one_definition():
+    """geometry.quat_to_yaw is scipy's first ZYX angle, for one quaternion or many, and it
+    normalises (the old closed form gave a scaled quaternion another yaw)."""
+    from scipy.spatial.transform import Rotation
+
+    from loctool.pipeline.geometry import quat_to_yaw
+
+    q = Rotation.random(50, random_state=3).as_quat()
+    np.testing.assert_array_equal(quat_to_yaw(q), Rotation.from_quat(q).as_euler("ZYX")[:, 0])
+    assert float(quat_to_yaw(q[7])) == Rotation.from_quat(q[7]).as_euler("ZYX")[0]
+    np.testing.assert_allclose(quat_to_yaw(2.0 * q), quat_to_yaw(q), atol=1e-12)
+
+
+def test_odometry_stage_is_a_library_call():
+    """`odometry(ds, cfg, robot)` returns the whole stage as data: trajectory, covariances,
+    the truth metrics and the figure; nothing is written."""
+    from pathlib import Path
+
+    from loctool.pipeline.odometry import OdometryConfig, odometry
+
+    sample = Path(__file__).resolve().parents[1] / "samples/office/run_000/log.mcap"
+    res = odometry(load_dataset(sample), OdometryConfig(), RobotProfile())
+    n = len(res.trajectory.stamps)
+    assert res.covariances.shape == (n, 3, 3) and res.trajectory.positions.shape == (n, 3)
+    assert res.metrics["poses"] == n and "drift_percent" in res.metrics
+    fig = res.figures["odometry.png"]
+    assert fig.kind == "trajectory" and fig.args["truth_xy"].shape[1] == 2
+    assert fig.args["est_xy"].shape == (n, 2) and fig.args["covs"].shape == (n, 2, 2)
+    assert res.summary.startswith(f"odometry: {n} poses") and "final error" in res.summary
+    assert res.notes and res.notes[0].startswith("motion from")
+
+
+def test_interval_covariances_are_propagate_per_interval():
+    """relative_motion and calibration propagate every interval at once; each covariance is
+    bit for bit `propagate` over that interval alone (the per-scan loop they replaced),
+    for sorted, repeated and unsorted query stamps alike."""
+    from loctool.pipeline.odometry import propagate, propagate_segments, relative_motion
+
+    rng = np.random.default_rng(2)
+    n = 400
+    angles = np.cumsum(rng.uniform(0.0, 0.05, (n, 2)), axis=0)
+    inc = wheel_increments(np.arange(n) * 10**7, angles, RobotProfile(k_r=1e-4, k_l=2e-4))
+    for q in (np.sort(rng.integers(0, n * 10**7, 60)), rng.integers(0, n * 10**7, 60)):
+        _, covs = relative_motion(inc, q)
+        step = np.searchsorted(inc.stamps, np.clip(q, inc.stamps[0], inc.stamps[-1]))
+        for k in range(1, q.size):
+            a, b = step[k - 1], step[k]
+            want = np.zeros((3, 3))
+            if b > a:
+                rel = np.concatenate([[0.0], np.cumsum(inc.u[a:b, 1])])
+                m = rel[:-1] + inc.u[a:b, 1] / 2
+                want = propagate(inc.u[a:b, 0], np.cos(m), np.sin(m), inc.cov[a:b],
+                                 np.zeros((3, 3)))[-1]
+            np.testing.assert_array_equal(covs[k], want)
+    ds, th = inc.u[:, 0], rng.uniform(-3, 3, n - 1)
+    start = np.array([0, 5, 5, 40, 300])
+    stop = np.array([5, 5, 40, 299, 399])
+    got = propagate_segments(ds, np.cos(th), np.sin(th), inc.cov, start, stop)
+    for g, a, b in zip(got, start, stop):
+        want = propagate(ds[a:b], np.cos(th[a:b]), np.sin(th[a:b]), inc.cov[a:b],
+                         np.zeros((3, 3)))[-1] if b > a else np.zeros((3, 3))
+        np.testing.assert_array_equal(g, want)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+
 from loctool.formats.clouds import read_cloud, write_kitti_bin
 from loctool.pipeline.register3d import transform_error
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+
 from loctool.formats.config import MAX_YAML_BYTES, load_config, read_yaml
 from loctool.pipeline.errors import ConfigError, DataError, FormatError
 from loctool.pipeline.stages import BuildMapStage, LocalizeStage, RegisterStage
