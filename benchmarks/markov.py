@@ -14,6 +14,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import best_of
+
 from loctool.pipeline.gridmap import rasterise_segments
 from loctool.pipeline.markov import GridMarkov, GridMarkovConfig
 

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from loctool.formats.gridmap import grid_from_map_file
 from loctool.pipeline.gridmap import select_beams
 from loctool.pipeline.mcl import MclConfig, run_mcl

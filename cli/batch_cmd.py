@@ -29,20 +29,19 @@ clean up after themselves, and keeps the completed ones for the next run.
 from __future__ import annotations
 
 import contextlib
-import glob
 import hashlib
 import io
 import json
 import os
 import signal
 import time
-import unicodedata
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import click
-from loctool.formats.config import read_yaml
+
+from loctool.formats.manifest import expand
 from loctool.formats.reports import (
     check_batch_out,
     read_key,
@@ -53,13 +52,12 @@ from loctool.formats.reports import (
     write_reports,
 )
 from loctool.formats.runfolder import clear_stale, output_lock, sha256_of
-from loctool.pipeline.errors import ConfigError, DataError
-from loctool.pipeline.thresholds import METRICS, check_unscoped, judge, parse_thresholds, rules_for
+from loctool.pipeline.errors import DataError
+from loctool.pipeline.progress import Tick
+from loctool.pipeline.thresholds import judge
 
-from .common import Interrupted, State, echo, log
+from .common import Interrupted, State, echo, log, progress
 
-_JOB_KEYS = {"name", "command", "log", "logs", "args", "config", "set", "thresholds"}
-_NAME_BYTES = 200                  # a job's NAME.key and temporary folder stay under 255
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 # a loctool run stopped by a signal exits 128 + its number; nothing else does
 _INTERRUPTED = {128 + s: s for s in _STOP_SIGNALS}
@@ -79,6 +77,7 @@ _GROUP_SIGNALS = {signal.SIGINT, signal.SIGHUP}
 
 
 _STOP: Any = None                  # in a pool worker: the batch's "stopping" event
+Runner = Callable[[list[str]], int]   # loctool.cli.main.run
 
 
 def _worker_init(stop: Any) -> None:
@@ -123,11 +122,10 @@ def _own_flags() -> Iterator[None]:
         log.setLevel(level)
 
 
-def _run_job(argv: list[str]) -> tuple[int, str, float]:
+def _run_job(run: Runner, argv: list[str]) -> tuple[int, str, float]:
     """One job in a worker (a local process or a Dask worker): loctool's own entry point
-    in-process, stderr captured; (exit code, last stderr line, seconds)."""
-    from loctool.cli.main import run
-
+    ``run`` (pickled by reference: the worker imports loctool.cli.main) in-process, stderr
+    captured; (exit code, last stderr line, seconds)."""
     if _STOP is not None and _STOP.is_set():    # a job queued in a worker as the batch stops
         return 128 + signal.SIGTERM, "not started: the batch was stopping", 0.0
     t = time.perf_counter()
@@ -138,136 +136,6 @@ def _run_job(argv: list[str]) -> tuple[int, str, float]:
         code = run(argv)
     lines = [x for x in err.getvalue().splitlines() if x.strip()]
     return code, (lines[-1] if lines else ""), time.perf_counter() - t
-
-
-def _fail(path: Path, what: str) -> ConfigError:
-    return ConfigError(f"{path}: {what}")
-
-
-def _name_problem(name: str) -> str | None:
-    """Why a job name cannot be one folder OUT/jobs/NAME of its own, or None."""
-    if name in ("", ".", ".."):
-        return "is not a folder name"
-    if "/" in name or "\\" in name:
-        return "holds a path separator"
-    if name.startswith("."):
-        return "starts with '.', as temporary folders do"
-    if any(unicodedata.category(c) in ("Cc", "Cs") for c in name):
-        return "holds a control character or undecodable bytes"
-    if len(name.encode("utf-8", "surrogateescape")) > _NAME_BYTES:
-        return f"is longer than {_NAME_BYTES} bytes"
-    if name.endswith(".key"):
-        return "ends in .key, as the jobs' key files OUT/jobs/NAME.key do"
-    return None
-
-
-def _check_name(manifest: Path, where: str, pattern: str, name: str) -> None:
-    why = _name_problem(name)
-    if why:
-        shown = repr(pattern) + (f" -> {name!r}" if name != pattern else "")
-        raise _fail(manifest, f"{where}.name {shown} {why}; a job's name becomes the "
-                    "folder OUT/jobs/NAME: use letters, digits, '-', '_' and inner '.'")
-
-
-def _strings(manifest: Path, j: dict, key: str, where: str) -> list[str]:
-    """A job's list of words (args, config, set, logs), checked."""
-    v = j.get(key, [])
-    if key == "logs" and isinstance(v, str):
-        v = [v]
-    if not isinstance(v, list) or any(isinstance(x, (dict, list)) or x is None for x in v):
-        raise _fail(manifest, f"{where}.{key} must be a list of words, e.g. "
-                    f"{key}: [--method, mcl], got {v!r}")
-    return [str(x) for x in v]
-
-
-def _logs(manifest: Path, j: dict, where: str) -> list[Path]:
-    base = manifest.parent
-    if ("log" in j) == ("logs" in j):
-        raise _fail(manifest, f"{where}: give exactly one of `log` and `logs`")
-    if "log" in j:
-        if not isinstance(j["log"], str) or not j["log"]:
-            raise _fail(manifest, f"{where}.log must be a path, got {j['log']!r}")
-        return [base / j["log"]]
-    pats = _strings(manifest, j, "logs", where)
-    logs = [Path(p) for pat in pats for p in sorted(glob.glob(str(base / pat)))]
-    if not logs:
-        raise _fail(manifest, f"{where}.logs matches no file: {pats}")
-    return logs
-
-
-def _name(manifest: Path, where: str, pattern: str, lg: Path) -> str:
-    base = manifest.parent.resolve()
-    rel = lg.resolve().relative_to(base) if lg.resolve().is_relative_to(base) \
-        else Path(lg.name)
-    try:
-        name = pattern.format(log=lg.stem if lg.stem != "log" else lg.parent.name,
-                              path="_".join(rel.with_suffix("").parts))
-    except (KeyError, IndexError, ValueError, AttributeError) as err:
-        raise _fail(manifest, f"{where}.name {pattern!r}: bad placeholder {err} ({{log}}: "
-                    "the log's name, {path}: its path under the manifest)") from err
-    _check_name(manifest, where, pattern, name)
-    return name
-
-
-def _thresholds(manifest: Path, doc: Any, where: str, command: str | None = None):
-    try:
-        return parse_thresholds(doc, where, command)
-    except ConfigError as err:
-        raise _fail(manifest, str(err)) from err
-
-
-def expand(manifest: Path) -> list[dict]:
-    """The manifest's jobs, one per log, paths resolved, names and thresholds checked."""
-    doc = read_yaml(manifest)
-    if not isinstance(doc, dict) or not isinstance(doc.get("jobs"), list) or not doc["jobs"]:
-        raise _fail(manifest, "needs a non-empty list `jobs`")
-    unknown = set(doc) - {"jobs", "thresholds"}
-    if unknown:
-        raise _fail(manifest, f"unknown top-level keys {sorted(unknown)} (jobs, thresholds)")
-    top = _thresholds(manifest, doc.get("thresholds"), "thresholds")
-    base = manifest.parent
-    jobs: list[dict] = []
-    for k, j in enumerate(doc["jobs"]):
-        where = f"jobs[{k}]"
-        if not isinstance(j, dict):
-            raise _fail(manifest, f"{where} is not a mapping")
-        bad = set(j) - _JOB_KEYS
-        if bad:
-            raise _fail(manifest, f"{where}: unknown keys {sorted(bad)} ({sorted(_JOB_KEYS)})")
-        for key in ("name", "command"):
-            if not isinstance(j.get(key), str):
-                raise _fail(manifest, f"{where}.{key} is required (a string)")
-        if j["command"] not in METRICS:
-            raise _fail(manifest, f"{where}.command {j['command']!r} is not a command batch "
-                        f"runs; use one of {', '.join(sorted(METRICS))}")
-        own = _thresholds(manifest, j.get("thresholds"), f"{where}.thresholds", j["command"])
-        args, config, sets = (_strings(manifest, j, key, where) for key in
-                              ("args", "config", "set"))
-        for lg in _logs(manifest, j, where):
-            name = _name(manifest, where, j["name"], lg)
-            try:
-                check_unscoped(top, j["command"], "thresholds", name)
-                check_unscoped(own, j["command"], f"{where}.thresholds", name)
-            except ConfigError as err:
-                raise _fail(manifest, str(err)) from err
-            jobs.append({"name": name, "command": j["command"], "log": lg,
-                         "args": [_rebase(base, a) for a in args],
-                         "config": [base / c for c in config], "set": sets,
-                         "rules": rules_for(j["command"], top, own)})
-    names = [j["name"] for j in jobs]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise _fail(manifest, f"job names must be unique; repeated: {dup} (use {{log}} in "
-                    "the name of a job with `logs`)")
-    return jobs
-
-
-def _rebase(base: Path, arg: str) -> str:
-    """An argument that names a file or folder relative to the manifest, as that path (the
-    README: paths are relative to the manifest); any other argument as it is."""
-    if arg.startswith("-") or Path(arg).is_absolute() or not (base / arg).exists():
-        return arg
-    return str(base / arg)
 
 
 def _argv(job: dict, folder: Path) -> list[str]:
@@ -298,9 +166,10 @@ def _same_run(recorded: list[str] | None, argv: list[str]) -> bool:
 class _Batch:
     """One batch into OUT: which jobs are complete, running the others, their rows."""
 
-    def __init__(self, jobs: list[dict], out: Path):
-        self.jobs, self.out = jobs, out
+    def __init__(self, jobs: list[dict], out: Path, run: Runner):
+        self.jobs, self.out, self.run = jobs, out, run
         self.rows: dict[str, dict] = {}
+        self.tick: Tick = lambda n=1, **counters: None
 
     def folder(self, job: dict) -> Path:
         return self.out / "jobs" / job["name"]
@@ -349,6 +218,9 @@ class _Batch:
                                            j["rules"], resumed=False)
         log.info("[%d/%d] %s: %s%s", len(self.rows), len(self.jobs), j["name"], row["status"],
                  f" ({row['error']})" if row["error"] else "")
+        statuses = [r["status"] for r in self.rows.values()]
+        self.tick(1, passed=sum(s in ("passed", "resumed") for s in statuses),
+                  failed=sum(s in ("failed", "missed") for s in statuses))
 
     def keep_finished(self, todo: list[dict]) -> None:
         """After an interrupt: the jobs whose folder was published as it landed (or whose
@@ -364,7 +236,7 @@ class _Batch:
 
 def _run_sequential(b: _Batch, todo: list[dict]) -> None:
     for j in todo:
-        code, err, secs = _run_job(b.argv(j))
+        code, err, secs = _run_job(b.run, b.argv(j))
         if code in _INTERRUPTED:        # the job's own run() caught the signal
             raise _JobInterrupted(code)
         b.finish(j, code, err, secs)
@@ -420,7 +292,7 @@ def _run_pool(b: _Batch, todo: list[dict], n_jobs: int) -> None:
                                    initargs=(stop,))
     try:
         with _blocked(_GROUP_SIGNALS):  # submit() starts the workers
-            futs = {pool.submit(_run_job, b.argv(j)): j for j in todo}
+            futs = {pool.submit(_run_job, b.run, b.argv(j)): j for j in todo}
         for f in as_completed(futs):
             try:
                 res = f.result()
@@ -443,8 +315,8 @@ def _run_dask(b: _Batch, todo: list[dict], scheduler: str) -> None:
                                "pip install 'loctool[dask]'") from err
 
     with Client(scheduler) as client:
-        futs = {client.submit(_run_job, b.argv(j), key=f"loctool-{j['name']}-{j['key'][:12]}",
-                              pure=False): j for j in todo}
+        futs = {client.submit(_run_job, b.run, b.argv(j), pure=False,
+                              key=f"loctool-{j['name']}-{j['key'][:12]}"): j for j in todo}
         try:
             for f in as_completed(list(futs)):
                 b.finish(futs[f], *f.result())
@@ -457,6 +329,7 @@ def _run_dask(b: _Batch, todo: list[dict], scheduler: str) -> None:
 
 
 @click.command()
+@click.pass_context
 @click.argument("manifest", type=click.Path(path_type=Path))
 @click.option("-o", "--out", type=click.Path(path_type=Path), required=True,
               help="The batch folder (kept across runs: that is what resuming reads).")
@@ -467,8 +340,8 @@ def _run_dask(b: _Batch, todo: list[dict], scheduler: str) -> None:
 @click.option("--scheduler", default=None, help="dask: the scheduler's address "
               "(tcp://host:8786); the logs must be on storage the workers share.")
 @click.option("--rerun", is_flag=True, help="Run every job, even those already complete.")
-def batch(manifest: Path, out: Path, n_jobs: int, executor: str, scheduler: str | None,
-          rerun: bool) -> None:
+def batch(ctx: click.Context, manifest: Path, out: Path, n_jobs: int, executor: str,
+          scheduler: str | None, rerun: bool) -> None:
     """Run MANIFEST's jobs (logs × commands × configs) in parallel into OUT, judge their
     metrics against the thresholds, and write summary.json, summary.md and junit.xml. Exit
     1 when a job fails or misses a threshold (the reports name them)."""
@@ -478,39 +351,50 @@ def batch(manifest: Path, out: Path, n_jobs: int, executor: str, scheduler: str 
     check_batch_out(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with output_lock(out):               # .OUT.lock beside OUT: one batch at a time
-        check_batch_out(out)             # as it is now that no other batch can write it
-        out.mkdir(exist_ok=True)
-        write_marker(out, manifest)
-        (out / "jobs").mkdir(exist_ok=True)
-        # a batch killed mid-job leaves that job's temporary run folder (or a report's
-        # temporary file) behind; a batch running elsewhere (another host on shared
-        # storage) keeps its own
-        n = clear_stale(out) + clear_stale(out / "jobs")
-        if n:
-            log.info("removed %d temporary folder(s) of killed runs in %s/jobs", n, out)
-        b = _Batch(jobs, out)
+        # the entry point runs each job: the group hands it down (cli.main imports this module)
+        b = _Batch(jobs, _prepare(out, manifest), ctx.find_root().obj["run"])
         todo = b.plan(rerun)
-        try:
+        _run(b, todo, executor, scheduler, n_jobs)
+        ordered = write_reports(out, [b.rows[j["name"]] for j in jobs],
+                                sorted({n for j in jobs for n in j["rules"]}))
+    bad = [r for r in ordered if r["status"] in ("failed", "missed")]
+    echo(f"{len(ordered) - len(bad)} of {len(ordered)} jobs passed; {out}/summary.md")
+    if bad:
+        raise DataError(f"{len(bad)} of {len(ordered)} jobs failed or missed a threshold: "
+                        + ", ".join(r["name"] for r in bad) + f" (see {out}/summary.md)")
+
+
+def _prepare(out: Path, manifest: Path) -> Path:
+    """OUT as a batch folder (checked again now that no other batch can write it), with its
+    marker and jobs/; the temporary folders of killed runs on this host removed (a batch
+    running elsewhere on shared storage keeps its own)."""
+    check_batch_out(out)
+    out.mkdir(exist_ok=True)
+    write_marker(out, manifest)
+    (out / "jobs").mkdir(exist_ok=True)
+    n = clear_stale(out) + clear_stale(out / "jobs")
+    if n:
+        log.info("removed %d temporary folder(s) of killed runs in %s/jobs", n, out)
+    return out
+
+
+def _run(b: _Batch, todo: list[dict], executor: str, scheduler: str | None,
+         n_jobs: int) -> None:
+    """The jobs still to do, on the executor; an interrupt keeps the finished ones."""
+    try:
+        with progress("jobs", len(todo)) as b.tick:
             if executor == "dask":
                 _run_dask(b, todo, scheduler or "")
             elif n_jobs == 1:
                 _run_sequential(b, todo)
             else:
                 _run_pool(b, todo, n_jobs)
-        except (KeyboardInterrupt, Interrupted, _JobInterrupted) as exc:
-            with _signals_ignored():
-                b.keep_finished(todo)
-            # the error boundary prints the one line of every interrupted run
-            log.info("batch stopped: %d of %d jobs complete in %s; rerun it to resume",
-                     b.complete(), len(jobs), out)
-            if isinstance(exc, _JobInterrupted):
-                raise Interrupted(_INTERRUPTED[exc.exit_code]) from None
-            raise
-        ordered = [b.rows[j["name"]] for j in jobs]
-        names = sorted({n for j in jobs for n in j["rules"]})
-        ordered = write_reports(out, ordered, names)
-    bad = [r for r in ordered if r["status"] in ("failed", "missed")]
-    echo(f"{len(ordered) - len(bad)} of {len(ordered)} jobs passed; {out}/summary.md")
-    if bad:
-        raise DataError(f"{len(bad)} of {len(ordered)} jobs failed or missed a threshold: "
-                        + ", ".join(r["name"] for r in bad) + f" (see {out}/summary.md)")
+    except (KeyboardInterrupt, Interrupted, _JobInterrupted) as exc:
+        with _signals_ignored():
+            b.keep_finished(todo)
+        # the error boundary prints the one line of every interrupted run
+        log.info("batch stopped: %d of %d jobs complete in %s; rerun it to resume",
+                 b.complete(), len(b.jobs), b.out)
+        if isinstance(exc, _JobInterrupted):
+            raise Interrupted(_INTERRUPTED[exc.exit_code]) from None
+        raise

@@ -7,11 +7,13 @@ import logging
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import click
+
 from loctool.formats.config import load_config
 from loctool.formats.results import write_result
 from loctool.formats.runfolder import RunFolder
@@ -120,19 +122,46 @@ def _counters(values: dict[str, Any]) -> str:
 def progress(label: str, total: int | None = None) -> Iterator[Tick]:
     """The CLI's :class:`loctool.pipeline.progress.Progress`: click's bar on stderr with the
     stage's counters beside it, only on a terminal and without --quiet; else silent. An
-    unknown total shows the count so far."""
+    unknown total (None) shows the count so far instead of a bar."""
     if State.quiet or not sys.stderr.isatty():
         yield _silent
         return
     shown: dict[str, Any] = {}
-    with click.progressbar(length=total if total else 0, label=label, file=sys.stderr,
+    if not total:
+        yield from _counter(label, shown)
+        return
+    bar: Any
+    with click.progressbar(length=total, label=label, file=sys.stderr,
                            item_show_func=lambda _: _counters(shown) or None,
-                           show_pos=True, show_percent=total is not None) as bar:
+                           show_pos=True) as bar:
         def tick(n: int = 1, **counters: Any) -> None:
             shown.update(counters)
             bar.update(n)
 
         yield tick
+
+
+def _counter(label: str, shown: dict[str, Any]) -> Iterator[Tick]:
+    """A line that counts up (a loop of unknown length), redrawn at most 10 times a second."""
+    done, last = [0], [0.0]
+
+    def draw(final: bool = False) -> None:
+        extra = _counters(shown)
+        sys.stderr.write(f"\r{label}  {done[0]}" + (f"  {extra}" if extra else "") + "\033[K"
+                         + ("\n" if final else ""))
+        sys.stderr.flush()
+
+    def tick(n: int = 1, **counters: Any) -> None:
+        done[0] += n
+        shown.update(counters)
+        if time.monotonic() - last[0] > 0.1:
+            last[0] = time.monotonic()
+            draw()
+
+    try:
+        yield tick
+    finally:
+        draw(final=True)
 
 
 def _silent(n: int = 1, **counters: Any) -> None:

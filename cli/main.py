@@ -13,8 +13,23 @@ from pathlib import Path
 from typing import Any
 
 import click
+
 from loctool.pipeline.errors import LoctoolError, os_error
 
+from . import (
+    batch_cmd,
+    build_map_cmd,
+    calibrate_cmd,
+    config_cmd,
+    evaluate_cmd,
+    lines_cmd,
+    localize_cmd,
+    logs_cmd,
+    odometry_cmd,
+    optimize_cmd,
+    register_cmd,
+    simulate_cmd,
+)
 from .common import Interrupted, State, stop_signals_raise
 
 log = logging.getLogger("loctool")
@@ -40,39 +55,20 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
 @click.option("--debug", is_flag=True, help="Show tracebacks on errors.")
 @click.option("-v", "--verbose", count=True, help="More messages on stderr (-vv: debug).")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr; no progress bars.")
-def cli(debug: bool, verbose: int, quiet: bool) -> None:
+@click.pass_context
+def cli(ctx: click.Context, debug: bool, verbose: int, quiet: bool) -> None:
     """loctool: robot logs in, localization and mapping results out."""
+    ctx.obj = {"run": run}          # batch runs its jobs through the same entry point
     State.debug = debug
     State.quiet = quiet
     _setup_logging(verbose, quiet)
 
 
-def _register() -> None:
-    from . import (
-        batch_cmd,
-        build_map_cmd,
-        calibrate_cmd,
-        config_cmd,
-        evaluate_cmd,
-        lines_cmd,
-        localize_cmd,
-        logs_cmd,
-        odometry_cmd,
-        optimize_cmd,
-        register_cmd,
-        simulate_cmd,
-    )
-
-    cli.add_command(config_cmd.config)
-    cli.add_command(calibrate_cmd.calibrate)
-    for cmd in (logs_cmd.info, logs_cmd.ingest, simulate_cmd.simulate, odometry_cmd.odometry,
-                lines_cmd.lines, build_map_cmd.build_map, localize_cmd.localize,
-                optimize_cmd.optimize, register_cmd.register, evaluate_cmd.evaluate,
-                batch_cmd.batch):
-        cli.add_command(cmd)
-
-
-_register()
+for _cmd in (config_cmd.config, calibrate_cmd.calibrate, logs_cmd.info, logs_cmd.ingest,
+             simulate_cmd.simulate, odometry_cmd.odometry, lines_cmd.lines,
+             build_map_cmd.build_map, localize_cmd.localize, optimize_cmd.optimize,
+             register_cmd.register, evaluate_cmd.evaluate, batch_cmd.batch):
+    cli.add_command(_cmd)
 
 
 # click >= 8.2 raises this for a group called without a command (8.1 prints the help itself)
@@ -123,7 +119,7 @@ def _dispatch(args: list[str], debug: bool) -> int:
         err = os_error(exc)
         _error(str(err))
         return err.exit_code
-    except Exception as exc:  # a bug: still one line unless --debug
+    except Exception as exc:  # noqa: BLE001 - a bug: still one line unless --debug
         _traceback(debug)
         click.echo(f"loctool: internal error: {type(exc).__name__}: {_one_line(str(exc))} "
                    "(rerun with --debug for the traceback and report it)", err=True)
@@ -164,10 +160,3 @@ def _warnings_logged() -> Iterator[None]:
     with warnings.catch_warnings():
         warnings.showwarning = show
         yield
-
-
-def main() -> None:
-    """Console-script entry point (the installed one is :func:`loctool.cli.entry.main`)."""
-    from .entry import main as entry_main
-
-    entry_main()

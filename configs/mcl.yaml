@@ -25,5 +25,6 @@ mcl:
   recovery_ratio: 0.7  # augmented MCL's dead band: particles are injected, a share max(0, 1 − w_fast / (ratio · w_slow)), only once the fast average has fallen below this ratio of the slow one
   reset_share: 0.3  # an injection share this large restarts global localization (all particles drawn anew)
   initial_sigma: [0.2, 0.2, 0.1]  # spread around a given initial pose [m, m, rad]
+  map_resolution: 0.05  # a world file or line map is rasterised at this cell size (a map_server map keeps its own) [m]
   converged_spread: 0.3  # converged when the particles' position spread (sqrt of the covariance's trace) is below this [m]
   converged_heading: 0.15  # ... and their heading spread below this [rad]

@@ -14,6 +14,7 @@ from typing import Any
 from xml.sax.saxutils import escape, quoteattr
 
 import yaml
+
 from loctool.pipeline.errors import UsageError
 
 from .scratch import HOST

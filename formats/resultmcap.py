@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from loctool.pipeline.records import Transform
 from loctool.pipeline.results import Segments, StageResult
 

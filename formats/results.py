@@ -8,12 +8,14 @@ and into result.mcap, from the same objects in memory.
 
 from __future__ import annotations
 
+import csv
 import logging
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
+
 from loctool.pipeline.geometry import pose_matrices
 from loctool.pipeline.results import StageResult, Table
 
@@ -30,15 +32,16 @@ log = logging.getLogger("loctool")
 
 
 def write_table(path: Path, table: Table) -> None:
-    """A Table as CSV: a header line, then one row per record in the columns' formats."""
+    """A Table as CSV: a header line, then one row per record in the columns' formats;
+    a field holding a comma, quote or line break is quoted (the csv module's rule)."""
     names = list(table.columns)
     cols = [table.columns[n] for n in names]
     fmts = [table.formats.get(n) for n in names]
-    end = "\r\n" if table.crlf else "\n"
     with open(path, "w", newline="") as fh:
-        fh.write(",".join(names) + end)
+        w = csv.writer(fh, lineterminator="\r\n" if table.crlf else "\n")
+        w.writerow(names)
         for row in zip(*cols):
-            fh.write(",".join(str(v) if f is None else f % v for v, f in zip(row, fmts)) + end)
+            w.writerow([str(v) if f is None else f % v for v, f in zip(row, fmts)])
 
 
 def write_document(path: Path, comment: str, data: Any) -> None:
@@ -58,8 +61,8 @@ def write_result(rf: RunFolder, res: StageResult, mcap: bool = False) -> None:
     if tr is not None:
         write_tum(rf.path("trajectory.tum"), tr.stamps, tr.positions, tr.quaternions)
         if res.kitti:
-            write_kitti(rf.path("trajectory_kitti.txt"), pose_matrices(tr.positions,
-                                                                       tr.quaternions))
+            write_kitti(rf.path("trajectory_kitti.txt"), tr.matrices if tr.matrices is not None
+                        else pose_matrices(tr.positions, tr.quaternions))
     if res.covariances is not None:
         np.save(rf.path("covariances.npy"), res.covariances)
     if res.grid is not None:

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+
 from loctool.pipeline.errors import WRITE_ERRNOS, UsageError, os_error
 from loctool.pipeline.schema import to_plain
 
@@ -319,6 +320,10 @@ class RunFolder:
     def path(self, name: str) -> Path:
         """Where an artefact goes while the run is in progress."""
         return self.tmp / name
+
+    def input_sha256(self, i: int) -> str:
+        """The sha256 of input ``i``, as run.yaml records it (computed once, on entry)."""
+        return str(self._inputs[i]["sha256"])
 
     def __enter__(self) -> RunFolder:
         with contextlib.ExitStack() as stack:

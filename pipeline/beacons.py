@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 from dataclasses import dataclass
-from itertools import combinations
+from itertools import combinations, permutations
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import DataError
+from .errors import DataError, UsageError
 from .geometry import mount_pose, unmount, wrap_angle
 from .schema import param
+from .streams import Stream
 from .triangulation import total_with_covariance
+
+log = logging.getLogger("loctool")
 
 F64 = NDArray[np.float64]
 
@@ -70,10 +75,6 @@ def detect_in_scans(scans, scan_idx: NDArray[np.int64], cfg: BeaconConfig
     """Beacons in the scans ``scan_idx`` of a scan Stream (Detections index that selection),
     and the config with the bearing noise raised to what the beam spacing implies: a
     bearing is quantised to the spacing, so its noise is at least inc/√12."""
-    import dataclasses
-
-    from .errors import UsageError
-
     off = np.asarray(scans["offsets"])
     nb = np.diff(off)
     if np.unique(nb[scan_idx]).size != 1:
@@ -86,7 +87,7 @@ def detect_in_scans(scans, scan_idx: NDArray[np.int64], cfg: BeaconConfig
         raise DataError(f"{scans.topic} has no intensities: beacons cannot be detected")
     inc_all = np.asarray(scans["angle_increment"])[scan_idx]
     A = np.asarray(scans["angle_min"])[scan_idx, None] + inc_all[:, None] * np.arange(n)[None, :]
-    det = detect(R, A, intensity, cfg)
+    det = detect(R, A.astype(np.float64), intensity, cfg)
     inc = float(np.median(np.abs(inc_all)))
     if inc / np.sqrt(12) > cfg.sigma_bearing:
         cfg = dataclasses.replace(cfg, sigma_bearing=inc / np.sqrt(12))
@@ -126,7 +127,7 @@ def triangulate_run(stamps: NDArray[np.int64], deltas: F64, det: Detections, bea
             cost = np.where((db < cfg.gate_bearing) & (dr < cfg.gate_range), db, np.inf)
             best = np.argmin(cost, axis=1)
             ok = np.isfinite(cost[np.arange(sel.size), best])
-            pairs = {}
+            pairs: dict[int, int] = {}
             for j, i in zip(np.nonzero(ok)[0], best[ok]):
                 if i not in pairs or cost[j, i] < cost[pairs[i], i]:
                     pairs[int(i)] = int(j)
@@ -169,8 +170,6 @@ def global_fix(rng: F64, brg: F64, beacons: F64, mount: tuple[float, float, floa
     map beacons is tried for the three best-spread detections (ToTal), and the one whose
     predicted ranges (and other detections' bearings) agree best wins. None if no triple is
     consistent with the gates."""
-    from itertools import permutations
-
     if rng.size < 3 or len(beacons) < 3:
         return None
     trio = max(combinations(range(rng.size), 3), key=lambda t: _spread(brg[list(t)]))
@@ -202,3 +201,31 @@ def global_fix(rng: F64, brg: F64, beacons: F64, mount: tuple[float, float, floa
         return None
     fix, P = best
     return unmount(fix + [0.0, 0.0, mount[2]], mount), P
+
+
+# --------------------------------------------------------------------------------------------
+# the start of a run from a known pose (ekf, triangulation), possibly a ToTal fix
+
+
+def detections(scans: Stream, index: NDArray[np.int64], cfg: BeaconConfig
+               ) -> tuple[Detections, BeaconConfig]:
+    """Beacons detected in the selected scans, and the config with the bearing noise the
+    beam spacing implies (logged when it was raised)."""
+    det, used = detect_in_scans(scans, index, cfg)
+    if used.sigma_bearing != cfg.sigma_bearing:
+        log.info("bearing noise %.4f rad from the beam spacing", used.sigma_bearing)
+    return det, used
+
+
+def first_fix(det: Detections, beacons: F64, mount: tuple[float, float, float],
+              cfg: BeaconConfig, max_scans: int = 200) -> tuple[int, F64, F64]:
+    """The first of the first ``max_scans`` scans with a three-beacon ToTal fix: (its index
+    in the selection, the pose, its covariance); a DataError when none has one."""
+    for k in np.unique(det.scan)[:max_scans]:
+        m = det.scan == k
+        found = global_fix(det.range[m], det.bearing[m], beacons[:, :2], mount, cfg)
+        if found is not None:
+            log.info("initial pose from a ToTal fix at scan %d: %s", int(k),
+                     np.round(found[0], 3))
+            return int(k), found[0], found[1]
+    raise DataError("no three-beacon fix in the first scans: give --initial-pose x,y,theta")

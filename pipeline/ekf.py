@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,6 +25,7 @@ from .errors import DataError
 from .geometry import mount_pose, wrap_angle
 from .linemap import LineMap
 from .lines import Lines
+from .progress import Progress, no_progress
 from .schema import check_items, param
 
 F64 = NDArray[np.float64]
@@ -156,9 +157,60 @@ def _compose(x: F64, d: F64) -> F64:
                      float(wrap_angle(x[2] + d[2]))])
 
 
+def line_measurement(x: F64, alpha: F64, r: F64, mount: tuple[float, float, float]
+                     ) -> tuple[F64, F64, F64, F64]:
+    """Step 3 for map lines (α_w, r_w) (I,) seen from robot pose ``x`` through the laser
+    ``mount`` (x, y, yaw in base_link): the predicted (α̂, r̂) (I,) each, the Jacobian ∇h
+    (I, 2, 3) with respect to x, y, θ, and G (I, 2, 2), the Jacobian with respect to the map
+    line's own (α_w, r_w).
+
+    α̂ = α_w − θ_s, r̂ = r_w − (x_s cos α_w + y_s sin α_w) for the sensor pose s; a negative r̂
+    flips the line to (α̂ + π, −r̂), and its rows of ∇h and G change sign with it. The
+    chapter's ∇h = [0 0 −1; −cos α_w −sin α_w 0] gains the lever arm of the mounting in its
+    θ column: ∂r̂/∂θ = −(∂x_s/∂θ cos α_w + ∂y_s/∂θ sin α_w)."""
+    xs, ys, ths, dxs_dth, dys_dth = mount_pose(x, mount)
+    ca, sa = np.cos(alpha), np.sin(alpha)
+    a_hat = wrap_angle(alpha - ths)
+    r_hat = r - (xs * ca + ys * sa)
+    flip = r_hat < 0
+    sign = np.where(flip, -1.0, 1.0)
+    a_hat = wrap_angle(np.where(flip, a_hat + np.pi, a_hat))
+    r_hat = np.abs(r_hat)
+    H = np.zeros((alpha.size, 2, 3))
+    H[:, 0, 2] = -1.0
+    H[:, 1, 0] = -ca * sign
+    H[:, 1, 1] = -sa * sign
+    H[:, 1, 2] = -(dxs_dth * ca + dys_dth * sa) * sign
+    G = np.zeros((alpha.size, 2, 2))
+    G[:, 0, 0] = 1.0
+    G[:, 1, 0] = (xs * sa - ys * ca) * sign
+    G[:, 1, 1] = sign
+    return a_hat, r_hat, H, G
+
+
+def beacon_measurement(x: F64, beacons: F64, mount: tuple[float, float, float]
+                       ) -> tuple[F64, F64, F64]:
+    """Step 3 for point landmarks (M, 2): the predicted range ρ and bearing φ (M,) each from
+    robot pose ``x`` through the ``mount``, and ∇h (M, 2, 3).
+
+    ρ = |b − s|, φ = atan2(b_y − y_s, b_x − x_s) − θ_s; ∇h by the chain rule through the
+    mounting's lever arm (∂x_s/∂θ, ∂y_s/∂θ)."""
+    xs, ys, ths, dxs, dys = mount_pose(x, mount)
+    dx, dy = beacons[:, 0] - xs, beacons[:, 1] - ys
+    rho = np.hypot(dx, dy)
+    rho = np.maximum(rho, 1e-6)
+    phi = wrap_angle(np.arctan2(dy, dx) - ths)
+    H = np.zeros((len(beacons), 2, 3))
+    H[:, 0, 0], H[:, 0, 1] = -dx / rho, -dy / rho
+    H[:, 0, 2] = (-dx * dxs - dy * dys) / rho
+    H[:, 1, 0], H[:, 1, 1] = dy / rho ** 2, -dx / rho ** 2
+    H[:, 1, 2] = (dy * dxs - dx * dys) / rho ** 2 - 1.0
+    return rho, phi, H
+
+
 def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Lines,
             m: LineMap, credibility: F64, mount: tuple[float, float, float], x0: F64,
-            P0: F64, cfg: EkfConfig) -> EkfResult:
+            P0: F64, cfg: EkfConfig, progress: Progress = no_progress) -> EkfResult:
     """Filter over N scans: ``deltas[k]``/``delta_covs[k]`` is the odometry motion from scan
     k−1 to k in the robot frame of scan k−1 (row 0 unused); ``lines.scan`` indexes scans."""
     keep = credibility >= cfg.min_credibility
@@ -181,73 +233,60 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
     bounds = np.searchsorted(lines.scan[order], np.arange(n + 1))
     x, P = np.array(x0, float), np.array(P0, float)
     monitor = _LostMonitor(cfg, int(stamps[0]))
-    for k in range(n):
-        if k > 0:  # 1. prediction
-            x, P = _predict(x, P, deltas[k], delta_covs[k])
-        sel = order[bounds[k]:bounds[k + 1]]          # 2. observation
-        observed[k] = sel.size
-        if sel.size:
-            # 3. measurement prediction (sensor pose from the robot pose and the mounting)
-            xs, ys, ths, dxs_dth, dys_dth = mount_pose(x, mount)
-            ca, sa = np.cos(A), np.sin(A)
-            a_hat = wrap_angle(A - ths)
-            r_hat = R_ - (xs * ca + ys * sa)
-            flip = r_hat < 0
-            sign = np.where(flip, -1.0, 1.0)
-            a_hat = wrap_angle(np.where(flip, a_hat + np.pi, a_hat))
-            r_hat = np.abs(r_hat)
-            H = np.zeros((A.size, 2, 3))
-            H[:, 0, 2] = -1.0
-            H[:, 1, 0] = -ca * sign
-            H[:, 1, 1] = -sa * sign
-            H[:, 1, 2] = -(dxs_dth * ca + dys_dth * sa) * sign
-            # the map line's own covariance, carried into the sensor frame
-            G = np.zeros((A.size, 2, 2))
-            G[:, 0, 0] = 1.0
-            G[:, 1, 0] = (xs * sa - ys * ca) * sign
-            G[:, 1, 1] = sign
-            Mc = G @ MC @ np.transpose(G, (0, 2, 1))
-            dist_ok = np.ones(A.size, bool)
-            if has_ends.any():
-                mid = 0.5 * (Q0 + Q1)
-                dmin = np.minimum.reduce([np.hypot(Q0[:, 0] - xs, Q0[:, 1] - ys),
-                                          np.hypot(Q1[:, 0] - xs, Q1[:, 1] - ys),
-                                          np.hypot(mid[:, 0] - xs, mid[:, 1] - ys)])
-                dist_ok = ~has_ends | (dmin < cfg.max_range)
-            # 4. matching, vectorised over (observation, map line) pairs
-            z = np.stack([lines.alpha[sel], lines.r[sel]], axis=1)
-            Rz = lines.cov[sel]
-            v = np.stack([wrap_angle(z[:, None, 0] - a_hat[None, :]),
-                          z[:, None, 1] - r_hat[None, :]], axis=-1)       # (J, I, 2)
-            S = (H @ P @ np.transpose(H, (0, 2, 1)))[None] + Rz[:, None] + Mc[None]
-            d2 = _mahalanobis2(v, S)
-            ok = (d2 <= gate) & dist_ok[None, :]
-            if has_ends.any():
-                # overlap along the line, in the map frame
-                cth, sth = math.cos(ths), math.sin(ths)
-                p0 = lines.p0[sel] @ np.array([[cth, sth], [-sth, cth]]) + [xs, ys]
-                p1 = lines.p1[sel] @ np.array([[cth, sth], [-sth, cth]]) + [xs, ys]
-                dirs = np.stack([-sa, ca], axis=1)
-                f0, f1 = (Q0 * dirs).sum(1), (Q1 * dirs).sum(1)
-                o0, o1 = p0 @ dirs.T, p1 @ dirs.T
-                gap = np.maximum(np.minimum(o0, o1) - np.maximum(f0, f1)[None],
-                                 np.minimum(f0, f1)[None] - np.maximum(o0, o1))
-                ok &= (gap < cfg.overlap_margin) | ~has_ends[None, :]
-            best, good = _nearest(np.where(ok, d2, np.inf))
-            if cfg.association == "jcbb" and good.any():
-                best, good = _jcbb(np.where(ok, d2, np.inf), v, H, P, Rz, Mc, cfg.gate_chi2)
-            rejected[k] = int((~good).sum())
-            if good.any():
-                j, i, vv, HH = _stack(v, H, best, good)
-                RR = np.zeros((2 * j.size, 2 * j.size))
-                for q, (jj, ii) in enumerate(zip(j, i)):
-                    RR[2 * q:2 * q + 2, 2 * q:2 * q + 2] = Rz[jj] + Mc[ii]
-                x, P, nis[k] = _joseph(x, P, vv, HH, RR)                # 5. estimation
-                dof[k] = vv.size
-                matched[k] = j.size
-        lost[k] = monitor.step(int(stamps[k]), int(observed[k]), int(rejected[k]), nis[k],
-                               int(dof[k]))
-        poses[k], covs[k] = x, P
+    with progress("ekf", n) as tick:
+        for k in range(n):
+            if k > 0:  # 1. prediction
+                x, P = _predict(x, P, deltas[k], delta_covs[k])
+            sel = order[bounds[k]:bounds[k + 1]]          # 2. observation
+            observed[k] = sel.size
+            if sel.size:
+                # 3. measurement prediction (sensor pose from the robot pose and the mounting)
+                a_hat, r_hat, H, G = line_measurement(x, A, R_, mount)
+                xs, ys, ths, _, _ = mount_pose(x, mount)
+                ca, sa = np.cos(A), np.sin(A)
+                Mc = G @ MC @ np.transpose(G, (0, 2, 1))  # the map line's covariance, sensed
+                dist_ok = np.ones(A.size, bool)
+                if has_ends.any():
+                    mid = 0.5 * (Q0 + Q1)
+                    dmin = np.minimum.reduce([np.hypot(Q0[:, 0] - xs, Q0[:, 1] - ys),
+                                              np.hypot(Q1[:, 0] - xs, Q1[:, 1] - ys),
+                                              np.hypot(mid[:, 0] - xs, mid[:, 1] - ys)])
+                    dist_ok = ~has_ends | (dmin < cfg.max_range)
+                # 4. matching, vectorised over (observation, map line) pairs
+                z = np.stack([lines.alpha[sel], lines.r[sel]], axis=1)
+                Rz = lines.cov[sel]
+                v = np.stack([wrap_angle(z[:, None, 0] - a_hat[None, :]),
+                              z[:, None, 1] - r_hat[None, :]], axis=-1)       # (J, I, 2)
+                S = (H @ P @ np.transpose(H, (0, 2, 1)))[None] + Rz[:, None] + Mc[None]
+                d2 = _mahalanobis2(v, S)
+                ok = (d2 <= gate) & dist_ok[None, :]
+                if has_ends.any():
+                    # overlap along the line, in the map frame
+                    cth, sth = math.cos(ths), math.sin(ths)
+                    p0 = lines.p0[sel] @ np.array([[cth, sth], [-sth, cth]]) + [xs, ys]
+                    p1 = lines.p1[sel] @ np.array([[cth, sth], [-sth, cth]]) + [xs, ys]
+                    dirs = np.stack([-sa, ca], axis=1)
+                    f0, f1 = (Q0 * dirs).sum(1), (Q1 * dirs).sum(1)
+                    o0, o1 = p0 @ dirs.T, p1 @ dirs.T
+                    gap = np.maximum(np.minimum(o0, o1) - np.maximum(f0, f1)[None],
+                                     np.minimum(f0, f1)[None] - np.maximum(o0, o1))
+                    ok &= (gap < cfg.overlap_margin) | ~has_ends[None, :]
+                best, good = _nearest(np.where(ok, d2, np.inf))
+                if cfg.association == "jcbb" and good.any():
+                    best, good = _jcbb(np.where(ok, d2, np.inf), v, H, P, Rz, Mc, cfg.gate_chi2)
+                rejected[k] = int((~good).sum())
+                if good.any():
+                    j, i, vv, HH = _stack(v, H, best, good)
+                    RR = np.zeros((2 * j.size, 2 * j.size))
+                    for q, (jj, ii) in enumerate(zip(j, i)):
+                        RR[2 * q:2 * q + 2, 2 * q:2 * q + 2] = Rz[jj] + Mc[ii]
+                    x, P, nis[k] = _joseph(x, P, vv, HH, RR)                # 5. estimation
+                    dof[k] = vv.size
+                    matched[k] = j.size
+            lost[k] = monitor.step(int(stamps[k]), int(observed[k]), int(rejected[k]), nis[k],
+                                   int(dof[k]))
+            poses[k], covs[k] = x, P
+            tick(1, matched=int(matched[k]))
     return EkfResult(poses, covs, matched, observed, rejected, nis, dof, lost)
 
 
@@ -259,7 +298,7 @@ def _jcbb(d2: F64, v: F64, H: F64, P: F64, Rz: F64, Mc: F64, level: float
     J = d2.shape[0]
     cands = [list(np.nonzero(np.isfinite(d2[j]))[0][np.argsort(d2[j][np.isfinite(d2[j])])])
              for j in range(J)]
-    best: dict[str, object] = {"n": 0, "nis": np.inf, "pairs": []}
+    best: dict[str, Any] = {"n": 0, "nis": np.inf, "pairs": []}
 
     def joint_nis(pairs: list[tuple[int, int]]) -> float:
         vv = np.concatenate([v[j, i] for j, i in pairs])
@@ -275,10 +314,10 @@ def _jcbb(d2: F64, v: F64, H: F64, P: F64, Rz: F64, Mc: F64, level: float
     def visit(j: int, pairs: list[tuple[int, int]], nis: float) -> None:
         if j == J:
             n = len(pairs)
-            if n > best["n"] or (n == best["n"] and nis < best["nis"]):  # type: ignore
+            if n > best["n"] or (n == best["n"] and nis < best["nis"]):
                 best.update(n=n, nis=nis, pairs=list(pairs))
             return
-        if len(pairs) + (J - j) < best["n"]:  # type: ignore[operator]
+        if len(pairs) + (J - j) < best["n"]:
             return  # even pairing every remaining observation cannot win
         for i in cands[j]:
             trial = pairs + [(j, int(i))]
@@ -290,7 +329,7 @@ def _jcbb(d2: F64, v: F64, H: F64, P: F64, Rz: F64, Mc: F64, level: float
     visit(0, [], 0.0)
     line = np.zeros(J, np.int64)
     ok = np.zeros(J, bool)
-    for j, i in best["pairs"]:  # type: ignore[union-attr]
+    for j, i in best["pairs"]:
         line[j], ok[j] = i, True
     return line, ok
 
@@ -307,7 +346,7 @@ def lost_intervals(stamps: NDArray[np.int64], lost: NDArray[np.bool_]) -> list[t
 def run_beacon_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, scan: NDArray,
                    rng_obs: F64, brg_obs: F64, beacons: F64, mount: tuple[float, float, float],
                    x0: F64, P0: F64, cfg: EkfConfig, sigma_range: float,
-                   sigma_bearing: float) -> EkfResult:
+                   sigma_bearing: float, progress: Progress = no_progress) -> EkfResult:
     """The same filter with point landmarks: range–bearing observations of beacons.
 
     ẑ = (ρ, φ), ρ = |b − s|, φ = atan2(b_y − y_s, b_x − x_s) − θ_s for the sensor pose s;
@@ -323,36 +362,29 @@ def run_beacon_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, scan
     R1 = np.diag([sigma_range ** 2, sigma_bearing ** 2])
     x, P = np.array(x0, float), np.array(P0, float)
     monitor = _LostMonitor(cfg, int(stamps[0]))
-    bx, by = beacons[:, 0], beacons[:, 1]
-    for k in range(n):
-        if k > 0:
-            x, P = _predict(x, P, deltas[k], delta_covs[k])
-        sel = order[bounds[k]:bounds[k + 1]]
-        observed[k] = sel.size
-        if sel.size:
-            xs, ys, ths, dxs, dys = mount_pose(x, mount)
-            dx, dy = bx - xs, by - ys
-            rho = np.hypot(dx, dy)
-            rho = np.maximum(rho, 1e-6)
-            phi = wrap_angle(np.arctan2(dy, dx) - ths)
-            H = np.zeros((bx.size, 2, 3))
-            H[:, 0, 0], H[:, 0, 1] = -dx / rho, -dy / rho
-            H[:, 0, 2] = (-dx * dxs - dy * dys) / rho
-            H[:, 1, 0], H[:, 1, 1] = dy / rho ** 2, -dx / rho ** 2
-            H[:, 1, 2] = (dy * dxs - dx * dys) / rho ** 2 - 1.0
-            v = np.stack([rng_obs[sel][:, None] - rho[None, :],
-                          wrap_angle(brg_obs[sel][:, None] - phi[None, :])], axis=-1)
-            S = (H @ P @ np.transpose(H, (0, 2, 1)))[None] + R1
-            d2 = _mahalanobis2(v, S)
-            best, good = _nearest(np.where(d2 <= gate, d2, np.inf))
-            rejected[k] = int((~good).sum())
-            if good.any():
-                j, i, vv, HH = _stack(v, H, best, good)
-                RR = np.kron(np.eye(j.size), R1)
-                x, P, nis[k] = _joseph(x, P, vv, HH, RR)
-                dof[k] = vv.size
-                matched[k] = j.size
-        lost[k] = monitor.step(int(stamps[k]), int(observed[k]), int(rejected[k]), nis[k],
-                               int(dof[k]))
-        poses[k], covs[k] = x, P
+    landmarks = np.asarray(beacons, float)[:, :2]
+    with progress("ekf", n) as tick:
+        for k in range(n):
+            if k > 0:
+                x, P = _predict(x, P, deltas[k], delta_covs[k])
+            sel = order[bounds[k]:bounds[k + 1]]
+            observed[k] = sel.size
+            if sel.size:
+                rho, phi, H = beacon_measurement(x, landmarks, mount)
+                v = np.stack([rng_obs[sel][:, None] - rho[None, :],
+                              wrap_angle(brg_obs[sel][:, None] - phi[None, :])], axis=-1)
+                S = (H @ P @ np.transpose(H, (0, 2, 1)))[None] + R1
+                d2 = _mahalanobis2(v, S)
+                best, good = _nearest(np.where(d2 <= gate, d2, np.inf))
+                rejected[k] = int((~good).sum())
+                if good.any():
+                    j, i, vv, HH = _stack(v, H, best, good)
+                    RR = np.kron(np.eye(j.size), R1).astype(np.float64)
+                    x, P, nis[k] = _joseph(x, P, vv, HH, RR)
+                    dof[k] = vv.size
+                    matched[k] = j.size
+            lost[k] = monitor.step(int(stamps[k]), int(observed[k]), int(rejected[k]), nis[k],
+                                   int(dof[k]))
+            poses[k], covs[k] = x, P
+            tick(1, matched=int(matched[k]))
     return EkfResult(poses, covs, matched, observed, rejected, nis, dof, lost)

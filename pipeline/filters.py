@@ -4,11 +4,15 @@ recovery monitor, and when an update runs (AMCL's update_min_d / update_min_a)."
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import compose2
+from .gridmap import OccupancyGrid
+from .metrics import filter_metrics, pose_errors
+from .results import Figure, StageResult, Table, Trajectory
 
 F64 = NDArray[np.float64]
 
@@ -23,8 +27,8 @@ class FilterResult:
     updated: NDArray[np.bool_]      # (S,) a sensor update ran at this scan
     converged: NDArray[np.bool_]    # (S,)
     recoveries: list[int] = field(default_factory=list)   # scans where recovery kicked in
-    covariances: F64 | None = None  # (S, 3, 3)
-    snapshots: dict[int, object] = field(default_factory=dict)
+    covariances: F64 = field(default_factory=lambda: np.zeros((0, 3, 3)))  # (S, 3, 3)
+    snapshots: dict[int, tuple[Any, ...]] = field(default_factory=dict)
     work_s: float = 0.0             # time in the filter, excluding set-up
 
     @classmethod
@@ -68,3 +72,67 @@ def accumulate_updates(deltas: F64, min_d: float, min_a: float) -> NDArray[np.bo
             upd[k] = True
             acc = np.zeros(3)
     return upd
+
+
+# --------------------------------------------------------------------------------------------
+# what a grid or MCL run hands back: status.csv, metrics, the belief figures
+
+
+def snapshot_scans(stamps: NDArray[np.int64], times_s: tuple[float, ...]) -> tuple[int, ...]:
+    """The scans at which belief snapshots are taken: the first at or after each time
+    (seconds from the first scan) inside the run."""
+    t = (stamps - stamps[0]) * 1e-9
+    return tuple(sorted({int(np.searchsorted(t, s)) for s in times_s if 0 <= s <= t[-1]}))
+
+
+def status_table(stamps: NDArray[np.int64], res: FilterResult, err: F64 | None, unit: str
+                 ) -> Table:
+    """status.csv: per scan whether it updated and converged, the spread, the cells or
+    particles, and the error against the truth when known."""
+    cols: dict[str, object] = {
+        "stamp_ns": stamps.astype(np.int64), "updated": res.updated.astype(int),
+        "converged": res.converged.astype(int), "spread_m": res.spread[:, 0],
+        "spread_rad": res.spread[:, 1], unit: res.count.astype(np.int64)}
+    fmts: dict[str, str | None] = {"stamp_ns": "%d", "updated": "%d", "converged": "%d",
+                                   "spread_m": "%.4f", "spread_rad": "%.4f", unit: "%d"}
+    if err is not None:
+        cols.update(error_m=np.hypot(err[:, 0], err[:, 1]), error_rad=np.abs(err[:, 2]))
+        fmts.update(error_m="%.4f", error_rad="%.4f")
+    return Table(cols, fmts, crlf=True)
+
+
+def filter_run_result(method: str, res: FilterResult, stamps: NDArray[np.int64],
+                      dist: F64, truth: F64 | None, grid: OccupancyGrid, unit: str
+                      ) -> StageResult:
+    """The StageResult of a grid or MCL run: trajectory, status.csv, metrics, the belief
+    snapshots (belief_TTTT.TTs.png) and localize.png."""
+    err = pose_errors(res.poses, truth) if truth is not None else None
+    metrics = filter_metrics(method, res, stamps, dist, err, unit)
+    t_rel = (stamps - stamps[0]) * 1e-9
+    figures = {}
+    for k, snap in res.snapshots.items():
+        title = f"{method}: belief at {t_rel[k]:.1f} s"
+        belief, particles = (snap[0], None) if method == "grid" else (None, snap[0])
+        if method != "grid":
+            title += f" ({len(snap[0])} particles)"
+        figures[f"belief_{t_rel[k]:07.2f}s.png"] = Figure("belief", {
+            "cells": grid.cells, "resolution": grid.resolution, "origin": grid.origin,
+            "belief_xy": belief, "particles": particles,
+            "truth": truth[k] if truth is not None else None, "estimate": res.poses[k],
+            "title": title})
+    figures["localize.png"] = Figure("trajectory", {
+        "est_xy": res.poses[:, :2], "covs": res.covariances,
+        "truth_xy": truth[:, :2] if truth is not None else None, "every_m": 2.0,
+        "title": f"{method}: {metrics['recoveries']} recoveries",
+        "label": f"{method} estimate", "map_segments": None})
+    line = f"{method}: {stamps.size} scans"
+    if metrics.get("converged_at_s") is not None:
+        line += (f", converged after {metrics['converged_at_s']:.1f} s / "
+                 f"{metrics['converged_after_m']:.1f} m")
+    else:
+        line += ", never converged"
+    if metrics.get("ate_rmse_m") is not None:
+        line += f", ATE after convergence {metrics['ate_rmse_m']:.3f} m"
+    return StageResult(metrics, line, Trajectory.planar(stamps, res.poses),
+                       tables={"status.csv": status_table(stamps, res, err, unit)},
+                       figures=figures)

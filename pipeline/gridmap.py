@@ -45,7 +45,8 @@ class OccupancyGrid:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.cells.shape  # type: ignore[return-value]
+        h, w = self.cells.shape
+        return int(h), int(w)
 
     @property
     def occupied(self) -> NDArray[np.bool_]:
@@ -61,8 +62,9 @@ class OccupancyGrid:
             raise DataError("occupancy grids with a rotated origin are not supported; "
                             "set origin yaw to 0 in map.yaml")
         h, w = self.shape
-        return (self.origin[0] + (np.arange(w) + 0.5) * self.resolution,
-                self.origin[1] + (np.arange(h) + 0.5) * self.resolution)
+        xs = self.origin[0] + (np.arange(w, dtype=np.float64) + 0.5) * self.resolution
+        ys = self.origin[1] + (np.arange(h, dtype=np.float64) + 0.5) * self.resolution
+        return xs.astype(np.float64), ys.astype(np.float64)
 
     def to_cell(self, x: F64, y: F64) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """Row and column of map-frame points (may fall outside the grid)."""
@@ -82,13 +84,18 @@ def rasterise_segments(segments: F64, resolution: float, margin: float = 1.0
     lo = np.minimum(seg[:, :2], seg[:, 2:]).min(axis=0) - margin - 0.5 * resolution
     hi = np.maximum(seg[:, :2], seg[:, 2:]).max(axis=0) + margin
     w, h = (np.ceil((hi - lo) / resolution).astype(int) + 1)
+    check_grid_size(w, h, f"the map rasterised at {resolution:g} m")
     cells = np.zeros((h, w), np.int8)
-    for x0, y0, x1, y1 in seg:
-        n = max(int(np.hypot(x1 - x0, y1 - y0) / (0.25 * resolution)) + 2, 2)
-        t = np.linspace(0.0, 1.0, n)
-        c = np.floor((x0 + t * (x1 - x0) - lo[0]) / resolution).astype(int)
-        r = np.floor((y0 + t * (y1 - y0) - lo[1]) / resolution).astype(int)
-        cells[r, c] = OCCUPIED
+    # every wall sampled at a quarter cell, all walls at once (np.linspace's t per wall)
+    d = seg[:, 2:] - seg[:, :2]
+    n = np.maximum((np.hypot(d[:, 0], d[:, 1]) / (0.25 * resolution)).astype(int) + 2, 2)
+    wall = np.repeat(np.arange(len(seg)), n)
+    ends = np.cumsum(n)
+    t = (np.arange(ends[-1]) - np.repeat(ends - n, n)) * np.repeat(1.0 / (n - 1), n)
+    t[ends - 1] = 1.0
+    c = np.floor((seg[wall, 0] + t * d[wall, 0] - lo[0]) / resolution).astype(int)
+    r = np.floor((seg[wall, 1] + t * d[wall, 1] - lo[1]) / resolution).astype(int)
+    cells[r, c] = OCCUPIED
     # free space connected to the border is outside: unknown
     labels, _ = ndimage.label(cells != OCCUPIED)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))

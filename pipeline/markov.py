@@ -32,6 +32,7 @@ from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, log_likelihood_field
 from .mcl import odometry_decomposition
+from .progress import Progress, no_progress
 from .schema import check_items, check_order, param, require
 
 F64 = NDArray[np.float64]
@@ -154,7 +155,7 @@ class GridMarkov:
                             f"{MAX_BELIEF_CELLS:.0e} cells grid Markov localization holds; "
                             "raise grid.resolution or grid.angular_resolution")
         self.res, self.res_t = grid.resolution, 2 * np.pi / self.T
-        self.theta = -np.pi + (np.arange(self.T) + 0.5) * self.res_t
+        self.theta: F64 = -np.pi + (np.arange(self.T, dtype=np.float64) + 0.5) * self.res_t
         llf = log_likelihood_field(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)
         self.pad = int(math.ceil(range_max / self.res)) + 2
         self.ll_out = float(llf.min())
@@ -310,8 +311,8 @@ class GridMarkov:
             sel = np.linspace(0, nb - 1, cfg.coarse_beams).round().astype(np.int64)
             rest = np.setdiff1d(np.arange(nb), sel)
             live = prior.reshape(n, -1).any(axis=1)
-            for k in np.nonzero(live)[0]:
-                self._score(acc[k], win.r0, win.c0, ox[k, sel], oy[k, sel], table, True)
+            for s in np.nonzero(live)[0]:
+                self._score(acc[s], win.r0, win.c0, ox[s, sel], oy[s, sel], table, True)
             self.cells_updated += int(live.sum()) * h * w
             with np.errstate(divide="ignore"):
                 post = np.log(prior) + (cfg.likelihood_power * nb / sel.size / scale) * acc
@@ -319,8 +320,9 @@ class GridMarkov:
             prior = np.where(keep, prior, np.float32(0.0))
         else:
             rest = np.arange(nb)
-        nz = prior > 0
-        rows_any, cols_any = nz.any(axis=2), nz.any(axis=1)
+        nz: NDArray[np.bool_] = np.asarray(prior > 0)
+        rows_any: NDArray[np.bool_] = np.asarray(nz.any(axis=2))
+        cols_any: NDArray[np.bool_] = np.asarray(nz.any(axis=1))
         for k in range(n):
             rows = np.nonzero(rows_any[k])[0]
             if rows.size == 0:
@@ -417,7 +419,8 @@ class GridMarkov:
 
 def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGrid,
              cfg: GridMarkovConfig, initial: tuple[F64, F64] | None = None,
-             snapshot_at: tuple[int, ...] = ()) -> FilterResult:
+             snapshot_at: tuple[int, ...] = (), progress: Progress = no_progress
+             ) -> FilterResult:
     """Grid Markov localization over S scans: ``deltas`` (S, 3), beam end points ``ex``,
     ``ey`` (S, B) in base_link (NaN: no end point). ``count`` is the cells updated per
     scan."""
@@ -429,38 +432,38 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
     res = FilterResult.blank(upd)
     acc = np.zeros(3)
     mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
-    est = cov = sp = None
+    est, cov, sp = gm.estimate(win)             # every run updates at its first scan
     pending = sorted(snapshot_at)
     t0 = time.perf_counter()
-    for k in range(S):
-        acc = compose2(acc, deltas[k])
-        gm.cells_updated = 0
-        if upd[k]:
-            if k > 0:
-                win = gm.predict(win, acc)
-            acc = np.zeros(3)
-            ok = np.isfinite(ex[k]) & np.isfinite(ey[k])
-            if ok.any():
-                win, w_avg = gm.perceive(win, ex[k][ok], ey[k][ok])
-                mon.update(w_avg)
-            est, cov, sp = gm.estimate(win)
-            if pending and k >= pending[0]:
-                res.snapshots[k] = gm_snapshot(gm, win)
-                pending = [s for s in pending if s > k]
-            share = mon.share()
-            if share > 0:
-                win = gm.mix_uniform(win, share)
-                if not res.recoveries or k - res.recoveries[-1] > 20:
-                    res.recoveries.append(k)
+    with progress("grid", S) as tick:
+        for k in range(S):
+            acc = compose2(acc, deltas[k])
+            gm.cells_updated = 0
+            if upd[k]:
+                if k > 0:
+                    win = gm.predict(win, acc)
+                acc = np.zeros(3)
+                ok = np.isfinite(ex[k]) & np.isfinite(ey[k])
+                if ok.any():
+                    win, w_avg = gm.perceive(win, ex[k][ok], ey[k][ok])
+                    mon.update(w_avg)
+                est, cov, sp = gm.estimate(win)
+                if pending and k >= pending[0]:
+                    res.snapshots[k] = gm_snapshot(gm, win)
+                    pending = [s for s in pending if s > k]
+                share = mon.share()
+                if share > 0:
+                    win = gm.mix_uniform(win, share)
+                    if not res.recoveries or k - res.recoveries[-1] > 20:
+                        res.recoveries.append(k)
+                else:
+                    win = gm.prune(win)
             else:
-                win = gm.prune(win)
-        elif est is not None:
-            est = compose2(est, deltas[k])
-        if est is None:
-            est, cov, sp = gm.estimate(win)
-        res.poses[k], res.covariances[k], res.spread[k] = est, cov, sp
-        res.count[k] = gm.cells_updated
-        res.converged[k] = sp[0] < cfg.converged_spread and sp[1] < cfg.converged_heading
+                est = compose2(est, deltas[k])
+            res.poses[k], res.covariances[k], res.spread[k] = est, cov, sp
+            res.count[k] = gm.cells_updated
+            res.converged[k] = sp[0] < cfg.converged_spread and sp[1] < cfg.converged_heading
+            tick(1, cells=int(res.count[k]), spread_m=float(sp[0]))
     res.work_s = time.perf_counter() - t0
     return res
 

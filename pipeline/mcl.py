@@ -18,6 +18,7 @@ Everything is vectorised over particles and beams; only the loop over scans is P
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Literal
 
@@ -27,8 +28,9 @@ from scipy.stats import norm
 
 from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
-from .geometry import wrap_angle
+from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, log_likelihood_field
+from .progress import Progress, no_progress
 from .schema import check_items, check_order, param, require
 
 F64 = NDArray[np.float64]
@@ -94,6 +96,9 @@ class MclConfig:
                                "localization (all particles drawn anew)", min=0.0, max=1.0)
     initial_sigma: tuple[float, float, float] = param(
         (0.2, 0.2, 0.1), "spread around a given initial pose", unit="m, m, rad")
+    map_resolution: float = param(0.05, "a world file or line map is rasterised at this cell "
+                                  "size (a map_server map keeps its own)", unit="m",
+                                  min=0.005)
     converged_spread: float = param(0.3, "converged when the particles' position spread "
                                     "(sqrt of the covariance's trace) is below this",
                                     unit="m", min=0.0, min_exclusive=True)
@@ -195,7 +200,7 @@ class SensorModel:
         T = np.concatenate([base + np.array([0, 1, 2], np.uint32),
                             base + np.array([0, 2, 3], np.uint32)])
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(T))
+        scene.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(T))  # type: ignore[call-overload]
         return scene, o3d
 
     def expected_ranges(self, poses: F64, ang: F64) -> NDArray[np.float32]:
@@ -356,15 +361,11 @@ def _cov(p: F64, w: F64, mean: F64) -> F64:
 
 def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyGrid,
             cfg: MclConfig, rng: np.random.Generator, initial: tuple[F64, F64] | None = None,
-            mount_xy: tuple[float, float] = (0.0, 0.0), snapshot_at: tuple[int, ...] = ()
-            ) -> FilterResult:
+            mount_xy: tuple[float, float] = (0.0, 0.0), snapshot_at: tuple[int, ...] = (),
+            progress: Progress = no_progress) -> FilterResult:
     """MCL over S scans: ``deltas`` (S, 3) odometry between scans (row 0 zero), ``ang``,
     ``rng_`` (S, B) the selected beams (angles in base_link, from the sensor at
     ``mount_xy``). ``initial`` (pose, sigmas) or None: global localization."""
-    import time
-
-    from .geometry import compose2
-
     S = len(deltas)
     sensor = SensorModel(grid, cfg, range_max, mount_xy)
     free = FreeSpace(grid)
@@ -383,52 +384,52 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                                         res.converged)
     acc = np.zeros(3)
     mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
-    est = cov = sp = None
+    est, cov, sp = weighted_estimate(p, w)      # every run updates at its first scan
     pending = sorted(snapshot_at)
     t0 = time.perf_counter()
-    for k in range(S):
-        acc = compose2(acc, deltas[k])
-        if upd[k]:
-            p = sample_motion(p, acc, cfg.alpha, rng)
-            acc = np.zeros(3)
-            ll, nb = sensor.loglik(p, ang[k], rng_[k])
-            if nb:
-                # the average per-beam likelihood, weighted by the prior weights
-                # over the particles carried on from the last update: the freshly injected
-                # ones would hold the average down and keep the injection going
-                q = np.where(fresh, 0.0, w)
-                if q.sum() > 0:
-                    mon.update(float(np.exp(ll / nb) @ q) / float(q.sum()))
-                w = tempered_weights(w, ll, cfg.likelihood_power, cfg.min_ess)
-            est, cov, sp = weighted_estimate(p, w)
-            if pending and k >= pending[0]:
-                res.snapshots[k] = (p.copy(), w.copy())
-                pending = [s for s in pending if s > k]
-            # resample: count by KLD, share injected by augmented MCL
-            p_inject = mon.share()
-            n = _kld_size(p, w, cfg, rng) if not cfg.particles_fixed else cfg.particles_fixed
-            # augmented MCL's share of random particles, drawn at the density of a global
-            # start (a share of a tracking set's few hundred would rarely land near the truth)
-            n_new = int(round(p_inject * cfg.particles_max))
-            if p_inject >= cfg.reset_share:      # plainly lost: start over, globally
-                n, n_new = 0, cfg.particles_max
-                mon.slow = mon.fast = 0.0
-            idx = low_variance(w, n, rng)
-            p = p[idx]
-            fresh = np.zeros(n + n_new, bool)
-            fresh[n:] = True
-            if n_new:
-                p = np.concatenate([p, free.sample(n_new, rng)])
-                if not res.recoveries or k - res.recoveries[-1] > 20:
-                    res.recoveries.append(k)
-            w = np.full(len(p), 1.0 / len(p))
-        elif est is not None:
-            est = compose2(est, deltas[k])
-        if est is None:
-            est, cov, sp = weighted_estimate(p, w)
-        poses[k], covs[k], spread[k] = est, cov, sp
-        count[k] = len(p)
-        conv[k] = sp[0] < cfg.converged_spread and sp[1] < cfg.converged_heading
+    with progress("mcl", S) as tick:
+        for k in range(S):
+            acc = compose2(acc, deltas[k])
+            if upd[k]:
+                p = sample_motion(p, acc, cfg.alpha, rng)
+                acc = np.zeros(3)
+                ll, nb = sensor.loglik(p, ang[k], rng_[k])
+                if nb:
+                    # the average per-beam likelihood, weighted by the prior weights
+                    # over the particles carried on from the last update: the freshly injected
+                    # ones would hold the average down and keep the injection going
+                    q = np.where(fresh, 0.0, w)
+                    if q.sum() > 0:
+                        mon.update(float(np.exp(ll / nb) @ q) / float(q.sum()))
+                    w = tempered_weights(w, ll, cfg.likelihood_power, cfg.min_ess)
+                est, cov, sp = weighted_estimate(p, w)
+                if pending and k >= pending[0]:
+                    res.snapshots[k] = (p.copy(), w.copy())
+                    pending = [s for s in pending if s > k]
+                # resample: count by KLD, share injected by augmented MCL
+                p_inject = mon.share()
+                n = _kld_size(p, w, cfg, rng) if not cfg.particles_fixed else cfg.particles_fixed
+                # augmented MCL's share of random particles, drawn at the density of a global
+                # start (a share of a tracking set's few hundred would rarely land near the truth)
+                n_new = int(round(p_inject * cfg.particles_max))
+                if p_inject >= cfg.reset_share:      # plainly lost: start over, globally
+                    n, n_new = 0, cfg.particles_max
+                    mon.slow = mon.fast = 0.0
+                idx = low_variance(w, n, rng)
+                p = p[idx]
+                fresh = np.zeros(n + n_new, bool)
+                fresh[n:] = True
+                if n_new:
+                    p = np.concatenate([p, free.sample(n_new, rng)])
+                    if not res.recoveries or k - res.recoveries[-1] > 20:
+                        res.recoveries.append(k)
+                w = np.full(len(p), 1.0 / len(p))
+            else:
+                est = compose2(est, deltas[k])
+            poses[k], covs[k], spread[k] = est, cov, sp
+            count[k] = len(p)
+            conv[k] = sp[0] < cfg.converged_spread and sp[1] < cfg.converged_heading
+            tick(1, particles=len(p), spread_m=float(sp[0]))
     res.work_s = time.perf_counter() - t0
     return res
 

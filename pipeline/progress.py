@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
-from typing import Any, ContextManager, Protocol
+from contextlib import AbstractContextManager
+from typing import Any, Protocol
 
 
 class Tick(Protocol):
@@ -22,7 +23,7 @@ class Tick(Protocol):
 class Progress(Protocol):
     """Open a bar of ``total`` units (None: unknown) labelled ``label``."""
 
-    def __call__(self, label: str, total: int | None = None) -> ContextManager[Tick]: ...
+    def __call__(self, label: str, total: int | None = None) -> AbstractContextManager[Tick]: ...
 
 
 def _ignore(n: int = 1, **counters: Any) -> None:

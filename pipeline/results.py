@@ -49,11 +49,14 @@ class Figure:
 
 @dataclass(frozen=True)
 class Trajectory:
-    """Poses of base_link at int64 ns stamps: positions (N, 3), quaternions x y z w (N, 4)."""
+    """Poses of base_link at int64 ns stamps: positions (N, 3), quaternions x y z w (N, 4);
+    ``matrices`` (N, 4, 4): the same poses as the stage computed them, when it did so as
+    matrices (trajectory_kitti.txt is written from them, digit for digit)."""
 
     stamps: NDArray[np.int64]
     positions: F64
     quaternions: F64
+    matrices: F64 | None = field(default=None, repr=False)
 
     @classmethod
     def planar(cls, stamps: NDArray[np.int64], poses: F64) -> Trajectory:

@@ -9,10 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from .errors import DataError
-from .geometry import pose_matrices, rpy_to_quat, se3_inv
+from .geometry import pose_matrices, quat_to_yaw, rpy_to_quat, se3_inv
 from .odometry import Increments, motion_increments, motion_source, relative_motion
 from .robot import Mount, RobotProfile
 from .streams import Dataset, MountChoice, Stream, TfBuffer, interpolate_poses, sensor_mount
@@ -35,7 +34,7 @@ def planar_mount(ds: Dataset, robot: RobotProfile, scans: Stream) -> tuple[float
     """The laser's planar mounting (x, y, yaw) in base_link."""
     m = mount_of(ds, robot, robot.laser, scans.frame_id)
     return (float(m.translation[0]), float(m.translation[1]),
-            float(Rotation.from_quat(m.rotation).as_euler("ZYX")[0]))
+            float(quat_to_yaw(m.rotation)))
 
 
 def lidar_mount(ds: Dataset, robot: RobotProfile, frame: str) -> F64:
@@ -96,7 +95,7 @@ def truth_at(ds: Dataset, stamps: NDArray[np.int64]) -> F64 | None:
         return None
     a = interpolate_poses(np.asarray(gt.stamps), np.asarray(gt["position"]),
                           np.asarray(gt["orientation"]), stamps, 10**9)
-    yaw = Rotation.from_quat(a.orientation).as_euler("ZYX")[:, 0]
+    yaw = quat_to_yaw(a.orientation)
     return np.column_stack([a.position[:, :2], yaw])
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 from .beacons import BeaconConfig
 from .calibration import CalibrateConfig
@@ -14,6 +16,7 @@ from .linemap import LineMapConfig
 from .lines import LinesConfig
 from .markov import GridMarkovConfig
 from .mcl import MclConfig
+from .methods import METHODS
 from .odometry import OdometryConfig
 from .posegraph import OptimizeConfig
 from .register3d import RegisterConfig
@@ -73,26 +76,35 @@ class BuildMapStage:
 
     robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
     ingest: IngestConfig = section(IngestConfig, "reading logs")
-    odometry: OdometryConfig = section(OdometryConfig, "the motion input (only `odometry.source` applies here)")
+    odometry: OdometryConfig = section(OdometryConfig, "the motion input (only "
+                                       "`odometry.source` applies here)")
     lines: LinesConfig = section(LinesConfig, "line extraction")
     linemap: LineMapConfig = section(LineMapConfig, "line-map fusion and credibility")
     slam: SlamConfig = section(SlamConfig, "2D laser SLAM (--type grid)")
     lidar3d: Lidar3dConfig = section(Lidar3dConfig, "3D LiDAR SLAM (--lidar 3d)")
 
 
-@dataclass(frozen=True)
-class LocalizeStage:
-    """`loctool localize`."""
+def _localize_stage() -> type:
+    """`loctool localize`: the robot, reading logs, the motion input, and the config sections
+    of every method in the registry (a new method brings its own)."""
+    fields: list[tuple[str, type, Any]] = [
+        ("robot", RobotProfile, section(RobotProfile, "robot profile (configs/robot.yaml)")),
+        ("ingest", IngestConfig, section(IngestConfig, "reading logs")),
+        ("odometry", OdometryConfig, section(OdometryConfig, "the motion input (only "
+                                             "`odometry.source` applies here)"))]
+    seen = {name for name, _, _ in fields}
+    for method in METHODS.values():
+        for name, cls, doc in method.sections:
+            if name not in seen:
+                seen.add(name)
+                fields.append((name, cls, section(cls, doc)))
+    cls = dataclasses.make_dataclass("LocalizeStage", fields, frozen=True)
+    cls.__doc__ = "`loctool localize`."
+    cls.__module__ = __name__
+    return cls
 
-    robot: RobotProfile = section(RobotProfile, "robot profile (configs/robot.yaml)")
-    ingest: IngestConfig = section(IngestConfig, "reading logs")
-    odometry: OdometryConfig = section(OdometryConfig, "the motion input (only `odometry.source` applies here)")
-    lines: LinesConfig = section(LinesConfig, "line extraction")
-    ekf: EkfConfig = section(EkfConfig, "EKF localization on a line map")
-    beacons: BeaconConfig = section(BeaconConfig, "beacon detection and triangulation")
-    grid: GridMarkovConfig = section(GridMarkovConfig, "grid Markov localization")
-    mcl: MclConfig = section(MclConfig, "Monte Carlo localization")
-    topological: TopoConfig = section(TopoConfig, "Markov localization on a topological map")
+
+LocalizeStage = _localize_stage()
 
 
 @dataclass(frozen=True)

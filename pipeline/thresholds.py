@@ -18,21 +18,20 @@ _EVERY_RUN = {"schema_version", "stage", "wall_time_s", "result_mcap"}
 # pipeline.metrics.localization_metrics
 _LOCALIZATION = {"ate_rmse_m", "matched_poses", "nees_mean", "nees_share_inside_95"}
 
-# The top-level keys of each command's metrics.json, read from every `rf.metrics` update in
-# cli/ and the pipeline functions that build those dicts. tests/test_batch.py checks that
+# The top-level keys of each command's metrics.json, read from the StageResult each runner
+# builds. tests/test_batch.py checks that
 # the cheap stages write no key missing here.
 METRICS: dict[str, frozenset[str]] = {k: frozenset(v | _EVERY_RUN) for k, v in {
-    # cli/odometry_cmd.py; pipeline.odometry.compare_with_truth
+    # pipeline.odometry.odometry; compare_with_truth
     "odometry": {"mode", "source", "poses", "path_length_m", "final_position_m",
                  "matched_poses", "ground_truth_length_m", "final_position_error_m",
                  "drift_percent", "ate_aligned_rmse_m", "ate_start_aligned_rmse_m",
                  "nees_mean", "nees_share_inside_95", "nees_bounds_95"},
-    # cli/lines_cmd.py
+    # pipeline.features.extract_lines
     "lines": {"extractor", "scans", "lines", "lines_per_scan", "lines_per_scan_max",
               "time_per_scan_ms", "scans_per_second"},
-    # cli/build_map_cmd.py (--type lines); cli/build_map_slam.py with pipeline.slam2d's
-    # map_quality and slam_truth_metrics (grid, 2D); cli/build_map_lidar.py with
-    # pipeline.lidar3d.slam3d_truth_metrics (grid, 3D)
+    # pipeline.mapping: build_line_map; build_grid_map with pipeline.slam2d's map_quality
+    # and slam_truth_metrics (2D); build_lidar_map with slam3d_truth_metrics (3D)
     "build-map": {"type", "poses", "scans", "scans_used", "lines_observed", "features",
                   "features_dropped", "mean_credibility",
                   "keyframes", "front_end_failures", "uncertainty_scale", "closures_accepted",
@@ -43,9 +42,8 @@ METRICS: dict[str, frozenset[str]] = {k: frozenset(v | _EVERY_RUN) for k, v in {
                   "frames", "deskew", "voxel_size_m", "odometry_fps", "closures_by_descriptor",
                   "map_points", "ate_rmse_anchored_m", "ate_rmse_anchored_odometry_m",
                   "loop_drift_before_m", "loop_drift_after_m"},
-    # cli/localize_cmd.py (ekf, triangulation), cli/localize_grid.py with
-    # pipeline.metrics.filter_metrics (grid: cells_*, mcl: particles_*), cli/localize_topo.py
-    # with pipeline.topological.node_accuracy
+    # pipeline.methods: ekf, triangulation; grid and mcl with pipeline.metrics.filter_metrics
+    # (cells_*, particles_*); topological with pipeline.topological.node_accuracy
     "localize": _LOCALIZATION | {
         "method", "scans", "updates", "match_rate", "rejected_matches", "nis_mean_normalised",
         "nis_share_inside_95", "lost_intervals_ns", "steps_per_second",
@@ -56,21 +54,21 @@ METRICS: dict[str, frozenset[str]] = {k: frozenset(v | _EVERY_RUN) for k, v in {
         "within_20cm_5deg_at_s", "within_20cm_5deg_after_m", "error_share_over_0.5m",
         "events", "nodes", "final_node", "final_belief", "correct_share_after_3",
         "correct_share", "events_at_a_node"},
-    # cli/optimize_cmd.py
+    # pipeline.optimization.optimize_graph
     "optimize": {"dimension", "poses", "edges", "initial_error", "start_error", "final_error",
                  "iterations", "converged", "time_s", "initialization", "not_psd_edges",
                  "error_history"},
-    # cli/evaluate_cmd.py
+    # pipeline.evaluate.evaluate
     "evaluate": {"relations", "estimate", "reference", "associated", "align", "scale",
                  "ape_translation_m", "ape_rotation_deg", "rpe_delta", "rpe_delta_unit",
                  "rpe_translation_m", "rpe_rotation_deg", "ate_rmse_m", "consistency",
                  "kitti_drift"},
-    # cli/register_cmd.py
+    # pipeline.register3d.register_clouds
     "register": {"fitness", "inlier_rmse_m", "correspondences", "levels", "time_s",
                  "T_target_source", "source_points", "target_points"},
-    # cli/simulate_cmd.py
+    # pipeline.simulate.simulation_result
     "simulate": {"runs", "simulated_time_s", "format"},
-    # cli/logs_cmd.py (ingest)
+    # formats.dataset.IngestResult.stage_result (ingest)
     "ingest": {"streams", "selected", "findings", "skipped_messages", "undecodable_messages"},
 }.items()}
 

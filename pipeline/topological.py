@@ -280,7 +280,8 @@ def localize_topological(tmap: TopoMap, events: list[tuple[int, tuple[str, str]]
                                 cur, length = nxt[0], length + nxt[1]
                                 seen.add(cur)
                         continue
-                    p, cur, length, passed = bel[n, d], n, 0.0, []
+                    passed: list[int] = []
+                    p, cur, length = bel[n, d], n, 0.0
                     while True:
                         nxt = step(cur, d2)
                         if nxt is None or length > travelled + 4 * sig:

@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+
 from loctool.cli.main import run
 
 REPO = Path(__file__).resolve().parents[1]

@@ -95,7 +95,7 @@ def test_threshold_miss_exits_1_and_shows_in_junit(loctool, logs, tmp_path):
 def test_killed_batch_resumes_only_unfinished_jobs(logs, tmp_path):
     m = _manifest(logs, _text(1.0))
     out = tmp_path / "b"
-    cmd = [sys.executable, "-c", "from loctool.cli.main import main; main()", "-q", "batch",
+    cmd = [sys.executable, "-c", "from loctool.cli.entry import main; main()", "-q", "batch",
            str(m), "-o", str(out)]
     p = subprocess.Popen(cmd, start_new_session=True)
     t0 = time.time()

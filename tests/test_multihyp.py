@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+
 from loctool.cli.main import run
 from loctool.formats.gridmap import read_grid_map, write_grid_map
 from loctool.formats.maps import map_kind

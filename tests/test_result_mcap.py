@@ -7,9 +7,10 @@ import json
 from pathlib import Path
 
 import numpy as np
+from rosbags.typesys import Stores, get_typestore
+
 from loctool.formats.gridmap import read_grid_map
 from loctool.formats.trajectory import read_tum
-from rosbags.typesys import Stores, get_typestore
 
 REPO = Path(__file__).resolve().parents[1]
 

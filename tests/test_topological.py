@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from loctool.pipeline.topological import Node, node_likelihood, progress, side_likelihood
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from loctool.pipeline.errors import DataError
 from loctool.pipeline.metrics import chi2_interval, nees
 from loctool.pipeline.triangulation import bearings_of, total, total_with_covariance

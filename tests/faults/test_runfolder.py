@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+
 from loctool.formats.runfolder import clear_stale, is_run_folder, output_lock
 from loctool.pipeline.errors import UsageError
-
 from tests.logs_helpers import simulate
 
 LOCTOOL = str(Path(sys.executable).with_name("loctool"))
@@ -485,7 +485,7 @@ def test_library_warnings_are_one_line_each_and_in_run_log(loctool, tmp_path, mo
                 np.array([0.0]) / np.array([0.0])      # invalid value, three times
             np.array([0.0]) / np.array([0.0])          # the same text from another line
             np.array([1.0]) / np.array([0.0])          # divide by zero
-        warnings.warn("first line\nsecond line", UserWarning)
+        warnings.warn("first line\nsecond line", UserWarning, stacklevel=1)
         return real(*a, **k)
 
     monkeypatch.setattr(sim, "simulate_run", noisy)

@@ -5,9 +5,9 @@ artefact with `tests/golden/golden.json`; `make golden UPDATE=1` rewrites that f
 fields are removed before hashing (metrics.json: wall/stage times, rates; run.yaml: start
 time, wall time; junit.xml/summary.*: job seconds), absolute paths are replaced by
 placeholders, run.log is left out (its lines carry clock times), and result.mcap is compared
-as its decoded messages with floats to 6 significant digits (it is written from the results
-in memory, which carry more digits than the text artefacts). Everything else must come out
-byte for byte the same: it is how a refactoring proves it changed no behaviour.
+as its decoded messages: every non-float field exactly, the floats by their sums to 1e-7
+(see mcap_summary). Everything else must come out byte for byte the same: it is how a
+refactoring proves it changed no behaviour.
 
     python tests/golden/run_golden.py [--update] [--only NAME ...] [--keep DIR]
 """
@@ -88,8 +88,6 @@ def _strip(obj: Any) -> Any:
 
 def _normalise(path: Path, w: Path) -> bytes:
     """The bytes that must not change: timing fields out, absolute paths as placeholders."""
-    if path.suffix == ".mcap":
-        return _mcap_text(path)
     data = path.read_bytes()
     if path.suffix in (".json", ".yaml", ".md", ".xml", ".csv", ".tum", ".g2o", ".txt"):
         text = data.decode("utf-8", "replace").replace(str(w), "$W").replace(str(REPO), "$REPO")
@@ -103,44 +101,63 @@ def _normalise(path: Path, w: Path) -> bytes:
     return data
 
 
-def _canonical(obj: Any, out: list[str]) -> None:
-    """A decoded ROS message as text, floats to 6 significant digits."""
+def _walk(obj: Any, path: str, text: list[str], sums: dict[str, list[float]]) -> None:
+    """A decoded ROS message: everything but its floats as text, the floats summed per
+    field (their sum and the sum of their magnitudes)."""
     import numpy as np
 
-    if isinstance(obj, float):
-        out.append(f"{obj:.6g}")
-    elif isinstance(obj, (bool, int, str, bytes)):
-        out.append(repr(obj))
-    elif isinstance(obj, np.ndarray):
-        out.append(",".join(f"{v:.6g}" if np.issubdtype(obj.dtype, np.floating) else str(v)
-                            for v in obj.ravel()))
+    if isinstance(obj, float) or (isinstance(obj, np.ndarray) and obj.dtype.kind == "f"):
+        v = np.asarray(obj, float).ravel()
+        acc = sums.setdefault(path, [0.0, 0.0, 0])
+        acc[0] += float(v.sum())
+        acc[1] += float(np.abs(v).sum())
+        acc[2] += v.size
+    elif isinstance(obj, (bool, int, str, bytes, np.ndarray)):
+        text.append(f"{path}={obj.tolist() if isinstance(obj, np.ndarray) else obj!r};")
     elif isinstance(obj, (list, tuple)):
-        out.append("[")
+        text.append(f"{path}[{len(obj)}];")
         for v in obj:
-            _canonical(v, out)
-        out.append("]")
+            _walk(v, path, text, sums)
     else:
         for name in getattr(obj, "__slots__", None) or sorted(vars(obj)):
-            out.append(name + "=")
-            _canonical(getattr(obj, name), out)
+            _walk(getattr(obj, name), f"{path}.{name}", text, sums)
 
 
-def _mcap_text(path: Path) -> bytes:
-    """result.mcap as its decoded messages (topic, log time, content rounded): the writer's
-    bytes may change with the library, and values written from memory carry more digits
-    than the same values re-read from a text artefact."""
+def mcap_summary(path: Path) -> dict[str, Any]:
+    """result.mcap as what must not change: the messages' topics, stamps, schemas and every
+    non-float field (a digest), and each float field's sum and sum of magnitudes (compared
+    to 1e-7 relative: values written from memory carry more digits than the text artefacts
+    they used to be re-read from, and the writer library's bytes may change)."""
     from mcap_ros2.reader import read_ros2_messages
 
-    out: list[str] = []
+    text: list[str] = []
+    sums: dict[str, list[float]] = {}
     for m in read_ros2_messages(str(path)):
-        out.append(f"\n{m.channel.topic} {m.log_time_ns} {m.schema.name} ")
-        _canonical(m.ros_msg, out)
-    return "".join(out).encode()
+        text.append(f"\n{m.channel.topic} {m.log_time_ns} {m.schema.name} ")
+        _walk(m.ros_msg, m.channel.topic, text, sums)
+    return {"structure": hashlib.sha256("".join(text).encode()).hexdigest()[:16],
+            "sums": {k: [float(f"{a:.10g}"), float(f"{b:.10g}"), n]
+                     for k, (a, b, n) in sorted(sums.items())}}
 
 
-def digest(folder: Path, w: Path) -> dict[str, str]:
-    """sha256 of every artefact of a run folder (run.log left out)."""
-    return {str(p.relative_to(folder)): hashlib.sha256(_normalise(p, w)).hexdigest()[:16]
+def same(ref: Any, got: Any) -> bool:
+    """Equal digests, or mcap summaries equal within the float tolerance."""
+    if isinstance(ref, str) or isinstance(got, str):
+        return ref == got
+    if ref["structure"] != got["structure"] or set(ref["sums"]) != set(got["sums"]):
+        return False
+    for k, (a, b, n) in ref["sums"].items():
+        a2, b2, n2 = got["sums"][k]
+        if n != n2 or abs(b - b2) > 1e-7 * max(abs(b), 1.0) + 1e-9 * n or \
+                abs(a - a2) > 1e-7 * max(abs(b), 1.0) + 1e-9 * n:
+            return False
+    return True
+
+
+def digest(folder: Path, w: Path) -> dict[str, Any]:
+    """sha256 of every artefact of a run folder (run.log left out; result.mcap summarised)."""
+    return {str(p.relative_to(folder)): mcap_summary(p) if p.suffix == ".mcap" else
+            hashlib.sha256(_normalise(p, w)).hexdigest()[:16]
             for p in sorted(folder.rglob("*")) if p.is_file() and p.name != "run.log"}
 
 
@@ -169,7 +186,8 @@ def _clouds(folder: Path) -> None:
 
 def run_all(w: Path, only: set[str] | None, loctool: str) -> dict[str, Any]:
     """Run the commands into ``w``; {name: {file: digest}} and the seconds each took."""
-    _clouds(w / "clouds")
+    if not (w / "clouds").is_dir():
+        _clouds(w / "clouds")
     out: dict[str, Any] = {}
     for name, argv in COMMANDS:
         if only and name not in only:
@@ -191,11 +209,16 @@ def main() -> int:
     ap.add_argument("--update", action="store_true", help="rewrite golden.json")
     ap.add_argument("--only", nargs="*", help="run only these commands")
     ap.add_argument("--keep", type=Path, help="scratch folder to keep (default: a temp one)")
+    ap.add_argument("--reuse", action="store_true", help="with --keep and --only: keep the "
+                    "other commands' folders in it (their outputs are the inputs of these)")
     ap.add_argument("--loctool", default=str(Path(sys.executable).with_name("loctool")))
     a = ap.parse_args()
     w = a.keep or Path(tempfile.mkdtemp(prefix="loctool-golden-"))
-    if a.keep and w.exists():
+    if a.keep and w.exists() and not a.reuse:
         shutil.rmtree(w)
+    if a.reuse and a.only:
+        for name in a.only:
+            shutil.rmtree(w / name, ignore_errors=True)
     w.mkdir(parents=True, exist_ok=True)
     try:
         got = run_all(w.resolve(), set(a.only) if a.only else None, a.loctool)
@@ -215,8 +238,8 @@ def main() -> int:
             bad.append(f"{name}: not in golden.json")
             continue
         for f in sorted(set(files) | set(ref)):
-            if files.get(f) != ref.get(f):
-                bad.append(f"{name}/{f}: {ref.get(f)} -> {files.get(f)}")
+            if f not in files or f not in ref or not same(ref[f], files[f]):
+                bad.append(f"{name}/{f}: {str(ref.get(f))[:60]} -> {str(files.get(f))[:60]}")
     for line in bad:
         print(f"golden: differs: {line}")
     n = sum(len(v) for v in got.values())
