@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: demo test bench bench-peers sysdeps venv samples golden clean
+.PHONY: demo test lint bench bench-peers sysdeps venv samples golden clean
 
 # open3d needs the system library libusb-1.0 (Debian package libusb-1.0-0).
 sysdeps:
@@ -31,8 +31,13 @@ venv: sysdeps $(STAMP)
 demo: venv
 	@bash samples/demo.sh $(BIN)/loctool $(DEMO_OUT)
 
-test: venv
+# the house rules first (seconds), then the suite
+test: venv lint
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+
+lint: venv
+	$(BIN)/ruff check .
+	BIN=$(BIN) tools/typecheck.sh
 
 # Peers that pin versions loctool does not get their own environment (benchmarks only).
 PEER_VENV := .venv-kiss-slam

@@ -14,7 +14,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -151,6 +153,32 @@ def _stack(v: F64, H: F64, best: NDArray[np.int64], good: NDArray[np.bool_]
     return j, i, v[j, i].reshape(-1), H[i].reshape(-1, 3)
 
 
+def _pair_noise(Rz: F64, Mc: F64, j: NDArray[np.int64], i: NDArray[np.int64]) -> F64:
+    """The noise of observations j matched to map lines i: each observation's own plus the
+    map line's, as one block-diagonal matrix."""
+    return _block_diag(Rz[j] + Mc[i])
+
+
+def _block_diag(blocks: F64) -> F64:
+    """(n, 2, 2) blocks as one (2n, 2n) block-diagonal matrix."""
+    n = len(blocks)
+    out = np.zeros((2 * n, 2 * n))
+    for q in range(n):
+        out[2 * q:2 * q + 2, 2 * q:2 * q + 2] = blocks[q]
+    return out
+
+
+def _update(x: F64, P: F64, v: F64, H: F64, best: NDArray[np.int64], good: NDArray[np.bool_],
+            noise: Callable[[NDArray[np.int64], NDArray[np.int64]], F64]
+            ) -> tuple[F64, F64, float, int, int]:
+    """Step 5 for the matched pairs: x, P, the NIS, its degrees of freedom and the number
+    of matches; ``noise(j, i)`` is the stacked measurement noise of observations j paired
+    with map features i."""
+    j, i, vv, HH = _stack(v, H, best, good)
+    x, P, nis = _joseph(x, P, vv, HH, noise(j, i))
+    return x, P, nis, int(vv.size), int(j.size)
+
+
 def _compose(x: F64, d: F64) -> F64:
     c, s = math.cos(x[2]), math.sin(x[2])
     return np.array([x[0] + c * d[0] - s * d[1], x[1] + s * d[0] + c * d[1],
@@ -275,14 +303,9 @@ def run_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, lines: Line
                 if cfg.association == "jcbb" and good.any():
                     best, good = _jcbb(np.where(ok, d2, np.inf), v, H, P, Rz, Mc, cfg.gate_chi2)
                 rejected[k] = int((~good).sum())
-                if good.any():
-                    j, i, vv, HH = _stack(v, H, best, good)
-                    RR = np.zeros((2 * j.size, 2 * j.size))
-                    for q, (jj, ii) in enumerate(zip(j, i)):
-                        RR[2 * q:2 * q + 2, 2 * q:2 * q + 2] = Rz[jj] + Mc[ii]
-                    x, P, nis[k] = _joseph(x, P, vv, HH, RR)                # 5. estimation
-                    dof[k] = vv.size
-                    matched[k] = j.size
+                if good.any():                                              # 5. estimation
+                    x, P, nis[k], dof[k], matched[k] = _update(
+                        x, P, v, H, best, good, partial(_pair_noise, Rz, Mc))
             lost[k] = monitor.step(int(stamps[k]), int(observed[k]), int(rejected[k]), nis[k],
                                    int(dof[k]))
             poses[k], covs[k] = x, P
@@ -378,11 +401,9 @@ def run_beacon_ekf(stamps: NDArray[np.int64], deltas: F64, delta_covs: F64, scan
                 best, good = _nearest(np.where(d2 <= gate, d2, np.inf))
                 rejected[k] = int((~good).sum())
                 if good.any():
-                    j, i, vv, HH = _stack(v, H, best, good)
-                    RR = np.kron(np.eye(j.size), R1).astype(np.float64)
-                    x, P, nis[k] = _joseph(x, P, vv, HH, RR)
-                    dof[k] = vv.size
-                    matched[k] = j.size
+                    x, P, nis[k], dof[k], matched[k] = _update(
+                        x, P, v, H, best, good,
+                        lambda j, i: np.kron(np.eye(j.size), R1).astype(np.float64))
             lost[k] = monitor.step(int(stamps[k]), int(observed[k]), int(rejected[k]), nis[k],
                                    int(dof[k]))
             poses[k], covs[k] = x, P

@@ -21,12 +21,12 @@ from numpy.typing import NDArray
 from .beacons import BeaconConfig, detections, first_fix
 from .errors import DataError, UsageError
 from .geometry import quat_to_yaw
-from .gridmap import OccupancyGrid, check_grid_size, rasterise_segments, resample_grid
+from .gridmap import OccupancyGrid, check_grid_size, rasterise_segments, resample_grid, select_beams
 from .linemap import LineMap
 from .metrics import planar_errors, pose_errors
 from .progress import Progress
 from .results import Figure, StageResult
-from .sensors import ScanMotion, truth_at
+from .sensors import ScanMotion, planar_mount, scan_motion, truth_at
 from .streams import Dataset, Stream
 
 if TYPE_CHECKING:       # the topological method's own module imports this one
@@ -194,3 +194,32 @@ def associated_errors(stamps: NDArray[np.int64], poses: F64, gt: Stream
     yaw = quat_to_yaw(np.asarray(gt["orientation"]))
     return planar_errors(stamps, poses, np.asarray(gt.stamps),
                          np.asarray(gt["position"])[:, :2], yaw)
+
+
+@dataclass(frozen=True)
+class BeamInputs:
+    """What the grid and MCL filters read from a log: the scans' motion, the laser's mounting,
+    ``beams`` evenly spaced beams of each scan (angles in base_link, ranges: NaN unusable,
+    +inf no return) and the start: None (global) or (pose, its standard deviations)."""
+
+    motion: ScanMotion
+    mount: tuple[float, float, float]
+    angles: F64
+    ranges: F64
+    range_max: float
+    initial: tuple[F64, F64] | None
+
+
+def beam_inputs(req: LocalizeRequest, cfg: Any, method: str, beams: int,
+                initial_sigma: tuple[float, float, float]) -> BeamInputs:
+    """The scans, motion and beams a grid or MCL run works on (logged)."""
+    ds = req.dataset
+    motion = scan_motion(ds, cfg.robot, cfg.odometry.source)
+    mount = planar_mount(ds, cfg.robot, motion.scans)
+    ang, rng_, rmax = select_beams(motion.scans, motion.index, beams, mount[2])
+    initial = None if req.initial_pose is None else (np.asarray(req.initial_pose, float),
+                                                     np.asarray(initial_sigma, float))
+    log.info("%s localization from %s over %d scans (%d beams each)", method,
+             "an unknown start" if initial is None else f"pose {list(req.initial_pose or ())}",
+             motion.stamps.size, beams)
+    return BeamInputs(motion, mount, ang, rng_, float(np.nanmax(rmax)), initial)

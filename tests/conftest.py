@@ -56,3 +56,11 @@ def office720(tmp_path_factory) -> Path:
                 "--set", "simulate.laser.beams=720", "--set", "simulate.imu.rate_hz=10"])
     assert code == 0
     return sim
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests that read the shared public data are marked ``data`` (run them alone with
+    ``pytest -m data``); those that take seconds are marked ``slow`` in their files."""
+    for item in items:
+        if "shared_data" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.data)

@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
-import logging
 from typing import Any
 
 import numpy as np
 
 from ..filters import filter_run_result, snapshot_scans
-from ..gridmap import select_beams
-from ..localization import LocalizationMethod, LocalizeRequest, occupancy, path_distance
+from ..localization import (
+    LocalizationMethod,
+    LocalizeRequest,
+    beam_inputs,
+    occupancy,
+    path_distance,
+)
 from ..markov import GridMarkovConfig, run_grid
 from ..progress import Progress
 from ..results import StageResult
-from ..sensors import planar_mount, scan_motion, truth_at
-
-log = logging.getLogger("loctool")
+from ..sensors import truth_at
 
 
 def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Progress
@@ -23,22 +25,14 @@ def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Prog
     """Grid Markov localization of the log's scans (from --initial-pose, else uniform)."""
     gc: GridMarkovConfig = cfg.grid
     grid = occupancy(req.map, gc.resolution, resample=True)
-    ds = req.dataset
-    motion = scan_motion(ds, cfg.robot, cfg.odometry.source)
-    mount = planar_mount(ds, cfg.robot, motion.scans)
-    ang, rng_, rmax = select_beams(motion.scans, motion.index, gc.beams, mount[2])
-    initial = None if req.initial_pose is None else (np.asarray(req.initial_pose, float),
-                                                     np.asarray(gc.initial_sigma))
-    log.info("grid localization from %s over %d scans (%d beams each)",
-             "an unknown start" if initial is None else f"pose {list(req.initial_pose or ())}",
-             motion.stamps.size, gc.beams)
-    ok = np.isfinite(rng_)
-    ex = np.where(ok, mount[0] + rng_ * np.cos(ang), np.nan)
-    ey = np.where(ok, mount[1] + rng_ * np.sin(ang), np.nan)
-    res = run_grid(motion.deltas, ex, ey, float(np.nanmax(rmax)), grid, gc, initial,
-                   snapshot_scans(motion.stamps, req.snapshot_s), progress)
-    return filter_run_result("grid", res, motion.stamps, path_distance(motion.deltas),
-                             truth_at(ds, motion.stamps), grid, "cells")
+    b = beam_inputs(req, cfg, "grid", gc.beams, gc.initial_sigma)
+    ok = np.isfinite(b.ranges)
+    ex = np.where(ok, b.mount[0] + b.ranges * np.cos(b.angles), np.nan)
+    ey = np.where(ok, b.mount[1] + b.ranges * np.sin(b.angles), np.nan)
+    res = run_grid(b.motion.deltas, ex, ey, b.range_max, grid, gc, b.initial,
+                   snapshot_scans(b.motion.stamps, req.snapshot_s), progress)
+    return filter_run_result("grid", res, b.motion.stamps, path_distance(b.motion.deltas),
+                             truth_at(req.dataset, b.motion.stamps), grid, "cells")
 
 
 METHOD = LocalizationMethod(

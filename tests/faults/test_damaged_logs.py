@@ -26,8 +26,7 @@ from loctool.formats.rosmsg import odometry_msg, scan_msg, tf_msg
 from loctool.pipeline.errors import FormatError
 from loctool.pipeline.ingest import IngestConfig
 from loctool.pipeline.records import Odometry, Scan, Transform
-
-from ..logs_helpers import simulate, write_carmen
+from tests.logs_helpers import simulate, write_carmen
 
 N_SCANS = 60
 

@@ -23,8 +23,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from loctool.cli.main import run
-
-from ..logs_helpers import TINY_WORLD, write_carmen
+from tests.logs_helpers import TINY_WORLD, write_carmen
 
 KINDS = ["mcap", "ros1", "ros2", "ros2-mcap", "carmen", "carmen-bz2", "carmen-gz", "dataset"]
 # a short run with few beams: each example reads a log of a few hundred messages

@@ -54,6 +54,7 @@ def _text(max_ate: float) -> str:
     return MANIFEST.replace("MAX", str(max_ate))
 
 
+@pytest.mark.slow
 def test_twenty_logs_two_methods(loctool, logs, tmp_path):
     m = _manifest(logs, _text(1.0))
     out = tmp_path / "b"
@@ -73,6 +74,7 @@ def test_twenty_logs_two_methods(loctool, logs, tmp_path):
     assert "40 of 40 jobs passed" in (out / "summary.md").read_text()
 
 
+@pytest.mark.slow
 def test_threshold_miss_exits_1_and_shows_in_junit(loctool, logs, tmp_path):
     m = _manifest(logs, _text(0.04))
     out = tmp_path / "b"
@@ -92,6 +94,7 @@ def test_threshold_miss_exits_1_and_shows_in_junit(loctool, logs, tmp_path):
     assert "❌ threshold" in (out / "summary.md").read_text()
 
 
+@pytest.mark.slow
 def test_killed_batch_resumes_only_unfinished_jobs(logs, tmp_path):
     m = _manifest(logs, _text(1.0))
     out = tmp_path / "b"
@@ -146,6 +149,7 @@ def test_bad_manifests(loctool, logs, tmp_path, text, needle):
     assert r.code == 2 and needle in r.err
 
 
+@pytest.mark.slow
 def test_dask_executor_on_a_local_cluster(loctool, logs, tmp_path):
     from dask.distributed import LocalCluster
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from loctool.formats import load_dataset
 from loctool.pipeline.metrics import chi2_interval, consistency, nees
@@ -12,8 +13,7 @@ from loctool.pipeline.odometry import integrate, wheel_increments
 from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import LaserSim, SimulateConfig, TrueErrors, simulate_run
 from loctool.pipeline.worlds import RunPlan, World
-
-from .logs_helpers import simulate
+from tests.logs_helpers import simulate
 
 
 def test_jacobian_is_the_chapters():
@@ -55,6 +55,7 @@ def _short_run(seed: int):
     return simulate_run(world, plan, cfg, RobotProfile(), np.random.default_rng(seed))
 
 
+@pytest.mark.slow
 def test_covariance_is_consistent_over_100_seeded_runs():
     """Bar-Shalom: the run-averaged NEES lies inside [chi2_{3N}(.025)/N, chi2_{3N}(.975)/N]."""
     robot = RobotProfile()  # k_r = k_l = 1e-5 as the simulated robot's true slip
@@ -108,7 +109,7 @@ def test_odometry_command_outputs(loctool, tmp_path):
 def test_odometry_without_motion_streams_names_the_topics(loctool, tmp_path):
     from rosbags.typesys import Stores, get_typestore
 
-    from .test_logs import _mcap_with
+    from tests.formats.test_logs import _mcap_with
     ts = get_typestore(Stores.ROS2_HUMBLE)
     hello = bytes(ts.serialize_cdr(ts.types["std_msgs/msg/String"](data="x"),
                                    "std_msgs/msg/String"))
@@ -171,7 +172,7 @@ def test_odometry_stage_is_a_library_call():
 
     from loctool.pipeline.odometry import OdometryConfig, odometry
 
-    sample = Path(__file__).resolve().parents[1] / "samples/office/run_000/log.mcap"
+    sample = Path(__file__).resolve().parents[2] / "samples/office/run_000/log.mcap"
     res = odometry(load_dataset(sample), OdometryConfig(), RobotProfile())
     n = len(res.trajectory.stamps)
     assert res.covariances.shape == (n, 3, 3) and res.trajectory.positions.shape == (n, 3)

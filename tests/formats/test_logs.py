@@ -49,8 +49,7 @@ from loctool.pipeline.records import (
 )
 from loctool.pipeline.simulate import CLOUD_DTYPE, sim_records, simulate_run
 from loctool.pipeline.stages import SimulateStage
-
-from .logs_helpers import (
+from tests.logs_helpers import (
     SMALL,
     contract_records,
     simulate,

@@ -7,12 +7,13 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from loctool.formats.gridmap import read_grid_map
 from loctool.formats.trajectory import read_tum
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _read(path: Path) -> dict[str, list]:
@@ -29,6 +30,7 @@ def _read(path: Path) -> dict[str, list]:
     return out
 
 
+@pytest.mark.slow
 def test_build_map_result_mcap(loctool, tmp_path):
     out = tmp_path / "m"
     r = loctool("build-map", REPO / "samples/office/run_000/log.mcap", "-o", out, "--mcap")

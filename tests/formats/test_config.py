@@ -13,7 +13,7 @@ from loctool.pipeline.errors import ConfigError
 from loctool.pipeline.schema import to_plain
 from loctool.pipeline.stages import SECTIONS, STAGES, SimulateStage
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def write(tmp_path: Path, name: str, text: str) -> Path:

@@ -46,7 +46,7 @@ from loctool.pipeline.slam2d import (
 from loctool.pipeline.stages import BuildMapStage
 from loctool.pipeline.streams import interpolate_poses
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 OFFICE = REPO / "samples/office/run_000/log.mcap"
 
 
@@ -189,6 +189,7 @@ def _false_loops(out, sim):
     return int(bad), len(rows)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("trap", [False, True])
 def test_no_false_loop_between_identical_corridors(loctool, tmp_path, parallel_sim, trap):
     """Two look-alike corridors side by side. With the trap set, the search reaches across
@@ -210,6 +211,7 @@ def test_no_false_loop_between_identical_corridors(loctool, tmp_path, parallel_s
         assert sum(x.startswith("moves") for x in reasons) >= 20
 
 
+@pytest.mark.slow
 def test_mit_csail_map_has_single_walls(loctool, tmp_path, shared_data):
     """A CARMEN log with odometry only inside its laser lines: a consistent map."""
     out = tmp_path / "mit"

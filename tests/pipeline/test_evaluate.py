@@ -192,7 +192,7 @@ def test_trajectories_from_a_log(loctool, tmp_path):
     odometry topic and tf odom -> base_link are the same trajectory."""
     from pathlib import Path
 
-    log = Path(__file__).resolve().parents[1] / "samples/office/run_000/log.mcap"
+    log = Path(__file__).resolve().parents[2] / "samples/office/run_000/log.mcap"
     r = loctool("evaluate", log, "--topic", "/ground_truth", "--ref", log, "--ref-topic",
                 "/ground_truth", "-o", tmp_path / "a")
     assert r.code == 0, r
@@ -215,7 +215,7 @@ def test_nees_from_the_run_folders_covariances(loctool, tmp_path):
     localize stage computed itself against the same ground truth."""
     from pathlib import Path
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     assert loctool("build-map", repo / "samples/office/run_000/log.mcap", "--type", "lines",
                    "-o", tmp_path / "map").code == 0
     log1 = repo / "samples/office/run_001/log.mcap"

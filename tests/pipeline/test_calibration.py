@@ -43,6 +43,7 @@ def _errors(folder):
     return cw, ccw
 
 
+@pytest.mark.slow
 def test_umbmark_recovers_E_d_E_b_and_shrinks_the_error_10x(loctool, tmp_path):
     sim = tmp_path / "square"
     assert loctool("-q", "simulate", "square-path", "-o", sim, "--set",
@@ -102,6 +103,7 @@ def test_bad_measurement_files(loctool, tmp_path, text, match):
     assert r.code == 2 and match in r.err
 
 
+@pytest.mark.slow
 def test_calibrate_odometry_on_ten_minutes_of_driving():
     loop = [(18.5, 1.5), (18.5, 10.5), (1.5, 10.5), (1.5, 1.5)]
     rev = [(1.5, 10.5), (18.5, 10.5), (18.5, 1.5), (1.5, 1.5)]
@@ -124,7 +126,7 @@ def test_calibrate_odometry_on_ten_minutes_of_driving():
 
 
 def test_calibrate_odometry_command(loctool, tmp_path):
-    from .logs_helpers import simulate
+    from tests.logs_helpers import simulate
 
     log = simulate(tmp_path, "mcap", extra=("--set", "simulate.errors.E_b=1.02"))
     out = tmp_path / "cal"
@@ -142,7 +144,7 @@ def test_calibrate_odometry_command(loctool, tmp_path):
 def test_damaged_truth_yaml_of_a_simulated_run(loctool, tmp_path):
     """calibrate square-path reads each simulated run's direction from its truth.yaml: a
     damaged one was yaml's ScannerError (an internal error), a list an AttributeError."""
-    from .logs_helpers import simulate
+    from tests.logs_helpers import simulate
 
     log = simulate(tmp_path, "mcap")
     truth = log.parent / "truth.yaml"

@@ -13,7 +13,7 @@ from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import SimulateConfig, raycast, simulate_run
 from loctool.pipeline.worlds import office
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _visible_walls(world, sensor, beam, cfg_lines: LinesConfig, range_max: float):
@@ -111,6 +111,7 @@ def test_canonical_form_and_invalid_beams():
     assert L.n_points.sum() <= 48
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extractor", ["split_and_merge", "incremental", "ransac"])
 def test_intel_every_scan_every_extractor(loctool, shared_data, tmp_path, extractor):
     import json
@@ -128,7 +129,7 @@ def test_intel_every_scan_every_extractor(loctool, shared_data, tmp_path, extrac
 def test_lines_command_on_a_simulated_log(loctool, tmp_path):
     import csv
 
-    from .logs_helpers import simulate
+    from tests.logs_helpers import simulate
 
     log = simulate(tmp_path, "mcap")
     out = tmp_path / "lines"

@@ -11,8 +11,7 @@ from rosbags.typesys import Stores, get_typestore
 from loctool.formats.cdrview import LayoutError, layout_of, view_batch
 from loctool.formats.dataset import ingest_log, read_dataset
 from loctool.formats.logs import ReadOptions
-
-from .logs_helpers import simulate
+from tests.logs_helpers import simulate
 
 
 def assert_same_datasets(path: Path, tmp_path: Path) -> int:

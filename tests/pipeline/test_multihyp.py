@@ -24,7 +24,7 @@ from loctool.pipeline.gridmap import (
 )
 from loctool.pipeline.mcl import kld_count, low_variance
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 SAMPLE = REPO / "samples" / "office"
 
@@ -68,6 +68,7 @@ def kidnap_sim(tmp_path_factory):
     return sim, stamp
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["grid", "mcl"])
 def test_recovers_from_kidnapping_within_15_s(loctool, tmp_path, kidnap_sim, method):
     sim, kidnap_ns = kidnap_sim
@@ -277,6 +278,7 @@ def test_mcl_beam_model_tracks_from_a_given_pose(loctool, tmp_path):
     assert m["ate_rmse_m"] < 0.05 and m["converged_share"] > 0.95
 
 
+@pytest.mark.slow
 def test_topological_from_a_percept_topic(loctool, tmp_path):
     """Percepts read from a std_msgs/String topic instead of the laser: a log holding the
     corridor run's odometry and what a door detector would have said at each node."""

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 # a tiny, fast simulation: a 1 m square with a coarse laser
 FAST = ["--set", "simulate.laser.beams=16", "--set", "simulate.runs=1",
         "--set", "simulate.imu.rate_hz=10", "--set", "simulate.odometry_rate_hz=10"]

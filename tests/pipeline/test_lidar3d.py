@@ -26,10 +26,9 @@ from loctool.pipeline.lidar3d import (
     scan_context,
 )
 from loctool.pipeline.stages import BuildMapStage
+from tests.pipeline.test_slam import Bars
 
-from .test_slam import Bars
-
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +43,7 @@ def lidar_run(tmp_path_factory):
     return base, out
 
 
+@pytest.mark.slow
 def test_loop_closed_map_is_accurate(lidar_run):
     _, out = lidar_run
     m = json.loads((out / "metrics.json").read_text())
