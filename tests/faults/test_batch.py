@@ -239,9 +239,18 @@ def _session(sid: int) -> list[str]:
 
 
 def _workers(pid: int) -> list[str]:
-    ps = subprocess.run(["ps", "-o", "cmd=", "--ppid", str(pid)], capture_output=True,
-                        text=True).stdout
-    return [x for x in ps.splitlines() if "spawn_main" in x]
+    """The command lines of PID's multiprocessing workers, read from /proc (ps cuts its
+    columns to the terminal's width, and a long venv path pushes "spawn_main" past it)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rpartition(")")[2].split()[1])
+            cmd = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, ValueError, IndexError):
+            continue                       # the process ended while it was read
+        if ppid == pid and "spawn_main" in cmd:
+            found.append(cmd)
+    return found
 
 
 @pytest.mark.parametrize("sig, code, jobs, group, moment", [
