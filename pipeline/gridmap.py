@@ -118,7 +118,13 @@ def log_likelihood_field(grid: OccupancyGrid, sigma_hit: float, z_hit: float,
                          z_rand: float, range_max: float) -> NDArray[np.float32]:
     """log p(endpoint in a cell) of the likelihood-field model:
     log(z_hit · exp(−d²/2σ²) + z_rand / range_max), d the distance to the nearest obstacle.
-    Unknown cells (outside the map) score as the farthest distance."""
+    Unknown cells (outside the map) score as the farthest distance.
+
+    AMCL's convention (amcl_laser.cpp): the Gaussian is left unnormalised, without the
+    1/(σ√2π) of Thrun et al.'s z_hit · N(d; 0, σ) (table 6.3), so against z_rand / range_max
+    the hit part weighs σ√2π times what Thrun's does (0.38 at σ = 0.15 m). MCL and grid
+    Markov localization share this field, and their figures in the README were measured
+    with it: normalising would change both, and would need them measured again."""
     d = distance_field(grid, 3.0 * sigma_hit + grid.resolution).astype(np.float64)
     d[grid.cells == UNKNOWN] = 3.0 * sigma_hit + grid.resolution
     ll = np.log(z_hit * np.exp(-0.5 * (d / sigma_hit) ** 2) + z_rand / range_max)

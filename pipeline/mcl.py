@@ -3,8 +3,10 @@
 - Motion: the odometry sample motion model (Thrun, Burgard & Fox, table 5.6), AMCL's
   α1–α4: the relative motion between updates as δrot1, δtrans, δrot2, each perturbed with
   variance α1 δrot1² + α2 δtrans², α3 δtrans² + α4 (δrot1² + δrot2²), α1 δrot2² + α2 δtrans².
-- Sensor: the likelihood field (default: log(z_hit N(d; 0, σ) + z_rand / z_max) looked up for
-  every particle's beam end points at once) or the beam model (expected ranges cast by
+- Sensor: the likelihood field (default: log(z_hit exp(−d²/2σ²) + z_rand / z_max) looked up
+  for every particle's beam end points at once: AMCL's unnormalised Gaussian, not Thrun's
+  z_hit N(d; 0, σ), which has the factor 1/(σ√2π); see `gridmap.log_likelihood_field`) or
+  the beam model (expected ranges cast by
   open3d's Embree ray casting against the occupied cells' faces, the four-part mixture of
   z_hit, z_short, z_max, z_rand).
   Beams' log-likelihoods are summed, then scaled by ``likelihood_power`` (< 1 tempers the

@@ -26,7 +26,10 @@ F64 = NDArray[np.float64]
 TYPES = ("wall", "closed_door", "open_door", "open_hallway", "foyer")
 PERCEPTS = ("nothing", "closed_door", "open_door", "open_hallway")
 
-#: p(percept | type): the chapter's table (rows: percepts, columns: types)
+#: p(percept | type): the chapter's table verbatim (rows: percepts, columns: types). Two of
+#: its columns do not sum to 1 as printed: open door 0.951, open hallway 1.001. They are
+#: kept so that the chapter's worked example comes out number for number; nothing here
+#: renormalises them (a perception_table in a config may fix them)
 CHAPTER_TABLE = np.array([
     [0.70, 0.40, 0.05, 0.001, 0.30],   # nothing detected
     [0.30, 0.60, 0.00, 0.000, 0.05],   # closed door detected

@@ -20,14 +20,70 @@ SQUARE = ["--set", f"simulate.errors.E_d={E_D}", "--set", "simulate.errors.k_r=1
           "--set", "simulate.imu.rate_hz=10"]
 
 
-def test_first_order_formulas_match_the_geometry():
-    """The issue's formulas invert the square's exact geometry to first order (sign check)."""
-    L, a, b = 4.0, 0.002, -0.001
-    cw, ccw = square_return(a, b, L, -1), square_return(a, b, L, 1)
-    ax, bx = (cw[0] + ccw[0]) / (-4 * L), (cw[0] - ccw[0]) / (-4 * L)
-    ay, by = (cw[1] - ccw[1]) / (-4 * L), (cw[1] + ccw[1]) / (-4 * L)
-    for v, want in ((ax, a), (ay, a), (bx, b), (by, b)):
-        assert v == pytest.approx(want, rel=0.05)
+@pytest.mark.parametrize("refine", [False, True])
+def test_first_order_formulas_invert_the_square(refine):
+    """umbmark's four first-order estimates (Borenstein's α_x, α_y, β_x, β_y) recover the α
+    and β of the square's exact geometry (`square_return`) to first order, with either
+    sign of β; the refinement then fits the centroids exactly."""
+    L, alpha, beta = 4.0, 0.002, -0.001
+    for b in (beta, -beta):
+        cw, ccw = square_return(alpha, b, L, -1), square_return(alpha, b, L, 1)
+        u = umbmark(L, 0.34, 0.15, cw[None], ccw[None], refine=refine)
+        for got, want in ((u.alpha_x, alpha), (u.alpha_y, alpha), (u.beta_x, b),
+                          (u.beta_y, b)):
+            assert got == pytest.approx(want, rel=0.05)
+        assert u.refined is refine
+        if refine:
+            assert u.e_max_syst_predicted_after < 1e-9
+        else:    # the first-order model leaves second-order terms: a few % of the error
+            assert u.e_max_syst_predicted_after < 0.05 * u.e_max_syst
+
+
+@pytest.fixture(scope="module")
+def square_errors():
+    """One clockwise and one counter-clockwise square (L = 4 m) driven by loctool's
+    simulator with E_d = 1.004, E_b = 1.012 and no random slip: the return errors
+    (absolute − odometric), the nominal profile and the true robot."""
+    from loctool.pipeline.calibration import square_path_error
+    from loctool.pipeline.worlds import square_path
+
+    sc = square_path(1, 4.0)
+    err = TrueErrors(E_d=E_D, E_b=E_B, k_r=0.0, k_l=0.0)
+    cfg = SimulateConfig(errors=err, laser=LaserSim(beams=2), physics_rate_hz=100.0)
+    nominal = RobotProfile()
+    out = {}
+    for plan in sc.runs:
+        run = simulate_run(sc.world, plan, cfg, nominal, np.random.default_rng(0))
+        out[plan.label] = square_path_error(run.true_pose[:, :2], run.true_pose[0, 2],
+                                            run.odom_pose[-1, :2])
+    return out["cw"], out["ccw"], nominal, TrueRobot.from_errors(nominal, err)
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_umbmark_recovers_the_simulated_robot(square_errors, refine):
+    """umbmark on the simulated robot's return errors, refinement off and on: each of the
+    x- and y-based E_d and E_b lies on the true side of 1 near the truth, the combined
+    E_d, E_b and the corrected wheel diameters and wheelbase match the true robot's."""
+    cw, ccw, nominal, true = square_errors
+    D = 0.5 * (nominal.wheel_diameter_left + nominal.wheel_diameter_right)
+    u = umbmark(4.0, nominal.wheelbase, D, cw[None], ccw[None], refine=refine)
+    assert u.r_cg_cw == pytest.approx(np.hypot(*cw)) and u.r_cg_ccw == pytest.approx(
+        np.hypot(*ccw))
+    assert u.e_max_syst == max(u.r_cg_cw, u.r_cg_ccw)
+    # each formula alone: first order in errors this large (the return error is 0.76 m)
+    for e_d in (u.E_d_x, u.E_d_y, u.E_d_formula):
+        assert abs(e_d - E_D) <= 0.1 * (E_D - 1), (e_d, refine)
+    for e_b in (u.E_b_x, u.E_b_y):
+        assert abs(e_b - E_B) <= 0.4 * (E_B - 1), (e_b, refine)
+    assert abs(u.E_b_formula - E_B) <= 0.1 * (E_B - 1)
+    # combined: the mean of the formulas, or the exact solve of the square
+    assert abs(u.E_d - E_D) <= 0.05 * (E_D - 1)
+    assert abs(u.E_b - E_B) <= (0.01 if refine else 0.1) * (E_B - 1)
+    assert u.wheel_diameter_left == pytest.approx(true.d_left, rel=1e-4)
+    assert u.wheel_diameter_right == pytest.approx(true.d_right, rel=1e-4)
+    assert u.wheelbase == pytest.approx(true.wheelbase, rel=1e-4 if refine else 1e-3)
+    if refine:
+        assert u.e_max_syst_predicted_after < 1e-3 * u.e_max_syst
 
 
 def test_umbmark_needs_both_directions():

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from hypothesis import assume, example, given, settings
+from hypothesis import strategies as st
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "samples/office"
@@ -66,37 +68,155 @@ def test_never_lost_on_the_office_runs(loctool, line_map, tmp_path):
     assert json.loads((out / "metrics.json").read_text())["lost_intervals_ns"] == []
 
 
-def test_measurement_jacobian_matches_numerical():
-    """∇h with the laser's lever arm, against central differences of h."""
+def _central(f, x, eps=1e-6):
+    """Central differences of ``f(x) -> (I, 2)`` (column 0 an angle, its differences
+    wrapped) with respect to each entry of ``x``: (I, 2, x.size)."""
     from loctool.pipeline.geometry import wrap_angle
 
-    mx, my, mth = 0.1, 0.05, 0.2
-    A, R = np.array([0.3, 2.0]), np.array([4.0, 1.0])
-
-    def h(x):
-        c, s = np.cos(x[2]), np.sin(x[2])
-        xs, ys, ths = x[0] + c * mx - s * my, x[1] + s * mx + c * my, x[2] + mth
-        r = R - (xs * np.cos(A) + ys * np.sin(A))
-        a = wrap_angle(A - ths)
-        return np.stack([np.where(r < 0, wrap_angle(a + np.pi), a), np.abs(r)], 1)
-
-    x = np.array([1.0, -0.5, 0.7])
-    c, s = np.cos(x[2]), np.sin(x[2])
-    xs, ys = x[0] + c * mx - s * my, x[1] + s * mx + c * my
-    sign = np.sign(R - (xs * np.cos(A) + ys * np.sin(A)))
-    dxs, dys = -s * mx - c * my, c * mx - s * my
-    H = np.zeros((2, 2, 3))
-    H[:, 0, 2] = -1
-    H[:, 1, 0], H[:, 1, 1] = -np.cos(A) * sign, -np.sin(A) * sign
-    H[:, 1, 2] = -(dxs * np.cos(A) + dys * np.sin(A)) * sign
-    num = np.zeros((2, 2, 3))
-    for j in range(3):
-        e = np.zeros(3)
-        e[j] = 1e-6
-        d = h(x + e) - h(x - e)
+    cols = []
+    for j in range(x.size):
+        e = np.zeros(x.size)
+        e[j] = eps
+        d = f(x + e) - f(x - e)
         d[:, 0] = wrap_angle(d[:, 0])
-        num[:, :, j] = d / 2e-6
+        cols.append(d / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def _sensor(x, mount):
+    """The sensor pose (x_s, y_s, θ_s) of robot pose x, composed here from the mounting."""
+    c, s = np.cos(x[2]), np.sin(x[2])
+    return x[0] + c * mount[0] - s * mount[1], x[1] + s * mount[0] + c * mount[1], \
+        x[2] + mount[2]
+
+
+_LEVER = st.tuples(st.floats(0.05, 0.5) | st.floats(-0.5, -0.05),
+                   st.floats(0.05, 0.5) | st.floats(-0.5, -0.05), st.floats(-3.1, 3.1))
+_MOUNT = st.just((0.0, 0.0, 0.0)) | _LEVER
+_POSE = st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(-3.1, 3.1))
+
+
+@settings(max_examples=150, deadline=None, derandomize=True, database=None)
+@given(_POSE, _MOUNT, st.floats(-3.1, 3.1), st.floats(0.2, 5.0), st.booleans())
+@example((1.0, -0.5, 0.7), (0.1, 0.05, 0.2), 2.0, 1.5, True)     # flipped, lever arm
+@example((1.0, -0.5, 0.7), (0.1, 0.05, 0.2), 0.3, 1.5, False)    # not flipped, lever arm
+@example((3.0, 2.0, -2.0), (0.0, 0.0, 0.0), -2.5, 0.8, True)     # flipped, no lever arm
+def test_line_measurement_and_its_jacobians(pose, mount, alpha, dist, flipped):
+    """ekf.line_measurement on one map line: (α̂, r̂) is the line as the sensor sees it (the
+    foot of its perpendicular, in the sensor frame), and ∇h, G are the central differences
+    of that prediction — for lines flipped (r̂ < 0 before the flip) and not, with a lever
+    arm (mount x, y ≠ 0) and without."""
+    from loctool.pipeline.ekf import line_measurement
+    from loctool.pipeline.geometry import wrap_angle
+
+    x = np.array(pose)
+    xs, ys, ths = _sensor(x, mount)
+    # the map line at ``dist`` from the sensor, on the side of its normal or behind it
+    along = xs * np.cos(alpha) + ys * np.sin(alpha)
+    r_w = along - dist if flipped else along + dist
+    assume(r_w >= 0.0)              # map lines are stored canonical, r ≥ 0
+    A, R = np.array([alpha]), np.array([r_w])
+    a_hat, r_hat, H, G = line_measurement(x, A, R, mount)
+    # two points of the map line, moved into the sensor frame; the foot of the
+    # perpendicular from the sensor to the line through them
+    c, s = np.cos(ths), np.sin(ths)
+    pts = r_w * np.array([np.cos(alpha), np.sin(alpha)]) + np.outer(
+        [-1.0, 2.0], [-np.sin(alpha), np.cos(alpha)]) - [xs, ys]
+    q = pts @ np.array([[c, -s], [s, c]])
+    u = (q[1] - q[0]) / np.linalg.norm(q[1] - q[0])
+    fx, fy = q[0] - (q[0] @ u) * u
+    assert r_hat[0] == pytest.approx(np.hypot(fx, fy), abs=1e-9)
+    assert r_hat[0] == pytest.approx(dist, abs=1e-9)
+    assert abs(wrap_angle(a_hat[0] - np.arctan2(fy, fx))) < 1e-9
+
+    def h_of_pose(q):
+        a, r, _, _ = line_measurement(q, A, R, mount)
+        return np.stack([a, r], axis=1)
+
+    def h_of_line(m):
+        a, r, _, _ = line_measurement(x, m[:1], m[1:], mount)
+        return np.stack([a, r], axis=1)
+
+    np.testing.assert_allclose(H, _central(h_of_pose, x), atol=1e-6)
+    np.testing.assert_allclose(G, _central(h_of_line, np.array([alpha, r_w])), atol=1e-6)
+
+
+@settings(max_examples=100, deadline=None, derandomize=True, database=None)
+@given(_POSE, _MOUNT, st.floats(0.3, 15.0), st.floats(-3.1, 3.1))
+@example((1.0, -0.5, 0.7), (0.1, 0.05, 0.2), 3.0, 1.0)
+def test_beacon_measurement_and_its_jacobian(pose, mount, rho, bearing):
+    """ekf.beacon_measurement: (ρ, φ) is the beacon in the sensor frame, ∇h the central
+    differences of that prediction, with a lever arm and without."""
+    from loctool.pipeline.ekf import beacon_measurement
+    from loctool.pipeline.geometry import wrap_angle
+
+    x = np.array(pose)
+    xs, ys, ths = _sensor(x, mount)
+    b = np.array([[xs + rho * np.cos(ths + bearing), ys + rho * np.sin(ths + bearing)]])
+    got_rho, got_phi, H = beacon_measurement(x, b, mount)
+    assert got_rho[0] == pytest.approx(rho, abs=1e-9)
+    assert abs(wrap_angle(got_phi[0] - bearing)) < 1e-9
+
+    def h(q):
+        r, p, _ = beacon_measurement(q, b, mount)
+        return np.stack([p, r], axis=1)           # the angle first, for _central
+
+    num = _central(h, x)[:, ::-1]                 # back to (ρ, φ) rows
     np.testing.assert_allclose(H, num, atol=1e-6)
+
+
+@pytest.mark.parametrize("flipped", [True, False])
+def test_one_observation_moves_run_ekf_as_the_linearised_update_predicts(flipped):
+    """One line observed once through run_ekf, with a lever arm: the pose and covariance
+    after the update are the EKF update a numerically linearised h gives (∇h and G by
+    central differences of line_measurement), flipped line and not."""
+    from loctool.pipeline.ekf import EkfConfig, line_measurement, run_ekf
+    from loctool.pipeline.geometry import wrap_angle
+    from loctool.pipeline.linemap import LineMap
+    from loctool.pipeline.lines import Lines
+
+    mount = (0.25, -0.12, 0.3)
+    x0 = np.array([2.0, 1.0, 0.4])
+    P0 = np.array([[0.010, 0.002, 0.001], [0.002, 0.008, -0.001], [0.001, -0.001, 0.004]])
+    xs, ys, _ = _sensor(x0, mount)
+    alpha = 1.1
+    along = xs * np.cos(alpha) + ys * np.sin(alpha)
+    r_w = along - 1.2 if flipped else along + 1.2
+    A, R = np.array([alpha]), np.array([r_w])
+    MC = np.array([[2e-4, 1e-5], [1e-5, 3e-4]])
+    nan2 = np.full((1, 2), np.nan)              # no end points: no overlap test
+    m = LineMap(A, R, MC[None], nan2, nan2, np.array([5]), np.array([0]))
+    # what the sensor sees from a pose 4 cm and 0.03 rad away, as the observation
+    a_true, r_true, _, _ = line_measurement(x0 + [0.03, -0.025, 0.03], A, R, mount)
+    assert (r_w - along < 0) == flipped
+    Rz = np.array([[4e-4, 0.0], [0.0, 1e-4]])
+    obs = Lines(np.array([0]), a_true, r_true, Rz[None], np.zeros((1, 2)), np.ones((1, 2)),
+                np.array([30]))
+    res = run_ekf(np.array([0]), np.zeros((1, 3)), np.zeros((1, 3, 3)), obs, m, np.ones(1),
+                  mount, x0, P0, EkfConfig())
+    assert res.matched[0] == 1
+
+    def h_of_pose(q):
+        a, r, _, _ = line_measurement(q, A, R, mount)
+        return np.stack([a, r], axis=1)
+
+    def h_of_line(q):
+        a, r, _, _ = line_measurement(x0, q[:1], q[1:], mount)
+        return np.stack([a, r], axis=1)
+
+    Hn = _central(h_of_pose, x0)[0]
+    Gn = _central(h_of_line, np.array([alpha, r_w]))[0]
+    z_hat = h_of_pose(x0)[0]
+    v = np.array([wrap_angle(a_true[0] - z_hat[0]), r_true[0] - z_hat[1]])
+    noise = Rz + Gn @ MC @ Gn.T
+    S = Hn @ P0 @ Hn.T + noise
+    K = P0 @ Hn.T @ np.linalg.inv(S)
+    x1 = x0 + K @ v
+    IKH = np.eye(3) - K @ Hn
+    P1 = IKH @ P0 @ IKH.T + K @ noise @ K.T
+    np.testing.assert_allclose(res.poses[0], x1, atol=1e-7)
+    np.testing.assert_allclose(res.covariances[0], P1, rtol=1e-5, atol=1e-10)
+    assert res.nis[0] == pytest.approx(v @ np.linalg.solve(S, v), rel=1e-5)
 
 
 def test_wrong_map_kind_is_one_line(loctool, tmp_path):

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from loctool.pipeline.lines import LinesConfig, lines_of_ranges, score_lines
 from loctool.pipeline.robot import RobotProfile
@@ -76,7 +77,8 @@ def test_lines_match_the_walls(office_scans, extractor, min_pr):
     assert score.mean_abs_r_error_m < 0.01
     # consistent covariance: the matched lines' mean NEES inside the 95% chi2(2) interval,
     # and close to its expectation 2
-    assert 0.0506 < score.nees.mean() < 7.38
+    lo, hi = chi2.ppf([0.025, 0.975], 2)
+    assert lo < score.nees.mean() < hi
     assert 1.5 < score.nees.mean() < 2.6
 
 
@@ -196,8 +198,17 @@ def test_credibility_drops_features_that_disappear():
     m, cred = build_line_map(L, poses, ranges, cfg)
     assert len(m) == 1 and m.n_s[0] == 3 and m.n_u[0] == n - 3
     assert cred[0] < cfg.min_credibility
+    # the chapter's c = 1 − exp(−(n_s/a − n_u/b)) for n_s = 3, n_u = 9, a = b = 2
+    assert cred[0] == pytest.approx(1 - math.exp(-(3 / 2 - 9 / 2)), rel=1e-12)
     m2, cred2 = build_line_map(L, poses[:3], ranges[:3], cfg)
     assert cred2[0] > 0.7  # seen every time it could be
+    assert cred2[0] == pytest.approx(1 - math.exp(-3 / 2), rel=1e-12)
+    # a ≠ b: each count divided by its own constant
+    odd = LineMapConfig(credibility_a=1.5, credibility_b=4.0)
+    _, cred3 = build_line_map(L, poses, ranges, odd)
+    assert cred3[0] == pytest.approx(1 - math.exp(-(3 / 1.5 - 9 / 4.0)), rel=1e-12)
+    assert m.credibility(4.0, 1.5)[0] == pytest.approx(1 - math.exp(-(3 / 4.0 - 9 / 1.5)),
+                                                       rel=1e-12)
 
 
 def test_lines_stage_keeps_the_csv_bytes(tmp_path):

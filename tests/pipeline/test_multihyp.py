@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -168,7 +169,75 @@ def test_low_variance_and_kld():
     from scipy.stats import chi2
     for k in (10, 100, 1000):
         assert kld_count(k, 0.05, 0.99) == pytest.approx(chi2.ppf(0.99, k - 1) / 0.1, rel=0.02)
-    assert OccupancyGrid(np.zeros((2, 2), np.int8), 0.1).shape == (2, 2)
+
+
+def test_grid_cells_rows_are_y_columns_are_x():
+    """An (H, W) grid's shape, cell centres and to_cell: rows count up y from the origin,
+    columns x; every centre falls in its own cell."""
+    g = OccupancyGrid(np.zeros((2, 3), np.int8), 0.1, (1.0, -2.0, 0.0))
+    assert g.shape == (2, 3)
+    xs, ys = g.centres()
+    np.testing.assert_allclose(xs, [1.05, 1.15, 1.25])
+    np.testing.assert_allclose(ys, [-1.95, -1.85])
+    X, Y = np.meshgrid(xs, ys)
+    row, col = g.to_cell(X, Y)
+    assert np.array_equal(row, [[0, 0, 0], [1, 1, 1]])
+    assert np.array_equal(col, [[0, 1, 2], [0, 1, 2]])
+
+
+def test_likelihood_field_is_amcls_unnormalised_gaussian():
+    """log(z_hit · exp(−d²/2σ²) + z_rand / z_max) at distance d from the one occupied cell,
+    without Thrun's 1/(σ√2π) (AMCL's field); capped at 3σ + one cell, unknown cells
+    as the cap."""
+    from loctool.pipeline.gridmap import log_likelihood_field
+
+    res, sigma, z_hit, z_rand, z_max = 0.05, 0.1, 0.8, 0.2, 10.0
+    cells = np.zeros((5, 12), np.int8)
+    cells[2, 1] = OCCUPIED
+    cells[4, 11] = UNKNOWN
+    ll = log_likelihood_field(OccupancyGrid(cells, res), sigma, z_hit, z_rand, z_max)
+    d = np.minimum(res * np.arange(11), 3 * sigma + res)        # along row 2 from the wall
+    want = np.log(z_hit * np.exp(-0.5 * (d / sigma) ** 2) + z_rand / z_max)
+    np.testing.assert_allclose(ll[2, 1:], want, rtol=1e-6)
+    assert ll[4, 11] == pytest.approx(want[-1], rel=1e-6)
+
+
+def test_sample_motion_has_the_moments_of_thruns_table_5_6():
+    """mcl.sample_motion: the δrot1, δtrans, δrot2 read back from many sampled poses have
+    the means of the odometry motion and the variances α1δrot1² + α2δtrans²,
+    α3δtrans² + α4(δrot1² + δrot2²), α1δrot2² + α2δtrans² (Thrun et al., table 5.6),
+    independently drawn; without noise the motion is the odometry's exactly."""
+    from loctool.pipeline.geometry import wrap_angle
+    from loctool.pipeline.mcl import sample_motion
+
+    rng = np.random.default_rng(7)
+    n = 200_000
+    p = np.column_stack([rng.uniform(-5, 5, n), rng.uniform(-5, 5, n),
+                         rng.uniform(-np.pi, np.pi, n)])
+    delta = np.array([1.0, 0.2, 0.9])           # odometry from (0, 0, 0) to this pose
+    rot1 = math.atan2(delta[1], delta[0])
+    trans = math.hypot(delta[0], delta[1])
+    rot2 = delta[2] - rot1
+    a1, a2, a3, a4 = 0.1, 0.01, 0.02, 0.01
+    q = sample_motion(p, delta, (a1, a2, a3, a4), rng)
+    dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
+    got = np.column_stack([wrap_angle(np.arctan2(dy, dx) - p[:, 2]), np.hypot(dx, dy)])
+    got = np.column_stack([got, wrap_angle(q[:, 2] - p[:, 2] - got[:, 0])])
+    var = np.array([a1 * rot1 ** 2 + a2 * trans ** 2,
+                    a3 * trans ** 2 + a4 * (rot1 ** 2 + rot2 ** 2),
+                    a1 * rot2 ** 2 + a2 * trans ** 2])
+    assert trans > 6 * math.sqrt(var[1])       # δtrans stays positive: hypot reads it back
+    # 5 standard errors: the mean's σ/√n, the variance's σ²·√(2/n), a correlation's 1/√n
+    np.testing.assert_array_less(np.abs(got.mean(axis=0) - [rot1, trans, rot2]),
+                                 5 * np.sqrt(var / n))
+    np.testing.assert_array_less(np.abs(got.var(axis=0) - var), 5 * var * math.sqrt(2 / n))
+    corr = np.corrcoef(got.T)[np.triu_indices(3, 1)]
+    assert np.all(np.abs(corr) < 5 / math.sqrt(n))
+    exact = sample_motion(p[:5], delta, (0.0, 0.0, 0.0, 0.0), rng)
+    c, s = np.cos(p[:5, 2]), np.sin(p[:5, 2])
+    np.testing.assert_allclose(exact[:, 0], p[:5, 0] + c * delta[0] - s * delta[1])
+    np.testing.assert_allclose(exact[:, 1], p[:5, 1] + s * delta[0] + c * delta[1])
+    np.testing.assert_allclose(wrap_angle(exact[:, 2] - p[:5, 2] - delta[2]), 0, atol=1e-12)
 
 
 def _small_grid():

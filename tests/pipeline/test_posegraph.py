@@ -3,7 +3,9 @@ the standard graphs, the file formats, `loctool optimize`."""
 
 from __future__ import annotations
 
+import functools
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -56,12 +58,29 @@ def test_pose3_logmap_and_expmap_are_gtsams(w, t):
     assert np.allclose(R2, R, atol=1e-9) and np.allclose(t2, t, atol=1e-7)
 
 
-# GTSAM 4.3 LM from the file's initial values, first pose fixed (the data README)
-GTSAM_FINAL = {"intel.g2o": 22.50, "CSAIL.g2o": 20.28, "manhattan.g2o": 1774.5,
-               "kitti_00.g2o": 49.16, "sphere2500.g2o": 675.7}
+#: the standard graphs loctool must optimise as well as GTSAM does (dimension 3: SE(3))
+GTSAM_GRAPHS = ("CSAIL.g2o", "intel.g2o", "kitti_00.g2o", "manhattan.g2o", "sphere2500.g2o")
 
 
-@pytest.mark.parametrize("name", sorted(GTSAM_FINAL) + ["MIT.g2o", "M3500.toro"])
+@functools.cache
+def _gtsam_final(path: Path) -> float:
+    """The yardstick: GTSAM's Levenberg–Marquardt from the file's initial values, the first
+    pose fixed (the data README's figures), its final error 0.5·Σ rᵀΩr."""
+    is3d = read_graph(path).dim == 3
+    graph, initial = gtsam.readG2o(str(path), is3d)
+    k0 = min(initial.keys())
+    if is3d:
+        graph.add(gtsam.PriorFactorPose3(k0, initial.atPose3(k0),
+                                         gtsam.noiseModel.Constrained.All(6)))
+    else:
+        graph.add(gtsam.PriorFactorPose2(k0, initial.atPose2(k0),
+                                         gtsam.noiseModel.Constrained.All(3)))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial,
+                                               gtsam.LevenbergMarquardtParams()).optimize()
+    return float(graph.error(result))
+
+
+@pytest.mark.parametrize("name", sorted(GTSAM_GRAPHS) + ["MIT.g2o", "M3500.toro"])
 def test_initial_error_equals_gtsams(shared_data, name):
     """Residuals and information conversions exactly as GTSAM's readers make them (a file
     without vertices composes its consecutive edges, as readG2o does)."""
@@ -75,19 +94,21 @@ def test_initial_error_equals_gtsams(shared_data, name):
     assert graph_error(g) == pytest.approx(graph.error(initial), rel=1e-9)
 
 
-@pytest.mark.parametrize("name", sorted(GTSAM_FINAL))
+@pytest.mark.parametrize("name", GTSAM_GRAPHS)
 def test_reaches_gtsams_final_error(shared_data, name):
     res = optimize(read_graph(shared_data / "g2o" / name))
     assert res.converged
-    # the README rounds GTSAM's figure: 0.1% plus that rounding
-    assert res.final_error <= GTSAM_FINAL[name] * 1.001 + 0.005
+    assert res.final_error <= _gtsam_final(shared_data / "g2o" / name) * 1.001
 
 
 def test_mit_goes_below_gtsams_local_minimum(shared_data):
     g = read_graph(shared_data / "g2o" / "MIT.g2o")
     from_file = optimize(g, OptimizeConfig(initialization="file"))
-    assert from_file.final_error == pytest.approx(385.1, rel=2e-3)     # GTSAM's minimum
-    assert optimize(g).final_error < 297.2                              # below g2o's too
+    gtsam_minimum = _gtsam_final(shared_data / "g2o" / "MIT.g2o")     # a local one: 385.1
+    assert from_file.final_error == pytest.approx(gtsam_minimum, rel=2e-3)
+    # 297.2: g2o's LM (g2opy 2.3, 100 iterations) from the same values, measured by
+    # benchmarks/posegraph.py (the README's table: 297.232); g2opy is no test dependency
+    assert optimize(g).final_error < 297.2
 
 
 def test_g2o_round_trip_keeps_every_double(tmp_path, shared_data):
@@ -126,8 +147,10 @@ def test_optimize_command(loctool, tmp_path, shared_data):
     r = loctool("optimize", shared_data / "g2o" / "intel.g2o", "-o", out)
     assert r.code == 0, r
     m = json.loads((out / "metrics.json").read_text())
-    assert m["initial_error"] == pytest.approx(276.998, rel=1e-5)
-    assert m["final_error"] <= 22.50 * 1.001 and m["iterations"] >= 1
+    graph, initial = gtsam.readG2o(str(shared_data / "g2o" / "intel.g2o"), False)
+    assert m["initial_error"] == pytest.approx(graph.error(initial), rel=1e-9)
+    assert m["final_error"] <= _gtsam_final(shared_data / "g2o" / "intel.g2o") * 1.001
+    assert m["iterations"] >= 1
     assert (out / "optimize.png").is_file()
     assert graph_error(read_graph(out / "graph.g2o")) == pytest.approx(m["final_error"],
                                                                        rel=1e-12)

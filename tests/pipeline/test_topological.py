@@ -16,6 +16,17 @@ def test_perception_table_is_the_chapters():
         pytest.approx(0.26)
 
 
+def test_perception_table_is_kept_verbatim():
+    """The chapter's table as printed: the open-door and open-hallway columns sum to 0.951
+    and 1.001, the others to 1 (kept, not renormalised, for the worked example)."""
+    from loctool.pipeline.topological import CHAPTER_TABLE, TYPES, TopoConfig
+
+    sums = dict(zip(TYPES, CHAPTER_TABLE.sum(axis=0)))
+    assert sums == pytest.approx({"wall": 1.0, "closed_door": 1.0, "open_door": 0.951,
+                                  "open_hallway": 1.001, "foyer": 1.0}, abs=1e-12)
+    assert TopoConfig().perception_table == tuple(map(tuple, CHAPTER_TABLE.tolist()))
+
+
 def test_worked_example_node_4():
     """From p(2-3) = 0.2, passing node 3 without a percept and seeing an open hallway on the
     left and an open door on the right at node 4:
