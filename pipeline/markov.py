@@ -4,7 +4,10 @@ Action update, p(l_t) = Σ p(l_t | l_{t−1}, o_t) p(l_{t−1}), as a convolutio
 the odometry motion shifts the slice by the motion rotated into that heading and blurs it
 by the motion noise (AMCL's α1–α4, as in `pipeline.mcl`), separably along x and y with
 sampled Gaussian taps; the slice is then scattered onto the θ slices it turns into (θ is
-periodic). Perception update, p(l | s) ∝ p(s | l) p(l), in log space with the likelihood
+periodic). Separable x and y blurs cannot draw the motion model's elongated, rotated
+spread, so both take the larger of its along-track and cross-track deviations: the belief
+is never narrower than the sample motion model's in any direction (wider across the
+shorter axis), which errs on the side of keeping the true cell. Perception update, p(l | s) ∝ p(s | l) p(l), in log space with the likelihood
 field: per θ slice every beam's end point is a fixed cell offset, so the slice's
 log-likelihood is a sum of shifted log-likelihood-field images — no loop over cells.
 

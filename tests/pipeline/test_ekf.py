@@ -168,8 +168,8 @@ def test_beacon_measurement_and_its_jacobian(pose, mount, rho, bearing):
 @pytest.mark.parametrize("flipped", [True, False])
 def test_one_observation_moves_run_ekf_as_the_linearised_update_predicts(flipped):
     """One line observed once through run_ekf, with a lever arm: the pose and covariance
-    after the update are the EKF update a numerically linearised h gives (∇h and G by
-    central differences of line_measurement), flipped line and not."""
+    after the update are the information-form update of a numerically linearised h (∇h
+    and G by central differences of line_measurement), flipped line and not."""
     from loctool.pipeline.ekf import EkfConfig, line_measurement, run_ekf
     from loctool.pipeline.geometry import wrap_angle
     from loctool.pipeline.linemap import LineMap
@@ -208,15 +208,16 @@ def test_one_observation_moves_run_ekf_as_the_linearised_update_predicts(flipped
     Gn = _central(h_of_line, np.array([alpha, r_w]))[0]
     z_hat = h_of_pose(x0)[0]
     v = np.array([wrap_angle(a_true[0] - z_hat[0]), r_true[0] - z_hat[1]])
-    noise = Rz + Gn @ MC @ Gn.T
-    S = Hn @ P0 @ Hn.T + noise
-    K = P0 @ Hn.T @ np.linalg.inv(S)
-    x1 = x0 + K @ v
-    IKH = np.eye(3) - K @ Hn
-    P1 = IKH @ P0 @ IKH.T + K @ noise @ K.T
+    # the oracle is the information form, not the gain form: information adds,
+    # P1⁻¹ = P0⁻¹ + Hᵀ N⁻¹ H, and x1 = x0 + P1 Hᵀ N⁻¹ v, with N = R + G M Gᵀ
+    Ni = np.linalg.inv(Rz + Gn @ MC @ Gn.T)
+    P1 = np.linalg.inv(np.linalg.inv(P0) + Hn.T @ Ni @ Hn)
+    x1 = x0 + P1 @ Hn.T @ Ni @ v
     np.testing.assert_allclose(res.poses[0], x1, atol=1e-7)
     np.testing.assert_allclose(res.covariances[0], P1, rtol=1e-5, atol=1e-10)
-    assert res.nis[0] == pytest.approx(v @ np.linalg.solve(S, v), rel=1e-5)
+    # NIS vᵀ S⁻¹ v with S⁻¹ by the Woodbury identity: N⁻¹ − N⁻¹ H P1 Hᵀ N⁻¹
+    Si = Ni - Ni @ Hn @ P1 @ Hn.T @ Ni
+    assert res.nis[0] == pytest.approx(v @ Si @ v, rel=1e-5)
 
 
 def test_wrong_map_kind_is_one_line(loctool, tmp_path):

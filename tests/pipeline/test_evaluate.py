@@ -112,42 +112,82 @@ def test_few_matches_say_why(loctool, tmp_path):
     assert not (tmp_path / "a").exists()
 
 
+def _se3(R, p):
+    """(N, 4, 4) from (N, 3, 3) rotations and (N, 3) positions."""
+    T = np.tile(np.eye(4), (len(p), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, p
+    return T
+
+
 @pytest.mark.parametrize("order", ["expected_first", "expected_last"])
 def test_relations_metric(loctool, tmp_path, order):
-    """Relations taken from the true trajectory with a known error added: the metric gives
-    that error back (0.1 m and 2°, every relation), mean ± std as Cartographer prints them;
-    relations of the truth itself give zero."""
+    """Relations between poses of a 3D trajectory (yaw, pitch and roll all moving) with a
+    known error D added: the metric gives D's translation norm and rotation angle back,
+    every relation; relations of the truth itself give zero. Expected relations are
+    written x y z roll pitch yaw with R = Rz(yaw) Ry(pitch) Rx(roll) (Cartographer's
+    RollPitchYaw), by scipy and numpy alone."""
     from scipy.spatial.transform import Rotation
 
-    from loctool.formats.trajectory import read_trajectory
-    from loctool.pipeline.evaluate import interpolate_se3, se3_inv
-
     t = np.arange(200) * 0.1
-    pos = np.column_stack([np.cos(t / 3) * 5, np.sin(t / 3) * 5, 0.01 * t])
-    q = Rotation.from_euler("z", (t / 3 + np.pi / 2)[:, None]).as_quat()
-    np.savetxt(tmp_path / "est.tum", np.column_stack([t, pos, q]))
-    st, P, _ = read_trajectory(tmp_path / "est.tum")
-    t1 = np.arange(0.05, 15, 0.7)
-    t2 = t1 + 2.3
-    A = se3_inv(interpolate_se3(st, P, t1)) @ interpolate_se3(st, P, t2)
+    pos = np.column_stack([np.cos(t / 3) * 5, np.sin(t / 3) * 5, 0.3 * np.sin(t / 2)])
+    rot = Rotation.from_euler("ZYX", np.column_stack(
+        [t / 3 + np.pi / 2, 0.4 * np.sin(t / 2), 0.3 * np.cos(t / 4)]))
+    np.savetxt(tmp_path / "est.tum", np.column_stack([t, pos, rot.as_quat()]), fmt="%.12f")
+    T = _se3(rot.as_matrix(), pos)
+    i1 = np.arange(0, 170, 7)                       # t1, t2 exactly on the samples
+    i2 = i1 + 23
+    A = np.linalg.inv(T[i1]) @ T[i2]
     D = np.eye(4)
-    D[:3, :3] = Rotation.from_euler("z", 2, degrees=True).as_matrix()
-    D[:3, 3] = [0.1, 0.0, 0.0]
+    D[:3, :3] = Rotation.from_rotvec([0.01, 0.02, 0.03]).as_matrix()
+    D[:3, 3] = 0.1 * np.array([1.0, -2.0, 2.0]) / 3.0            # 0.1 m
+    want_r = np.degrees(np.linalg.norm([0.01, 0.02, 0.03]))
     for name, err in (("zero", np.eye(4)), ("known", D)):
-        # expected such that the metric's error is err
-        E = A @ se3_inv(err) if order == "expected_first" else se3_inv(err) @ A
-        rpy = Rotation.from_matrix(E[:, :3, :3]).as_euler("ZYX")[:, ::-1]
-        np.savetxt(tmp_path / f"{name}.rel", np.column_stack([t1, t2, E[:, :3, 3], rpy]))
+        # the expected relation that makes the metric's error err
+        E = A @ np.linalg.inv(err) if order == "expected_first" else np.linalg.inv(err) @ A
+        ypr = Rotation.from_matrix(E[:, :3, :3]).as_euler("ZYX")
+        np.savetxt(tmp_path / f"{name}.rel", np.column_stack([t[i1], t[i2], E[:, :3, 3],
+                                                              ypr[:, ::-1]]), fmt="%.15g")
         out = tmp_path / f"out_{name}"
         r = loctool("evaluate", tmp_path / "est.tum", "--relations", tmp_path / f"{name}.rel",
                     "--set", f"evaluate.relations_order={order}", "-o", out)
         assert r.code == 0, r
         m = json.loads((out / "metrics.json").read_text())["relations"]
-        assert m["relations"] == len(t1)
-        want_t, want_r = (0.0, 0.0) if name == "zero" else (0.1, 2.0)
-        assert m["translation_m"]["mean"] == pytest.approx(want_t, abs=1e-9)
-        assert m["rotation_deg"]["mean"] == pytest.approx(want_r, abs=1e-7)
-        assert m["translation_m"]["std"] < 1e-9
+        assert m["relations"] == len(i1) and m["stamps_outside_trajectory"] == 0
+        want_t, want = (0.0, 0.0) if name == "zero" else (0.1, want_r)
+        assert m["translation_m"]["mean"] == pytest.approx(want_t, abs=1e-8)
+        assert m["rotation_deg"]["mean"] == pytest.approx(want, abs=1e-6)
+        assert m["translation_m"]["std"] < 1e-8 and m["rotation_deg"]["std"] < 1e-6
+
+
+def test_interpolate_se3_is_linear_and_slerped():
+    """Between two samples: positions linear; at the midpoint of two yaws the mean yaw; a
+    general rotation halfway is R₀·exp(½·log(R₀ᵀR₁)) (scipy's Slerp agrees); clamped to
+    the end poses outside."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from loctool.pipeline.evaluate import interpolate_se3
+
+    st = np.array([0.0, 1.0, 3.0])
+    p = np.array([[0.0, 0, 0], [2.0, -1, 4], [3.0, 5, 1]])
+    yaw = np.array([0.2, 1.4, -0.5])
+    T = _se3(Rotation.from_euler("z", yaw[:, None]).as_matrix(), p)
+    mid = interpolate_se3(st, T, np.array([0.5, 2.0]))
+    np.testing.assert_allclose(mid[:, :3, 3], [(p[0] + p[1]) / 2, (p[1] + p[2]) / 2],
+                               atol=1e-12)
+    got = np.arctan2(mid[:, 1, 0], mid[:, 0, 0])
+    np.testing.assert_allclose(got, [(yaw[0] + yaw[1]) / 2, (yaw[1] + yaw[2]) / 2],
+                               atol=1e-12)
+    np.testing.assert_allclose(mid[:, 2, :3], [[0, 0, 1]] * 2, atol=1e-12)
+    # three axes: a quarter of the way along the geodesic from R0 to R1
+    R = Rotation.from_euler("ZYX", [[0.3, -0.4, 0.5], [1.2, 0.6, -0.7], [0.0, 0.1, 0.2]])
+    T = _se3(R.as_matrix(), p)
+    q = interpolate_se3(st, T, np.array([0.25, -1.0, 9.0]))
+    geo = R[0] * Rotation.from_rotvec(0.25 * (R[0].inv() * R[1]).as_rotvec())
+    np.testing.assert_allclose(q[0, :3, :3], geo.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(q[0, :3, :3], Slerp(st, R)([0.25]).as_matrix()[0], atol=1e-12)
+    np.testing.assert_allclose(q[0, :3, 3], 0.75 * p[0] + 0.25 * p[1], atol=1e-12)
+    np.testing.assert_allclose(q[1], T[0], atol=1e-12)           # before the first stamp
+    np.testing.assert_allclose(q[2], T[2], atol=1e-12)           # after the last
 
 
 def test_relations_file_errors(loctool, tmp_path):
@@ -187,10 +227,39 @@ def test_kitti_drift(loctool, tmp_path, shared_data):
     assert 100 * m["rotation_deg_per_m"] == pytest.approx(0.25, abs=0.01)
 
 
+def _log_poses(log, topic):
+    """(stamps s, (N, 7) x y z qx qy qz qw) of a PoseStamped or Odometry topic, read with the
+    mcap packages alone (no loctool code)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    rows = []
+    with open(log, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, _, _, msg in reader.iter_decoded_messages(topics=[topic]):
+            p = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
+            o = p.orientation
+            rows.append([msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
+                         p.position.x, p.position.y, p.position.z, o.x, o.y, o.z, o.w])
+    a = np.array(rows)
+    return a[:, 0], a[:, 1:]
+
+
+def _evo_trajectory(stamps, xyzq):
+    from evo.core.trajectory import PoseTrajectory3D
+
+    return PoseTrajectory3D(positions_xyz=xyzq[:, :3],
+                            orientations_quat_wxyz=xyzq[:, [6, 3, 4, 5]], timestamps=stamps)
+
+
+@pytest.mark.slow
 def test_trajectories_from_a_log(loctool, tmp_path):
     """Topics and tf of a simulated log: ground truth against itself is zero; the
-    odometry topic and tf odom -> base_link are the same trajectory."""
+    odometry topic's APE after SE(3) alignment is evo's on the same messages (read by the
+    mcap packages); tf odom -> base_link and the odometry topic are the same trajectory."""
     from pathlib import Path
+
+    from evo.core import metrics, sync
 
     log = Path(__file__).resolve().parents[2] / "samples/office/run_000/log.mcap"
     r = loctool("evaluate", log, "--topic", "/ground_truth", "--ref", log, "--ref-topic",
@@ -201,7 +270,17 @@ def test_trajectories_from_a_log(loctool, tmp_path):
                 "/ground_truth", "--align", "se3", "-o", tmp_path / "b")
     assert r.code == 0, r
     odo = json.loads((tmp_path / "b" / "metrics.json").read_text())
-    assert odo["ate_rmse_m"] > 0.05
+    ref = _evo_trajectory(*_log_poses(log, "/ground_truth"))
+    est = _evo_trajectory(*_log_poses(log, "/odom"))
+    ref, est = sync.associate_trajectories(ref, est, max_diff=0.01)
+    est.align(ref)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    assert odo["associated"] == ref.num_poses
+    for key, v in ape.get_all_statistics().items():
+        assert odo["ape_translation_m"][key] == pytest.approx(v, rel=1e-6), key
+    assert odo["ate_rmse_m"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse),
+                                              rel=1e-6)
     r = loctool("evaluate", log, "--tf", "odom", "base_link", "--ref", log, "--ref-topic",
                 "/odom", "-o", tmp_path / "c")
     assert r.code == 0, r
@@ -210,10 +289,16 @@ def test_trajectories_from_a_log(loctool, tmp_path):
     assert r.code == 1 and "/ground_truth" in r.err
 
 
+@pytest.mark.slow
 def test_nees_from_the_run_folders_covariances(loctool, tmp_path):
-    """evaluate finds covariances.npy beside an EKF's trajectory and its NEES is the one the
-    localize stage computed itself against the same ground truth."""
+    """evaluate finds covariances.npy beside an EKF's trajectory: its NEES mean and share
+    inside the χ²₃ 95 % interval are those computed here with numpy and scipy from the run
+    folder's files and the log's ground truth (read by the mcap packages, paired by evo)."""
     from pathlib import Path
+
+    from evo.core.sync import matching_time_indices
+    from scipy.spatial.transform import Rotation
+    from scipy.stats import chi2
 
     repo = Path(__file__).resolve().parents[2]
     assert loctool("build-map", repo / "samples/office/run_000/log.mcap", "--type", "lines",
@@ -224,9 +309,27 @@ def test_nees_from_the_run_folders_covariances(loctool, tmp_path):
     r = loctool("evaluate", tmp_path / "loc" / "trajectory.tum", "--ref", log1,
                 "--ref-topic", "/ground_truth", "--max-diff", "0.02", "-o", tmp_path / "ev")
     assert r.code == 0, r
-    own = json.loads((tmp_path / "loc" / "metrics.json").read_text())
     ev = json.loads((tmp_path / "ev" / "metrics.json").read_text())["consistency"]
-    assert ev["nees_mean"] == pytest.approx(own["nees_mean"], rel=1e-4)
+
+    est = np.loadtxt(tmp_path / "loc" / "trajectory.tum")
+    cov = np.load(tmp_path / "loc" / "covariances.npy")
+    ref_t, ref = _log_poses(log1, "/ground_truth")
+    assert len(est) < len(ref)
+    i, j = matching_time_indices(est[:, 0], ref_t, max_diff=0.02)
+    i, j = np.asarray(i), np.asarray(j)
+    assert len(i) == len(est)
+    yaw_e = Rotation.from_quat(est[i, 4:8]).as_euler("ZYX")[:, 0]
+    yaw_r = Rotation.from_quat(ref[j, 3:7]).as_euler("ZYX")[:, 0]
+    e = np.column_stack([est[i, 1] - ref[j, 0], est[i, 2] - ref[j, 1],
+                         (yaw_e - yaw_r + np.pi) % (2 * np.pi) - np.pi])
+    assert np.abs(e[:, 2]).max() < 0.1            # the wrap matters: headings near ±π
+    assert np.linalg.eigvalsh(cov[i]).min() > 0
+    v = np.array([ek @ np.linalg.inv(P) @ ek for ek, P in zip(e, cov[i])])
+    lo, hi = chi2.ppf(0.025, 3), chi2.ppf(0.975, 3)
+    assert ev["poses"] == len(i) and ev["singular_covariances"] == 0
+    assert ev["nees_mean"] == pytest.approx(v.mean(), rel=1e-6)
+    assert ev["nees_share_inside"] == pytest.approx(np.mean((v >= lo) & (v <= hi)), abs=1e-12)
+    assert (ev["nees_bound_low"], ev["nees_bound_high"]) == pytest.approx((lo, hi), rel=1e-12)
     bad = tmp_path / "bad.npy"
     np.save(bad, np.zeros((3, 3, 3)))
     r = loctool("evaluate", tmp_path / "loc" / "trajectory.tum", "--ref", log1,
@@ -257,26 +360,39 @@ def test_evo_saved_results(loctool, tmp_path, shared_data, name, args):
 
 def test_g2o_vertices_and_se2_alignment(loctool, tmp_path, shared_data):
     """A g2o graph's vertices as a trajectory (paired by id): intel's optimised graph
-    against itself turned by 30° and shifted is zero after SE(2) alignment, not before."""
+    against itself turned by 30° and shifted is zero after SE(2) alignment; without
+    alignment each pose is off by |(R − I) p + t| (computed here) and by 30°."""
     from loctool.formats.graphio import read_graph, write_graph
 
     g = read_graph(shared_data / "g2o" / "intel.g2o")
     write_graph(tmp_path / "a.g2o", g)
+    xy = g.poses[:, :2].copy()
     th = np.radians(30)
     c, s = np.cos(th), np.sin(th)
-    g.poses = np.column_stack([c * g.poses[:, 0] - s * g.poses[:, 1] + 2.0,
-                               s * g.poses[:, 0] + c * g.poses[:, 1] - 1.0,
+    shift = np.array([2.0, -1.0])
+    g.poses = np.column_stack([c * xy[:, 0] - s * xy[:, 1] + shift[0],
+                               s * xy[:, 0] + c * xy[:, 1] + shift[1],
                                g.poses[:, 2] + th])
     write_graph(tmp_path / "b.g2o", g)
-    for align, small in (("se2", True), ("none", False)):
+    R = np.array([[c, -s], [s, c]])
+    off = np.linalg.norm(xy @ (R - np.eye(2)).T + shift, axis=1)
+    for align in ("se2", "none"):
         out = tmp_path / align
         r = loctool("evaluate", tmp_path / "b.g2o", "--ref", tmp_path / "a.g2o", "--align",
                     align, "--max-diff", "0.1", "-o", out)
         assert r.code == 0, r
         m = json.loads((out / "metrics.json").read_text())
-        assert m["associated"] == g.n and (m["ate_rmse_m"] < 1e-9) == small
-        if small:
-            assert m["ape_rotation_deg"]["max"] < 1e-6
+        assert m["associated"] == g.n
+        if align == "se2":
+            assert m["ate_rmse_m"] < 1e-9 and m["ape_rotation_deg"]["max"] < 1e-6
+            continue
+        want = {"rmse": np.sqrt(np.mean(off ** 2)), "mean": off.mean(), "max": off.max(),
+                "min": off.min(), "median": np.median(off)}
+        for key, v in want.items():
+            assert m["ape_translation_m"][key] == pytest.approx(v, rel=1e-6), key
+        assert m["ate_rmse_m"] == pytest.approx(want["rmse"], rel=1e-6)
+        for key in ("min", "max"):
+            assert m["ape_rotation_deg"][key] == pytest.approx(30.0, abs=1e-4), key
 
 
 def test_evaluate_stage_is_a_library_call():

@@ -155,9 +155,30 @@ def test_bad_grid_map_files(loctool, tmp_path):
 
 
 def test_resample_keeps_walls():
-    g = rasterise_segments(np.array([[0, 0, 3, 0.]]), 0.05, margin=0.3)
+    """5 cm to 15 cm: every 3 × 3 block from the origin (the last ones padded) becomes one
+    cell, occupied if any of its cells is, else free if any is, else unknown: a numpy block
+    reduction of the original."""
+    box = np.array([[0, 0, 3, 0], [3, 0, 3, 2.1], [3, 2.1, 0, 2.1], [0, 2.1, 0, 0],
+                    [1, 0.5, 2, 1.3]])
+    g = rasterise_segments(box, 0.05, margin=0.3)
+    k = 3
+    H, W = g.shape
+    assert H % k and W % k                      # the padded last blocks are exercised
     c = resample_grid(g, 0.15)
-    assert c.resolution == 0.15 and (c.cells == OCCUPIED).sum() >= 3 / 0.15 - 1
+    assert c.resolution == 0.15 and c.origin == g.origin
+    Hc, Wc = -(-H // k), -(-W // k)
+    pad = np.full((Hc * k, Wc * k), UNKNOWN, np.int8)
+    pad[:H, :W] = g.cells
+    blocks = pad.reshape(Hc, k, Wc, k)
+    want = np.full((Hc, Wc), UNKNOWN, np.int8)
+    want[(blocks == FREE).any(axis=(1, 3))] = FREE
+    want[(blocks == OCCUPIED).any(axis=(1, 3))] = OCCUPIED
+    assert c.shape == (Hc, Wc)
+    np.testing.assert_array_equal(c.cells, want)
+    # a free point of the room stays free, a wall point stays occupied
+    for x, y, kind in ((0.5, 1.5, FREE), (2.5, 0.6, FREE), (1.5, 0.0, OCCUPIED),
+                       (3.0, 1.0, OCCUPIED)):
+        assert g.cells[g.to_cell(x, y)] == kind and c.cells[c.to_cell(x, y)] == kind
 
 
 def test_low_variance_and_kld():
@@ -240,14 +261,20 @@ def test_sample_motion_has_the_moments_of_thruns_table_5_6():
     np.testing.assert_allclose(wrap_angle(exact[:, 2] - p[:5, 2] - delta[2]), 0, atol=1e-12)
 
 
+#: a 6 m × 4 m room with one slanted wall inside (no symmetry maps it onto itself)
+_SMALL_WORLD = np.array([[0, 0, 6, 0], [6, 0, 6, 4], [6, 4, 0, 4], [0, 4, 0, 0],
+                         [2, 1, 3, 1.5]])
+
+
 def _small_grid():
-    seg = np.array([[0, 0, 6, 0], [6, 0, 6, 4], [6, 4, 0, 4], [0, 4, 0, 0], [2, 1, 3, 1.5]])
-    return rasterise_segments(seg, 0.15, margin=0.3)
+    return rasterise_segments(_SMALL_WORLD, 0.15, margin=0.3)
 
 
 def test_grid_perception_matches_a_float_reference():
-    """The fixed-point sums of shifted likelihood-field images give the posterior a direct
-    float evaluation of every cell's beam end points gives."""
+    """The fixed-point sums of shifted likelihood-field images give the posterior that
+    looking the field up at every cell's exact world end points gives: the beam (ex, ey)
+    from a cell centre (xc, yc) at heading θ ends at (xc + c·ex − s·ey, yc + s·ex + c·ey),
+    in the cell to_cell finds (outside the grid: as an unknown cell)."""
     from loctool.pipeline.gridmap import log_likelihood_field
     from loctool.pipeline.markov import GridMarkov, GridMarkovConfig
 
@@ -261,20 +288,22 @@ def test_grid_perception_matches_a_float_reference():
     ex, ey = 0.1 + r * np.cos(a), r * np.sin(a)
     post, _ = gm.perceive(win, ex, ey)
     p = post.p / post.p.sum()
-    # reference: every cell's end points, looked up in the float field
+    # reference: every cell's world end points, looked up in the float field
     llf = log_likelihood_field(g, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, 6.0).astype(float)
+    assert g.cells[0, 0] == UNKNOWN
     H, W = g.shape
-    rows, cols = np.mgrid[0:H, 0:W]
+    xs, ys = g.centres()
+    X, Y = np.meshgrid(xs, ys)                    # (H, W) cell centres
+    bx, by = ex[:, None, None], ey[:, None, None]
     ref = np.zeros(p.shape)
     for k, th in enumerate(gm.theta):
-        ox = np.rint((np.cos(th) * ex - np.sin(th) * ey) / g.resolution).astype(int)
-        oy = np.rint((np.sin(th) * ex + np.cos(th) * ey) / g.resolution).astype(int)
-        for dx, dy in zip(ox, oy):
-            rr, cc = rows + dy, cols + dx
-            inside = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
-            ref[k] += np.where(inside, llf[np.clip(rr, 0, H - 1), np.clip(cc, 0, W - 1)],
-                               gm.ll_out)
-    lp = np.where(win.p > 0, cfg.likelihood_power * ref, -np.inf)
+        c, s = math.cos(th), math.sin(th)
+        rr, cc = g.to_cell(X + c * bx - s * by, Y + s * bx + c * by)    # (B, H, W)
+        inside = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
+        ref[k] = np.where(inside, llf[np.clip(rr, 0, H - 1), np.clip(cc, 0, W - 1)],
+                          llf[0, 0]).sum(axis=0)
+    free = np.broadcast_to(g.cells == FREE, p.shape)        # the uniform prior's support
+    lp = np.where(free, cfg.likelihood_power * ref, -np.inf)
     q = np.exp(lp - lp.max())
     q /= q.sum()
     # the fixed point rounds each beam by at most half a step: bound the log ratio
@@ -286,30 +315,83 @@ def test_grid_perception_matches_a_float_reference():
     assert np.unravel_index(p.argmax(), p.shape) == np.unravel_index(q.argmax(), q.shape)
 
 
+@pytest.mark.parametrize("pose", [(4.2, 1.1, 0.7), (1.3, 2.9, -2.0), (5.1, 3.2, -0.3),
+                                  (0.8, 0.7, 1.5)])
+def test_grid_perception_finds_a_ray_cast_pose(pose):
+    """Global localization in one scan: 60 beams ray-cast exactly on the world's walls from a
+    pose (snapped to a cell centre and a θ bin's centre, so that the belief holds it), and
+    the uniform belief's posterior peaks within a cell and a θ bin of it."""
+    from loctool.pipeline.markov import GridMarkov, GridMarkovConfig
+    from loctool.pipeline.simulate import raycast
+    from loctool.pipeline.worlds import World
+
+    g = _small_grid()
+    gm = GridMarkov(g, GridMarkovConfig(coarse_beams=0, prune=0.0), 8.0)
+    xs, ys = g.centres()
+    i0, j0 = g.to_cell(pose[0], pose[1])
+    k0 = int((pose[2] + np.pi) // (2 * np.pi / 360))          # 1° bins from −π
+    true = np.array([xs[j0], ys[i0], -np.pi + (k0 + 0.5) * np.pi / 180])
+    assert g.cells[i0, j0] == FREE
+    a = np.linspace(-np.pi, np.pi, 60, endpoint=False) + 0.01
+    rng_, _ = raycast(World(_SMALL_WORLD), true[None, :2], true[2] + a[None], 8.0)
+    assert np.isfinite(rng_).all()
+    ex, ey = rng_[0] * np.cos(a), rng_[0] * np.sin(a)
+    post, _ = gm.perceive(gm.uniform(), ex, ey)
+    k, i, j = np.unravel_index(int(post.p.argmax()), post.p.shape)
+    assert abs(i - i0) <= 1 and abs(j - j0) <= 1
+    assert abs((k - k0 + 180) % 360 - 180) <= 1
+
+
 def test_grid_action_update_moves_the_mass():
     """A belief concentrated in one cell moves by the odometry motion turned into its
-    heading, keeps its mass, and spreads by the motion noise."""
+    heading, keeps its mass, and spreads as the motion noise of mcl.sample_motion (Thrun's
+    table 5.6, Monte Carlo from the cell's pose): in θ by its heading variance; in x and y
+    alike (one separable blur per slice) by the larger of its along-track and cross-track
+    variances, so never narrower than the motion model in either axis."""
+    from loctool.pipeline.geometry import wrap_angle
     from loctool.pipeline.markov import GridMarkov, GridMarkovConfig
+    from loctool.pipeline.mcl import odometry_decomposition, sample_motion
 
     g = _small_grid()
     cfg = GridMarkovConfig(prune=0.0)
     gm = GridMarkov(g, cfg, 6.0)
-    pose = np.array([2.0, 2.5, np.radians(30.5)])
-    win = gm.gaussian(pose, np.array([0.01, 0.01, 0.001]))
-    est0, _, _ = gm.estimate(win)
-    moved = gm.predict(win, np.array([0.9, 0.0, 0.2]))
+    xs, ys = g.centres()
+    win = gm.gaussian(np.array([2.0, 2.5, np.radians(30.5)]), np.array([0.01, 0.01, 0.001]))
+    assert (win.p > 1e-6 * win.p.max()).sum() == 1           # one cell: no spread before
+    k, i, j = np.unravel_index(int(win.p.argmax()), win.p.shape)
+    start = np.array([xs[win.c0 + j], ys[win.r0 + i], gm.theta[(win.t0 + k) % gm.T]])
+    delta = np.array([0.9, 0.0, 0.2])
+    moved = gm.predict(win, delta)
     assert moved.p.sum() == pytest.approx(1.0, abs=1e-5)
     p = moved.p / moved.p.sum()
     n, h, w = p.shape
-    xs, ys = g.centres()
     xs, ys = xs[moved.c0:moved.c0 + w], ys[moved.r0:moved.r0 + h]
-    mx, my = (p.sum(axis=(0, 1)) * xs).sum(), (p.sum(axis=(0, 2)) * ys).sum()
+    px, py = p.sum(axis=(0, 1)), p.sum(axis=(0, 2))
+    mx, my = px @ xs, py @ ys
+    vx, vy = px @ (xs - mx) ** 2, py @ (ys - my) ** 2
+    cxy = ((ys - my)[:, None] * (xs - mx)[None, :] * p.sum(axis=0)).sum()
     th = gm.theta[(moved.t0 + np.arange(n)) % gm.T]
     pt = p.sum(axis=(1, 2))
     mt = np.arctan2(pt @ np.sin(th), pt @ np.cos(th))
-    assert mx == pytest.approx(est0[0] + 0.9 * np.cos(est0[2]), abs=0.03)
-    assert my == pytest.approx(est0[1] + 0.9 * np.sin(est0[2]), abs=0.03)
-    assert mt == pytest.approx(est0[2] + 0.2, abs=0.01)
+    vt = pt @ wrap_angle(th - mt) ** 2
+    # the oracle: the sampled motion model from the cell's pose
+    rng = np.random.default_rng(11)
+    q = sample_motion(np.tile(start, (200_000, 1)), delta, cfg.alpha, rng)
+    rot1 = odometry_decomposition(delta)[0]
+    u = np.array([np.cos(start[2] + rot1), np.sin(start[2] + rot1)])   # along-track
+    d = q[:, :2] - q[:, :2].mean(axis=0)
+    v_along, v_across = np.var(d @ u), np.var(d @ [-u[1], u[0]])
+    assert v_along > 4 * v_across                  # the two models differ: the test tells
+    q2, qt = g.resolution ** 2 / 12, gm.res_t ** 2 / 12
+    assert mx == pytest.approx(q[:, 0].mean(), abs=0.02)
+    assert my == pytest.approx(q[:, 1].mean(), abs=0.02)
+    assert wrap_angle(mt - np.arctan2(np.sin(q[:, 2]).mean(), np.cos(q[:, 2]).mean())) == \
+        pytest.approx(0.0, abs=0.01)
+    assert vx == pytest.approx(max(v_along, v_across), rel=0.1, abs=q2)
+    assert vy == pytest.approx(max(v_along, v_across), rel=0.1, abs=q2)
+    assert abs(cxy) < 0.05 * vx
+    assert vx > 0.9 * np.var(q[:, 0]) and vy > 0.9 * np.var(q[:, 1])
+    assert vt == pytest.approx(np.var(wrap_angle(q[:, 2] - start[2])), rel=0.1, abs=qt)
 
 
 def test_beam_model_ranges_match_exact_ray_casting():

@@ -19,31 +19,41 @@ from tests.logs_helpers import simulate
 def test_one_step_is_the_chapters_midpoint_model():
     """One encoder step through wheel_increments and integrate, from a pose with a
     covariance: the pose is the chapter's midpoint model and Σ_p' = F_p Σ_p F_pᵀ +
-    F_Δrl Σ_Δ F_Δrlᵀ with the chapter's F_p, F_Δrl and Σ_Δ = diag(k_r|Δs_r|, k_l|Δs_l|)."""
+    F_Δrl Σ_Δ F_Δrlᵀ with Σ_Δ = diag(k_r|Δs_r|, k_l|Δs_l|), F_p and F_Δrl the central
+    differences of the pose integrate gives with respect to the start pose and the wheel
+    travels (and Σ_u, the increments' covariance, the same with ∂u/∂(Δs_r, Δs_l))."""
     robot = RobotProfile(k_r=2e-4, k_l=1e-4)  # unequal, so that the wheels are told apart
     b = robot.wheelbase
     ds_r, ds_l, th = 0.11, 0.07, 0.4
     x0 = np.array([1.0, -2.0, th])
     P0 = np.array([[4e-4, 1e-4, 2e-4], [1e-4, 3e-4, -1e-4], [2e-4, -1e-4, 5e-4]])
-    angles = np.array([[0.0, 0.0], [2 * ds_l / robot.wheel_diameter_left,
-                                    2 * ds_r / robot.wheel_diameter_right]])
-    inc = wheel_increments(np.array([0, 10**7]), angles, robot)
-    dr = integrate(inc, start=x0, start_cov=P0)
+
+    def step(wheels, start=x0, start_cov=None):
+        """wheel_increments and integrate for wheel travels (Δs_r, Δs_l) in m."""
+        r, left = wheels
+        angles = np.array([[0.0, 0.0], [2 * left / robot.wheel_diameter_left,
+                                        2 * r / robot.wheel_diameter_right]])
+        inc = wheel_increments(np.array([0, 10**7]), angles, robot)
+        return inc, integrate(inc, start=start, start_cov=start_cov)
+
+    def central(f, at, h=1e-6):
+        at = np.asarray(at, float)
+        cols = [(f(at + h * e) - f(at - h * e)) / (2 * h) for e in np.eye(at.size)]
+        return np.column_stack(cols)
+
+    inc, dr = step((ds_r, ds_l), start_cov=P0)
     ds, dth = (ds_r + ds_l) / 2, (ds_r - ds_l) / b
     m = th + dth / 2
     np.testing.assert_allclose(dr.poses[1], [x0[0] + ds * np.cos(m), x0[1] + ds * np.sin(m),
                                              th + dth])
-    chapter = np.array([
-        [0.5 * np.cos(m) - ds / (2 * b) * np.sin(m), 0.5 * np.cos(m) + ds / (2 * b) * np.sin(m)],
-        [0.5 * np.sin(m) + ds / (2 * b) * np.cos(m), 0.5 * np.sin(m) - ds / (2 * b) * np.cos(m)],
-        [1 / b, -1 / b]])
-    Fp = np.array([[1, 0, -ds * np.sin(m)], [0, 1, ds * np.cos(m)], [0, 0, 1]])
-    S = np.diag([robot.k_r * ds_r, robot.k_l * ds_l])
-    np.testing.assert_allclose(dr.covariances[1], Fp @ P0 @ Fp.T + chapter @ S @ chapter.T,
-                               rtol=1e-12)
+    Fp = central(lambda q: step((ds_r, ds_l), start=q)[1].poses[1], x0)
+    Frl = central(lambda w: step(w)[1].poses[1], [ds_r, ds_l])
+    S = np.diag([robot.k_r * ds_r, robot.k_l * ds_l])        # the chapter's error model
+    np.testing.assert_allclose(dr.covariances[1], Fp @ P0 @ Fp.T + Frl @ S @ Frl.T,
+                               rtol=1e-6, atol=1e-14)
     # and Σ_u = M Σ_Δ Mᵀ as the increments carry it, M = ∂(Δs, Δθ)/∂(Δs_r, Δs_l)
-    M = np.array([[0.5, 0.5], [1 / b, -1 / b]])
-    np.testing.assert_allclose(inc.cov[0], M @ S @ M.T, rtol=1e-12)
+    M = central(lambda w: step(w)[0].u[0], [ds_r, ds_l])
+    np.testing.assert_allclose(inc.cov[0], M @ S @ M.T, rtol=1e-6, atol=1e-14)
 
 
 def test_straight_line_uncertainty_grows_fastest_across_the_motion():

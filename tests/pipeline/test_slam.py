@@ -27,7 +27,7 @@ from loctool.formats.gridmap import read_grid_map
 from loctool.formats.results import write_table
 from loctool.formats.trajectory import read_tum
 from loctool.pipeline.errors import DataError, UsageError
-from loctool.pipeline.geometry import chain2, compose2, quat_to_yaw
+from loctool.pipeline.geometry import quat_to_yaw
 from loctool.pipeline.mapping import PoseSource, build_grid_map, build_line_map, choose_lidar
 from loctool.pipeline.posegraph import se2_between
 from loctool.pipeline.progress import Tick
@@ -44,7 +44,6 @@ from loctool.pipeline.slam2d import (
     transform,
 )
 from loctool.pipeline.stages import BuildMapStage
-from loctool.pipeline.streams import interpolate_poses
 
 REPO = Path(__file__).resolve().parents[2]
 OFFICE = REPO / "samples/office/run_000/log.mcap"
@@ -227,32 +226,37 @@ def test_mit_csail_map_has_single_walls(loctool, tmp_path, shared_data):
     assert m["closures_accepted"] >= 10
 
 
-def test_chain_equals_composing_one_step_at_a_time():
-    rng = np.random.default_rng(1)
-    d = rng.normal(0, 0.4, (300, 3))
-    step = np.zeros((300, 3))
-    step[0] = d[0]
-    for k in range(1, 300):
-        step[k] = compose2(step[k - 1], d[k])
-    assert np.allclose(chain2(d), step, atol=1e-12)
-
-
+@pytest.mark.slow
 def test_map_frame_anchored_to_the_ground_truth(loctool, tmp_path):
     """slam.anchor=ground_truth: the trajectory and map are in the truth's frame, so the
-    trajectory compares with the truth without alignment."""
+    trajectory compares with the truth without alignment: evo's APE (no alignment,
+    translation part) of trajectory.tum against the log's ground truth is the run's ATE."""
+    from evo.core import metrics, sync
+    from evo.core.trajectory import PoseTrajectory3D
+    from evo.tools import file_interface
+
     log = OFFICE
     out = tmp_path / "m"
     r = loctool("build-map", log, "-o", out, "--set", "slam.anchor=ground_truth")
     assert r.code == 0, r
     m = _metrics(out)
     assert m["map_frame"] == "ground_truth"
-    tum_st, pos, _ = read_tum(out / "trajectory.tum")
     gt = load_dataset(log).get("ground_truth")
-    a = interpolate_poses(np.array(gt.stamps), np.array(gt["position"]),
-                          np.array(gt["orientation"]), tum_st, 10**9)
-    err = np.hypot(*(pos[a.valid, :2] - a.position[a.valid, :2]).T)
-    assert np.sqrt(np.mean(err ** 2)) == pytest.approx(m["ate_rmse_m"], abs=0.005)
+    q = np.array(gt["orientation"])                     # x y z w
+    ref = PoseTrajectory3D(positions_xyz=np.array(gt["position"]),
+                           orientations_quat_wxyz=q[:, [3, 0, 1, 2]],
+                           timestamps=np.array(gt.stamps) * 1e-9)
+    est = file_interface.read_tum_trajectory_file(str(out / "trajectory.tum"))
+    n = est.num_poses
+    # the scans are stamped at ground-truth samples: every pose is matched, none interpolated
+    ref, est = sync.associate_trajectories(ref, est, max_diff=1e-3)
+    assert est.num_poses == n == m["scans"]
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    assert m["ate_rmse_m"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse),
+                                            rel=1e-6)
     g = read_grid_map(out / "map.yaml")
+    pos = est.positions_xyz
     assert g.origin[0] < pos[:, 0].min() and g.origin[1] < pos[:, 1].min()
 
 

@@ -64,19 +64,36 @@ def _tf(edges):
 
 
 def test_tf_static_chain_and_dynamic_interpolation():
+    """A tilted static mount under a turning dynamic edge: the composed pose at mid-edge is
+    scipy's composition (translation by hand, rotation up to the quaternion's sign), and
+    the inverse lookup is its inverse."""
     q0 = [0, 0, 0, 1.0]
-    edges = [("base_link", "laser", [0.1, 0, 0.2], list(yaw_to_quat(np.pi / 2)), True, 0),
+    mount = Rotation.from_euler("xyz", [0.2, -0.3, np.pi / 2])   # roll and pitch: order counts
+    edges = [("base_link", "laser", [0.1, 0, 0.2], list(mount.as_quat()), True, 0),
              ("odom", "base_link", [0.0, 0, 0], q0, False, 0),
-             ("odom", "base_link", [1.0, 0, 0], q0, False, 1_000_000_000)]
+             ("odom", "base_link", [1.0, 0, 0], list(yaw_to_quat(np.pi / 2)), False,
+              1_000_000_000)]
     tf = _tf(edges)
     t, q = tf.lookup_static("base_link", "laser")
     np.testing.assert_allclose(t, [0.1, 0, 0.2])
+    assert abs(np.dot(q, mount.as_quat())) == pytest.approx(1.0, abs=1e-12)
     t, q = tf.lookup_static("laser", "base_link")  # inverse edge
     np.testing.assert_allclose(Rotation.from_quat(q).apply([0.1, 0, 0.2]) + t, 0, atol=1e-12)
+    assert abs(np.dot(q, mount.inv().as_quat())) == pytest.approx(1.0, abs=1e-12)
     tr, qq, ok = tf.lookup("odom", "laser", np.array([500_000_000, 2_000_000_000]),
                            max_gap_ns=2_000_000_000)
-    np.testing.assert_allclose(tr[0], [0.6, 0, 0.2])
+    # at 0.5 s base_link is at (0.5, 0, 0) turned by 45°: the mount's (0.1, 0, 0.2) turns too
+    c = np.cos(np.pi / 4)
+    np.testing.assert_allclose(tr[0], [0.5 + 0.1 * c, 0.1 * c, 0.2], atol=1e-12)
+    want = Rotation.from_euler("z", np.pi / 4) * mount
+    assert abs(np.dot(qq[0], want.as_quat())) == pytest.approx(1.0, abs=1e-12)
+    assert Rotation.from_quat(qq[0]).approx_equal(want, atol=1e-12)
     assert ok.tolist() == [True, False]
+    tr, qq, ok = tf.lookup("laser", "odom", np.array([500_000_000]), max_gap_ns=2_000_000_000)
+    np.testing.assert_allclose(tr[0], -want.inv().apply([0.5 + 0.1 * c, 0.1 * c, 0.2]),
+                               atol=1e-12)
+    assert abs(np.dot(qq[0], want.inv().as_quat())) == pytest.approx(1.0, abs=1e-12)
+    assert ok.tolist() == [True]
     with pytest.raises(DataError, match="no path"):
         tf.lookup("odom", "camera", np.array([0]))
     m = sensor_mount(tf, "base_link", "laser", (9, 9, 9), np.array(q0))

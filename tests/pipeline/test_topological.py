@@ -17,10 +17,24 @@ def test_perception_table_is_the_chapters():
 
 
 def test_perception_table_is_kept_verbatim():
-    """The chapter's table as printed: the open-door and open-hallway columns sum to 0.951
-    and 1.001, the others to 1 (kept, not renormalised, for the worked example)."""
-    from loctool.pipeline.topological import CHAPTER_TABLE, TYPES, TopoConfig
+    """The chapter's table as printed (Markov Localization: Case Study 1 - Topological Map
+    (2), p(percept | type)), cell by cell; its open-door and open-hallway columns sum to
+    0.951 and 1.001, the others to 1 (kept, not renormalised, for the worked example)."""
+    from loctool.pipeline.topological import CHAPTER_TABLE, PERCEPTS, TYPES, TopoConfig
 
+    printed = {   # columns: wall, closed door, open door, open hallway, foyer
+        "nothing": (0.70, 0.40, 0.05, 0.001, 0.30),
+        "closed_door": (0.30, 0.60, 0, 0, 0.05),
+        "open_door": (0, 0, 0.90, 0.10, 0.15),
+        "open_hallway": (0, 0, 0.001, 0.90, 0.50),
+    }
+    columns = ("wall", "closed_door", "open_door", "open_hallway", "foyer")
+    assert sorted(PERCEPTS) == sorted(printed) and sorted(TYPES) == sorted(columns)
+    assert CHAPTER_TABLE.shape == (4, 5)
+    for percept, row in printed.items():
+        for kind, value in zip(columns, row):
+            assert CHAPTER_TABLE[PERCEPTS.index(percept), TYPES.index(kind)] == value, \
+                (percept, kind)
     sums = dict(zip(TYPES, CHAPTER_TABLE.sum(axis=0)))
     assert sums == pytest.approx({"wall": 1.0, "closed_door": 1.0, "open_door": 0.951,
                                   "open_hallway": 1.001, "foyer": 1.0}, abs=1e-12)

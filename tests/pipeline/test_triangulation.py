@@ -1,4 +1,4 @@
-"""ToTal three-beacon triangulation: exact without noise, consistent with it."""
+"""ToTal three-beacon triangulation: exact without noise, its covariance that of the fixes."""
 
 from __future__ import annotations
 
@@ -8,10 +8,27 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from loctool.pipeline.errors import DataError
-from loctool.pipeline.metrics import chi2_interval, nees
-from loctool.pipeline.triangulation import bearings_of, total, total_with_covariance
+from loctool.pipeline.triangulation import total, total_with_covariance
 
 BEACONS = np.array([[0.0, 0.0], [10.0, 0.5], [4.0, 8.0]])
+
+
+def _wrap(a):
+    return np.angle(np.exp(1j * np.asarray(a, float)))
+
+
+def _bearings(pose):
+    """Bearings of BEACONS in the robot frame, by plain geometry (counter-clockwise from the
+    robot's heading)."""
+    x, y, th = pose
+    return _wrap(np.arctan2(BEACONS[:, 1] - y, BEACONS[:, 0] - x) - th)
+
+
+def test_bearings_convention_by_hand():
+    """A robot at the origin facing +y sees a beacon on +x at -90° and one on +y at 0°."""
+    b = np.array([[5.0, 0.0], [0.0, 5.0], [-5.0, 1e-9]])
+    fix = total(b, np.array([-np.pi / 2, 0.0, np.pi / 2]))
+    np.testing.assert_allclose(fix, [0.0, 0.0, np.pi / 2], atol=1e-7)
 
 
 @settings(max_examples=200, deadline=None)
@@ -23,31 +40,35 @@ def test_exact_on_noise_free_bearings(x, y, th):
                         (BEACONS[1:] ** 2).sum(1) - (BEACONS[0] ** 2).sum())
     if abs(np.hypot(x - c[0], y - c[1]) - np.hypot(*(BEACONS[0] - c))) < 0.3:
         return
-    got = total(BEACONS, bearings_of(BEACONS, pose))
+    got = total(BEACONS, _bearings(pose))
     np.testing.assert_allclose(got[:2], pose[:2], atol=1e-9)
-    assert abs(np.arctan2(np.sin(got[2] - th), np.cos(got[2] - th))) < 1e-9
+    assert abs(_wrap(got[2] - th)) < 1e-9
 
 
-def test_degrades_gracefully_and_covariance_is_consistent():
+def _corr(M):
+    d = np.sqrt(np.diag(M))
+    return M / np.outer(d, d)
+
+
+@pytest.mark.parametrize("sigma", [0.001, 0.005, 0.02])
+def test_covariance_is_that_of_monte_carlo_fixes(sigma):
+    """Bearings with Gaussian noise σ: the fixes' sample covariance (2000 draws) is the
+    covariance ToTal reports, element by element (diagonal within 15 %, correlations within
+    0.05), and the fixes are unbiased; the reported P scales as σ²."""
     pose = np.array([4.0, 3.0, 0.4])
-    rng = np.random.default_rng(0)
-    errs = []
-    for sigma in (0.001, 0.005, 0.02):
-        b = bearings_of(BEACONS, pose)
-        e, v = [], []
-        for _ in range(500):
-            fix, P = total_with_covariance(BEACONS, b + sigma * rng.standard_normal(3), sigma)
-            d = fix - pose
-            d[2] = np.arctan2(np.sin(d[2]), np.cos(d[2]))
-            e.append(np.hypot(d[0], d[1]))
-            v.append(nees(d[None], P[None])[0])
-        errs.append(np.mean(e))
-        lo, hi = chi2_interval(3, 500)
-        # three bearings fix three unknowns: the covariance is singular-free but tight; the
-        # run-averaged NEES must sit in Bar-Shalom's interval
-        assert lo <= np.mean(v) <= hi * 1.05, (sigma, np.mean(v))
-    assert errs[0] < errs[1] < errs[2]  # error grows with the noise
-    assert errs[2] / errs[0] == pytest.approx(20, rel=0.3)  # and in proportion to it
+    rng = np.random.default_rng(round(sigma * 1e4))
+    b = _bearings(pose)
+    fixes = np.array([total(BEACONS, b + sigma * rng.standard_normal(3)) for _ in range(2000)])
+    d = fixes - pose
+    d[:, 2] = _wrap(d[:, 2])
+    C = np.cov(d.T)
+    _, P = total_with_covariance(BEACONS, b, sigma)
+    np.testing.assert_allclose(np.diag(C), np.diag(P), rtol=0.15)
+    np.testing.assert_allclose(_corr(C), _corr(P), atol=0.05)
+    # the mean within 4 standard errors of the truth
+    assert np.all(np.abs(d.mean(axis=0)) < 4 * np.sqrt(np.diag(P) / len(d)))
+    _, P1 = total_with_covariance(BEACONS, b, 1.0)
+    np.testing.assert_allclose(P, P1 * sigma ** 2, rtol=1e-6)
 
 
 def test_on_the_beacon_circle_there_is_no_fix():
@@ -56,12 +77,21 @@ def test_on_the_beacon_circle_there_is_no_fix():
     R = np.hypot(*(BEACONS[0] - c))
     pose = np.array([c[0] + R * np.cos(2.0), c[1] + R * np.sin(2.0), 0.0])
     with pytest.raises(DataError, match="circle through the three beacons"):
-        total(BEACONS, bearings_of(BEACONS, pose))
+        total(BEACONS, _bearings(pose))
 
 
 def test_triangulation_command_on_the_office(loctool, tmp_path, office720):
-    """Beacons detected by their intensities give ToTal fixes close to the truth."""
+    """Beacons detected by their intensities give ToTal fixes at the truth within 3σ of
+    their own covariance (χ²₃ at 99.73 %) for at least 95 % of the fixes; the reported ATE
+    and NEES are those computed here from the run folder's files and the log's ground truth
+    (read by the mcap packages, paired by evo)."""
     import json
+
+    from evo.core.sync import matching_time_indices
+    from scipy.spatial.transform import Rotation
+    from scipy.stats import chi2
+
+    from tests.pipeline.test_evaluate import _log_poses
 
     sim = office720
     out = tmp_path / "tri"
@@ -69,8 +99,24 @@ def test_triangulation_command_on_the_office(loctool, tmp_path, office720):
                 sim / "world.yaml", "-o", out)
     assert r.code == 0, r
     m = json.loads((out / "metrics.json").read_text())
-    assert m["fixes"] > 100
-    assert m["ate_rmse_fixes_m"] < 0.15
+    est = np.loadtxt(out / "trajectory.tum")
+    cov = np.load(out / "covariances.npy")
+    ref_t, ref = _log_poses(sim / "run_000/log.mcap", "/ground_truth")
+    i, j = (np.asarray(k) for k in matching_time_indices(est[:, 0], ref_t, max_diff=0.05))
+    assert len(i) == len(est) == m["scans"]
+    yaw_e = Rotation.from_quat(est[i, 4:8]).as_euler("ZYX")[:, 0]
+    yaw_r = Rotation.from_quat(ref[j, 3:7]).as_euler("ZYX")[:, 0]
+    e = np.column_stack([est[i, 1] - ref[j, 0], est[i, 2] - ref[j, 1], _wrap(yaw_e - yaw_r)])
+    fixed = np.isfinite(cov[i]).all(axis=(1, 2))
+    assert fixed.sum() == m["fixes"] > 100
+    ef, P = e[fixed], cov[i][fixed]
+    v = np.einsum("ni,nij,nj->n", ef, np.linalg.inv(P), ef)
+    assert np.mean(v <= chi2.ppf(0.9973, 3)) >= 0.95
+    assert m["nees_mean"] == pytest.approx(v.mean(), rel=1e-6)
+    assert m["ate_rmse_fixes_m"] == pytest.approx(np.sqrt(np.mean(ef[:, 0] ** 2
+                                                                  + ef[:, 1] ** 2)), rel=1e-6)
+    assert m["ate_rmse_m"] == pytest.approx(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2)),
+                                            rel=1e-6)
     r = loctool("localize", sim / "run_000/log.mcap", "--method", "triangulation", "--map",
                 tmp_path / "nope.yaml", "-o", tmp_path / "x")
     assert r.code == 2
