@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: demo test lint bench bench-peers sysdeps venv samples golden clean
+.PHONY: demo test lint bench bench-peers sysdeps venv samples golden mutate clean
 
 # open3d needs the system library libusb-1.0 (Debian package libusb-1.0-0).
 sysdeps:
@@ -31,9 +31,10 @@ venv: sysdeps $(STAMP)
 demo: venv
 	@bash samples/demo.sh $(BIN)/loctool $(DEMO_OUT)
 
-# the house rules first (seconds), then the suite
+# the house rules first (seconds), then the suite, on TEST_JOBS processes (pytest-xdist)
+TEST_JOBS ?= 2
 test: venv lint
-	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_JOBS) tests
 
 lint: venv
 	$(BIN)/ruff check .
@@ -55,6 +56,16 @@ bench: venv bench-peers
 # byte but for timing fields): how a refactoring shows it changed nothing. UPDATE=1 rewrites.
 golden: venv
 	$(BIN)/python tests/golden/run_golden.py $(if $(UPDATE),--update)
+
+# Mutation testing of the formula modules, each against its own fast tests (slow: not in CI).
+# MODULE=ekf (or several, space-separated) for some; the README has the figures.
+MUTATE_STAMP := $(VENV)/.installed-mutate
+$(MUTATE_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,bench,mutate]'
+	@touch $@
+
+mutate: venv $(MUTATE_STAMP)
+	$(BIN)/python tools/mutate.py $(MODULE)
 
 # Regenerates the bundled sample logs (committed; see samples/README.md).
 samples: venv

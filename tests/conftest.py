@@ -6,8 +6,15 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import Phase, settings
 
 from loctool.cli.main import run
+
+# `make mutate` (tools/mutate.py): a failing example is enough to kill a mutant; shrinking
+# it to the smallest one would take most of the run's time
+settings.register_profile("mutate", phases=(Phase.explicit, Phase.reuse, Phase.generate))
+if os.environ.get("LOCTOOL_MUTATE"):
+    settings.load_profile("mutate")
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -122,3 +122,20 @@ def test_se3_inverse_and_pose_matrices(rows):
     np.testing.assert_array_equal(T[:, 3], np.tile([0.0, 0.0, 0.0, 1.0], (len(a), 1)))
     np.testing.assert_allclose(g.se3_inv(T), np.linalg.inv(T), atol=1e-9)
     np.testing.assert_allclose(g.pose_matrices(a[0, :3], q[0])[0], T[0])
+
+
+def test_single_precision_input_gives_double_precision_results():
+    """Poses read as float32 (some bags' fields) are computed in float64: the results are
+    float64 and equal those of the same values given as float64."""
+    a32 = np.array([[1.25, -0.5, 3.0], [0.1, 0.2, -2.9]], np.float32)
+    b32 = np.array([[0.3, 0.7, 0.4], [-1.0, 2.0, 3.1]], np.float32)
+    a64, b64 = a32.astype(np.float64), b32.astype(np.float64)
+    big = a32[:, 2] * np.float32(3)                  # beyond ±π, in float32
+    for got, want in ((g.wrap_angle(big), g.wrap_angle(big.astype(np.float64))),
+                      (g.yaw_to_quat(a32[:, 2]), g.yaw_to_quat(a64[:, 2])),
+                      (g.compose2(a32, b64), g.compose2(a64, b64)),
+                      (g.compose2(a64, b32), g.compose2(a64, b64)),
+                      (g.sensor_poses(a32, 0.3, -0.1, 0.2), g.sensor_poses(a64, 0.3, -0.1, 0.2)),
+                      (g.chain2(b32), g.chain2(b64))):
+        assert got.dtype == np.float64
+        np.testing.assert_array_equal(got, want)

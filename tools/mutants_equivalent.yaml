@@ -1,0 +1,18 @@
+# Mutants of `make mutate` that change nothing a caller can observe, each with the reason
+# (mutant name as `mutmut results` prints it: the function and the mutant's number).
+# tools/mutate.py counts them apart from the survivors; at most 5% of a module's mutants.
+
+# geometry
+loctool.pipeline.geometry.x_wrap_angle__mutmut_7: "remainder(a − π, 2π) = remainder(a + π, 2π): the two differ by one period"
+loctool.pipeline.geometry.x_quat_to_yaw__mutmut_2: "scipy's as_euler returns float64 whatever the dtype asked of asarray"
+loctool.pipeline.geometry.x_quat_to_yaw__mutmut_4: "scipy's as_euler returns float64 whatever the dtype asked of asarray"
+loctool.pipeline.geometry.x_quat_to_yaw__mutmut_8: "Rotation.from_quat converts its input to float64 itself"
+loctool.pipeline.geometry.x_quat_to_yaw__mutmut_10: "Rotation.from_quat converts its input to float64 itself"
+loctool.pipeline.geometry.x_pose_matrices__mutmut_7: "the positions are copied into a float64 array (T), which converts them"
+loctool.pipeline.geometry.x_pose_matrices__mutmut_9: "the positions are copied into a float64 array (T), which converts them"
+loctool.pipeline.geometry.x_pose_matrices__mutmut_11: "numpy's reshape takes any negative size as the unknown one: -2 is -1"
+loctool.pipeline.geometry.x_pose_matrices__mutmut_31: "Rotation.from_quat converts its input to float64 itself"
+loctool.pipeline.geometry.x_pose_matrices__mutmut_33: "Rotation.from_quat converts its input to float64 itself"
+loctool.pipeline.geometry.x_pose_matrices__mutmut_35: "numpy's reshape takes any negative size as the unknown one: -2 is -1"
+loctool.pipeline.geometry.x_compose2__mutmut_8: "a is float64 by then: numpy promotes b exactly in every product and sum with it"
+loctool.pipeline.geometry.x_compose2__mutmut_10: "a is float64 by then: numpy promotes b exactly in every product and sum with it"

@@ -1,0 +1,166 @@
+"""Mutation testing of the formula modules with mutmut 3 (`make mutate [MODULE=ekf]`).
+
+mutmut derives module names from file paths and imports the mutated copy from its
+``mutants/`` folder; loctool's code folders install under other names (``pipeline/`` is
+``loctool.pipeline``, setuptools package-dir). So each module is mutated in a staging
+folder, ``build/mutate/MODULE/``, laid out as the installed package (``loctool/pipeline/``,
+``loctool/formats/``, ...), with the tests and samples beside it: there the names mutmut
+records (``loctool.pipeline.ekf.x_run_ekf``) are the ones the tests import, and the
+mutated ``mutants/loctool`` comes first on sys.path (ahead of the editable install's finder).
+Each module runs against its own fast tests (``-m "not slow"``). Log, error and help
+strings are left alone (``do_not_mutate_patterns``); the results go to
+``build/mutate/MODULE/result.json`` (counts, survivors), ``survivors.txt`` (each survivor's
+diff) and, for all modules run so far, ``build/mutate/summary.md``. Mutants judged
+equivalent (no caller can tell them from the code) are listed with their reason in
+``tools/mutants_equivalent.yaml`` and counted apart. Hypothesis does not shrink a failing
+example under mutation (the ``mutate`` profile of tests/conftest.py): one kills the mutant.
+
+    python tools/mutate.py [MODULE ...] [--max-children N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BUILD = REPO / "build" / "mutate"
+#: mutants that change nothing observable, each with its one-line reason (mutant: reason)
+EQUIVALENT = REPO / "tools" / "mutants_equivalent.yaml"
+
+#: module of loctool.pipeline → the tests that exercise it (its own fast tests)
+MODULES: dict[str, list[str]] = {
+    "odometry": ["tests/pipeline/test_odometry.py"],
+    "calibration": ["tests/pipeline/test_calibration.py"],
+    "lines": ["tests/pipeline/test_lines.py"],
+    "linemap": ["tests/pipeline/test_lines.py"],
+    "ekf": ["tests/pipeline/test_ekf.py"],
+    "beacons": ["tests/pipeline/test_triangulation.py", "tests/pipeline/test_ekf.py"],
+    "triangulation": ["tests/pipeline/test_triangulation.py"],
+    "markov": ["tests/pipeline/test_multihyp.py"],
+    "mcl": ["tests/pipeline/test_multihyp.py"],
+    "topological": ["tests/pipeline/test_topological.py", "tests/pipeline/test_multihyp.py"],
+    "posegraph": ["tests/pipeline/test_posegraph.py"],
+    "evaluate": ["tests/pipeline/test_evaluate.py"],
+    "metrics": ["tests/pipeline/test_odometry.py", "tests/pipeline/test_evaluate.py",
+                "tests/pipeline/test_multihyp.py"],
+    "geometry": ["tests/pipeline/test_geometry.py"],
+}
+
+#: lines whose statements carry messages, not formulas: their strings are not mutated
+QUIET = [r"\blog\.(debug|info|warning|error)\(", r"raise \w*(Error|Exception)\(",
+         r"\bwarnings\.append\(", r"\bnotes\.append\(", r"\.append\(f\"", r"^\s*line \+?= f?\""]
+
+
+def stage(module: str) -> Path:
+    """build/mutate/MODULE: the package laid out as installed, tests, samples, config."""
+    root = BUILD / module
+    shutil.rmtree(root, ignore_errors=True)
+    (root / "loctool").mkdir(parents=True)
+    for d in ("cli", "pipeline", "formats", "configs"):
+        shutil.copytree(REPO / d, root / "loctool" / d,
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(REPO / "tests", root / "tests", ignore=shutil.ignore_patterns(
+        "__pycache__", "golden"))
+    (root / "samples").symlink_to(REPO / "samples")
+    tests = MODULES[module]
+    toml = "\n".join([
+        "[tool.mutmut]",
+        f'source_paths = ["loctool/pipeline/{module}.py"]',
+        'also_copy = ["loctool", "samples"]',
+        "pytest_add_cli_args = [\"-p\", \"no:cacheprovider\", \"-p\", \"no:dash\", \"-q\"]",
+        "pytest_add_cli_args_test_selection = " + json.dumps([*tests, "-m", "not slow"]),
+        "do_not_mutate_patterns = " + json.dumps(QUIET),
+        'disable_mutation_types = ["string.lower", "string.upper"]',
+        "",
+        "[tool.pytest.ini_options]",
+        'markers = ["data: shared data", "slow: slow"]',
+        "",
+    ])
+    (root / "pyproject.toml").write_text(toml)
+    return root
+
+
+def run(module: str, children: int) -> dict:
+    """mutmut run in the module's staging folder; its counts and survivors."""
+    root = stage(module)
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "LOCTOOL_MUTATE": "1"}
+    mutmut = str(Path(sys.executable).with_name("mutmut"))
+    t = time.perf_counter()
+    subprocess.run([mutmut, "run", "--max-children", str(children)], cwd=root, env=env,
+                   check=False)
+    secs = time.perf_counter() - t
+    out = subprocess.run([mutmut, "results", "--all", "true"], cwd=root, env=env,
+                         capture_output=True, text=True, check=False).stdout
+    status: dict[str, str] = {}
+    for line in out.splitlines():
+        name, _, st = line.strip().rpartition(": ")
+        if name:
+            status[name] = st
+    counts: dict[str, int] = {}
+    for st in status.values():
+        counts[st] = counts.get(st, 0) + 1
+    killed = counts.get("killed", 0) + counts.get("timeout", 0)
+    total = sum(counts.values())
+    equivalent = _equivalent()
+    alive = sorted(n for n, s in status.items() if s in ("survived", "no tests"))
+    res = {"module": module, "mutants": total, "killed": killed, "counts": counts,
+           "score": killed / total if total else None, "wall_time_s": round(secs, 1),
+           "equivalent": [n for n in alive if n in equivalent],
+           "survived": [n for n in alive if n not in equivalent]}
+    (root / "result.json").write_text(json.dumps(res, indent=1) + "\n")
+    # each survivor's diff, to write the test that kills it (or to judge it equivalent)
+    diffs = [subprocess.run([mutmut, "show", n], cwd=root, env=env, capture_output=True,
+                            text=True, check=False).stdout for n in res["survived"]]
+    (root / "survivors.txt").write_text("\n".join(diffs))
+    return res
+
+
+def _equivalent() -> dict[str, str]:
+    if not EQUIVALENT.is_file():
+        return {}
+    import yaml
+
+    return dict(yaml.safe_load(EQUIVALENT.read_text()) or {})
+
+
+def summary(results: list[dict]) -> str:
+    """The table the README reports: survivors are the mutants no test killed (untested
+    code included), less those listed as equivalent."""
+    rows = ["| module | mutants | killed | equivalent | survived | killed % | wall time |",
+            "|---|---|---|---|---|---|---|"]
+    for r in results:
+        rows.append(f"| {r['module']} | {r['mutants']} | {r['killed']} | "
+                    f"{len(r['equivalent'])} | {len(r['survived'])} | "
+                    f"{100 * (r['score'] or 0):.1f}% | {r['wall_time_s']:.0f} s |")
+    return "\n".join(rows) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("modules", nargs="*", help=f"of {', '.join(MODULES)} (default: all)")
+    ap.add_argument("--max-children", type=int, default=os.cpu_count() or 2)
+    a = ap.parse_args()
+    unknown = [m for m in a.modules if m not in MODULES]
+    if unknown:
+        print(f"mutate: unknown module(s) {unknown}; choose from {', '.join(MODULES)}")
+        return 2
+    results = []
+    for m in a.modules or list(MODULES):
+        results.append(run(m, a.max_children))
+        print(f"mutate: {m}: {results[-1]['killed']}/{results[-1]['mutants']} killed",
+              file=sys.stderr)
+    done = [json.loads(p.read_text()) for p in sorted(BUILD.glob("*/result.json"))]
+    (BUILD / "summary.md").write_text(summary(done))
+    print(summary(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
