@@ -23,9 +23,10 @@ _COT_LIMIT = 1e8  # cot of a bearing difference of 0 or π (the paper's limit ca
 
 
 def _cot(a: float) -> float:
+    """cot a, bounded by ±_COT_LIMIT (the sign of cos a / sin a) where sin a is 0."""
     s = math.sin(a)
     if abs(s) < 1.0 / _COT_LIMIT:
-        return math.copysign(_COT_LIMIT, math.cos(a) * (s if s != 0 else 1.0))
+        s = math.copysign(1.0 / _COT_LIMIT, s)
     return math.cos(a) / s
 
 
@@ -76,8 +77,3 @@ def total_with_covariance(beacons: F64, bearings: F64, sigma_bearing: float
         J[:, i] = d / (2 * h)
     return x, J @ J.T * sigma_bearing ** 2
 
-
-def bearings_of(beacons: F64, pose: F64) -> F64:
-    """The bearings (robot frame) under which a robot at ``pose`` sees ``beacons`` (M, 2)."""
-    b = np.asarray(beacons, float)
-    return wrap_angle(np.arctan2(b[:, 1] - pose[1], b[:, 0] - pose[0]) - pose[2])

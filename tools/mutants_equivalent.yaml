@@ -16,3 +16,8 @@ loctool.pipeline.geometry.x_pose_matrices__mutmut_33: "Rotation.from_quat conver
 loctool.pipeline.geometry.x_pose_matrices__mutmut_35: "numpy's reshape takes any negative size as the unknown one: -2 is -1"
 loctool.pipeline.geometry.x_compose2__mutmut_8: "a is float64 by then: numpy promotes b exactly in every product and sum with it"
 loctool.pipeline.geometry.x_compose2__mutmut_10: "a is float64 by then: numpy promotes b exactly in every product and sum with it"
+
+# triangulation
+loctool.pipeline.triangulation.x_total__mutmut_29: "T12 + T23 of exactly 1e-300 is not a float any bearing difference gives: > and >= agree"
+loctool.pipeline.triangulation.x_total__mutmut_68: "a determinant of exactly 1e-12 is a set of measure zero: < and <= agree"
+loctool.pipeline.triangulation.x_total_with_covariance__mutmut_9: "a 4th column of J is never written: it stays 0 and J Jᵀ is unchanged"

@@ -68,12 +68,13 @@ def stage(module: str) -> Path:
                         ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copytree(REPO / "tests", root / "tests", ignore=shutil.ignore_patterns(
         "__pycache__", "golden"))
-    (root / "samples").symlink_to(REPO / "samples")
+    for d in ("samples", "configs"):      # as the tests find them from the repository root
+        (root / d).symlink_to(REPO / d)
     tests = MODULES[module]
     toml = "\n".join([
         "[tool.mutmut]",
         f'source_paths = ["loctool/pipeline/{module}.py"]',
-        'also_copy = ["loctool", "samples"]',
+        'also_copy = ["loctool", "samples", "configs"]',
         "pytest_add_cli_args = [\"-p\", \"no:cacheprovider\", \"-p\", \"no:dash\", \"-q\"]",
         "pytest_add_cli_args_test_selection = " + json.dumps([*tests, "-m", "not slow"]),
         "do_not_mutate_patterns = " + json.dumps(QUIET),

@@ -120,3 +120,52 @@ def test_triangulation_command_on_the_office(loctool, tmp_path, office720):
     r = loctool("localize", sim / "run_000/log.mcap", "--method", "triangulation", "--map",
                 tmp_path / "nope.yaml", "-o", tmp_path / "x")
     assert r.code == 2
+
+
+def _bearings_of(beacons, pose):
+    x, y, th = pose
+    return _wrap(np.arctan2(beacons[:, 1] - y, beacons[:, 0] - x) - th)
+
+
+@pytest.mark.parametrize("beacons, pose", [
+    # the robot on the segment between beacons 1 and 2: φ2 − φ1 = π, cot at its limit
+    (np.array([[-2.0, 0.0], [3.0, 0.0], [0.5, 4.0]]), (0.0, 0.0, 0.3)),
+    # beacons 2 and 3 in one direction from the robot: φ3 − φ2 = 0
+    (np.array([[-1.0, 3.0], [2.0, 1.0], [4.0, 2.0]]), (0.0, 0.0, -0.4)),
+    # beacons 1 and 3 in one direction, beacon 2 square to it: T12 + T23 = 0 exactly
+    (np.array([[0.0, -1.0], [1.0, 0.0], [0.0, -2.0]]), (0.0, 0.0, 0.0)),
+])
+def test_limit_cases_of_the_paper(beacons, pose):
+    """ToTal's limit cases (Pierlot & Van Droogenbroeck, §IV-C): a bearing difference of 0
+    or π makes a cot infinite; the algorithm replaces it by a large value and still gives
+    the pose."""
+    fix = total(beacons, _bearings_of(beacons, pose))
+    np.testing.assert_allclose(fix[:2], pose[:2], atol=1e-6)
+    assert abs(_wrap(fix[2] - pose[2])) < 1e-6
+
+
+def test_cot_limit_keeps_the_sign_of_the_cotangent():
+    from loctool.pipeline.triangulation import _COT_LIMIT, _cot
+
+    lim = pytest.approx(_COT_LIMIT, rel=1e-12)
+    assert _cot(np.pi / 4) == pytest.approx(1.0)
+    assert _cot(0.0) == lim and _cot(1e-12) == lim
+    assert -_cot(-1e-12) == lim
+    assert -_cot(np.pi) == lim                    # sin(π) is 1.2e-16 > 0, cos(π) = −1
+    assert _cot(np.pi + 1e-12) == lim             # sin < 0, cos < 0
+    assert _cot(1.5e-8) == pytest.approx(1 / 1.5e-8, rel=1e-6)   # just above the limit
+
+
+def test_a_small_beacon_layout_is_no_degenerate_case():
+    """Beacons 20 cm apart (a docking station): the determinant D is small, not zero."""
+    b = BEACONS * 0.02
+    pose = (0.08, 0.05, 1.0)
+    fix = total(b, _bearings_of(b, pose))
+    np.testing.assert_allclose(fix, pose, atol=1e-9)
+
+
+def test_single_precision_beacons_give_the_double_precision_fix():
+    pose = (3.3, 2.7, 0.6)
+    b32 = BEACONS.astype(np.float32) + np.float32(0.1)
+    bearings = _bearings_of(b32.astype(np.float64), pose)
+    np.testing.assert_array_equal(total(b32, bearings), total(b32.astype(np.float64), bearings))
