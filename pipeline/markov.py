@@ -7,7 +7,8 @@ sampled Gaussian taps; the slice is then scattered onto the θ slices it turns i
 periodic). Separable x and y blurs cannot draw the motion model's elongated, rotated
 spread, so both take the larger of its along-track and cross-track deviations: the belief
 is never narrower than the sample motion model's in any direction (wider across the
-shorter axis), which errs on the side of keeping the true cell. Perception update, p(l | s) ∝ p(s | l) p(l), in log space with the likelihood
+shorter axis), which errs on the side of keeping the true cell. Perception update,
+p(l | s) ∝ p(s | l) p(l), in log space with the likelihood
 field: per θ slice every beam's end point is a fixed cell offset, so the slice's
 log-likelihood is a sum of shifted log-likelihood-field images — no loop over cells.
 
