@@ -71,3 +71,28 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "shared_data" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.data)
+
+
+class ProgressLog:
+    """A Progress that records every bar: label, total, the units ticked, the counters."""
+
+    def __init__(self) -> None:
+        self.bars: list[dict] = []
+
+    def __call__(self, label: str, total: int | None = None):
+        import contextlib
+
+        bar = {"label": label, "total": total, "done": 0, "counters": {}}
+        self.bars.append(bar)
+
+        def tick(n: int = 1, **counters) -> None:
+            bar["done"] += n
+            bar["counters"].update(counters)
+
+        return contextlib.nullcontext(tick)
+
+
+@pytest.fixture
+def progress_log() -> ProgressLog:
+    """A recording Progress to pass to a runner: its bars must reach their totals."""
+    return ProgressLog()

@@ -39,7 +39,7 @@ MODULES: dict[str, list[str]] = {
     "odometry": ["tests/pipeline/test_odometry.py"],
     "calibration": ["tests/pipeline/test_calibration.py"],
     "lines": ["tests/pipeline/test_lines.py"],
-    "linemap": ["tests/pipeline/test_lines.py"],
+    "linemap": ["tests/pipeline/test_linemap.py", "tests/pipeline/test_lines.py"],
     "ekf": ["tests/pipeline/test_ekf.py"],
     "beacons": ["tests/pipeline/test_triangulation.py", "tests/pipeline/test_ekf.py"],
     "triangulation": ["tests/pipeline/test_triangulation.py"],
@@ -54,6 +54,7 @@ MODULES: dict[str, list[str]] = {
 }
 
 #: lines whose statements carry messages, not formulas: their strings are not mutated
+#: (a pattern on a compound statement's first line would exclude its whole body)
 QUIET = [r"\blog\.(debug|info|warning|error)\(", r"raise \w*(Error|Exception)\(",
          r"\bwarnings\.append\(", r"\bnotes\.append\(", r"\.append\(f\"", r"^\s*line \+?= f?\""]
 
