@@ -21,3 +21,16 @@ loctool.pipeline.geometry.x_compose2__mutmut_10: "a is float64 by then: numpy pr
 loctool.pipeline.triangulation.x_total__mutmut_29: "T12 + T23 of exactly 1e-300 is not a float any bearing difference gives: > and >= agree"
 loctool.pipeline.triangulation.x_total__mutmut_68: "a determinant of exactly 1e-12 is a set of measure zero: < and <= agree"
 loctool.pipeline.triangulation.x_total_with_covariance__mutmut_9: "a 4th column of J is never written: it stays 0 and J Jᵀ is unchanged"
+
+# linemap (mutant numbers of the first run, before the new tests)
+loctool.pipeline.linemap.x__add_scan_lines__mutmut_88: "a feature born in this scan is never counted again in it: j >= n_before skips the count whether matched[j] starts True or False"
+loctool.pipeline.linemap.x__add_scan_lines__mutmut_115: "j = n_before is a feature born in this scan, already matched: the count is skipped by not matched[j]"
+loctool.pipeline.linemap.x_scan_beams__mutmut_39: "astype(None) is astype(float64)"
+loctool.pipeline.linemap.x__fuse__mutmut_9: "the angle only enters through wrap_angle(a − A[j]): a − π and a + π are one angle"
+loctool.pipeline.linemap.x__best_match__mutmut_18: "aa only enters through wrap_angle(aa − A): a − π and a + π are one angle"
+loctool.pipeline.linemap.x_to_map__mutmut_103: "wrapped: a − π and a + π are one angle"
+loctool.pipeline.linemap.x__fuse__mutmut_7: "sign is ±1: sign < 1 and sign < 0 agree"
+loctool.pipeline.linemap.x__fuse__mutmut_6: "sign is ±1: sign <= 0 and sign < 0 agree"
+loctool.pipeline.linemap.x__best_match__mutmut_16: "sign is ±1: sign >= 0 and sign > 0 agree"
+loctool.pipeline.linemap.x_to_map__mutmut_105: "x *= −1 and x /= −1 are the same"
+loctool.pipeline.linemap.x_to_map__mutmut_111: "x *= −1 and x /= −1 are the same"

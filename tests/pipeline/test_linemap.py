@@ -140,3 +140,168 @@ def test_line_map_reports_its_progress(progress_log):
     (bar,) = progress_log.bars
     assert bar["label"] == "line map" and bar["total"] == 3 and bar["done"] == 3
     assert bar["counters"] == {"features": 2}
+
+
+def _segment(bearing_deg, dist, length, turn_deg=0.0):
+    """A wall segment in the sensor frame: its midpoint at ``dist`` along ``bearing``, square
+    to that ray (turned by ``turn_deg``)."""
+    b = np.radians(bearing_deg)
+    mid = dist * np.array([np.cos(b), np.sin(b)])
+    d = np.array([-np.sin(b + np.radians(turn_deg)), np.cos(b + np.radians(turn_deg))])
+    return mid - 0.5 * length * d, mid + 0.5 * length * d
+
+
+def _to_world(seg, pose):
+    """A sensor-frame segment's end points in the world and its line (α, r ≥ 0)."""
+    x, y, th = pose
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    q0, q1 = (R @ p + [x, y] for p in seg)
+    t = (q1 - q0) / np.linalg.norm(q1 - q0)
+    n = np.array([t[1], -t[0]])
+    r = q0 @ n
+    if r < 0:
+        n, r = -n, -r
+    return q0, q1, np.arctan2(n[1], n[0]), r
+
+
+def test_visibility_prediction_by_hand():
+    """_predicted on hand-made walls around a sensor at (2, −1, 0.7) with a 181-beam scan
+    over ±90°: each wall's verdict follows from one of the rules (range, incidence, field
+    of view, occlusion, beams it subtends)."""
+    pose = (2.0, -1.0, 0.7)
+    walls = {                               # bearing °, distance m, length m, turn °: seen?
+        "ahead": ((0, 3.0, 2.0, 0), 1),
+        "too far": ((50, 9.0, 2.0, 0), 0),
+        "grazing": ((-45, 3.0, 3.0, 55), 0),      # 55° from square: beyond 0.6 rad
+        "behind": ((150, 3.0, 2.0, 0), 0),        # outside the scan's ±90°
+        "occluded": ((-80, 5.0, 2.0, 0), 0),      # the scan measured 4 m along it
+        "too short": ((30, 4.0, 0.3, 0), 0),      # 4 beams of the 8 needed
+        # 0.8 m away, the world's origin behind the sensor: its normal points away
+        "close": ((-55, 0.8, 0.6, 0), 1),
+        "left edge": ((-90.5, 2.0, 2.0, 0), 1),  # within one beam spacing of the scan
+        "right edge": ((90.5, 2.0, 2.0, 0), 1),
+    }
+    angles = np.radians(np.arange(-90.0, 90.5, 1.0))
+    ranges = np.full(angles.size, np.inf)
+    near = np.abs(angles) <= np.radians(20)
+    ranges[near] = 3.0 / np.cos(angles[near])             # the wall ahead, measured
+    ranges[np.abs(angles + np.radians(80)) <= np.radians(10)] = 4.0
+    ranges[[1, -2]] = 0.5         # something close on the second and next-to-last beams
+    q0, q1, a, r = (np.array(v) for v in zip(*(_to_world(_segment(*w), pose)
+                                                for w, _ in walls.values())))
+    cfg = lm.LineMapConfig(predict_max_incidence=0.6)
+    got = lm._predicted(q0, q1, a, r, np.array(pose), (angles, ranges), cfg)
+    assert got.dtype == np.int64
+    assert dict(zip(walls, got.tolist())) == {k: v for k, (_, v) in walls.items()}
+    # no beams: nothing is predicted; one beam straight at the wall ahead: it is
+    none = lm._predicted(q0, q1, a, r, np.array(pose), (np.zeros(0), np.zeros(0)), cfg)
+    assert none.dtype == np.int64 and none.tolist() == [0] * len(walls)
+    one = lm._predicted(q0[:1], q1[:1], a[:1], r[:1], np.array(pose),
+                        (np.zeros(1), np.array([3.0])), cfg)
+    assert one.tolist() == [1]
+
+
+@pytest.mark.parametrize("beams, seen", [(7.95, 0), (8.03, 1)])
+def test_predicted_beams_count_against_the_threshold(beams, seen):
+    """A wall ahead that subtends ``beams`` beam spacings of a 1° scan is predicted when
+    that is at least predict_min_beams (8)."""
+    half = np.radians(beams / 2)
+    seg = _segment(0, 3.0, 2 * 3.0 * np.tan(half))
+    pose = (0.5, 0.25, -0.3)
+    q0, q1, a, r = (np.array([v]) for v in _to_world(seg, pose))
+    angles = np.radians(np.arange(-90.0, 90.5, 1.0))
+    got = lm._predicted(q0, q1, a, r, np.array(pose), (angles, np.full(angles.size, np.inf)),
+                        lm.LineMapConfig())
+    assert got.tolist() == [seen]
+
+
+def _features(rows):
+    """A LineMap of features (α, r, σ_α², σ_r², along0, along1, n_s, n_u): each wall's
+    extent from along0 to along1 along its direction."""
+    a, r, va, vr, s0, s1, ns, nu = (np.array(c, float) for c in zip(*rows))
+    foot = np.stack([r * np.cos(a), r * np.sin(a)], 1)
+    d = np.stack([-np.sin(a), np.cos(a)], 1)
+    cov = np.zeros((a.size, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1] = va, vr
+    return lm.LineMap(a, r, cov, foot + s0[:, None] * d, foot + s1[:, None] * d,
+                      ns.astype(np.int64), nu.astype(np.int64))
+
+
+def test_consolidate_merges_the_pieces_of_one_wall():
+    """Two overlapping pieces of one wall become one feature (information form: the mean of
+    equal variances, half the variance; extents joined; the larger n_s, the smaller n_u);
+    a wall apart stays; a map of one feature is kept as it is."""
+    gate = chi2.ppf(0.999, 2)
+    m = _features([(1.0, 4.0, 1e-4, 1e-4, -3.0, -1.0, 5, 1),      # apart: another wall
+                   (0.3, 2.00, 1e-4, 1e-4, 0.0, 2.0, 3, 2),
+                   (0.3, 2.01, 1e-4, 1e-4, 1.8, 4.0, 6, 0)])
+    out = lm._consolidate(m, gate, 0.5)
+    assert len(out) == 2 and out.alpha.shape == (2,)
+    i = int(np.argmin(np.abs(out.alpha - 0.3)))
+    assert out.r[i] == pytest.approx(2.005) and out.cov[i, 1, 1] == pytest.approx(5e-5)
+    assert (out.n_s[i], out.n_u[i]) == (6, 0)
+    d = np.array([-np.sin(0.3), np.cos(0.3)])
+    assert sorted([out.p0[i] @ d, out.p1[i] @ d]) == pytest.approx([0.0, 4.0], abs=0.02)
+    j = 1 - i
+    assert (out.alpha[j], out.r[j], out.n_s[j]) == (1.0, 4.0, 5)
+    one = lm._consolidate(m.select(np.array([True, False, False])), gate, 0.5)
+    assert len(one) == 1 and one.r[0] == 4.0
+    two = lm._consolidate(m.select(np.array([False, True, True])), gate, 0.5)
+    assert len(two) == 1 and two.r[0] == pytest.approx(2.005)
+
+
+def _match(line, feats, gate=chi2.ppf(0.999, 2), margin=0.5):
+    a, r, va, vr, s0, s1 = line
+    f = _features([(*line, 1, 0)])
+    return lm._best_match(a, r, f.cov[0], f.p0[0], f.p1[0], feats.alpha, feats.r, feats.cov,
+                          feats.p0, feats.p1, gate, margin)
+
+
+def test_best_match_in_either_form_and_only_where_the_pieces_overlap():
+    feats = _features([(0.6, 3.0, 1e-4, 1e-4, 0.0, 2.0, 2, 0),
+                       (0.5, 0.003, 1e-4, 1e-4, -1.0, 1.0, 2, 0)])   # through the origin
+    assert _match((0.6, 3.005, 1e-4, 1e-4, 1.5, 3.0), feats) == (0, 1.0)
+    # (0.5 + π, 0.002) is (0.5, −0.002): 5 mm from feature 1, in its flipped form
+    assert _match((0.5 + np.pi, 0.002, 1e-4, 1e-4, -1.0, 1.0), feats) == (1, -1.0)
+    # the same wall 1 m beyond the feature's end (margin 0.5 m): no match
+    assert _match((0.6, 3.0, 1e-4, 1e-4, 3.0, 4.0), feats) == (-1, 1.0)
+    assert _match((0.6, 3.0, 1e-4, 1e-4, -2.0, -1.0), feats) == (-1, 1.0)
+    empty = feats.select(np.zeros(2, bool))
+    assert _match((0.6, 3.0, 1e-4, 1e-4, 0.0, 1.0), empty) == (-1, 1.0)
+
+
+@pytest.mark.parametrize("d2", [12.5, 15.0])
+def test_best_match_gates_the_mahalanobis_distance_of_correlated_lines(d2):
+    """With correlated (α, r) covariances the gate is on vᵀ(Σ_line + Σ_feature)⁻¹v, computed
+    here with numpy: a line at d² = 12.5 matches, at 15 (beyond chi2(2)'s 13.8) not."""
+    Pf = np.array([[4e-4, 3e-4], [3e-4, 5e-4]])
+    Pl = np.array([[2e-4, -1e-4], [-1e-4, 3e-4]])
+    S = Pf + Pl
+    u = np.array([0.8, -0.6])                       # a direction of the difference
+    v = u * np.sqrt(d2 / (u @ np.linalg.solve(S, u)))
+    feats = lm.LineMap(np.array([0.4]), np.array([2.0]), Pf[None], np.array([[1.0, 0.0]]),
+                       np.array([[-1.0, 2.5]]), np.array([1]), np.array([0]))
+    a, r = 0.4 + v[0], 2.0 + v[1]
+    foot = r * np.array([np.cos(a), np.sin(a)])
+    d = np.array([-np.sin(a), np.cos(a)])
+    got = lm._best_match(a, r, Pl, foot - d, foot + d, feats.alpha, feats.r, feats.cov,
+                         feats.p0, feats.p1, chi2.ppf(0.999, 2), 0.5)
+    assert got == ((0, 1.0) if d2 < chi2.ppf(0.999, 2) else (-1, 1.0))
+
+
+def test_one_scan_adds_each_new_wall_once():
+    """One scan on an empty map: two walls become two features seen once; two pieces of one
+    wall (a door between them) become one feature, still seen once."""
+    cov = np.diag([1e-4, 1e-4])
+    walls = _lines([0.0, 1.5], [2.0, 3.0], cov, scan=[0, 0])
+    cfg = lm.LineMapConfig(min_credibility=0.0)
+    m, _ = lm.build_line_map(walls, np.zeros((1, 3)), [], cfg)
+    assert len(m) == 2 and list(m.n_s) == [1, 1]
+    a, r = np.array([0.0, 0.0]), np.array([2.0, 2.0])
+    foot = np.array([2.0, 0.0])
+    d = np.array([0.0, 1.0])
+    pieces = Lines(np.array([0, 0]), a, r, np.stack([cov, cov]),
+                   np.stack([foot - 2 * d, foot + 0.2 * d]),
+                   np.stack([foot - 0.1 * d, foot + 2 * d]), np.array([30, 30]))
+    m2, _ = lm.build_line_map(pieces, np.zeros((1, 3)), [], cfg)
+    assert len(m2) == 1 and list(m2.n_s) == [1]
