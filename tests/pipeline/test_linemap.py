@@ -250,7 +250,10 @@ def test_consolidate_merges_the_pieces_of_one_wall():
     assert len(two) == 1 and two.r[0] == pytest.approx(2.005)
 
 
-def _match(line, feats, gate=chi2.ppf(0.999, 2), margin=0.5):
+GATE = float(chi2.ppf(0.999, 2))    # LineMapConfig's match_chi2
+
+
+def _match(line, feats, gate=GATE, margin=0.5):
     a, r, va, vr, s0, s1 = line
     f = _features([(*line, 1, 0)])
     return lm._best_match(a, r, f.cov[0], f.p0[0], f.p1[0], feats.alpha, feats.r, feats.cov,
