@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from loctool.pipeline.topological import Node, node_likelihood, progress, side_likelihood
@@ -58,3 +59,62 @@ def test_worked_example_node_4():
 def test_side_probabilities_must_sum_to_one():
     with pytest.raises(ValueError, match="sum to"):
         side_likelihood("nothing", {"closed_door": 0.6})
+
+
+def _side(*pieces, step=0.05):
+    """Points of one side, (x along the robot, |y| across), from pieces (x0, x1, y)."""
+    xs, ys = [], []
+    for x0, x1, y in pieces:
+        x = np.arange(x0, x1 + 1e-9, step)
+        xs.append(x)
+        ys.append(np.full(x.size, y))
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+@pytest.mark.parametrize("pieces, open_x, want", [
+    ([(-3, 3, 1.0)], [], "nothing"),                                  # a plain wall
+    ([(-3, -0.5, 1.0), (-0.45, 0.45, 1.15), (0.5, 3, 1.0)], [], "closed_door"),  # 15 cm
+    ([(-3, -0.5, 1.0), (0.5, 3, 1.0)], [-0.3, 0.0, 0.3], "open_door"),  # 1 m, no return
+    ([(-3, -0.5, 1.0), (-0.4, 0.4, 3.0), (0.5, 3, 1.0)], [], "open_door"),  # a room behind
+    ([(-3, -1.0, 1.0), (1.0, 3, 1.0)], [-0.3, 0.0, 0.3], "open_hallway"),  # 2 m wide
+    ([(-3, -0.5, 1.0)], [-0.3, 0.3], "open_hallway"),   # the wall ends: no edge ahead
+    # a far wall 0.6 m behind a 2 m opening is not the opening's edge
+    ([(-3, -1.0, 1.0), (-0.9, 0.9, 1.6), (1.0, 3, 1.0)], [], "open_hallway"),
+    ([(0.8, 3, 1.0)], [-0.3, 0.3], "open_hallway"),     # nor behind
+    ([], [], "nothing"),
+    # a cabinet ahead (0.7 m) and the wall behind (1 m): the wall is the farther one
+    ([(-3, -0.5, 1.0), (-0.45, 0.45, 1.0), (0.8, 3, 0.7)], [], "nothing"),
+    # three points are enough for the wall's distance
+    ([(1.0, 1.1, 1.0), (-0.45, 0.45, 1.2)], [], "closed_door"),
+    ([(1.0, 1.05, 1.0), (-0.45, 0.45, 1.2)], [], "nothing"),  # two are not
+    ([(-3, -0.8, 1.0), (0.8, 3, 1.0), (0.0, 0.0, 1.2)], [], "closed_door"),  # one point
+    # half the window open: its points and its no-return beams count alike
+    ([(-3, -0.5, 1.0), (-0.45, -0.05, 1.5), (0.5, 3, 1.0)],
+     [0.05, 0.15, 0.25, 0.35, 0.4, 0.1, 0.2, 0.3, 0.45], "open_door"),
+])
+def test_percept_of_one_side(pieces, open_x, want):
+    """_percept_side on hand-made sides (TopoConfig's defaults: the wall's distance from
+    0.8–3 m ahead and behind, a window of ±0.45 m, a recess from 5 cm a closed door, from
+    40 cm an opening, from 1.5 m wide a hallway)."""
+    from loctool.pipeline.topological import TopoConfig, _percept_side
+
+    x, y = _side(*pieces) if pieces else (np.zeros(0), np.zeros(0))
+    assert _percept_side(x, y, np.array(open_x, float), TopoConfig()) == want
+
+
+def test_scan_percepts_from_a_laser_mounted_ahead():
+    """scan_percepts on a ray-cast corridor (walls at y = ±1 m of base_link, a door 1 m wide
+    on the left from x = −0.45 to 0.55 m) seen by a laser mounted at (0.6, −0.3): the
+    points are placed in base_link, where the door fills the window (±0.45 m)."""
+    from loctool.pipeline.topological import TopoConfig, scan_percepts
+
+    mount = (0.6, -0.3)
+    a = np.linspace(-np.pi, np.pi, 720, endpoint=False)
+    dx, dy = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(dy > 0, (1.0 - mount[1]) / dy, (-1.0 - mount[1]) / dy)
+    hit_x = mount[0] + t * dx
+    door = (dy > 0) & (hit_x > -0.45) & (hit_x < 0.55)
+    r = np.where(door | (np.abs(dy) < 1e-9) | (np.abs(hit_x) > 6), np.inf, t)
+    cfg = TopoConfig()
+    assert scan_percepts(r[None], a[None], cfg, mount) == [("open_door", "nothing")]
