@@ -118,3 +118,47 @@ def test_scan_percepts_from_a_laser_mounted_ahead():
     r = np.where(door | (np.abs(dy) < 1e-9) | (np.abs(hit_x) > 6), np.inf, t)
     cfg = TopoConfig()
     assert scan_percepts(r[None], a[None], cfg, mount) == [("open_door", "nothing")]
+
+
+def _percepts(left: str, right: str) -> list[tuple[str, str]]:
+    """Per-scan percepts from two strings, one letter per scan: n nothing, c closed door,
+    o open door, h open hallway."""
+    name = {"n": "nothing", "c": "closed_door", "o": "open_door", "h": "open_hallway"}
+    return [(name[a], name[b]) for a, b in zip(left, right)]
+
+
+@pytest.mark.parametrize("left, right, moving, want", [
+    # a run of 3 (min_scans) is an event at its middle; a run of 2 is not
+    ("nnoooonnnn", "nnnnnnnnnn", None, [(3, ("open_door", "nothing"))]),
+    ("nnoonnnnnn", "nnnnnnnnnn", None, []),
+    # a run from the first scan, and one that lasts to the last
+    ("ccccnnnnnn", "nnnnnnnhhh", None, [(1, ("closed_door", "nothing")),
+                                        (8, ("nothing", "open_hallway"))]),
+    # left and right 0.2 m or 0.5 m apart: one node (merge_distance 0.6 m); 0.7 m: two
+    ("nnooonnnnnnn", "nnnnhhhnnnnn", None, [(3, ("open_door", "open_hallway"))]),
+    ("nooonnnnnnnn", "nnnnnnhhhnnn", None, [(2, ("open_door", "open_hallway"))]),
+    ("nooonnnnnnnnn", "nnnnnnnnhhhnn", None, [(2, ("open_door", "nothing")),
+                                              (9, ("nothing", "open_hallway"))]),
+    # a percept changing kind starts a new run
+    ("nooocccnnn", "nnnnnnnnnn", None, [(2, ("open_door", "nothing")),
+                                        (5, ("closed_door", "nothing"))]),
+    # while turning (not moving) scans count as nothing
+    ("nnoooonnnn", "nnnnnnnnnn", [1, 1, 1, 0, 0, 1, 1, 1, 1, 1], []),
+])
+def test_percept_events(left, right, moving, want):
+    """percept_events on hand-made percept sequences, the robot 0.1 m further each scan."""
+    from loctool.pipeline.topological import TopoConfig, percept_events
+
+    p = _percepts(left, right)
+    dist = 0.1 * np.arange(len(p))
+    mv = None if moving is None else np.array(moving, bool)
+    assert percept_events(p, dist, TopoConfig(), mv) == want
+
+
+def test_percept_events_merge_at_exactly_the_merge_distance():
+    from loctool.pipeline.topological import TopoConfig, percept_events
+
+    p = _percepts("nooonnnn", "nnnhhhnn")          # events at scans 2 and 4
+    dist = 0.25 * np.arange(len(p))                 # 0.5 m apart, exactly
+    cfg = TopoConfig(merge_distance=0.5)
+    assert percept_events(p, dist, cfg) == [(2, ("open_door", "open_hallway"))]
