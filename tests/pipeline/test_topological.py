@@ -162,3 +162,74 @@ def test_percept_events_merge_at_exactly_the_merge_distance():
     dist = 0.25 * np.arange(len(p))                 # 0.5 m apart, exactly
     cfg = TopoConfig(merge_distance=0.5)
     assert percept_events(p, dist, cfg) == [(2, ("open_door", "open_hallway"))]
+
+
+def _corridor():
+    """Five nodes 2 m apart along a corridor heading east, each with its own sides."""
+    from loctool.pipeline.topological import TopoMap
+
+    sides = [("open_door", "wall"), ("wall", "closed_door"), ("open_hallway", "open_hallway"),
+             ("open_door", "open_door"), ("closed_door", "wall")]
+    nodes = tuple(Node(f"n{i}", {a: 1.0}, {b: 1.0}) for i, (a, b) in enumerate(sides))
+    edges = tuple((i, i + 1, 2.0, 0.0) for i in range(4))
+    xy = np.column_stack([2.0 * np.arange(5), np.zeros(5)])
+    return TopoMap(nodes, xy, np.zeros(5), edges), sides
+
+
+def _seen(side):
+    return "nothing" if side == "wall" else side
+
+
+def test_localize_topological_along_a_corridor_and_back():
+    """localize_topological: the first event's belief is the normalised likelihood of the
+    percepts at each node, in either direction of travel (sides swapped going west); driving
+    east past every node the most likely node is the true one from the second event on;
+    after turning back, the node behind."""
+    from loctool.pipeline.topological import (
+        TopoConfig,
+        localize_topological,
+        node_accuracy,
+        true_nodes,
+    )
+
+    tmap, sides = _corridor()
+    east = [(_seen(a), _seen(b)) for a, b in sides]
+    events = [(k, east[k]) for k in range(5)]
+    # then back west to n3: its left is now on the robot's right
+    events.append((5, (_seen(sides[3][1]), _seen(sides[3][0]))))
+    dist = np.array([0.0, 2.0, 4.0, 6.0, 8.0, 10.0])
+    yaw = np.array([0.0, 0.0, 0.0, 0.0, 0.0, np.pi])
+    bel, mode = localize_topological(tmap, events, dist, yaw, TopoConfig())
+    assert bel.shape == (6, 5) and mode.dtype == np.int64
+    np.testing.assert_allclose(bel.sum(axis=1), 1.0)
+    first = np.array([node_likelihood(east[0], n) + node_likelihood(east[0][::-1], n)
+                      for n in tmap.nodes])
+    np.testing.assert_allclose(bel[0], first / first.sum(), rtol=1e-12)
+    assert list(mode[1:]) == [1, 2, 3, 4, 3]
+    assert bel[4, 4] > 0.9 and bel[5, 3] > 0.5
+    truth = true_nodes(tmap, np.array([[0.1, 0.0], [2.0, 0.2], [4.0, 0.0], [6.0, 0.0],
+                                       [8.0, 0.0], [6.2, 0.0]]))
+    assert list(truth) == [0, 1, 2, 3, 4, 3]
+    assert true_nodes(tmap, np.array([[3.0, 0.0], [20.0, 0.0]]), within=0.5).tolist() == [-1, -1]
+    acc = node_accuracy(mode, truth)
+    assert acc == {"correct_share_after_3": 1.0, "correct_share": pytest.approx(
+        (mode == truth).mean()), "events_at_a_node": 6}
+    assert node_accuracy(mode, np.full(6, -1)) == {}
+    wrong_at_3 = np.array([0, 1, 2, 0, 4, 3])
+    assert node_accuracy(wrong_at_3, truth)["correct_share_after_3"] == pytest.approx(2 / 3)
+    assert node_accuracy(wrong_at_3, truth, skip=7)["correct_share_after_3"] is None
+
+
+def test_localize_topological_starts_over_when_nothing_explains_an_event():
+    """An event no move from the belief can explain (a hallway where the only reachable
+    nodes have none): the belief starts over from the event's likelihoods."""
+    from loctool.pipeline.topological import TopoConfig, localize_topological
+
+    tmap, sides = _corridor()
+    events = [(0, ("nothing", "closed_door")), (1, ("open_door", "nothing"))]
+    dist = np.array([0.0, 0.0])              # not moved: no node within reach of n1
+    bel, mode = localize_topological(tmap, events, dist, np.zeros(2), TopoConfig())
+    assert mode[0] == 1 and mode[1] == 0
+    like = np.array([node_likelihood(events[1][1], n) + node_likelihood(events[1][1][::-1], n)
+                     for n in tmap.nodes])
+    np.testing.assert_allclose(bel[1], like / like.sum(), rtol=1e-12)
