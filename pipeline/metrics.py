@@ -123,9 +123,12 @@ def planar_errors(est_ns: NDArray[np.int64], est_poses: F64, ref_ns: NDArray[np.
 
 def localization_metrics(err: F64, cov: F64) -> dict[str, Any]:
     """ate_rmse_m (no alignment), and the NEES of (x, y, θ) with the share inside its 95%
-    χ²(3) interval, over the poses whose covariance is known."""
+    χ²(3) interval, over the poses whose covariance is known (none when the method keeps no
+    covariances: ``cov`` then has no rows)."""
     out: dict[str, Any] = {"ate_rmse_m": rmse(err[:, :2]), "matched_poses": int(err.shape[0])}
-    ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), axis=1)
+    if len(cov) != len(err):
+        return out
+    ok = np.isfinite(cov).all(axis=(1, 2))
     if ok.any():
         v = nees(err[ok], cov[ok])
         lo, hi = chi2_interval(3, 1)

@@ -45,10 +45,10 @@ MODULES: dict[str, list[str]] = {
     "triangulation": ["tests/pipeline/test_triangulation.py"],
     "markov": ["tests/pipeline/test_multihyp.py"],
     "mcl": ["tests/pipeline/test_multihyp.py"],
-    "topological": ["tests/pipeline/test_topological.py", "tests/pipeline/test_multihyp.py"],
+    "topological": ["tests/pipeline/test_topological.py"],
     "posegraph": ["tests/pipeline/test_posegraph.py"],
     "evaluate": ["tests/pipeline/test_evaluate.py"],
-    "metrics": ["tests/pipeline/test_odometry.py", "tests/pipeline/test_evaluate.py",
+    "metrics": ["tests/pipeline/test_metrics.py", "tests/pipeline/test_evaluate.py",
                 "tests/pipeline/test_multihyp.py"],
     "geometry": ["tests/pipeline/test_geometry.py"],
 }
