@@ -56,7 +56,8 @@ MODULES: dict[str, list[str]] = {
 #: lines whose statements carry messages, not formulas: their strings are not mutated
 #: (a pattern on a compound statement's first line would exclude its whole body)
 QUIET = [r"\blog\.(debug|info|warning|error)\(", r"raise \w*(Error|Exception)\(",
-         r"\bwarnings\.append\(", r"\bnotes\.append\(", r"\.append\(f\"", r"^\s*line \+?= f?\""]
+         r"\bwarnings\.append\(", r"\bnotes\.append\(", r"\.append\(f\"", r"^\s*line \+?= f?\"",
+         r"^\s*f?\"[^\"]*\"?\)?,?$"]     # a message's continuation line
 
 
 def stage(module: str) -> Path:

@@ -233,3 +233,29 @@ def test_localize_topological_starts_over_when_nothing_explains_an_event():
     like = np.array([node_likelihood(events[1][1], n) + node_likelihood(events[1][1][::-1], n)
                      for n in tmap.nodes])
     np.testing.assert_allclose(bel[1], like / like.sum(), rtol=1e-12)
+
+
+def test_a_perception_table_of_ones_own():
+    """node_likelihood and progress read the table they are given, not the chapter's: with
+    a table where every percept has probability 0.5 under every type, a node's pair is
+    0.25 and passing two nodes without a percept multiplies by 0.25 each."""
+    from loctool.pipeline.topological import CHAPTER_TABLE
+
+    half = np.full_like(CHAPTER_TABLE, 0.5)
+    n = Node("x", {"open_door": 1.0}, {"wall": 1.0})
+    assert node_likelihood(("open_door", "nothing"), n, half) == 0.25
+    assert progress(0.8, [n, n], n, ("open_door", "nothing"), half) == pytest.approx(
+        0.8 * 0.25 ** 3)
+
+
+def test_true_nodes_off_the_axis_and_without_positions():
+    from loctool.pipeline.topological import TopoMap, true_nodes
+
+    tmap, _ = _corridor()
+    lifted = TopoMap(tmap.nodes, tmap.xy + [0.0, 3.0], tmap.heading, tmap.edges)
+    xy = np.array([[2.1, 3.2], [2.1, -3.2], [4.0, 4.4]])
+    assert true_nodes(lifted, xy).tolist() == [1, -1, 2]
+    assert true_nodes(lifted, xy[:0]).tolist() == []
+    unknown = TopoMap(tmap.nodes, np.full((5, 2), np.nan), tmap.heading, tmap.edges)
+    got = true_nodes(unknown, xy)
+    assert got.tolist() == [-1, -1, -1] and got.dtype.kind == "i"
