@@ -65,6 +65,7 @@ def _world_lines(alpha, r, x, y, th):
 @pytest.mark.parametrize("pose, alpha, r", [
     ((1.5, -0.7, 0.4), 0.3, 2.0),        # the line stays on its side of the origin
     ((3.0, 2.5, 0.2), 2.8, 1.0),         # r < 0 in the map frame before the flip
+    ((-1.5, 0.0, 0.0), 0.0, 2.0),        # 0.5 m from the map's origin: no flip
 ])
 def test_to_map_moves_the_line_and_its_covariance(pose, alpha, r):
     """to_map's (α, r) are the rigidly moved line; its covariance is that of Monte Carlo
@@ -178,6 +179,8 @@ def test_visibility_prediction_by_hand():
         "too short": ((30, 4.0, 0.3, 0), 0),      # 4 beams of the 8 needed
         # 0.8 m away, the world's origin behind the sensor: its normal points away
         "close": ((-55, 0.8, 0.6, 0), 1),
+        # square to the world's y axis, 0.8 m away, the world's origin beyond it
+        "above": ((50, 0.8, 0.6, 0), 1),
         "left edge": ((-90.5, 2.0, 2.0, 0), 1),  # within one beam spacing of the scan
         "right edge": ((90.5, 2.0, 2.0, 0), 1),
     }
@@ -300,6 +303,7 @@ def test_one_scan_adds_each_new_wall_once():
     cfg = lm.LineMapConfig(min_credibility=0.0)
     m, _ = lm.build_line_map(walls, np.zeros((1, 3)), [], cfg)
     assert len(m) == 2 and list(m.n_s) == [1, 1]
+    assert m.n_s.dtype == np.int64 and m.n_u.dtype == np.int64
     a, r = np.array([0.0, 0.0]), np.array([2.0, 2.0])
     foot = np.array([2.0, 0.0])
     d = np.array([0.0, 1.0])
@@ -308,3 +312,15 @@ def test_one_scan_adds_each_new_wall_once():
                    np.stack([foot - 0.1 * d, foot + 2 * d]), np.array([30, 30]))
     m2, _ = lm.build_line_map(pieces, np.zeros((1, 3)), [], cfg)
     assert len(m2) == 1 and list(m2.n_s) == [1]
+
+
+def test_predicted_with_a_two_beam_scan():
+    """Two beams 10° apart: the beam spacing is 10°, so a wall subtending 85° is 8.5 beam
+    spacings wide (predicted) and one subtending 60° is not."""
+    pose = (0.0, 0.0, 0.0)
+    angles, ranges = np.radians([0.0, 10.0]), np.full(2, np.inf)
+    for deg, seen in ((85.0, 1), (60.0, 0)):
+        seg = _segment(5.0, 2.0, 2 * 2.0 * np.tan(np.radians(deg / 2)))
+        q0, q1, a, r = (np.array([v]) for v in _to_world(seg, pose))
+        got = lm._predicted(q0, q1, a, r, np.array(pose), (angles, ranges), lm.LineMapConfig())
+        assert got.tolist() == [seen], deg
