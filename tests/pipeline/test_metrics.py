@@ -566,3 +566,20 @@ def test_localization_metrics_without_covariances():
     err = np.array([[0.3, 0.4, 0.1], [0.0, 0.0, 0.0]])
     out = m.localization_metrics(err, np.zeros((0, 3, 3)))
     assert out == {"ate_rmse_m": pytest.approx(np.sqrt(0.25 / 2)), "matched_poses": 2}
+
+
+def test_single_precision_inputs_are_computed_in_double():
+    """Errors, NEES values and trajectories given as float32 give the float64 results."""
+    rng = np.random.default_rng(5)
+    e32 = rng.normal(0, 1, (50, 3)).astype(np.float32)
+    e64 = e32.astype(np.float64)
+    assert m.rmse(e32) == m.rmse(e64)
+    cov = np.tile(np.diag([0.5, 2.0, 0.1]), (50, 1, 1))
+    np.testing.assert_array_equal(m.nees(e32, cov), m.nees(e64, cov))
+    v32 = rng.uniform(0, 6, (3, 40)).astype(np.float32) + np.float32(1e-3)
+    assert m.consistency(v32, 2) == m.consistency(v32.astype(np.float64), 2)
+    ref = rng.normal(0, 10, (30, 3)).astype(np.float32) + np.float32(1000.1)
+    est = (ref + np.float32(0.37)).astype(np.float32)
+    a32, a64 = m.umeyama(est, ref), m.umeyama(est.astype(np.float64), ref.astype(np.float64))
+    np.testing.assert_array_equal(a32.rotation, a64.rotation)
+    np.testing.assert_array_equal(a32.translation, a64.translation)
