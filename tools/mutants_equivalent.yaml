@@ -74,3 +74,5 @@ loctool.pipeline.metrics.x_rmse__mutmut_16: "errors are (N, d): axis 1 is axis �
 loctool.pipeline.metrics.x_umeyama__mutmut_20: "de sums to zero: (ref + μ)ᵀde = (ref − μ)ᵀde"
 loctool.pipeline.metrics.x_umeyama__mutmut_31: "det U and det Vᵀ are ±1: their product and quotient have one sign"
 loctool.pipeline.metrics.x_umeyama__mutmut_34: "det U · det Vᵀ is ±1, never 0"
+loctool.pipeline.metrics.x_nees__mutmut_3: "the solve against the float64 covariance promotes float32 errors exactly"
+loctool.pipeline.metrics.x_nees__mutmut_5: "the solve against the float64 covariance promotes float32 errors exactly"

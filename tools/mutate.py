@@ -48,8 +48,7 @@ MODULES: dict[str, list[str]] = {
     "topological": ["tests/pipeline/test_topological.py"],
     "posegraph": ["tests/pipeline/test_posegraph.py"],
     "evaluate": ["tests/pipeline/test_evaluate.py"],
-    "metrics": ["tests/pipeline/test_metrics.py", "tests/pipeline/test_evaluate.py",
-                "tests/pipeline/test_multihyp.py"],
+    "metrics": ["tests/pipeline/test_metrics.py"],
     "geometry": ["tests/pipeline/test_geometry.py"],
 }
 
