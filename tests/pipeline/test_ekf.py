@@ -276,3 +276,112 @@ def test_triangulation_seeds_the_ekf(loctool, line_map, tmp_path, office720):
     r = loctool("localize", log, "--method", "ekf", "--map", line_map, "-o", tmp_path / "x",
                 "--initial-pose", "triangulation")
     assert r.code == 2 and "--beacons" in r.err
+
+
+def _jcbb_by_enumeration(d2, v, H, P, Rz, Mc, level):
+    """Joint compatibility by enumerating every assignment of observations to lines (or to
+    none): an assignment is admissible when each of its prefixes, in observation order,
+    passes the joint χ² test (JCBB's branching rule); the most pairings win, then the
+    smallest joint NIS."""
+    import itertools
+
+    from scipy.stats import chi2
+
+    J, L = d2.shape
+    best = (0, 0.0, ())
+    for assign in itertools.product([None, *range(L)], repeat=J):
+        pairs = [(j, i) for j, i in enumerate(assign) if i is not None]
+        if any(not np.isfinite(d2[j, i]) for j, i in pairs):
+            continue
+        nis, ok = 0.0, True
+        for q in range(1, len(pairs) + 1):
+            sub = pairs[:q]
+            vv = np.concatenate([v[j, i] for j, i in sub])
+            HH = np.concatenate([H[i] for _, i in sub])
+            S = HH @ P @ HH.T + np.block([[Rz[j] + Mc[i] if a == b else np.zeros((2, 2))
+                                           for b, (j, i) in enumerate(sub)]
+                                          for a, _ in enumerate(sub)])
+            nis = float(vv @ np.linalg.inv(S) @ vv)
+            if nis > chi2.ppf(level, 2 * q):
+                ok = False
+                break
+        if ok and (len(pairs) > best[0] or (len(pairs) == best[0] and pairs
+                                             and nis < best[1])):
+            best = (len(pairs), nis, tuple(pairs))
+    return best
+
+
+@settings(max_examples=60, deadline=None, derandomize=True, database=None)
+@given(st.integers(0, 10_000))
+def test_jcbb_finds_the_best_jointly_compatible_pairing(seed):
+    """ekf._jcbb (Neira & Tardós's branch and bound) against enumerating every assignment,
+    on random problems of three observations and two lines with correlated predictions, some
+    individual pairings out of the gate."""
+    from scipy.stats import chi2
+
+    from loctool.pipeline.ekf import _jcbb
+
+    rng = np.random.default_rng(seed)
+    J, L = 3, 2
+    A = rng.normal(0, 0.1, (3, 3))
+    P = A @ A.T + 1e-3 * np.eye(3)
+    H = rng.normal(0, 1, (L, 2, 3))
+    Rz = np.tile(np.diag([4e-3, 2e-3]), (J, 1, 1))
+    Mc = np.tile(np.diag([1e-3, 1e-3]), (L, 1, 1))
+    v = rng.normal(0, 0.12, (J, L, 2))
+    d2 = np.array([[v[j, i] @ np.linalg.solve(H[i] @ P @ H[i].T + Rz[j] + Mc[i], v[j, i])
+                    for i in range(L)] for j in range(J)])
+    d2 = np.where(d2 <= chi2.ppf(0.99, 2), d2, np.inf)
+    line, ok = _jcbb(d2, v, H, P, Rz, Mc, 0.99)
+    n, nis, pairs = _jcbb_by_enumeration(d2, v, H, P, Rz, Mc, 0.99)
+    assert ok.dtype == bool and line.dtype == np.int64
+    assert int(ok.sum()) == n
+    assert tuple((j, int(line[j])) for j in range(J) if ok[j]) == pairs
+
+
+def test_jcbb_with_no_candidate_pairs_nothing():
+    from loctool.pipeline.ekf import _jcbb
+
+    line, ok = _jcbb(np.full((2, 3), np.inf), np.zeros((2, 3, 2)), np.zeros((3, 2, 3)),
+                     np.eye(3), np.tile(np.eye(2), (2, 1, 1)), np.tile(np.eye(2), (3, 1, 1)), 0.99)
+    assert not ok.any() and line.tolist() == [0, 0]
+
+
+@pytest.mark.parametrize("offset, matched", [((0.03, -0.025, 0.02), 1), ((0.6, 0.0, 0.0), 0)])
+def test_one_beacon_observation_through_run_beacon_ekf(offset, matched, progress_log):
+    """One range–bearing observation of a beacon through run_beacon_ekf, with a lever arm:
+    the update is the information-form update with ∇h by central differences of
+    beacon_measurement; an observation 0.6 m off (d² far beyond the χ²(2) gate) is
+    rejected and leaves the prior."""
+    from loctool.pipeline.ekf import EkfConfig, beacon_measurement, run_beacon_ekf
+    from loctool.pipeline.geometry import wrap_angle
+
+    mount = (0.2, 0.1, -0.3)
+    beacons = np.array([[4.0, 3.0], [40.0, -30.0]])
+    x0 = np.array([1.0, 0.5, 0.3])
+    P0 = np.array([[0.010, 0.002, 0.001], [0.002, 0.008, -0.001], [0.001, -0.001, 0.004]])
+    rho_t, phi_t, _ = beacon_measurement(x0 + offset, beacons[:1], mount)
+    s_r, s_b = 0.02, 0.01
+    res = run_beacon_ekf(np.array([0]), np.zeros((1, 3)), np.zeros((1, 3, 3)), np.array([0]),
+                         rho_t, phi_t, beacons, mount, x0, P0, EkfConfig(), s_r, s_b,
+                         progress_log)
+    assert res.matched.dtype == np.int64 and res.observed.dtype == np.int64
+    assert (res.matched[0], res.observed[0], res.rejected[0]) == (matched, 1, 1 - matched)
+    assert progress_log.bars[0]["done"] == 1
+    if not matched:
+        np.testing.assert_array_equal(res.poses[0], x0)
+        np.testing.assert_array_equal(res.covariances[0], P0)
+        return
+
+    def h(q):
+        r, p, _ = beacon_measurement(q, beacons[:1], mount)
+        return np.stack([p, r], axis=1)
+
+    Hn = _central(h, x0)[0][::-1]                 # rows (ρ, φ)
+    z_hat = h(x0)[0][::-1]
+    v = np.array([rho_t[0] - z_hat[0], wrap_angle(phi_t[0] - z_hat[1])])
+    N = np.diag([s_r ** 2, s_b ** 2])
+    P1 = np.linalg.inv(np.linalg.inv(P0) + Hn.T @ np.linalg.inv(N) @ Hn)
+    x1 = x0 + P1 @ Hn.T @ np.linalg.inv(N) @ v
+    np.testing.assert_allclose(res.poses[0], x1, atol=1e-7)
+    np.testing.assert_allclose(res.covariances[0], P1, rtol=1e-5, atol=1e-10)
