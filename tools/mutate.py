@@ -132,6 +132,20 @@ def _equivalent() -> dict[str, str]:
     return dict(yaml.safe_load(EQUIVALENT.read_text()) or {})
 
 
+def _done() -> list[dict]:
+    """The results of every module run so far, survivors sorted again into equivalent
+    and not by the list as it is now."""
+    equivalent = _equivalent()
+    out = []
+    for p in sorted(BUILD.glob("*/result.json")):
+        r = json.loads(p.read_text())
+        alive = r["equivalent"] + r["survived"]
+        r["equivalent"] = sorted(n for n in alive if n in equivalent)
+        r["survived"] = sorted(n for n in alive if n not in equivalent)
+        out.append(r)
+    return out
+
+
 def summary(results: list[dict]) -> str:
     """The table the README reports: survivors are the mutants no test killed (untested
     code included), less those listed as equivalent."""
@@ -148,7 +162,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("modules", nargs="*", help=f"of {', '.join(MODULES)} (default: all)")
     ap.add_argument("--max-children", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--summary", action="store_true",
+                    help="only print the table of the modules run so far (equivalents as "
+                         "tools/mutants_equivalent.yaml lists them now)")
     a = ap.parse_args()
+    if a.summary:
+        print(summary(_done()))
+        return 0
     unknown = [m for m in a.modules if m not in MODULES]
     if unknown:
         print(f"mutate: unknown module(s) {unknown}; choose from {', '.join(MODULES)}")
@@ -158,8 +178,7 @@ def main() -> int:
         results.append(run(m, a.max_children))
         print(f"mutate: {m}: {results[-1]['killed']}/{results[-1]['mutants']} killed",
               file=sys.stderr)
-    done = [json.loads(p.read_text()) for p in sorted(BUILD.glob("*/result.json"))]
-    (BUILD / "summary.md").write_text(summary(done))
+    (BUILD / "summary.md").write_text(summary(_done()))
     print(summary(results))
     return 0
 

@@ -259,3 +259,26 @@ def test_true_nodes_off_the_axis_and_without_positions():
     unknown = TopoMap(tmap.nodes, np.full((5, 2), np.nan), tmap.heading, tmap.edges)
     got = true_nodes(unknown, xy)
     assert got.tolist() == [-1, -1, -1] and got.dtype.kind == "i"
+
+
+@pytest.mark.parametrize("fields, ok", [
+    ({"perception_table": ((0.5,) * 5,) * 3}, False),                # three rows, not four
+    ({"perception_table": ((0.5,) * 4,) * 4}, False),                # four columns, not five
+    ({"perception_table": ((1.0,) * 5,) * 4}, True),                 # 1 is a probability
+    ({"perception_table": ((1.0,) * 4 + (1.01,),) * 4}, False),
+    ({"perception_table": ((0.0,) * 4 + (-0.01,),) * 4}, False),
+    ({"reference": (0.0, 3.0)}, True), ({"reference": (-0.1, 3.0)}, False),
+    ({"reference": (2.0, 2.0)}, False), ({"reference": (2.5, 2.0)}, False),
+    ({"recess_min": 0.4, "opening_min": 0.4}, True),                 # equal is allowed
+    ({"recess_min": 0.5, "opening_min": 0.4}, False),
+    ({"sigma_distance": (0.3, 0.0)}, True), ({"sigma_distance": (0.0, 0.05)}, False),
+    ({"sigma_distance": (0.3, -0.01)}, False),
+])
+def test_topological_config_is_checked(fields, ok):
+    from loctool.pipeline.topological import TopoConfig
+
+    if ok:
+        TopoConfig(**fields)
+    else:
+        with pytest.raises(ValueError):
+            TopoConfig(**fields)
