@@ -385,3 +385,46 @@ def test_one_beacon_observation_through_run_beacon_ekf(offset, matched, progress
     x1 = x0 + P1 @ Hn.T @ np.linalg.inv(N) @ v
     np.testing.assert_allclose(res.poses[0], x1, atol=1e-7)
     np.testing.assert_allclose(res.covariances[0], P1, rtol=1e-5, atol=1e-10)
+
+
+@settings(max_examples=100, deadline=None, derandomize=True, database=None)
+@given(_POSE, st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)))
+def test_prediction_is_composition_with_its_jacobians(pose, delta):
+    """ekf's prediction step: x ⊕ Δ (against geometry.compose2, itself checked against
+    matrix products) and F_x P F_xᵀ + F_Δ Σ_Δ F_Δᵀ with F_x, F_Δ the central differences
+    of the composition."""
+    from loctool.pipeline.ekf import _predict
+    from loctool.pipeline.geometry import compose2, wrap_angle
+
+    x, d = np.array(pose), np.array(delta)
+    P = np.array([[0.02, 0.004, 0.001], [0.004, 0.03, -0.002], [0.001, -0.002, 0.01]])
+    Q = np.array([[1e-3, 2e-4, 0.0], [2e-4, 4e-4, 1e-4], [0.0, 1e-4, 2e-4]])
+    x1, P1 = _predict(x, P, d, Q)
+    want = compose2(x, d)
+    np.testing.assert_allclose(x1[:2], want[:2], atol=1e-12)
+    assert abs(wrap_angle(x1[2] - want[2])) < 1e-12 and -np.pi < x1[2] <= np.pi
+
+    def jac(z, cols):
+        J = np.zeros((3, 3))
+        for a, k in enumerate(cols):
+            e = np.zeros(6)
+            e[k] = 1e-6
+            hi, lo = compose2((z + e)[:3], (z + e)[3:]), compose2((z - e)[:3], (z - e)[3:])
+            dd = hi - lo
+            dd[2] = wrap_angle(dd[2])
+            J[:, a] = dd / 2e-6
+        return J
+
+    z = np.concatenate([x, d])
+    Fx, Fd = jac(z, (0, 1, 2)), jac(z, (3, 4, 5))
+    np.testing.assert_allclose(P1, Fx @ P @ Fx.T + Fd @ Q @ Fd.T, atol=1e-8)
+
+
+def test_lost_intervals_are_the_runs_of_lost_scans():
+    from loctool.pipeline.ekf import lost_intervals
+
+    stamps = np.arange(10, 20) * 100
+    lost = np.array([1, 1, 0, 0, 1, 0, 1, 1, 1, 1], bool)
+    assert lost_intervals(stamps, lost) == [(1000, 1100), (1400, 1400), (1600, 1900)]
+    assert lost_intervals(stamps, np.zeros(10, bool)) == []
+    assert lost_intervals(stamps[:1], np.ones(1, bool)) == [(1000, 1000)]
