@@ -90,6 +90,22 @@ def _sensor(x, mount):
         x[2] + mount[2]
 
 
+def _line_h(x, A, R, mount):
+    """ekf.line_measurement's (α̂, r̂) as a function of the pose (the line fixed) and of the
+    map line (the pose fixed), each (1, 2): what _central differentiates."""
+    from loctool.pipeline.ekf import line_measurement
+
+    def of_pose(q):
+        a, r, _, _ = line_measurement(q, A, R, mount)
+        return np.stack([a, r], axis=1)
+
+    def of_line(m):
+        a, r, _, _ = line_measurement(x, m[:1], m[1:], mount)
+        return np.stack([a, r], axis=1)
+
+    return of_pose, of_line
+
+
 _LEVER = st.tuples(st.floats(0.05, 0.5) | st.floats(-0.5, -0.05),
                    st.floats(0.05, 0.5) | st.floats(-0.5, -0.05), st.floats(-3.1, 3.1))
 _MOUNT = st.just((0.0, 0.0, 0.0)) | _LEVER
@@ -129,13 +145,7 @@ def test_line_measurement_and_its_jacobians(pose, mount, alpha, dist, flipped):
     assert r_hat[0] == pytest.approx(dist, abs=1e-9)
     assert abs(wrap_angle(a_hat[0] - np.arctan2(fy, fx))) < 1e-9
 
-    def h_of_pose(q):
-        a, r, _, _ = line_measurement(q, A, R, mount)
-        return np.stack([a, r], axis=1)
-
-    def h_of_line(m):
-        a, r, _, _ = line_measurement(x, m[:1], m[1:], mount)
-        return np.stack([a, r], axis=1)
+    h_of_pose, h_of_line = _line_h(x, A, R, mount)
 
     np.testing.assert_allclose(H, _central(h_of_pose, x), atol=1e-6)
     np.testing.assert_allclose(G, _central(h_of_line, np.array([alpha, r_w])), atol=1e-6)
@@ -196,13 +206,7 @@ def test_one_observation_moves_run_ekf_as_the_linearised_update_predicts(flipped
                   mount, x0, P0, EkfConfig())
     assert res.matched[0] == 1
 
-    def h_of_pose(q):
-        a, r, _, _ = line_measurement(q, A, R, mount)
-        return np.stack([a, r], axis=1)
-
-    def h_of_line(q):
-        a, r, _, _ = line_measurement(x0, q[:1], q[1:], mount)
-        return np.stack([a, r], axis=1)
+    h_of_pose, h_of_line = _line_h(x0, A, R, mount)
 
     Hn = _central(h_of_pose, x0)[0]
     Gn = _central(h_of_line, np.array([alpha, r_w]))[0]
