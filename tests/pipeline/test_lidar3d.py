@@ -45,11 +45,29 @@ def lidar_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_loop_closed_map_is_accurate(lidar_run):
-    _, out = lidar_run
+    from evo.core import metrics, sync
+    from evo.core.trajectory import PoseTrajectory3D
+    from evo.tools import file_interface
+
+    from tests.pipeline.test_evaluate import _log_poses
+
+    base, out = lidar_run
     m = json.loads((out / "metrics.json").read_text())
     assert m["type"] == "lidar3d" and m["deskew"] is True     # chosen automatically
     assert m["ate_rmse_m"] < 0.10                                # the target
-    assert m["ate_rmse_odometry_m"] > 0                          # reported beside it
+    # the figure is evo's APE (SE(3)-aligned) of trajectory.tum against the log's truth
+    t, p = _log_poses(base / "sim" / "run_000" / "log.mcap", "/ground_truth")
+    ref = PoseTrajectory3D(p[:, :3], p[:, [6, 3, 4, 5]], t)
+    est = file_interface.read_tum_trajectory_file(str(out / "trajectory.tum"))
+    ref, est = sync.associate_trajectories(ref, est, max_diff=0.01)
+    est.align(ref)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    assert m["ate_rmse_m"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse),
+                                            rel=0.05)
+    # kiss-icp's odometry alone, reported beside it: the closures made it no worse (0.0734
+    # against 0.0751 m when the README's figures were taken; 5% for kiss-icp's threads)
+    assert m["ate_rmse_m"] <= 1.05 * m["ate_rmse_odometry_m"] and m["ate_rmse_odometry_m"] < 0.15
     assert m["closures_accepted"] >= 5
     # the closures found the odometry's loop error, and the graph absorbed it
     assert m["loop_drift_after_m"] < m["loop_drift_before_m"]
