@@ -104,12 +104,20 @@ def test_lidar_3d_on_a_log_without_clouds(loctool, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def test_kiss_config_maps_ours():
+def test_kiss_config_maps_ours(tmp_path):
+    """kiss_config against kiss-icp's own loader given the same settings as a YAML file:
+    the voxel size it derives (its max_range / 100 rule) and every field set."""
+    from kiss_icp.config import load_config
+
     k = kiss_config(KissConfig(max_range=40.0, min_range=1.0, deskew=False,
                                max_points_per_voxel=7))
-    assert k.data.max_range == 40.0 and k.data.min_range == 1.0 and k.data.deskew is False
-    assert k.mapping.voxel_size == pytest.approx(0.4)          # kiss-icp's rule
-    assert k.mapping.max_points_per_voxel == 7
+    path = tmp_path / "kiss.yaml"
+    path.write_text("data:\n  max_range: 40.0\n  min_range: 1.0\n  deskew: false\n"
+                    "mapping:\n  max_points_per_voxel: 7\n")
+    theirs = load_config(path)
+    assert k.data == theirs.data
+    assert k.mapping.voxel_size == theirs.mapping.voxel_size
+    assert k.mapping.max_points_per_voxel == theirs.mapping.max_points_per_voxel == 7
     assert kiss_config(KissConfig(voxel_size=0.25)).mapping.voxel_size == 0.25
 
 
