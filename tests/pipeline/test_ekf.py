@@ -68,9 +68,9 @@ def test_never_lost_on_the_office_runs(loctool, line_map, tmp_path):
     assert json.loads((out / "metrics.json").read_text())["lost_intervals_ns"] == []
 
 
-def _central(f, x, eps=1e-6):
-    """Central differences of ``f(x) -> (I, 2)`` (column 0 an angle, its differences
-    wrapped) with respect to each entry of ``x``: (I, 2, x.size)."""
+def _central(f, x, eps=1e-6, angle=0):
+    """Central differences of ``f(x) -> (I, k)`` (column ``angle`` an angle, its differences
+    wrapped) with respect to each entry of ``x``: (I, k, x.size)."""
     from loctool.pipeline.geometry import wrap_angle
 
     cols = []
@@ -78,7 +78,7 @@ def _central(f, x, eps=1e-6):
         e = np.zeros(x.size)
         e[j] = eps
         d = f(x + e) - f(x - e)
-        d[:, 0] = wrap_angle(d[:, 0])
+        d[:, angle] = wrap_angle(d[:, angle])
         cols.append(d / (2 * eps))
     return np.stack(cols, axis=-1)
 
@@ -169,9 +169,9 @@ def test_beacon_measurement_and_its_jacobian(pose, mount, rho, bearing):
 
     def h(q):
         r, p, _ = beacon_measurement(q, b, mount)
-        return np.stack([p, r], axis=1)           # the angle first, for _central
+        return np.stack([r, p], axis=1)
 
-    num = _central(h, x)[:, ::-1]                 # back to (ρ, φ) rows
+    num = _central(h, x, angle=1)
     np.testing.assert_allclose(H, num, atol=1e-6)
 
 
@@ -379,10 +379,10 @@ def test_one_beacon_observation_through_run_beacon_ekf(offset, matched, progress
 
     def h(q):
         r, p, _ = beacon_measurement(q, beacons[:1], mount)
-        return np.stack([p, r], axis=1)
+        return np.stack([r, p], axis=1)
 
-    Hn = _central(h, x0)[0][::-1]                 # rows (ρ, φ)
-    z_hat = h(x0)[0][::-1]
+    Hn = _central(h, x0, angle=1)[0]
+    z_hat = h(x0)[0]
     v = np.array([rho_t[0] - z_hat[0], wrap_angle(phi_t[0] - z_hat[1])])
     N = np.diag([s_r ** 2, s_b ** 2])
     P1 = np.linalg.inv(np.linalg.inv(P0) + Hn.T @ np.linalg.inv(N) @ Hn)
@@ -408,19 +408,8 @@ def test_prediction_is_composition_with_its_jacobians(pose, delta):
     np.testing.assert_allclose(x1[:2], want[:2], atol=1e-12)
     assert abs(wrap_angle(x1[2] - want[2])) < 1e-12 and -np.pi < x1[2] <= np.pi
 
-    def jac(z, cols):
-        J = np.zeros((3, 3))
-        for a, k in enumerate(cols):
-            e = np.zeros(6)
-            e[k] = 1e-6
-            hi, lo = compose2((z + e)[:3], (z + e)[3:]), compose2((z - e)[:3], (z - e)[3:])
-            dd = hi - lo
-            dd[2] = wrap_angle(dd[2])
-            J[:, a] = dd / 2e-6
-        return J
-
-    z = np.concatenate([x, d])
-    Fx, Fd = jac(z, (0, 1, 2)), jac(z, (3, 4, 5))
+    J = _central(lambda z: compose2(z[:3], z[3:])[None], np.concatenate([x, d]), angle=2)[0]
+    Fx, Fd = J[:, :3], J[:, 3:]
     np.testing.assert_allclose(P1, Fx @ P @ Fx.T + Fd @ Q @ Fd.T, atol=1e-8)
 
 
