@@ -27,6 +27,9 @@ import shutil
 import subprocess
 import sys
 import time
+from collections import Counter
+from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -100,27 +103,24 @@ def run(module: str, children: int) -> dict:
     secs = time.perf_counter() - t
     out = subprocess.run([mutmut, "results", "--all", "true"], cwd=root, env=env,
                          capture_output=True, text=True, check=False).stdout
-    status: dict[str, str] = {}
-    for line in out.splitlines():
-        name, _, st = line.strip().rpartition(": ")
-        if name:
-            status[name] = st
-    counts: dict[str, int] = {}
-    for st in status.values():
-        counts[st] = counts.get(st, 0) + 1
-    killed = counts.get("killed", 0) + counts.get("timeout", 0)
+    status = dict(line.strip().rpartition(": ")[::2] for line in out.splitlines()
+                  if ": " in line)
+    counts = Counter(status.values())
+    killed = counts["killed"] + counts["timeout"]
     total = sum(counts.values())
-    equivalent = _equivalent()
-    alive = sorted(n for n, s in status.items() if s in ("survived", "no tests"))
-    res = {"module": module, "mutants": total, "killed": killed, "counts": counts,
+    res = {"module": module, "mutants": total, "killed": killed, "counts": dict(counts),
            "score": killed / total if total else None, "wall_time_s": round(secs, 1),
-           "equivalent": [n for n in alive if n in equivalent],
-           "survived": [n for n in alive if n not in equivalent]}
+           **_split(n for n, s in status.items() if s in ("survived", "no tests"))}
     (root / "result.json").write_text(json.dumps(res, indent=1) + "\n")
-    # each survivor's diff, to write the test that kills it (or to judge it equivalent)
-    diffs = [subprocess.run([mutmut, "show", n], cwd=root, env=env, capture_output=True,
-                            text=True, check=False).stdout for n in res["survived"]]
-    (root / "survivors.txt").write_text("\n".join(diffs))
+
+    # each survivor's diff, to write the test that kills it (or to judge it equivalent);
+    # one mutmut process each, so as many at once as mutmut had workers
+    def show(name: str) -> str:
+        return subprocess.run([mutmut, "show", name], cwd=root, env=env, capture_output=True,
+                              text=True, check=False).stdout
+
+    with ThreadPoolExecutor(children) as pool:
+        (root / "survivors.txt").write_text("\n".join(pool.map(show, res["survived"])))
     return res
 
 
@@ -132,17 +132,21 @@ def _equivalent() -> dict[str, str]:
     return dict(yaml.safe_load(EQUIVALENT.read_text()) or {})
 
 
+def _split(alive: Iterable[str]) -> dict[str, list[str]]:
+    """The mutants no test killed, as those listed equivalent and the survivors."""
+    equivalent = _equivalent()
+    names = sorted(alive)
+    return {"equivalent": [n for n in names if n in equivalent],
+            "survived": [n for n in names if n not in equivalent]}
+
+
 def _done() -> list[dict]:
     """The results of every module run so far, survivors sorted again into equivalent
     and not by the list as it is now."""
-    equivalent = _equivalent()
     out = []
     for p in sorted(BUILD.glob("*/result.json")):
         r = json.loads(p.read_text())
-        alive = r["equivalent"] + r["survived"]
-        r["equivalent"] = sorted(n for n in alive if n in equivalent)
-        r["survived"] = sorted(n for n in alive if n not in equivalent)
-        out.append(r)
+        out.append({**r, **_split(r["equivalent"] + r["survived"])})
     return out
 
 
