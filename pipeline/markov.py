@@ -8,9 +8,9 @@ periodic). Separable x and y blurs cannot draw the motion model's elongated, rot
 spread, so both take the larger of its along-track and cross-track deviations: the belief
 is never narrower than the sample motion model's in any direction (wider across the
 shorter axis), which errs on the side of keeping the true cell. Perception update,
-p(l | s) ∝ p(s | l) p(l), in log space with the likelihood
-field: per θ slice every beam's end point is a fixed cell offset, so the slice's
-log-likelihood is a sum of shifted log-likelihood-field images — no loop over cells.
+p(l | s) ∝ p(s | l) p(l), in log space with the likelihood field: per θ slice every beam's
+end point is a fixed cell offset, so the slice's log-likelihood is a sum of shifted
+log-likelihood-field images — no loop over cells.
 
 The chapter's complexity warning is met by pruning and coarse-to-fine updates: only a
 window (the θ slices and the x-y box holding all cells above ``prune`` × the maximum) is
