@@ -11,6 +11,8 @@ import yaml
 from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
+from tests.oracles import central
+
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "samples/office"
 
@@ -68,21 +70,6 @@ def test_never_lost_on_the_office_runs(loctool, line_map, tmp_path):
     assert json.loads((out / "metrics.json").read_text())["lost_intervals_ns"] == []
 
 
-def _central(f, x, eps=1e-6, angle=0):
-    """Central differences of ``f(x) -> (I, k)`` (column ``angle`` an angle, its differences
-    wrapped) with respect to each entry of ``x``: (I, k, x.size)."""
-    from loctool.pipeline.geometry import wrap_angle
-
-    cols = []
-    for j in range(x.size):
-        e = np.zeros(x.size)
-        e[j] = eps
-        d = f(x + e) - f(x - e)
-        d[:, angle] = wrap_angle(d[:, angle])
-        cols.append(d / (2 * eps))
-    return np.stack(cols, axis=-1)
-
-
 def _sensor(x, mount):
     """The sensor pose (x_s, y_s, θ_s) of robot pose x, composed here from the mounting."""
     c, s = np.cos(x[2]), np.sin(x[2])
@@ -92,7 +79,7 @@ def _sensor(x, mount):
 
 def _line_h(x, A, R, mount):
     """ekf.line_measurement's (α̂, r̂) as a function of the pose (the line fixed) and of the
-    map line (the pose fixed), each (1, 2): what _central differentiates."""
+    map line (the pose fixed), each (1, 2): what central differentiates."""
     from loctool.pipeline.ekf import line_measurement
 
     def of_pose(q):
@@ -147,8 +134,8 @@ def test_line_measurement_and_its_jacobians(pose, mount, alpha, dist, flipped):
 
     h_of_pose, h_of_line = _line_h(x, A, R, mount)
 
-    np.testing.assert_allclose(H, _central(h_of_pose, x), atol=1e-6)
-    np.testing.assert_allclose(G, _central(h_of_line, np.array([alpha, r_w])), atol=1e-6)
+    np.testing.assert_allclose(H, central(h_of_pose, x, angle=0), atol=1e-6)
+    np.testing.assert_allclose(G, central(h_of_line, np.array([alpha, r_w]), angle=0), atol=1e-6)
 
 
 @settings(max_examples=100, deadline=None, derandomize=True, database=None)
@@ -171,7 +158,7 @@ def test_beacon_measurement_and_its_jacobian(pose, mount, rho, bearing):
         r, p, _ = beacon_measurement(q, b, mount)
         return np.stack([r, p], axis=1)
 
-    num = _central(h, x, angle=1)
+    num = central(h, x, angle=1)
     np.testing.assert_allclose(H, num, atol=1e-6)
 
 
@@ -208,8 +195,8 @@ def test_one_observation_moves_run_ekf_as_the_linearised_update_predicts(flipped
 
     h_of_pose, h_of_line = _line_h(x0, A, R, mount)
 
-    Hn = _central(h_of_pose, x0)[0]
-    Gn = _central(h_of_line, np.array([alpha, r_w]))[0]
+    Hn = central(h_of_pose, x0, angle=0)[0]
+    Gn = central(h_of_line, np.array([alpha, r_w]), angle=0)[0]
     z_hat = h_of_pose(x0)[0]
     v = np.array([wrap_angle(a_true[0] - z_hat[0]), r_true[0] - z_hat[1]])
     # the oracle is the information form, not the gain form: information adds,
@@ -381,7 +368,7 @@ def test_one_beacon_observation_through_run_beacon_ekf(offset, matched, progress
         r, p, _ = beacon_measurement(q, beacons[:1], mount)
         return np.stack([r, p], axis=1)
 
-    Hn = _central(h, x0, angle=1)[0]
+    Hn = central(h, x0, angle=1)[0]
     z_hat = h(x0)[0]
     v = np.array([rho_t[0] - z_hat[0], wrap_angle(phi_t[0] - z_hat[1])])
     N = np.diag([s_r ** 2, s_b ** 2])
@@ -408,7 +395,7 @@ def test_prediction_is_composition_with_its_jacobians(pose, delta):
     np.testing.assert_allclose(x1[:2], want[:2], atol=1e-12)
     assert abs(wrap_angle(x1[2] - want[2])) < 1e-12 and -np.pi < x1[2] <= np.pi
 
-    J = _central(lambda z: compose2(z[:3], z[3:])[None], np.concatenate([x, d]), angle=2)[0]
+    J = central(lambda z: compose2(z[:3], z[3:])[None], np.concatenate([x, d]), angle=2)[0]
     Fx, Fd = J[:, :3], J[:, 3:]
     np.testing.assert_allclose(P1, Fx @ P @ Fx.T + Fd @ Q @ Fd.T, atol=1e-8)
 

@@ -11,10 +11,7 @@ from scipy.stats import chi2
 from loctool.pipeline import linemap as lm
 from loctool.pipeline.lines import Lines
 from loctool.pipeline.streams import Stream
-
-
-def _wrap(a):
-    return np.angle(np.exp(1j * np.asarray(a, float)))
+from tests.oracles import wrap
 
 
 def _lines(alpha, r, cov, scan=None, half=3.0):
@@ -59,7 +56,7 @@ def _world_lines(alpha, r, x, y, th):
     nx, ny = c * np.cos(alpha) - s * np.sin(alpha), s * np.cos(alpha) + c * np.sin(alpha)
     rw = Fx * nx + Fy * ny
     aw = np.arctan2(ny, nx)
-    return np.where(rw < 0, _wrap(aw + np.pi), aw), np.abs(rw)
+    return np.where(rw < 0, wrap(aw + np.pi), aw), np.abs(rw)
 
 
 @pytest.mark.parametrize("pose, alpha, r", [
@@ -76,7 +73,7 @@ def test_to_map_moves_the_line_and_its_covariance(pose, alpha, r):
     a_w, r_w, P, p0, p1 = lm.to_map(_lines(alpha, r, cov), np.array([0]), np.array(pose),
                                     sxy, sth)
     want_a, want_r = _world_lines(alpha, r, x, y, th)
-    assert abs(_wrap(a_w[0] - want_a)) < 1e-12 and r_w[0] == pytest.approx(want_r)
+    assert abs(wrap(a_w[0] - want_a)) < 1e-12 and r_w[0] == pytest.approx(want_r)
     # the end points lie on the moved line
     for p in (p0[0], p1[0]):
         assert p @ [np.cos(a_w[0]), np.sin(a_w[0])] == pytest.approx(r_w[0])
@@ -86,7 +83,7 @@ def test_to_map_moves_the_line_and_its_covariance(pose, alpha, r):
     xs, ys = x + sxy * rng.standard_normal(n), y + sxy * rng.standard_normal(n)
     ts = th + sth * rng.standard_normal(n)
     sa, sr = _world_lines(ar[:, 0], ar[:, 1], xs, ys, ts)
-    mc = np.cov(np.stack([_wrap(sa - a_w[0]), sr]))
+    mc = np.cov(np.stack([wrap(sa - a_w[0]), sr]))
     np.testing.assert_allclose(P[0], mc, rtol=0.02, atol=2e-6)
 
 
@@ -128,7 +125,7 @@ def test_a_line_fuses_the_same_in_either_form():
     flipped = cov * [[1, -1], [-1, 1]]
     a1, r1, P1 = fused(0.5, 0.002, cov, 1.0)
     a2, r2, P2 = fused(0.5 + np.pi, -0.002, flipped, -1.0)
-    assert abs(_wrap(a1 - a2)) < 1e-12 and r1 == pytest.approx(r2, abs=1e-15)
+    assert abs(wrap(a1 - a2)) < 1e-12 and r1 == pytest.approx(r2, abs=1e-15)
     np.testing.assert_allclose(P1, P2, rtol=1e-12)
     # and the fused line lies between the two (information form, both near 0.5 rad)
     assert 0.5 < a1 < 0.52

@@ -14,6 +14,7 @@ from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import LaserSim, SimulateConfig, TrueErrors, simulate_run
 from loctool.pipeline.worlds import RunPlan, World
 from tests.logs_helpers import simulate
+from tests.oracles import central
 
 
 def test_one_step_is_the_chapters_midpoint_model():
@@ -35,11 +36,6 @@ def test_one_step_is_the_chapters_midpoint_model():
                                         2 * r / robot.wheel_diameter_right]])
         inc = wheel_increments(np.array([0, 10**7]), angles, robot)
         return inc, integrate(inc, start=start, start_cov=start_cov)
-
-    def central(f, at, h=1e-6):
-        at = np.asarray(at, float)
-        cols = [(f(at + h * e) - f(at - h * e)) / (2 * h) for e in np.eye(at.size)]
-        return np.column_stack(cols)
 
     inc, dr = step((ds_r, ds_l), start_cov=P0)
     ds, dth = (ds_r + ds_l) / 2, (ds_r - ds_l) / b

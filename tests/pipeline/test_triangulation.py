@@ -9,19 +9,16 @@ from hypothesis import strategies as st
 
 from loctool.pipeline.errors import DataError
 from loctool.pipeline.triangulation import total, total_with_covariance
+from tests.oracles import wrap
 
 BEACONS = np.array([[0.0, 0.0], [10.0, 0.5], [4.0, 8.0]])
-
-
-def _wrap(a):
-    return np.angle(np.exp(1j * np.asarray(a, float)))
 
 
 def _bearings(pose):
     """Bearings of BEACONS in the robot frame, by plain geometry (counter-clockwise from the
     robot's heading)."""
     x, y, th = pose
-    return _wrap(np.arctan2(BEACONS[:, 1] - y, BEACONS[:, 0] - x) - th)
+    return wrap(np.arctan2(BEACONS[:, 1] - y, BEACONS[:, 0] - x) - th)
 
 
 def test_bearings_convention_by_hand():
@@ -42,7 +39,7 @@ def test_exact_on_noise_free_bearings(x, y, th):
         return
     got = total(BEACONS, _bearings(pose))
     np.testing.assert_allclose(got[:2], pose[:2], atol=1e-9)
-    assert abs(_wrap(got[2] - th)) < 1e-9
+    assert abs(wrap(got[2] - th)) < 1e-9
 
 
 def _corr(M):
@@ -60,7 +57,7 @@ def test_covariance_is_that_of_monte_carlo_fixes(sigma):
     b = _bearings(pose)
     fixes = np.array([total(BEACONS, b + sigma * rng.standard_normal(3)) for _ in range(2000)])
     d = fixes - pose
-    d[:, 2] = _wrap(d[:, 2])
+    d[:, 2] = wrap(d[:, 2])
     C = np.cov(d.T)
     _, P = total_with_covariance(BEACONS, b, sigma)
     np.testing.assert_allclose(np.diag(C), np.diag(P), rtol=0.15)
@@ -106,7 +103,7 @@ def test_triangulation_command_on_the_office(loctool, tmp_path, office720):
     assert len(i) == len(est) == m["scans"]
     yaw_e = Rotation.from_quat(est[i, 4:8]).as_euler("ZYX")[:, 0]
     yaw_r = Rotation.from_quat(ref[j, 3:7]).as_euler("ZYX")[:, 0]
-    e = np.column_stack([est[i, 1] - ref[j, 0], est[i, 2] - ref[j, 1], _wrap(yaw_e - yaw_r)])
+    e = np.column_stack([est[i, 1] - ref[j, 0], est[i, 2] - ref[j, 1], wrap(yaw_e - yaw_r)])
     fixed = np.isfinite(cov[i]).all(axis=(1, 2))
     assert fixed.sum() == m["fixes"] > 100
     ef, P = e[fixed], cov[i][fixed]
@@ -124,7 +121,7 @@ def test_triangulation_command_on_the_office(loctool, tmp_path, office720):
 
 def _bearings_of(beacons, pose):
     x, y, th = pose
-    return _wrap(np.arctan2(beacons[:, 1] - y, beacons[:, 0] - x) - th)
+    return wrap(np.arctan2(beacons[:, 1] - y, beacons[:, 0] - x) - th)
 
 
 @pytest.mark.parametrize("beacons, pose", [
@@ -141,7 +138,7 @@ def test_limit_cases_of_the_paper(beacons, pose):
     the pose."""
     fix = total(beacons, _bearings_of(beacons, pose))
     np.testing.assert_allclose(fix[:2], pose[:2], atol=1e-6)
-    assert abs(_wrap(fix[2] - pose[2])) < 1e-6
+    assert abs(wrap(fix[2] - pose[2])) < 1e-6
 
 
 def test_cot_limit_keeps_the_sign_of_the_cotangent():
