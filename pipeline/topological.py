@@ -225,7 +225,11 @@ def localize_topological(tmap: TopoMap, events: list[tuple[int, tuple[str, str]]
     heading plus an unknown offset, resolved by the belief: one hypothesis per direction
     an edge leaves a node). Between events the robot travelled ``dist`` along the graph;
     a move from n' to n passing nodes m costs N(distance; path length, σ) ·
-    Π p(nothing, nothing | m) · p(percept | n) (the chapter's rule)."""
+    Π p(nothing, nothing | m) · p(percept | n) (the chapter's rule; σ = a + b × distance,
+    ``sigma_distance``). The walk along the graph ends past the first node beyond
+    distance + 4σ, and weights below 1e-9 are dropped. A turn of more than 90° between two
+    events (the robot turned back somewhere in between) puts it, facing back, at any node
+    within distance + 3σ on either side, weighted by the percept alone."""
     table = np.asarray(cfg.perception_table, float)
     N = len(tmap.nodes)
     out_edges: list[list[tuple[int, float, float]]] = [[] for _ in range(N)]

@@ -282,3 +282,120 @@ def test_topological_config_is_checked(fields, ok):
     else:
         with pytest.raises(ValueError):
             TopoConfig(**fields)
+
+
+# -- localize_topological number for number on a bent corridor --------------------------
+
+_BENT_LENGTHS = (2.0, 3.0, 1.0, 0.5)        # n0 - n1 - n2 - n3 - n4
+_BENT_EDGE_HEADING = (0.9, 0.9, 1.6, 1.6)   # the corridor bends by 0.7 rad at n2
+_BENT_NODE_HEADING = (0.9, 0.9, 1.25, 1.6, 1.6)
+_BENT_SIDES = (("open_door", "wall"), ("wall", "closed_door"),
+               ({"closed_door": 0.6, "open_door": 0.4}, "open_hallway"),
+               ("open_door", "open_door"), ("foyer", "wall"))
+
+
+def _bent():
+    from loctool.pipeline.topological import TopoMap
+
+    def side(s):
+        return dict(s) if isinstance(s, dict) else {s: 1.0}
+
+    nodes = tuple(Node(f"n{i}", side(a), side(b)) for i, (a, b) in enumerate(_BENT_SIDES))
+    edges = tuple((i, i + 1, length, h) for i, (length, h) in
+                  enumerate(zip(_BENT_LENGTHS, _BENT_EDGE_HEADING)))
+    return TopoMap(nodes, np.full((5, 2), np.nan), np.array(_BENT_NODE_HEADING), edges)
+
+
+def _bent_oracle(events, dist, yaw, cfg):
+    """The chapter's rule on the bent corridor, spelled out along the chain: the state is a
+    node and a direction of travel (the four edge directions, 0.9, 1.6 and their reverses;
+    the bend is within 45°, so either eastward direction walks the whole chain east). A move
+    of d metres from n reaches each node j ahead at path length L_j with weight
+    N(L_j; d, σ) (dropped below 1e-9) × p(nothing | the nodes between) × p(percept | j),
+    the walk ending past the first node beyond d + 4σ; a turn of more than 90° between
+    events puts the robot, now facing back, at any node within d + 3σ behind or ahead,
+    weighted by its percept alone."""
+    tmap = _bent()
+    table = np.asarray(cfg.perception_table, float)
+    dirs = sorted([-np.pi + 0.9, -np.pi + 1.6, 0.9, 1.6])
+    east = [np.cos(x - 1.25) > 0 for x in dirs]
+    cum = np.concatenate([[0.0], np.cumsum(_BENT_LENGTHS)])     # chain position of each node
+
+    def lik(n, d, pair):
+        swap = np.cos(dirs[d] - _BENT_NODE_HEADING[n]) < 0      # the node's sides swapped
+        return node_likelihood(pair[::-1] if swap else pair, tmap.nodes[n], table)
+
+    def ahead(n, eastward):
+        js = range(n + 1, 5) if eastward else range(n - 1, -1, -1)
+        return [(j, abs(cum[j] - cum[n])) for j in js]
+
+    out, bel = [], None
+    for e, (k, pair) in enumerate(events):
+        new = np.zeros((5, 4))
+        if bel is not None:
+            k0 = events[e - 1][0]
+            d_m, turn = dist[k] - dist[k0], float(np.angle(np.exp(1j * (yaw[k] - yaw[k0]))))
+            sig = cfg.sigma_distance[0] + cfg.sigma_distance[1] * d_m
+            for n in range(5):
+                for d in range(4):
+                    if bel[n, d] == 0:
+                        continue
+                    # the direction nearest the old one turned by the odometry's turn
+                    d2 = min(range(4), key=lambda i: abs(np.angle(np.exp(
+                        1j * (dirs[i] - dirs[d] - turn)))))
+                    if abs(turn) > np.pi / 2:
+                        reach = [(n, 0.0), *ahead(n, east[d2]), *ahead(n, east[d])]
+                        for j, L in reach:
+                            if L <= d_m + 3 * sig:
+                                new[j, d2] += bel[n, d] * lik(j, d2, pair)
+                        continue
+                    nothing, last = 1.0, 0.0
+                    for j, L in ahead(n, east[d2]):
+                        if last > d_m + 4 * sig:
+                            break
+                        w = np.exp(-0.5 * ((d_m - L) / sig) ** 2)
+                        if w > 1e-9:
+                            new[j, d2] += w * bel[n, d] * nothing * lik(j, d2, pair)
+                        nothing *= node_likelihood(("nothing", "nothing"), tmap.nodes[j], table)
+                        last = L
+        if new.sum() <= 0:
+            new = np.array([[lik(n, d, pair) for d in range(4)] for n in range(5)])
+        bel = new / new.sum()
+        out.append(bel.sum(axis=1))
+    return np.array(out)
+
+
+_TABLE_OF_ONES_OWN = (
+    (0.70, 0.40, 0.05, 0.01, 0.30),
+    (0.30, 0.55, 0.00, 0.00, 0.05),
+    (0.00, 0.05, 0.90, 0.09, 0.15),
+    (0.00, 0.00, 0.05, 0.90, 0.50),
+)
+
+
+@pytest.mark.parametrize("case", ["ahead", "ahead_turning", "turned_back"])
+def test_localize_topological_number_for_number(case):
+    """localize_topological against the rule spelled out along the chain (_bent_oracle), to
+    1e-12 on every node after every event, on three moves: 1 m straight on (σ = 0.6 + 0.4 ×
+    1 m = 1 m: n2 lies at exactly d + 4σ = 5 m from n0, so n3 just beyond is still reached
+    and n4 is not), a 1.2 rad turn (less than 90°: the robot goes on in the direction the
+    turn points to), and turning back after 3 m (σ = 0.5 m: n4 lies exactly d + 3σ = 4.5 m
+    from n1). Odometry headings start at 1 rad; the first event's percept rules some states
+    out (an open door where n1 has a wall)."""
+    from loctool.pipeline.topological import TopoConfig, localize_topological
+
+    events = [(0, ("open_door", "closed_door")), (1, ("nothing", "open_hallway")),
+              (2, ("open_door", "open_door"))]
+    if case == "ahead":
+        cfg = TopoConfig(sigma_distance=(0.6, 0.4), perception_table=_TABLE_OF_ONES_OWN)
+        dist, yaw = np.array([0.0, 1.0, 2.0]), np.array([1.0, 1.0, 1.0])
+    elif case == "ahead_turning":
+        cfg = TopoConfig(sigma_distance=(0.6, 0.4))
+        dist, yaw = np.array([0.0, 2.0, 3.0]), np.array([1.0, 2.2, 2.2])
+    else:
+        cfg = TopoConfig(sigma_distance=(0.5, 0.0))
+        dist, yaw = np.array([0.0, 3.0, 6.0]), np.array([1.0, 1.0 + np.pi, 1.0 + np.pi])
+    bel, mode = localize_topological(_bent(), events, dist, yaw, cfg)
+    want = _bent_oracle(events, dist, yaw, cfg)
+    np.testing.assert_allclose(bel, want, rtol=1e-12, atol=0)
+    assert mode.tolist() == np.argmax(want, axis=1).tolist()
