@@ -65,6 +65,7 @@ $(MUTATE_STAMP): $(STAMP)
 	@touch $@
 
 mutate: venv $(MUTATE_STAMP)
+	@# LOCTOOL_DATA (relative to the repository, as .ci/run sets it) runs the data tests too
 	$(BIN)/python tools/mutate.py $(MODULE)
 
 # Regenerates the bundled sample logs (committed; see samples/README.md).

@@ -46,8 +46,8 @@ MODULES: dict[str, list[str]] = {
     "ekf": ["tests/pipeline/test_ekf.py"],
     "beacons": ["tests/pipeline/test_triangulation.py", "tests/pipeline/test_ekf.py"],
     "triangulation": ["tests/pipeline/test_triangulation.py"],
-    "markov": ["tests/pipeline/test_multihyp.py"],
-    "mcl": ["tests/pipeline/test_multihyp.py"],
+    "markov": ["tests/pipeline/test_multihyp.py", "tests/pipeline/test_markov.py"],
+    "mcl": ["tests/pipeline/test_multihyp.py", "tests/pipeline/test_mcl.py"],
     "topological": ["tests/pipeline/test_topological.py"],
     "posegraph": ["tests/pipeline/test_posegraph.py"],
     "evaluate": ["tests/pipeline/test_evaluate.py"],
@@ -96,6 +96,8 @@ def run(module: str, children: int) -> dict:
     """mutmut run in the module's staging folder; its counts and survivors."""
     root = stage(module)
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "LOCTOOL_MUTATE": "1"}
+    if env.get("LOCTOOL_DATA"):       # the tests run in the staging folder, not the repository
+        env["LOCTOOL_DATA"] = str((REPO / env["LOCTOOL_DATA"]).resolve())
     mutmut = str(Path(sys.executable).with_name("mutmut"))
     t = time.perf_counter()
     subprocess.run([mutmut, "run", "--max-children", str(children)], cwd=root, env=env,

@@ -27,6 +27,7 @@ def line_map(tmp_path_factory):
     return out / "map_lines.yaml"
 
 
+@pytest.mark.slow
 def test_office_accuracy_and_consistency(loctool, line_map, tmp_path):
     """The second run localized in the map of the first: ATE < 5 cm, NEES and NIS inside
     their 95% bounds."""
@@ -48,6 +49,7 @@ def test_office_accuracy_and_consistency(loctool, line_map, tmp_path):
     assert len(rows) == m["scans"] and all(len(x.split()) == 8 for x in rows)
 
 
+@pytest.mark.slow
 def test_kidnapping_is_reported_within_2_s(loctool, line_map, tmp_path):
     sim = tmp_path / "kidnap"
     assert loctool("-q", "simulate", "kidnap", "-o", sim, "--set", "simulate.laser.beams=180",
@@ -63,6 +65,7 @@ def test_kidnapping_is_reported_within_2_s(loctool, line_map, tmp_path):
     assert (starts[0] - kidnap) * 1e-9 <= 2.0
 
 
+@pytest.mark.slow
 def test_never_lost_on_the_office_runs(loctool, line_map, tmp_path):
     out = tmp_path / "loc"
     assert loctool("localize", SAMPLE / "run_000/log.mcap", "--method", "ekf", "--map",
@@ -229,6 +232,7 @@ def test_wrong_map_kind_is_one_line(loctool, tmp_path):
     assert r.code == 2 and "x,y,theta" in r.err
 
 
+@pytest.mark.slow
 def test_beacon_ekf_range_bearing(loctool, tmp_path, office720):
     """--method ekf with a beacon map (the world file's beacons): range-bearing updates."""
     from scipy.stats import chi2
@@ -244,6 +248,7 @@ def test_beacon_ekf_range_bearing(loctool, tmp_path, office720):
     assert chi2.ppf(0.025, 3) < m["nees_mean"] < chi2.ppf(0.975, 3)
 
 
+@pytest.mark.slow
 def test_joint_compatibility_option(loctool, line_map, tmp_path):
     out = tmp_path / "jcbb"
     r = loctool("localize", SAMPLE / "run_001/log.mcap", "--method", "ekf", "--map", line_map,
@@ -253,6 +258,7 @@ def test_joint_compatibility_option(loctool, line_map, tmp_path):
     assert m["ate_rmse_m"] < 0.05 and m["match_rate"] > 0.9 and m["lost_intervals_ns"] == []
 
 
+@pytest.mark.slow
 def test_triangulation_seeds_the_ekf(loctool, line_map, tmp_path, office720):
     """No initial pose given: a ToTal fix from the beacons starts the filter."""
     sim = office720
