@@ -321,3 +321,67 @@ def test_predicted_with_a_two_beam_scan():
         q0, q1, a, r = (np.array([v]) for v in _to_world(seg, pose))
         got = lm._predicted(q0, q1, a, r, np.array(pose), (angles, ranges), lm.LineMapConfig())
         assert got.tolist() == [seen], deg
+
+
+def test_predicted_reads_the_nearest_beam_at_the_scan_edges():
+    """A wall whose midpoint lies 0.8 beam spacings outside the scan (in its field of view
+    by the one-spacing margin) is checked for occlusion against the edge beam nearest it,
+    not the one at the other end: the other end measures 0.5 m, the near edge nothing."""
+    pose = (0.5, -0.4, 0.2)
+    angles = np.radians(np.arange(-90.0, 90.5, 1.0))
+    cfg = lm.LineMapConfig()
+    for bearing, short in ((-90.8, -1), (90.8, 0)):
+        ranges = np.full(angles.size, np.inf)
+        ranges[short] = 0.5
+        q0, q1, a, r = (np.array([v]) for v in _to_world(_segment(bearing, 2.0, 2.0), pose))
+        got = lm._predicted(q0, q1, a, r, np.array(pose), (angles, ranges), cfg)
+        assert got.tolist() == [1], bearing
+
+
+def test_predicted_side_of_a_slanted_wall_seen_from_off_the_origin():
+    """The sensor at (3, 0) facing 60°, a wall 2 m ahead square to its view: the wall's line
+    is α = 60°, r = 3 · cos 60° + 2 = 3.5 m, and the sensor is on the side of the world's
+    origin (3.5 − 3 cos 60° = 2 m > 0), facing the wall head-on: predicted. Seen from
+    beyond the wall (the sensor at the foot of the normal 1 m past it, facing back) it is
+    as visible."""
+    angles = np.radians(np.arange(-90.0, 90.5, 1.0))
+    ranges = np.full(angles.size, np.inf)
+    cfg = lm.LineMapConfig()
+    for pose in ((3.0, 0.0, np.pi / 3),
+                 (3.0 + 3.0 * np.cos(np.pi / 3), 3.0 * np.sin(np.pi / 3), np.pi + np.pi / 3)):
+        q0, q1, a, r = (np.array([v]) for v in _to_world(_segment(0, 2.0 if pose[0] == 3.0
+                                                                   else 1.0, 2.0), pose))
+        got = lm._predicted(q0, q1, a, r, np.array(pose), (angles, ranges), cfg)
+        assert got.tolist() == [1], pose
+    q0, q1, a, r = (np.array([v]) for v in _to_world(_segment(0, 2.0, 2.0), (3.0, 0.0,
+                                                                             np.pi / 3)))
+    assert a[0] == pytest.approx(np.pi / 3) and r[0] == pytest.approx(3.5)
+
+
+def test_consolidate_repeats_until_no_two_features_match():
+    """Four pieces of one wall (found by a random search over maps) where one pass over the
+    features leaves three, two of which match once their neighbours have been fused into
+    them: _consolidate goes on until no feature has a match among the others (checked with
+    _best_match, the rule it merges by), here two."""
+    rows = [(0.332476, 1.994841, 5.01113e-4, 7.51106e-6, -1.75383e-5, 2.416104, 0.325319),
+            (0.309457, 1.991872, 1.46177e-4, 1.63793e-5, -5.88207e-6, 0.107896, 1.853453),
+            (0.267748, 1.983566, 2.29566e-5, 2.62635e-5, -7.79647e-6, 0.129767, 1.257707),
+            (0.309684, 2.013057, 2.43419e-4, 7.34185e-4, 8.42728e-5, -0.981556, 2.692756)]
+    a, r, va, vr, c, s0, length = (np.array(x) for x in zip(*rows))
+    foot = np.stack([r * np.cos(a), r * np.sin(a)], 1)
+    d = np.stack([-np.sin(a), np.cos(a)], 1)
+    cov = np.zeros((4, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1], cov[:, 1, 0] = va, vr, c, c
+    m = lm.LineMap(a, r, cov, foot + s0[:, None] * d, foot + (s0 + length)[:, None] * d,
+                   np.arange(1, 5), np.zeros(4, np.int64))
+    gate = chi2.ppf(0.999, 2)
+    out = lm._consolidate(m, gate, 0.5)
+    assert len(out) == 2
+    for i in range(2):
+        k = 1 - i
+        j, _ = lm._best_match(out.alpha[i], out.r[i], out.cov[i], out.p0[i], out.p1[i],
+                              out.alpha[k:k + 1], out.r[k:k + 1], out.cov[k:k + 1],
+                              out.p0[k:k + 1], out.p1[k:k + 1], gate, 0.5)
+        assert j == -1
+    # the third piece stays as it was; the others are one feature with the largest count
+    assert out.n_s.tolist() == [3, 4] and out.r[0] == 1.983566
