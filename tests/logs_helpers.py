@@ -12,7 +12,6 @@ from loctool.cli.main import run
 from loctool.formats.dataset import ingest_log
 from loctool.formats.logs import Item, ReadOptions
 from loctool.formats.logwriter import LogWriter
-from loctool.formats.rosmsg import record_msg
 from loctool.pipeline.geometry import yaw_to_quat
 from loctool.pipeline.records import Odometry, Scan, Transform
 
@@ -94,11 +93,61 @@ def contract_records() -> list[tuple[str, int, Item]]:
 
 
 def write_ros_log(path: Path, fmt: str, records: list[tuple[str, int, Item]]) -> Path:
-    """``records`` through rosbags' writers (loctool's LogWriter) in format ``fmt``."""
+    """The contract ``records`` through rosbags' writers (loctool's LogWriter) in format
+    ``fmt``, the messages built here from the ROS message definitions (contract_msg), not
+    with loctool's encoder, whose mistakes the readers could mirror."""
     with LogWriter(path, fmt) as w:
         for topic, log_ns, rec in records:
-            w.write(topic, log_ns, record_msg(w.typestore, rec), latching=topic == "/tf_static")
+            w.write(topic, log_ns, contract_msg(w.typestore, rec),
+                    latching=topic == "/tf_static")
     return path
+
+
+def contract_msg(ts, rec):
+    """A contract record (the static tf list, a Scan, an Odometry) as the rosbags message
+    of its ROS type, field by field as the .msg files define them."""
+    t = ts.types
+
+    def header(ns, frame):
+        stamp = t["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000,
+                                                 nanosec=ns % 1_000_000_000)
+        H = t["std_msgs/msg/Header"]
+        ros1 = "seq" in H.__dataclass_fields__
+        return H(seq=0, stamp=stamp, frame_id=frame) if ros1 else H(stamp=stamp, frame_id=frame)
+
+    def xyz(kind, v):
+        return t[kind](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+    def quat(q):
+        return t["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                                                 w=float(q[3]))
+
+    if isinstance(rec, list):
+        return t["tf2_msgs/msg/TFMessage"](transforms=[t["geometry_msgs/msg/TransformStamped"](
+            header=header(tf.stamp_ns, tf.parent), child_frame_id=tf.child,
+            transform=t["geometry_msgs/msg/Transform"](
+                translation=xyz("geometry_msgs/msg/Vector3", tf.translation),
+                rotation=quat(tf.rotation))) for tf in rec])
+    if isinstance(rec, Scan):
+        return t["sensor_msgs/msg/LaserScan"](
+            header=header(rec.stamp_ns, rec.frame_id), angle_min=ANGLE_MIN,
+            angle_max=ANGLE_MIN + INCREMENT * (N_BEAMS - 1), angle_increment=INCREMENT,
+            time_increment=0.0, scan_time=0.0, range_min=0.0, range_max=RANGE_MAX,
+            ranges=np.array(rec.ranges, np.float32), intensities=np.zeros(0, np.float32))
+    if isinstance(rec, Odometry):
+        return t["nav_msgs/msg/Odometry"](
+            header=header(rec.stamp_ns, "odom"), child_frame_id="base_link",
+            pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                pose=t["geometry_msgs/msg/Pose"](
+                    position=xyz("geometry_msgs/msg/Point", rec.position),
+                    orientation=quat(rec.orientation)),
+                covariance=np.zeros(36)),
+            twist=t["geometry_msgs/msg/TwistWithCovariance"](
+                twist=t["geometry_msgs/msg/Twist"](
+                    linear=xyz("geometry_msgs/msg/Vector3", rec.linear),
+                    angular=xyz("geometry_msgs/msg/Vector3", rec.angular)),
+                covariance=np.zeros(36)))
+    raise TypeError(f"not a contract record: {type(rec).__name__}")
 
 
 def _stamp(ns: int) -> str:
