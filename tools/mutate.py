@@ -116,13 +116,19 @@ def run(module: str, children: int) -> dict:
     (root / "result.json").write_text(json.dumps(res, indent=1) + "\n")
 
     # each survivor's diff, to write the test that kills it (or to judge it equivalent);
-    # one mutmut process each, so as many at once as mutmut had workers
+    # one mutmut process each, so as many at once as mutmut had workers. Functions no
+    # test calls are listed by name instead (a diff per mutant there says nothing more)
+    untested = {n for n, s in status.items() if s == "no tests"}
+    by_function = Counter(n.rsplit("__mutmut_", 1)[0] for n in untested)
+
     def show(name: str) -> str:
         return subprocess.run([mutmut, "show", name], cwd=root, env=env, capture_output=True,
                               text=True, check=False).stdout
 
     with ThreadPoolExecutor(children) as pool:
-        (root / "survivors.txt").write_text("\n".join(pool.map(show, res["survived"])))
+        diffs = list(pool.map(show, [n for n in res["survived"] if n not in untested]))
+    head = [f"# no test calls {f}: {k} mutants" for f, k in sorted(by_function.items())]
+    (root / "survivors.txt").write_text("\n".join(head + diffs))
     return res
 
 
