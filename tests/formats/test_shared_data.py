@@ -6,6 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from rosbags.highlevel import AnyReader
 
 from loctool.formats.dataset import load_dataset
 from loctool.formats.logs import open_log
@@ -88,12 +90,36 @@ def test_robotlaser1_carries_its_own_geometry(shared_data):
     assert scan.range_max == pytest.approx(81.9)
 
 
-def test_same_tf_from_ros1_and_ros2_bags(shared_data):
-    a = load_dataset(shared_data / "bags/ros1/evo_tf_example.bag").streams["tf"]
-    b = load_dataset(shared_data / "bags/ros2/evo_tf_example").streams["tf"]
-    assert len(a) == len(b) > 500
-    np.testing.assert_allclose(a["translation"], b["translation"])
-    np.testing.assert_array_equal(a.stamps, b.stamps)
+def _rosbags_tf(path):
+    """Every transform of /tf and /tf_static as rosbags' reader decodes it, in stamp order:
+    stamps, translations, rotations, child frames."""
+    stamps, trans, rots, child = [], [], [], []
+    with AnyReader([path]) as r:
+        cons = [c for c in r.connections if c.topic in ("/tf", "/tf_static")]
+        for c, _, raw in r.messages(connections=cons):
+            for x in r.deserialize(raw, c.msgtype).transforms:
+                stamps.append(x.header.stamp.sec * 1_000_000_000 + x.header.stamp.nanosec)
+                t, q = x.transform.translation, x.transform.rotation
+                trans.append((t.x, t.y, t.z))
+                rots.append((q.x, q.y, q.z, q.w))
+                child.append(x.child_frame_id)
+    o = np.argsort(stamps, kind="stable")
+    return (np.array(stamps)[o], np.array(trans)[o], np.array(rots)[o],
+            np.array(child)[o].tolist())
+
+
+@pytest.mark.parametrize("rel", ["bags/ros1/evo_tf_example.bag", "bags/ros2/evo_tf_example"])
+def test_tf_equals_rosbags_reader(shared_data, rel):
+    """The tf stream of the ROS 1 and the ROS 2 recording of evo's example, transform for
+    transform, against rosbags' own reader and deserialiser."""
+    ds = load_dataset(shared_data / rel)
+    tf = ds.streams["tf"]
+    stamps, trans, rots, child = _rosbags_tf(shared_data / rel)
+    assert len(tf) == len(stamps) > 500
+    np.testing.assert_array_equal(tf.stamps, stamps)
+    np.testing.assert_array_equal(tf["translation"], trans)
+    np.testing.assert_array_equal(tf["rotation"], rots)
+    assert [ds.frames[i] for i in tf["child"]] == child
 
 
 def test_evo_example_ground_truth_chosen_by_name(shared_data):
@@ -108,7 +134,26 @@ def test_old_tf_messages_and_gravity_check(shared_data):
     assert any("acceleration magnitude" in f for f in ds.info["findings"])
 
 
+def _library_counts(path) -> dict[str, int]:
+    """Messages per topic as the format's own library counts them: mcap's summary for an
+    MCAP file, rosbags' reader for ROS 1 bags and ROS 2 bag folders."""
+    out: dict[str, int] = {}
+    if path.suffix == ".mcap":
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+        for cid, n in summary.statistics.channel_message_counts.items():
+            topic = summary.channels[cid].topic
+            out[topic] = out.get(topic, 0) + n
+        return out
+    with AnyReader([path]) as r:
+        for c in r.connections:
+            out[c.topic] = out.get(c.topic, 0) + c.msgcount
+    return out
+
+
 def test_every_shared_bag_reads(loctool, shared_data):
+    """Every bag of the shared data: `info` exits 0 without a traceback, and each topic's
+    message count is the one mcap's or rosbags' reader gives."""
     paths = [p for p in (shared_data / "bags").rglob("*") if p.suffix in (".bag", ".mcap")
              and "ros2" not in p.parts]
     paths += [p.parent for p in (shared_data / "bags/ros2").rglob("metadata.yaml")]
@@ -117,3 +162,4 @@ def test_every_shared_bag_reads(loctool, shared_data):
         r = loctool("info", p)
         assert r.code == 0, (p, r)
         assert "Traceback" not in r.err
+        assert counts(p) == _library_counts(p), p
