@@ -396,6 +396,39 @@ def test_all_scans_at_once_equal_one_scan_at_a_time(seed, voxel):
         assert np.array_equal(got[k], want)
 
 
+def test_scan_points_lie_on_the_walls_the_beams_hit():
+    """A laser at (0.3, −0.2) in base_link, turned 0.4 rad, in a 4 m × 3 m room around
+    base_link's origin (walls x = ±2, y = ±1.5): each beam's range is cast to the walls by
+    hand in the laser's frame; the end points scan_point_sets returns lie on the walls in
+    base_link to 1e-12, in beam order; beams beyond rmax (2.5 m: the far corners) are
+    dropped; a 0.5 m voxel keeps one point per cell, the first of each."""
+    mount = (0.3, -0.2, 0.4)
+    a = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    world = a + mount[2]                   # each beam's direction in base_link
+    dx, dy = np.cos(world), np.sin(world)
+    with np.errstate(divide="ignore"):
+        tx = np.where(dx > 0, (2 - mount[0]) / dx, (-2 - mount[0]) / dx)
+        ty = np.where(dy > 0, (1.5 - mount[1]) / dy, (-1.5 - mount[1]) / dy)
+    r = np.minimum(tx, ty)
+    bounds = np.array([0, a.size])
+    (p,) = scan_point_sets(r, a, bounds, mount, 0.1, np.array([2.5]), 0.0)
+    kept = r <= 2.5
+    assert len(p) == kept.sum() and 0 < kept.sum() < a.size
+    on_x = np.isclose(np.abs(p[:, 0]), 2.0, rtol=0, atol=1e-12)
+    on_y = np.isclose(np.abs(p[:, 1]), 1.5, rtol=0, atol=1e-12)
+    assert np.all(on_x | on_y)
+    np.testing.assert_allclose(np.arctan2(p[:, 1] - mount[1], p[:, 0] - mount[0]),
+                               np.angle(np.exp(1j * world[kept])), atol=1e-12)
+    (v,) = scan_point_sets(r, a, bounds, mount, 0.1, np.array([2.5]), 0.5)
+    seen, first = set(), []
+    for q in p:                            # the first point met in each 0.5 m cell
+        cell = tuple(np.floor(q / 0.5).astype(int))
+        if cell not in seen:
+            seen.add(cell)
+            first.append(q)
+    np.testing.assert_array_equal(v, np.array(first))
+
+
 def test_stream_points_equal_the_scans_one_by_one(office_map):
     ds, cfg, _, _ = office_map
     scans = ds.require("scan")
