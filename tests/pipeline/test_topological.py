@@ -91,6 +91,20 @@ def _side(*pieces, step=0.05):
     # half the window open: its points and its no-return beams count alike
     ([(-3, -0.5, 1.0), (-0.45, -0.05, 1.5), (0.5, 3, 1.0)],
      [0.05, 0.15, 0.25, 0.35, 0.4, 0.1, 0.2, 0.3, 0.45], "open_door"),
+    # the wall's distance known, but nothing in the window at all
+    ([(-3, -0.8, 1.0), (0.8, 3, 1.0)], [], "nothing"),
+    # the reference range's ends (0.8 and 3 m) and the window's (0.45 m) belong to them
+    ([(0.8, 0.8, 1.0)] * 3 + [(-0.45, 0.45, 1.2)], [], "closed_door"),
+    ([(3.0, 3.0, 1.0)] * 3 + [(-0.45, 0.45, 1.2)], [], "closed_door"),
+    ([(0.8, 3, 1.0), (0.45, 0.45, 1.2), (-0.45, -0.45, 1.2)], [], "closed_door"),
+    ([(0.8, 3, 1.0)], [0.45, -0.45], "open_hallway"),
+    # a wall beyond 3 m ahead (farther from the robot) is not the side wall's distance
+    ([(-0.45, 0.45, 1.2), (0.8, 3, 1.0), (3.05, 9, 1.6)], [], "closed_door"),
+    # a wall point exactly abeam (x = 0) is neither the opening's edge behind nor ahead
+    ([(-3, -1, 1.0), (1, 3, 1.0), (-0.4, 0.4, 3.0), (0.0, 0.0, 1.0)], [], "open_hallway"),
+    # an opening exactly hallway_width (1.5 m) wide is a hallway
+    ([(-3, -1, 1.0), (1, 3, 1.0), (-0.75, -0.75, 1.0), (0.75, 0.75, 1.0), (-0.4, 0.4, 3.0)],
+     [], "open_hallway"),
 ])
 def test_percept_of_one_side(pieces, open_x, want):
     """_percept_side on hand-made sides (TopoConfig's defaults: the wall's distance from
@@ -100,6 +114,64 @@ def test_percept_of_one_side(pieces, open_x, want):
 
     x, y = _side(*pieces) if pieces else (np.zeros(0), np.zeros(0))
     assert _percept_side(x, y, np.array(open_x, float), TopoConfig()) == want
+
+
+@pytest.mark.parametrize("recess, want", [(0.25, "closed_door"), (0.5, "open_door")])
+def test_percept_thresholds_hold_at_exactly_their_values(recess, want):
+    """A recess of exactly recess_min (0.25 m here) is a closed door, of exactly opening_min
+    (0.5 m) an opening (binary fractions, so the differences are exact)."""
+    from loctool.pipeline.topological import TopoConfig, _percept_side
+
+    x, y = _side((-3, -0.5, 1.0), (-0.45, 0.45, 1.0 + recess), (0.5, 3, 1.0))
+    cfg = TopoConfig(recess_min=0.25, opening_min=0.5)
+    assert _percept_side(x, y, np.zeros(0), cfg) == want
+
+
+def _cast(mount, angles, segments):
+    """Ranges from ``mount`` along ``angles`` (base_link) to the nearest of ``segments``
+    ((x0, y0, x1, y1) in base_link), inf where none is hit: ray–segment intersection."""
+    d = np.stack([np.cos(angles), np.sin(angles)], 1)
+    best = np.full(angles.size, np.inf)
+    for x0, y0, x1, y1 in segments:
+        e = np.array([x1 - x0, y1 - y0])
+        w = np.array([x0 - mount[0], y0 - mount[1]])
+        den = d[:, 0] * (-e[1]) - d[:, 1] * (-e[0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (w[0] * (-e[1]) - w[1] * (-e[0])) / den
+            u = (d[:, 0] * w[1] - d[:, 1] * w[0]) / den
+        hit = (np.abs(den) > 1e-12) & (t > 0) & (u >= 0) & (u <= 1)
+        best = np.where(hit & (t < best), t, best)
+    return best
+
+
+def test_scan_percepts_of_doors_on_both_sides():
+    """scan_percepts on two scans ray-cast from a laser at (0.2, 0.1) in a corridor with
+    walls at y = ±1 m of base_link: closed doors (recesses of 0.25 and 0.3 m, 1 m wide)
+    on both sides; then a plain wall on the left and, on the right, a 1 m door into a room
+    whose far wall is at y = −3 m."""
+    from loctool.pipeline.topological import TopoConfig, scan_percepts
+
+    mount = (0.2, 0.1)
+    a = np.linspace(-np.pi, np.pi, 1440, endpoint=False)
+
+    def side(y, door, recess):
+        sgn = np.sign(y)
+        return [(-6, y, -0.5, y), (0.5, y, 6, y), (-0.5, y, -0.5, y + sgn * recess),
+                (0.5, y, 0.5, y + sgn * recess), (-0.5, y + sgn * recess, 0.5,
+                                                  y + sgn * recess)] if door else \
+            [(-6, y, 6, y)]
+
+    closed = side(1.0, True, 0.25) + side(-1.0, True, 0.3)
+    room = side(1.0, False, 0) + side(-1.0, True, 2.0)
+    r = np.stack([_cast(mount, a, closed), _cast(mount, a, room)])
+    got = scan_percepts(r, np.stack([a, a]), TopoConfig(), mount)
+    assert got == [("closed_door", "closed_door"), ("nothing", "open_door")]
+    # a doorway from x = −0.05 to 1 m on the left with nothing behind it (no returns), seen
+    # from base_link's origin: its no-return beams, placed where they cross y = 1 m, fill
+    # 0.5 m of the ±0.45 m window and the wall's points 0.4 m: more than half → open
+    open_left = [(-6, 1.0, -0.05, 1.0), (1.0, 1.0, 6, 1.0)] + side(-1.0, False, 0)
+    got = scan_percepts(_cast((0.0, 0.0), a, open_left)[None], a[None], TopoConfig())
+    assert got == [("open_door", "nothing")]
 
 
 def test_scan_percepts_from_a_laser_mounted_ahead():
@@ -144,6 +216,7 @@ def _percepts(left: str, right: str) -> list[tuple[str, str]]:
                                         (5, ("closed_door", "nothing"))]),
     # while turning (not moving) scans count as nothing
     ("nnoooonnnn", "nnnnnnnnnn", [1, 1, 1, 0, 0, 1, 1, 1, 1, 1], []),
+    ("nnnoooooon", "nnnnnnnnnn", [1, 1, 1, 1, 0, 0, 0, 1, 1, 1], []),   # not even 3 of them
 ])
 def test_percept_events(left, right, moving, want):
     """percept_events on hand-made percept sequences, the robot 0.1 m further each scan."""
@@ -153,6 +226,15 @@ def test_percept_events(left, right, moving, want):
     dist = 0.1 * np.arange(len(p))
     mv = None if moving is None else np.array(moving, bool)
     assert percept_events(p, dist, TopoConfig(), mv) == want
+
+
+def test_percept_events_of_single_scans():
+    """With min_scans 1 a percept seen in one scan is an event, at that scan."""
+    from loctool.pipeline.topological import TopoConfig, percept_events
+
+    p = _percepts("nonnnhn", "nnnnnnn")
+    got = percept_events(p, 0.5 * np.arange(len(p)), TopoConfig(min_scans=1))
+    assert got == [(1, ("open_door", "nothing")), (5, ("open_hallway", "nothing"))]
 
 
 def test_percept_events_merge_at_exactly_the_merge_distance():
@@ -255,6 +337,9 @@ def test_true_nodes_off_the_axis_and_without_positions():
     lifted = TopoMap(tmap.nodes, tmap.xy + [0.0, 3.0], tmap.heading, tmap.edges)
     xy = np.array([[2.1, 3.2], [2.1, -3.2], [4.0, 4.4]])
     assert true_nodes(lifted, xy).tolist() == [1, -1, 2]
+    # within 1.5 m by default, strictly: 1.4, 1.5 and 2 m from n2 (4, 3)
+    assert true_nodes(lifted, np.array([[4.0, 4.4], [4.0, 4.5], [4.0, 5.0]])).tolist() == \
+        [2, -1, -1]
     assert true_nodes(lifted, xy[:0]).tolist() == []
     unknown = TopoMap(tmap.nodes, np.full((5, 2), np.nan), tmap.heading, tmap.edges)
     got = true_nodes(unknown, xy)
@@ -381,11 +466,14 @@ def test_localize_topological_number_for_number(case):
     and n4 is not), a 1.2 rad turn (less than 90°: the robot goes on in the direction the
     turn points to), and turning back after 3 m (σ = 0.5 m: n4 lies exactly d + 3σ = 4.5 m
     from n1). Odometry headings start at 1 rad; the first event's percept rules some states
-    out (an open door where n1 has a wall)."""
+    out in the first case (an open door where n1 has a wall)."""
     from loctool.pipeline.topological import TopoConfig, localize_topological
 
-    events = [(0, ("open_door", "closed_door")), (1, ("nothing", "open_hallway")),
-              (2, ("open_door", "open_door"))]
+    # "nothing" on both sides is possible at every node, so every reachable node counts
+    broad = ("nothing", "nothing")
+    events = [(0, ("open_door", "closed_door")), (1, broad), (2, ("open_door", "open_door"))]
+    if case != "ahead":
+        events[0] = (0, broad)
     if case == "ahead":
         cfg = TopoConfig(sigma_distance=(0.6, 0.4), perception_table=_TABLE_OF_ONES_OWN)
         dist, yaw = np.array([0.0, 1.0, 2.0]), np.array([1.0, 1.0, 1.0])
@@ -399,3 +487,45 @@ def test_localize_topological_number_for_number(case):
     want = _bent_oracle(events, dist, yaw, cfg)
     np.testing.assert_allclose(bel, want, rtol=1e-12, atol=0)
     assert mode.tolist() == np.argmax(want, axis=1).tolist()
+
+
+@pytest.mark.parametrize("turn", [1.3, np.pi / 2])
+def test_a_turn_of_less_than_90_degrees_takes_the_branch_it_points_to(turn):
+    """A crossing C with arms east (E), north (N) and south (S), 2 m each, walls everywhere
+    but C's left: an open door at C seen facing east, north or south (facing west it would
+    be on the right: ruled out), so the belief is C's, in those three directions alike.
+    Turning left by 1.3 rad or exactly 90° (not a turn back) and driving 2 m: facing east
+    the robot is now facing north and reaches N; facing north it faces west, where C has no
+    arm; facing south it faces east and reaches E. N and E share the belief, S has none."""
+    from loctool.pipeline.topological import TopoConfig, TopoMap, localize_topological
+
+    wall = {"wall": 1.0}
+    nodes = (Node("C", {"open_door": 1.0}, wall), Node("E", wall, wall),
+             Node("N", wall, wall), Node("S", wall, wall))
+    edges = ((0, 1, 2.0, 0.0), (0, 2, 2.0, np.pi / 2), (0, 3, 2.0, -np.pi / 2))
+    tmap = TopoMap(nodes, np.full((4, 2), np.nan), np.zeros(4), edges)
+    events = [(0, ("open_door", "nothing")), (1, ("nothing", "nothing"))]
+    bel, mode = localize_topological(tmap, events, np.array([0.0, 2.0]),
+                                     np.array([0.0, turn]), TopoConfig())
+    np.testing.assert_allclose(bel[0], [1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(bel[1], [0.0, 0.5, 0.5, 0.0], rtol=1e-12)
+    assert mode.tolist() == [0, 1]
+
+
+def test_a_turn_back_counts_each_node_once_on_a_map_whose_edges_loop():
+    """A hand-drawn map whose headings do not close: A → B → C east, and C → B east too, so
+    walking east never ends (B, C, B, ...). Belief at A facing east (its open door on the
+    left), then a turn back after 5 m: A facing west, and B and C (reached walking on east,
+    each once), are where the robot may be, weighted by p(nothing, nothing): 0.05 × 0.7 at
+    A (its open door now on the right), 0.7 × 0.7 at B and at C."""
+    from loctool.pipeline.topological import TopoConfig, TopoMap, localize_topological
+
+    wall = {"wall": 1.0}
+    nodes = (Node("A", {"open_door": 1.0}, wall), Node("B", wall, wall), Node("C", wall, wall))
+    edges = ((0, 1, 1.0, 0.0), (1, 2, 1.0, 0.0), (2, 1, 1.0, 0.0))
+    tmap = TopoMap(nodes, np.full((3, 2), np.nan), np.zeros(3), edges)
+    events = [(0, ("open_door", "nothing")), (1, ("nothing", "nothing"))]
+    bel, _ = localize_topological(tmap, events, np.array([0.0, 5.0]), np.array([0.0, np.pi]),
+                                  TopoConfig(sigma_distance=(0.5, 0.0)))
+    want = np.array([0.05 * 0.7, 0.49, 0.49])
+    np.testing.assert_allclose(bel[1], want / want.sum(), rtol=1e-12)
