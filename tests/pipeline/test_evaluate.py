@@ -421,3 +421,204 @@ def test_evaluate_stage_is_a_library_call():
     rel = np.column_stack([t[:10], t[10:20], np.full(10, 1.0), np.zeros((10, 5))])
     only = evaluate(PoseTrack("e.tum", "e.tum", t, est, "tum"), None, cfg, relations=rel)
     assert only.summary.startswith("relations: ") and only.metrics["estimate"]["poses"] == n
+
+
+# -- unit tests of the pieces against evo's own functions and hand-made cases -------------
+
+def _random_path(seed, n=60):
+    """A 3D trajectory (n, 4, 4) with uneven steps and rotations."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, 3] = np.cumsum(rng.uniform(0, 0.6, (n, 3)) * rng.integers(0, 2, (n, 1)), axis=0)
+    T[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.5, (n, 3))).as_matrix()
+    return T
+
+
+@pytest.mark.parametrize("all_pairs", [False, True])
+@pytest.mark.parametrize("seed", range(4))
+def test_rpe_pairs_are_evos(seed, all_pairs):
+    """rpe_pairs and rpe_pairs_by_path give evo's filter_pairs_by_index and
+    filter_pairs_by_path pairs (tolerance 0.1 · delta in the all-pairs case, as evo's RPE
+    command line sets it), for frame deltas 1–7 and path deltas 0.3–2.5 m."""
+    from evo.core.filters import filter_pairs_by_index, filter_pairs_by_path
+
+    from loctool.pipeline.evaluate import rpe_pairs, rpe_pairs_by_path
+
+    T = _random_path(seed)
+    poses = list(T)
+    for delta in (1, 2, 3, 7):
+        i, j = rpe_pairs(len(T), delta, all_pairs)
+        assert list(zip(i.tolist(), j.tolist())) == filter_pairs_by_index(poses, delta,
+                                                                          all_pairs)
+    for delta in (0.3, 1.0, 2.5):
+        i, j = rpe_pairs_by_path(T, delta, all_pairs)
+        want = filter_pairs_by_path(poses, delta, 0.1 * delta if all_pairs else 0.0,
+                                    all_pairs)
+        assert list(zip(i.tolist(), j.tolist())) == [tuple(p) for p in want], delta
+        assert i.dtype == np.int64 and j.dtype == np.int64
+
+
+def test_rpe_refuses_fractional_frames_and_no_pairs():
+    from loctool.pipeline.errors import DataError
+    from loctool.pipeline.evaluate import rpe
+
+    T = _random_path(0, 5)
+    for bad in (0.5, 1.5, 0):
+        with pytest.raises(DataError, match="whole number of frames"):
+            rpe(T, T, bad)
+    with pytest.raises(DataError, match="no RPE pair is 9 frames apart among the 5"):
+        rpe(T, T, 9)
+    t, r, i = rpe(T, T, 1)
+    np.testing.assert_allclose(t, 0.0, atol=1e-12)
+    np.testing.assert_allclose(r, 0.0, atol=1e-7)
+    assert i.tolist() == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("est, ref, want", [
+    ([], [0.0, 1.0], "one of the trajectories is empty"),
+    ([0.0, 1.0], [], "one of the trajectories is empty"),
+    ([0.0, 100.0, 200.0], [0.0, 0.1, 0.2], "the estimate's stamps look 1000 times the "
+     "reference's: stamps in ms?"),
+    ([0.0, 0.1, 0.2], [0.0, 100.0, 200.0], "the reference's stamps look 1000 times the "
+     "estimate's: stamps in ms?"),
+    ([0.0, 1e5, 2e5], [0.0, 0.1, 0.2], "the estimate's stamps look 1e+06 times the "
+     "reference's: stamps in µs?"),
+    ([0.0, 1e-7, 2e-7], [0.0, 100.0, 200.0], "the reference's stamps look 1e+09 times the "
+     "estimate's: stamps in ns?"),
+    ([0.0, 0.1, 0.2], [5.0, 5.1, 5.2], "the time ranges do not overlap (estimate "
+     "0.000..0.200 s, reference 5.000..5.200 s): a clock offset of about 5.000 s? (--offset)"),
+    ([5.0, 5.1, 5.2], [0.0, 0.1, 0.2], "the time ranges do not overlap (estimate "
+     "5.000..5.200 s, reference 0.000..0.200 s): a clock offset of about -5.000 s? "
+     "(--offset)"),
+    ([0.0, 0.1, 0.2, 0.3], [0.05, 0.15, 0.25], "the stamps are 0.1000 s and 0.1000 s apart, "
+     "max difference 0.01 s: raise --max-diff, or look for an offset between the clocks "
+     "(--offset)"),
+    # one stamp each: no spacing to compare, the ranges overlap
+    ([0.0], [0.0], "the stamps are 0.0000 s and 0.0000 s apart, max difference 0.01 s: raise "
+     "--max-diff, or look for an offset between the clocks (--offset)"),
+    # spacings 2.5 and 0.5 times 1000 apart are not taken for units
+    ([0.0, 2500.0], [0.0, 1.0], "the stamps are 2500.0000 s and 1.0000 s apart, max "
+     "difference 0.01 s: raise --max-diff, or look for an offset between the clocks "
+     "(--offset)"),
+])
+def test_association_hint_names_the_cause(est, ref, want):
+    from loctool.pipeline.evaluate import association_hint
+
+    assert association_hint(np.array(est), np.array(ref), 0.01) == want
+
+
+def test_associate_takes_the_shorter_trajectorys_stamps():
+    """associate pairs each stamp of the shorter trajectory with the nearest of the longer
+    (evo's rule; the estimate's on a tie of lengths), after adding the offset; fewer than
+    three matches is a DataError that carries the hint."""
+    from evo.core.sync import matching_time_indices
+
+    from loctool.pipeline.errors import DataError
+    from loctool.pipeline.evaluate import associate
+
+    rng = np.random.default_rng(3)
+    for n_est, n_ref in ((40, 25), (25, 40), (30, 30)):
+        te = np.sort(rng.uniform(0, 10, n_est))
+        tr = np.sort(rng.uniform(0, 10, n_ref)) + 0.5
+        est, ref = _random_path(1, n_est), _random_path(2, n_ref)
+        pair = associate(te, est, tr, ref, max_diff=0.2, offset=0.5)
+        if n_est <= n_ref:
+            ie, ir = matching_time_indices(te + 0.5, tr, 0.2)
+        else:
+            ir, ie = matching_time_indices(tr, te + 0.5, 0.2)
+        assert pair.est_index.tolist() == list(ie)
+        np.testing.assert_array_equal(pair.est, est[ie])
+        np.testing.assert_array_equal(pair.ref, ref[ir])
+        np.testing.assert_array_equal(pair.stamps, tr[ir])
+    t = np.arange(5.0)
+    with pytest.raises(DataError, match="only 2 stamps matched within 0.01 s: "):
+        associate(t[:2], _random_path(0, 2), t, _random_path(1, 5))
+    three = associate(t[:3], _random_path(0, 3), t, _random_path(1, 5))
+    assert len(three.stamps) == 3
+
+
+def test_planar_nees_by_hand():
+    """planar_nees: errors (0.1, −0.2, 0.05 rad) against diag(0.01, 0.04, 0.0025) give
+    1 + 1 + 1 = 3 per pose; a heading error across ±π is wrapped (3.1 vs −3.1: 0.0832 rad);
+    a singular covariance is left out and counted; the share inside χ²₃'s 95% interval
+    (scipy) of the mean."""
+    from scipy.stats import chi2
+
+    from loctool.pipeline.evaluate import planar_nees
+
+    def pose(x, y, th):
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]
+        T[0, 3], T[1, 3] = x, y
+        return T
+
+    ref = np.stack([pose(0, 0, 0.2), pose(1, 2, 3.1), pose(3, 3, 0.0)])
+    est = np.stack([pose(0.1, -0.2, 0.25), pose(1.1, 1.8, 3.1 + 0.05 - 2 * np.pi),
+                    pose(3, 3, 0.0)])
+    cov = np.stack([np.diag([0.01, 0.04, 0.0025])] * 2 + [np.diag([1.0, 1.0, 0.0])])
+    out = planar_nees(est, ref, cov)
+    assert out["poses"] == 2 and out["singular_covariances"] == 1
+    assert out["nees_mean"] == pytest.approx(3.0, rel=1e-9)
+    assert out["nees_bound_low"] == pytest.approx(chi2.ppf(0.025, 3))
+    assert out["nees_bound_high"] == pytest.approx(chi2.ppf(0.975, 3))
+    assert out["nees_share_inside"] == 1.0
+    lo = planar_nees(est, ref, cov * 1e4)        # NEES 3e-4 per pose: below the interval
+    assert lo["nees_mean"] == pytest.approx(3e-4) and lo["nees_share_inside"] == 0.0
+    assert planar_nees(est[2:], ref[2:], cov[2:]) == {"poses": 0, "singular_covariances": 1}
+    # a covariance singular only relative to its scale (1e-13 of its largest entry)
+    tiny = np.stack([np.diag([1e6, 1e6, 1e-7])])
+    assert planar_nees(est[:1], ref[:1], tiny)["singular_covariances"] == 1
+
+
+@pytest.mark.parametrize("order", ["expected_first", "expected_last"])
+def test_relations_metric_by_hand(order):
+    """Three poses on the x axis at 0, 1, 3 m (stamps 0, 1, 2 s) and three relations
+    (t1, t2, x, y, z, roll, pitch, yaw): 0→1 s expecting 1 m (no error), 0→2 s expecting
+    2.5 m and a 0.1 rad yaw (error 0.5 m and 0.1 rad, or, composed the other way, the
+    translation (3 − 2.5 cos 0.1, 2.5 sin 0.1)), 1→2.5 s expecting 2 m (2.5 s lies past the
+    last pose, which it is clamped to: no error, one stamp outside). Means and the n − 1
+    standard deviations of [0, e, 0]: e/3 and e/√3."""
+    from loctool.pipeline.errors import DataError
+    from loctool.pipeline.evaluate import relations_metric
+
+    stamps = np.array([0.0, 1.0, 2.0])
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, 0, 3] = [0.0, 1.0, 3.0]
+    rel = np.array([[0, 1, 1.0, 0, 0, 0, 0, 0], [0, 2, 2.5, 0, 0, 0, 0, 0.1],
+                    [1, 2.5, 2.0, 0, 0, 0, 0, 0]])
+    out = relations_metric(stamps, poses, rel, order)
+    e_t = 0.5 if order == "expected_first" else np.sqrt(15.25 - 15 * np.cos(0.1))
+    e_r = np.degrees(0.1)
+    assert out["relations"] == 3 and out["stamps_outside_trajectory"] == 1
+    assert out["order"] == order
+    for key, e in (("translation_m", e_t), ("translation_squared_m2", e_t ** 2),
+                   ("rotation_deg", e_r), ("rotation_squared_deg2", e_r ** 2)):
+        assert out[key]["mean"] == pytest.approx(e / 3, rel=1e-9), key
+        assert out[key]["std"] == pytest.approx(e / np.sqrt(3), rel=1e-9), key
+    early = rel.copy()
+    early[0, 0] = -1.0                  # before the first pose: clamped to it, and counted
+    assert relations_metric(stamps, poses, early)["stamps_outside_trajectory"] == 2
+    with pytest.raises(DataError, match="at least two relations"):
+        relations_metric(stamps, poses, rel[:1])
+
+
+def test_interpolate_se3_clamps_outside_and_slerps_inside():
+    """interpolate_se3 at a quarter of the way between two poses (1 m apart, yaw 0 and
+    0.8 rad): position a quarter of the way, yaw 0.2 rad; before the first and after the
+    last stamp, the end poses themselves."""
+    from scipy.spatial.transform import Rotation
+
+    from loctool.pipeline.evaluate import interpolate_se3
+
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    poses[1, :3, 3] = [1.0, 2.0, -1.0]
+    poses[1, :3, :3] = Rotation.from_euler("z", 0.8).as_matrix()
+    got = interpolate_se3(np.array([10.0, 14.0]), poses, np.array([11.0, 5.0, 20.0]))
+    np.testing.assert_allclose(got[0, :3, 3], [0.25, 0.5, -0.25], rtol=1e-12)
+    np.testing.assert_allclose(got[0, :3, :3], Rotation.from_euler("z", 0.2).as_matrix(),
+                               atol=1e-12)
+    np.testing.assert_allclose(got[1], poses[0], atol=1e-12)
+    np.testing.assert_allclose(got[2], poses[1], atol=1e-12)
+    np.testing.assert_array_equal(got[:, 3], np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
