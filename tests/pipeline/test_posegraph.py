@@ -250,3 +250,94 @@ def test_a_graph_has_the_fields_of_its_dimension_only():
     c = g2.copy()
     c.poses[1, 0] = 5.0
     assert g2.poses[1, 0] == 0.0 and c.z is g2.z
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.floats(0.0, 50.0), st.floats(0.1, 10.0))
+def test_robust_kernels_are_gtsams(d, k):
+    """_loss and _weights of a squared Mahalanobis distance d² are GTSAM's Huber and Cauchy
+    m-estimators' loss and weight of the whitened distance d (and the plain ½ d², 1)."""
+    from loctool.pipeline.posegraph import _loss, _weights
+
+    est = gtsam.noiseModel.mEstimator
+    m = np.array([d * d])
+    for kind, model in (("huber", est.Huber.Create(k)), ("cauchy", est.Cauchy.Create(k))):
+        assert _loss(m, kind, k)[0] == pytest.approx(model.loss(d), rel=1e-9, abs=1e-12), kind
+        assert _weights(m, kind, k)[0] == pytest.approx(model.weight(d), rel=1e-9), kind
+    assert _loss(m, "none", k)[0] == pytest.approx(0.5 * d * d, rel=1e-12, abs=0)
+    assert _weights(m, "none", k).tolist() == [1.0]
+
+
+def test_huber_at_its_width_and_zero():
+    """At d = k the two branches of Huber meet (½ k², weight 1); at d = 0, weight 1."""
+    from loctool.pipeline.posegraph import _loss, _weights
+
+    assert _loss(np.array([4.0]), "huber", 2.0).tolist() == [2.0]
+    assert _weights(np.array([4.0, 0.0]), "huber", 2.0).tolist() == [1.0, 1.0]
+
+
+def test_graph_error_with_a_kernel_is_gtsams():
+    """graph_error of a small 2D graph with a Huber or Cauchy kernel equals GTSAM's
+    NonlinearFactorGraph error with the same robust noise models."""
+    rng = np.random.default_rng(4)
+    n = 6
+    poses = np.column_stack([np.arange(n, dtype=float), rng.normal(0, 0.3, n),
+                             rng.normal(0, 0.3, n)])
+    i, j = np.r_[np.arange(n - 1), 0], np.r_[np.arange(1, n), n - 1]
+    z = np.column_stack([np.ones(len(i)), rng.normal(0, 0.5, len(i)), rng.normal(0, 0.5,
+                                                                                  len(i))])
+    info = np.tile(np.diag([40.0, 20.0, 80.0]), (len(i), 1, 1))
+    g = PoseGraph(2, np.arange(n), poses=poses, i=i, j=j, z=z, info=info)
+    est = gtsam.noiseModel.mEstimator
+    for kind, mk in (("huber", est.Huber.Create), ("cauchy", est.Cauchy.Create),
+                     ("none", None)):
+        fg, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for k in range(n):
+            vals.insert(k, gtsam.Pose2(*poses[k]))
+        for e in range(len(i)):
+            noise = gtsam.noiseModel.Gaussian.Information(info[e])
+            if mk is not None:
+                noise = gtsam.noiseModel.Robust.Create(mk(1.5), noise)
+            fg.add(gtsam.BetweenFactorPose2(int(i[e]), int(j[e]), gtsam.Pose2(*z[e]), noise))
+        assert graph_error(g, kind, 1.5) == pytest.approx(fg.error(vals), rel=1e-9), kind
+
+
+def test_nearest_psd_clips_only_the_indefinite():
+    """nearest_psd: a positive definite information is returned as it is; an indefinite one
+    becomes the nearest positive semidefinite matrix in the Frobenius norm, whose distance
+    from it is the norm of its negative eigenvalues (Higham 1988), with the positive
+    eigenpairs kept; a tiny negative eigenvalue (−1e-10 of the largest) is not counted."""
+    from loctool.pipeline.posegraph import nearest_psd
+
+    rng = np.random.default_rng(2)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    good = Q @ np.diag([4.0, 2.0, 1.0]) @ Q.T
+    bad = Q @ np.diag([4.0, 2.0, -0.5]) @ Q.T
+    almost = Q @ np.diag([4.0, 2.0, -4e-10]) @ Q.T
+    out, n = nearest_psd(np.stack([good, almost]))
+    assert n == 0
+    np.testing.assert_array_equal(out, np.stack([good, almost]))
+    out, n = nearest_psd(np.stack([good, bad, almost]))
+    assert n == 1
+    np.testing.assert_array_equal(out[[0, 2]], np.stack([good, almost]))
+    assert np.linalg.eigvalsh(out[1]).min() > -1e-12
+    assert np.linalg.norm(out[1] - bad) == pytest.approx(0.5, rel=1e-9)
+    np.testing.assert_allclose(out[1] @ Q[:, :2], Q[:, :2] * [4.0, 2.0], atol=1e-12)
+
+
+def test_a_graph_in_two_parts_is_refused_naming_a_vertex():
+    from loctool.pipeline.errors import DataError
+    from loctool.pipeline.posegraph import check_connected
+
+    poses = np.zeros((5, 3))
+    z = np.tile([1.0, 0.0, 0.0], (3, 1))
+    info = np.tile(np.eye(3), (3, 1, 1))
+    ids = np.array([10, 11, 12, 13, 14])
+    g = PoseGraph(2, ids, poses=poses, i=np.array([0, 1, 3]), j=np.array([1, 2, 4]), z=z,
+                  info=info)
+    with pytest.raises(DataError, match=r"falls into 2 disconnected parts: no chain of edges "
+                                        r"links vertex 13 to vertex 10 \(the fixed"):
+        check_connected(g)
+    g.i, g.j = np.array([0, 1, 2, 3]), np.array([1, 2, 3, 4])
+    g.z, g.info = np.tile([1.0, 0.0, 0.0], (4, 1)), np.tile(np.eye(3), (4, 1, 1))
+    check_connected(g)
