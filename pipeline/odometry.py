@@ -456,7 +456,11 @@ def _dead_reckon_3d(ds: Dataset, source: str, imu: Stream, cfg: OdometryConfig,
     base_rot = Rotation.from_quat(a.orientation) * Rm.inv()   # R_base = R_imu R_mount⁻¹
     oc = np.array(imu["orientation_covariance"])
     idx = np.clip(np.searchsorted(np.array(imu.stamps), stamps), 0, len(imu) - 1)
-    rot_cov = np.maximum(oc[idx], 0.0)
+    # an axis whose variance is negative is flagged unknown: its row and column read as
+    # zero; the correlations between known axes are kept, negative ones too
+    rot_cov = oc[idx].copy()
+    unknown = np.einsum("nii->ni", rot_cov) < 0
+    rot_cov[unknown[:, :, None] | unknown[:, None, :]] = 0.0
     notes.append("3D: body velocity projected through the IMU's full orientation")
     dr = integrate_3d(stamps, v, base_rot, v_var, rot_cov)
     return OdometryResult(dr.stamps, dr.positions, dr.orientations, dr.covariances, "3d",

@@ -918,7 +918,7 @@ def test_dead_reckon_3d_from_wheels_through_the_imu_orientation():
                                                        np.linspace(0, 0.2, n),
                                                        np.linspace(0.1, -0.1, n)]))
     ori_cov = np.einsum("k,ij->kij", np.linspace(1, 3, n), np.diag([1e-4, 2e-4, 3e-4]))
-    ori_cov[:, 0, 1] = ori_cov[:, 1, 0] = 5e-5
+    ori_cov[:, 0, 1] = ori_cov[:, 1, 0] = -5e-5        # a negative correlation: kept
     ds = _ds(_wheels(t, angles), _imu(gt, np.zeros((n, 3)), rots.as_quat(), ori_cov))
     mount = Rotation.from_euler("z", 0.3)
     cfg = OdometryConfig(fuse="imu", velocity_noise=0.02)
@@ -940,8 +940,8 @@ def test_dead_reckon_3d_from_wheels_through_the_imu_orientation():
 def test_dead_reckon_3d_from_the_twist_and_its_covariance():
     """3D from the Odometry twist: the body velocity (v, 0.3, −0.2) as logged, its variance
     the twist covariance's diagonal, or velocity_noise²/median Δt when that is all zero;
-    an unmounted IMU with constant orientation at the same stamps (no note), and negative
-    (unknown) orientation covariance entries read as zero."""
+    an unmounted IMU with constant orientation at the same stamps (no note), and an axis
+    whose orientation variance is negative (unknown) read as zero, its correlations too."""
     from scipy.integrate import cumulative_trapezoid
     from scipy.spatial.transform import Rotation
 
@@ -954,6 +954,7 @@ def test_dead_reckon_3d_from_the_twist_and_its_covariance():
     tc[:, 3, 3] = 9.0
     q = Rotation.from_euler("ZYX", [0.5, 0.1, 0.0])
     oc = np.diag([1e-4, -1.0, 2e-4]) * np.array([1.0, 2.0, 3.0, 4.0])[:, None, None]
+    oc[:, 0, 1] = oc[:, 1, 0] = 3e-5          # with the unknown axis: dropped with it
     imu = _imu(t, np.zeros((4, 3)), np.tile(q.as_quat(), (4, 1)), oc)
     odo = _odo(t, np.zeros((4, 2)), np.zeros(4), v, np.zeros(4), tc)
     cfg = OdometryConfig(fuse="imu", source="twist", velocity_noise=0.05)
@@ -965,7 +966,8 @@ def test_dead_reckon_3d_from_the_twist_and_its_covariance():
     np.testing.assert_allclose(res.covariances[:, 3:, 3:], np.diag([1e-4, 0.0, 2e-4])[None]
                                * np.array([1.0, 2.0, 3.0, 4.0])[:, None, None], rtol=1e-12)
     rq = Rotation.from_quat(np.tile(q.as_quat(), (4, 1)))
-    want = integrate_3d(t, body, rq, np.tile([1e-3, 2e-3, 3e-3], (4, 1)), np.maximum(oc, 0))
+    known = np.diag([1e-4, 0.0, 2e-4]) * np.array([1.0, 2.0, 3.0, 4.0])[:, None, None]
+    want = integrate_3d(t, body, rq, np.tile([1e-3, 2e-3, 3e-3], (4, 1)), known)
     np.testing.assert_allclose(res.covariances, want.covariances, rtol=1e-12, atol=1e-18)
     assert res.source == "twist+imu orientation" and res.notes[0] == "motion from twist"
     assert len(res.notes) == 2
@@ -978,7 +980,7 @@ def test_dead_reckon_3d_from_the_twist_and_its_covariance():
     assert dead_reckon(_ds(odo2, imu2), cfg, RobotProfile()).notes[1].startswith(
         "1 step(s) outside the IMU's time range or across its gaps")
     # median Δt = 0.2 s: variance 0.05²/0.2 per axis
-    want = integrate_3d(t, body, rq, np.full((4, 3), 0.0125), np.maximum(oc, 0))
+    want = integrate_3d(t, body, rq, np.full((4, 3), 0.0125), known)
     np.testing.assert_allclose(res0.covariances, want.covariances, rtol=1e-12, atol=1e-18)
 
 
