@@ -202,6 +202,8 @@ def _split_and_merge(x: F64, y: F64, starts: I64, stops: I64, cfg: LinesConfig
         k = first[split]
         k = np.clip(k, s[split] + 1, e[split] - 1)
         s, e = np.concatenate([s[split], k]), np.concatenate([k, e[split]])
+    if not final_s:                   # no segment at all (every beam invalid)
+        return starts.copy(), stops.copy()
     return np.concatenate(final_s), np.concatenate(final_e)
 
 

@@ -253,3 +253,593 @@ def test_lines_progress_ticks_every_scan():
     L = lines_of_scans(scans, LinesConfig(), batch=100, progress=record)
     assert {t[0] for t in ticks} == {"lines"} and ticks[0][1] == len(scans)
     assert sum(t[2] for t in ticks) == len(scans) and ticks[-1][3]["lines"] == len(L)
+
+
+# ---------------------------------------------------------------------------------------
+# the fit, the extractors and the scoring on hand-placed points (yardsticks: numpy's eigh
+# total least squares, central differences, hand arithmetic)
+
+def _tls(px, py):
+    """(α, r) of the total-least-squares line by numpy.linalg.eigh: the normal is the
+    scatter matrix's eigenvector of the smallest eigenvalue, turned so that r ≥ 0."""
+    P = np.stack([px, py], axis=1)
+    m = P.mean(axis=0)
+    _, V = np.linalg.eigh((P - m).T @ (P - m))
+    nrm = V[:, 0] if m @ V[:, 0] >= 0 else -V[:, 0]
+    return math.atan2(nrm[1], nrm[0]), float(m @ nrm), nrm
+
+
+#: walls (α, r) in every quadrant, α = ±π and r small among them, each seen at 9–14 bearings
+_WALLS = [(0.3, 2.0), (math.pi - 0.05, 1.5), (-2.5, 3.0), (1.2, 0.4), (-math.pi / 2, 2.0),
+          (math.pi, 2.5)]
+
+
+def _wall_points(rng):
+    """Noisy points of each wall of _WALLS: flat x, y, bearings, ranges, and the wall of each
+    point (sorted)."""
+    th, rho, sid = [], [], []
+    for k, (a, r) in enumerate(_WALLS):
+        t = a + np.linspace(-0.6, 0.5, 9 + k)
+        th.append(t)
+        rho.append(r / np.cos(t - a) + 0.01 * rng.standard_normal(t.size))
+        sid.append(np.full(t.size, k))
+    th, rho, sid = map(np.concatenate, (th, rho, sid))
+    return rho * np.cos(th), rho * np.sin(th), th, rho, sid
+
+
+def test_fit_is_numpy_total_least_squares():
+    """_fit_points' (α, r) of six noisy walls at once, in every quadrant and through the
+    α = ±π cut, equal eigh's TLS line in canonical form (r ≥ 0, α in (−π, π]); its end
+    points are the first and last listed points projected onto that line."""
+    from loctool.pipeline.lines import _fit_points
+    from tests.oracles import wrap
+
+    x, y, th, _, sid = _wall_points(np.random.default_rng(7))
+    idx = np.arange(x.size)
+    perm = np.concatenate([np.random.default_rng(1).permutation(np.nonzero(sid == k)[0])
+                           for k in range(len(_WALLS))])        # any order within a line
+    alpha, r, cov, p0, p1 = _fit_points(x, y, th, perm, sid, len(_WALLS), LinesConfig())
+    assert np.all(r >= 0) and np.all((alpha > -np.pi) & (alpha <= np.pi))
+    for k in range(len(_WALLS)):
+        on = idx[sid == k]
+        a_k, r_k, nrm = _tls(x[on], y[on])
+        assert wrap(alpha[k] - a_k) == pytest.approx(0.0, abs=1e-12)
+        assert r[k] == pytest.approx(r_k, rel=1e-12)
+        assert abs(wrap(alpha[k] - _WALLS[k][0])) < 0.05          # near the true wall
+        first, last = perm[sid == k][[0, -1]]
+        for got, i in ((p0[k], first), (p1[k], last)):
+            p = np.array([x[i], y[i]])
+            np.testing.assert_allclose(got, p - (p @ nrm - r_k) * nrm, rtol=1e-12, atol=1e-12)
+    assert cov.shape == (len(_WALLS), 2, 2)
+
+
+def test_fit_of_exact_points_hand_values():
+    """Points exactly on x = 3 give α = 0, r = 3; on y = −2, α = −π/2, r = 2; and on the line
+    through (0, 1) and (1, 0), α = π/4, r = 1/√2 — each to machine precision; the end points
+    are the first and last point themselves."""
+    from loctool.pipeline.lines import _fit_points
+
+    x = np.array([3.0, 3.0, 3.0, 3.0, -1.0, 0.5, 2.0, 0.0, 0.25, 0.5, 1.0])
+    y = np.array([-1.0, 0.0, 0.5, 2.0, -2.0, -2.0, -2.0, 1.0, 0.75, 0.5, 0.0])
+    sid = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2])
+    th = np.arctan2(y, x)
+    alpha, r, _, p0, p1 = _fit_points(x, y, th, np.arange(11), sid, 3, LinesConfig())
+    np.testing.assert_allclose(alpha, [0.0, -np.pi / 2, np.pi / 4], atol=1e-15)
+    np.testing.assert_allclose(r, [3.0, 2.0, 1 / math.sqrt(2)], rtol=1e-15)
+    np.testing.assert_allclose(p0, [[3.0, -1.0], [-1.0, -2.0], [0.0, 1.0]], atol=1e-15)
+    np.testing.assert_allclose(p1, [[3.0, 2.0], [2.0, -2.0], [1.0, 0.0]], atol=1e-15)
+
+
+@pytest.mark.parametrize("sigma_bearing", [0.0, 0.003])
+def test_fit_covariance_is_the_central_difference_jacobian(sigma_bearing):
+    """The (α, r) covariance of each wall equals J diag(σ_ρ²) Jᵀ (+ σ_θ² of the bearing
+    Jacobian) with J the central differences of the fitted (α, r) in each point's range
+    and bearing — the canonical form's flips (α ± π, −r) included."""
+    from loctool.pipeline.lines import _fit_points
+    from tests.oracles import central
+
+    x, y, th, rho, sid = _wall_points(np.random.default_rng(3))
+    cfg = LinesConfig(sigma_range=0.02, sigma_bearing=sigma_bearing)
+    idx, nseg = np.arange(x.size), len(_WALLS)
+
+    def fit(rh, tt):
+        a, r, *_ = _fit_points(rh * np.cos(tt), rh * np.sin(tt), tt, idx, sid, nseg, cfg)
+        return np.stack([a, r], axis=1)
+
+    J_rho = central(lambda q: fit(q, th), rho, angle=0)       # (S, 2, N)
+    J_th = central(lambda q: fit(rho, q), th, angle=0)
+    want = 0.02 ** 2 * J_rho @ J_rho.transpose(0, 2, 1) \
+        + sigma_bearing ** 2 * J_th @ J_th.transpose(0, 2, 1)
+    _, _, cov, _, _ = _fit_points(x, y, th, idx, sid, nseg, cfg)
+    np.testing.assert_allclose(cov, want, rtol=1e-6, atol=1e-16)
+
+
+def test_segment_bounds_hand_case():
+    """Runs of valid beams without a jump: a jump counts when it exceeds discontinuity + 5%
+    of the nearer range (2 → 2.26 m: 0.26 > 0.15 + 0.1; 3 → 3.24 m: 0.24 < 0.15 + 0.15),
+    NaN and zero beams break a run, runs shorter than min_points are dropped; start/stop
+    are flat indices of the (B·n) beams."""
+    from loctool.pipeline.lines import _segment_bounds
+
+    R = np.array([[2.0, 2.0, 2.0, 2.0, 2.26, 2.26, 2.26, np.nan, 1, 1, 1, 1],
+                  [3.0, 3.0, 3.0, 3.0, 3.0, 0.0, 3.0, 3.0, 3.0, 3.24, 3.24, 3.24],
+                  [1.0, 1.0, np.nan, 1.0, 1.0, 1.0, 1.3, 1.3, 2.0, 2.0, 2.0, 2.0]])
+    valid = np.isfinite(R) & (R > 0)
+    scan, start, stop = _segment_bounds(R, np.zeros_like(R), valid, LinesConfig(min_points=3))
+    # row 2: [0, 2) too short, 1.0 → 1.3 is 0.3 > 0.15 + 0.05, 1.3 → 2.0 a jump too
+    np.testing.assert_array_equal(scan, [0, 0, 0, 1, 1, 2, 2])
+    np.testing.assert_array_equal(start, [0, 4, 8, 12, 18, 27, 32])
+    np.testing.assert_array_equal(stop, [4, 7, 12, 17, 24, 30, 36])
+    s4 = _segment_bounds(R, np.zeros_like(R), valid, LinesConfig(min_points=4))
+    np.testing.assert_array_equal(s4[1], [0, 8, 12, 18, 32])     # runs of 3 dropped
+
+
+def _corner():
+    """Twenty points on two walls meeting at (9, 0): y = 0 for x = 0..9 (points 0–9), then
+    x = 9 for y = 1..10 (points 10–19)."""
+    x = np.concatenate([np.arange(10.0), np.full(10, 9.0)])
+    y = np.concatenate([np.zeros(10), np.arange(1.0, 11.0)])
+    return x, y
+
+
+def test_split_and_merge_hand_cases():
+    """Split-and-merge splits a corner at its farthest point from the chord (the corner
+    point (9, 0), which opens the second run); of two farthest points the first wins
+    ((1, 1) and (2, 1) are both 1 from the chord y = 0 of (0,0)…(3,0)); a segment shorter
+    than min_points + 2 is not split, however far its points are from the chord."""
+    from loctool.pipeline.lines import _split_and_merge
+
+    x, y = _corner()
+    one = np.array([0]), np.array([20])
+    s, e = _split_and_merge(x, y, *one, LinesConfig(min_points=4, split_distance=0.04))
+    assert sorted(zip(s.tolist(), e.tolist())) == [(0, 9), (9, 20)]
+    # split distance: the corner is 9·10/√181 = 6.69 m from the chord (0,0)–(9,10)
+    s, e = _split_and_merge(x, y, *one, LinesConfig(min_points=4, split_distance=6.6))
+    assert sorted(zip(s.tolist(), e.tolist())) == [(0, 9), (9, 20)]
+    s, e = _split_and_merge(x, y, *one, LinesConfig(min_points=4, split_distance=6.7))
+    assert sorted(zip(s.tolist(), e.tolist())) == [(0, 20)]
+    tx, ty = np.array([0.0, 1.0, 2.0, 3.0]), np.array([0.0, 1.0, 1.0, 0.0])
+    s, e = _split_and_merge(tx, ty, np.array([0]), np.array([4]),
+                            LinesConfig(min_points=2, split_distance=0.5))
+    assert sorted(zip(s.tolist(), e.tolist())) == [(0, 1), (1, 4)]
+    # 4 points, min_points 3: 4 < 3 + 2, kept whole; 5 points (one more on y = 0) split
+    s, e = _split_and_merge(tx, ty, np.array([0]), np.array([4]),
+                            LinesConfig(min_points=3, split_distance=0.5))
+    assert (s.tolist(), e.tolist()) == ([0], [4])
+    fx, fy = np.append(tx, 4.0), np.append(ty, -1.0)      # chord (0,0)–(4,−1)
+    s, e = _split_and_merge(fx, fy, np.array([0]), np.array([5]),
+                            LinesConfig(min_points=3, split_distance=0.5))
+    assert sorted(zip(s.tolist(), e.tolist())) == [(0, 2), (2, 5)]
+
+
+def test_split_and_merge_many_segments_at_once():
+    """Segments of several scans split together give the runs each gives alone."""
+    from loctool.pipeline.lines import _split_and_merge
+
+    x, y = _corner()
+    X, Y = np.concatenate([x, x[::-1], x]), np.concatenate([y, y[::-1] + 1, -y])
+    starts, stops = np.array([0, 20, 43]), np.array([20, 40, 57])
+    cfg = LinesConfig(min_points=4, split_distance=0.04)
+    s, e = _split_and_merge(X, Y, starts, stops, cfg)
+    alone = []
+    for a, b in zip(starts, stops):
+        sa, ea = _split_and_merge(X, Y, np.array([a]), np.array([b]), cfg)
+        alone += list(zip(sa.tolist(), ea.tolist()))
+    assert sorted(zip(s.tolist(), e.tolist())) == sorted(alone)
+    assert sorted(alone)[:2] == [(0, 9), (9, 20)] and (20, 30) in alone and (30, 40) in alone
+
+
+def _incremental_brute(x, y, s0, e0, m, rms):
+    """Line tracking by brute force: from s, grow e one point at a time while eigh's TLS
+    residual RMS √(λ_min/n) of [s, e) stays ≤ rms; at least m points per run."""
+    out = []
+    s = s0
+    while e0 - s >= m:
+        end = s + m
+        for e in range(s + m, e0 + 1):
+            P = np.stack([x[s:e], y[s:e]], axis=1)
+            lam = np.linalg.eigvalsh(np.cov(P.T, bias=True))[0]
+            if math.sqrt(max(lam, 0.0)) > rms:
+                break
+            end = e
+        out.append((s, end))
+        s = end
+    return out
+
+
+def test_incremental_hand_and_brute_force():
+    """Incremental line tracking: the corner's first run stops before the first point off
+    y = 0 (the corner point (9, 0) still on it), the second takes the rest; on a noisy
+    polyline of five walls it gives the runs of a brute-force grower by eigh; a start whose
+    first min_points points are no line already still emits them as one run."""
+    from loctool.pipeline.lines import _incremental
+
+    x, y = _corner()
+    cfg = LinesConfig(min_points=4, incremental_rms=0.02)
+    s, e = _incremental(x, y, np.array([0]), np.array([20]), cfg)
+    assert list(zip(s.tolist(), e.tolist())) == [(0, 10), (10, 20)]
+    # exactly min_points left after the first run: they are the last run
+    s, e = _incremental(x, y, np.array([0]), np.array([14]), cfg)
+    assert list(zip(s.tolist(), e.tolist())) == [(0, 10), (10, 14)]
+    rng = np.random.default_rng(5)
+    corners = np.array([[0, 0], [3, 0.5], [3.5, 3], [1, 4], [-1, 2.5], [-1.2, 0.5]])
+    pts = np.concatenate([a + np.linspace(0, 1, 23)[:-1, None] * (b - a)
+                          for a, b in zip(corners[:-1], corners[1:])])
+    pts += 0.005 * rng.standard_normal(pts.shape)
+    px, py = pts[:, 0], pts[:, 1]
+    starts, stops = np.array([0, 40]), np.array([37, 110])
+    for m, rms in ((4, 0.02), (6, 0.05), (3, 0.004)):
+        s, e = _incremental(px, py, starts, stops, LinesConfig(min_points=m, incremental_rms=rms))
+        want = _incremental_brute(px, py, 0, 37, m, rms) + _incremental_brute(px, py, 40, 110,
+                                                                              m, rms)
+        assert list(zip(s.tolist(), e.tolist())) == want, (m, rms)
+    # a zigzag start: [0, 4) is already off any line by more than 2 cm
+    zx, zy = np.arange(12.0), np.array([0.0, 0.3, -0.3, 0.3] + [0.0] * 8)
+    s, e = _incremental(zx, zy, np.array([0]), np.array([12]), cfg)
+    assert list(zip(s.tolist(), e.tolist())) == [(0, 4), (4, 12)]
+
+
+def test_ransac_hand_cases():
+    """RANSAC on points of y = 0 claims the longest contiguous run of inliers (distance
+    below ransac_inlier) and searches the rest again: an outlier 10 cm off at point 12 splits
+    x = 0..19 into [0, 12) and [13, 20); 2 cm off it is an inlier and the run is whole; the
+    corner gives its two walls, the corner point to the longer (x = 9, 11 points)."""
+    from loctool.pipeline.lines import _ransac
+
+    cfg = LinesConfig(min_points=4, ransac_inlier=0.03)
+    x, y = np.arange(20.0), np.zeros(20)
+    one = np.array([0]), np.array([20])
+    for off, want in ((0.1, [(0, 12), (13, 20)]), (0.02, [(0, 20)])):
+        y[12] = off
+        s, e = _ransac(x, y, *one, cfg, np.random.default_rng(2))
+        assert sorted(zip(s.tolist(), e.tolist())) == want, off
+    cx, cy = _corner()
+    s, e = _ransac(cx, cy, *one, cfg, np.random.default_rng(2))
+    assert sorted(zip(s.tolist(), e.tolist())) == [(0, 9), (9, 20)]
+    # a run shorter than min_points is never claimed
+    s, e = _ransac(cx, cy, *one, LinesConfig(min_points=11), np.random.default_rng(2))
+    assert list(zip(s.tolist(), e.tolist())) == [(9, 20)]
+    s, e = _ransac(cx, cy, *one, LinesConfig(min_points=12), np.random.default_rng(2))
+    assert s.size == 0 and e.size == 0
+    # a segment of exactly min_points collinear points is one line
+    s, e = _ransac(x, np.zeros(20), np.array([3]), np.array([7]), cfg, np.random.default_rng(2))
+    assert list(zip(s.tolist(), e.tolist())) == [(3, 7)]
+    # one sample: a pair of two points finds the line; a pair drawing one point twice (the
+    # generator's first two draws with seed 11) is no sample, and nothing is found
+    one_sample = LinesConfig(min_points=4, ransac_iterations=1)
+    s, e = _ransac(x, np.zeros(20), *one, one_sample, np.random.default_rng(2))
+    assert list(zip(s.tolist(), e.tolist())) == [(0, 20)]
+    s, e = _ransac(x, np.zeros(20), *one, one_sample, np.random.default_rng(11))
+    assert s.size == 0
+    # ... and the next segment is still searched: [10, 20) (searched first) draws 11 twice
+    s, e = _ransac(x, np.zeros(20), np.array([0, 10]), np.array([10, 20]), one_sample,
+                   np.random.default_rng(11))
+    assert list(zip(s.tolist(), e.tolist())) == [(0, 10)]
+    # the longest run is claimed wherever it lies: an outlier at point 3 leaves [0, 3), too
+    # short, and [4, 20); at point 16, [0, 16) and [17, 20)
+    for k, want in ((3, [(4, 20)]), (16, [(0, 16)])):
+        yk = np.zeros(20)
+        yk[k] = 0.1
+        s, e = _ransac(x, yk, *one, cfg, np.random.default_rng(2))
+        assert sorted(zip(s.tolist(), e.tolist())) == want, k
+    # a slanted wall (direction 0.4 rad), an outlier 10 cm off its normal at point 12
+    t = np.arange(20.0)
+    px, py = t * math.cos(0.4), t * math.sin(0.4)
+    px[12] -= 0.1 * math.sin(0.4)
+    py[12] += 0.1 * math.cos(0.4)
+    s, e = _ransac(px, py, *one, cfg, np.random.default_rng(2))
+    assert sorted(zip(s.tolist(), e.tolist())) == [(0, 12), (13, 20)]
+    # a segment without any line (a zigzag, searched first) does not end the search
+    zx = np.concatenate([x, 20.0 + np.arange(6.0)])
+    zy = np.concatenate([np.zeros(20), 0.5 * (-1.0) ** np.arange(6)])
+    s, e = _ransac(zx, zy, np.array([0, 20]), np.array([20, 26]), cfg, np.random.default_rng(2))
+    assert list(zip(s.tolist(), e.tolist())) == [(0, 20)]
+
+
+def test_trim_drops_end_points_beyond_three_sigma():
+    """_trim on x = 3 (201 points, σ_ρ 1 cm): the first point 3.4 cm off (3.3 cm from the
+    fit) goes, the last 2.7 cm off stays (3σ = 3 cm; 3.45 cm with σ_ρ 1.15 cm: both stay);
+    four points 20 cm off at the start go one per pass, three passes by default; a segment
+    trimmed below min_points is dropped."""
+    from loctool.pipeline.lines import _trim
+
+    y = np.linspace(-1.5, 1.5, 201)
+    x = np.full(201, 3.0)
+    x[0] += 0.034
+    x[-1] -= 0.027
+    args = np.arctan2(y, x), np.hypot(x, y), np.array([0]), np.array([201])
+    s, e = _trim(x, y, *args, LinesConfig(sigma_range=0.01, min_points=5))
+    assert (s.tolist(), e.tolist()) == ([1], [201])
+    s, e = _trim(x, y, *args, LinesConfig(sigma_range=0.0115, min_points=5))
+    assert (s.tolist(), e.tolist()) == ([0], [201])               # 3.45 cm tolerance
+    x = np.full(201, 3.0)
+    x[:4] += 0.2
+    args = np.arctan2(y, x), np.hypot(x, y), np.array([0]), np.array([201])
+    s, e = _trim(x, y, *args, LinesConfig(sigma_range=0.01, min_points=5))
+    assert (s.tolist(), e.tolist()) == ([3], [201])
+    s, e = _trim(x, y, *args, LinesConfig(sigma_range=0.01, min_points=5), passes=4)
+    assert (s.tolist(), e.tolist()) == ([4], [201])
+    # three cuts leave 198 points: kept with min_points 198, dropped with 199
+    s, e = _trim(x, y, *args, LinesConfig(sigma_range=0.01, min_points=198))
+    assert (s.tolist(), e.tolist()) == ([3], [201])
+    s, e = _trim(x, y, *args, LinesConfig(sigma_range=0.01, min_points=199))
+    assert (s.tolist(), e.tolist()) == ([], [])
+
+
+def test_merge_chi2_gap_and_scan_hand_case():
+    """_merge sorts the segments by (scan, start) and joins neighbours of one scan whose
+    (α, r) difference d has dᵀ(P₁+P₂)⁻¹d below χ²₂(0.99) = −2 ln 0.01 = 9.2103 and whose
+    facing ends are closer than merge_gap. By hand, every P = 10⁻⁴ I unless said:
+    0→1: d = (0.002 across ±π, 0.0424), m² = (4e-6 + 1.79776e-3)/2e-4 = 9.009: join;
+    1→2: d = 0 but a 0.6 m gap: apart (joined with merge_gap 0.7);
+    2→3: d = 0, gap 0.1 m, another scan: apart;
+    3→4: P = 10⁻⁴[[1, ½], [½, 1]], d = (0.03, 0.04), m² = (1e4/3)(2·9e-4 − 2·1.2e-3 +
+    2·16e-4) = 8.667: join (12.5 without the correlation);
+    4→5: P₅ = 10⁻⁴ I, d = (0, 0.0436), m² = 0.0436² · 2/3.75e-4 = 10.14: apart."""
+    from loctool.pipeline.lines import _merge
+
+    x, y = 0.1 * np.arange(65.0), np.zeros(65)
+    s = np.array([0, 10, 25, 35, 45, 55])
+    sc = np.array([0, 0, 0, 1, 1, 1])
+    a0 = -math.pi + 0.001
+    alpha = np.array([math.pi - 0.001, a0, a0, a0, a0 + 0.03, a0 + 0.03])
+    r = np.array([3.0, 3.0424, 3.0424, 3.0424, 3.0824, 3.0824 + 0.0436])
+    cov = np.tile(np.eye(2) * 1e-4, (6, 1, 1))
+    cov[3:5] = [[1e-4, 0.5e-4], [0.5e-4, 1e-4]]
+    perm = np.array([4, 1, 5, 0, 3, 2])                      # any order in
+    args = alpha[perm], r[perm], cov[perm], sc[perm], s[perm], s[perm] + 10
+    ms, me, group = _merge(*args, LinesConfig(), x, y)
+    np.testing.assert_array_equal(ms, s)
+    np.testing.assert_array_equal(me, s + 10)
+    np.testing.assert_array_equal(group, [0, 0, 1, 2, 2, 3])
+    _, _, group = _merge(*args, LinesConfig(merge_gap=0.7), x, y)
+    np.testing.assert_array_equal(group, [0, 0, 0, 1, 1, 2])
+    # χ²₂(0.995) = 10.597 joins 4→5 too; χ²₂(0.98) = 7.824 leaves 0→1 and 3→4 apart
+    _, _, group = _merge(*args, LinesConfig(merge_chi2=0.995), x, y)
+    np.testing.assert_array_equal(group, [0, 0, 1, 2, 2, 2])
+    _, _, group = _merge(*args, LinesConfig(merge_chi2=0.98), x, y)
+    np.testing.assert_array_equal(group, [0, 1, 2, 3, 4, 5])
+    one = _merge(alpha[:1], r[:1], cov[:1], sc[:1], s[:1], s[:1] + 10, LinesConfig(), x, y)
+    assert [v.tolist() for v in one] == [[0], [10], [0]]
+    two = _merge(alpha[:2], r[:2], cov[:2], sc[:2], s[:2], s[:2] + 10, LinesConfig(), x, y)
+    assert two[2].tolist() == [0, 0]                          # 0→1 of above: joined
+
+
+def _hand_scans():
+    """Three scans of 60 beams over ±0.6 rad: (0) the wall x = 3 with beam 30 NaN; (1) the
+    same wall on beams 0–29, beams 30–59 at exactly range_max (no return); (2) as (0) with
+    range_max 3.2 m."""
+    th = np.linspace(-0.6, 0.6, 60)
+    R = np.tile(3.0 / np.cos(th), (3, 1))
+    R[0, 30] = R[2, 30] = np.nan
+    R[1, 30:] = 10.0
+    return R, np.tile(th, (3, 1)), np.array([10.0, 10.0, 3.2])
+
+
+@pytest.mark.parametrize("extractor", ["split_and_merge", "incremental", "ransac"])
+def test_lines_of_ranges_hand_scans(extractor):
+    """Every extractor finds one line per scan of _hand_scans: exact points give α = 0,
+    r = 3 (eigh TLS of the same points), the two halves around the NaN merged into 59
+    points from (3, 3 tan(−0.6)) to (3, 3 tan 0.6); range_max readings are no points; a
+    range_max (or max_range) of 3.2 m keeps the beams with 3/cos θ < 3.2 only."""
+    R, A, rmax = _hand_scans()
+    th = A[0]
+    cfg = LinesConfig(extractor=extractor)
+    L = lines_of_ranges(R, A, rmax, cfg)
+    inside = np.nonzero(3.0 / np.cos(th) < 3.2)[0]
+    near = inside.size - 1                                   # less the NaN beam
+    np.testing.assert_array_equal(L.scan, [0, 1, 2])
+    np.testing.assert_array_equal(L.n_points, [59, 30, near])
+    np.testing.assert_allclose(L.alpha, 0.0, atol=1e-12)
+    np.testing.assert_allclose(L.r, 3.0, rtol=1e-12)
+    t = 3 * np.tan(th)
+    np.testing.assert_allclose(L.p0, [[3, t[0]], [3, t[0]], [3, t[inside[0]]]], atol=1e-9)
+    np.testing.assert_allclose(L.p1, [[3, t[-1]], [3, t[29]], [3, t[inside[-1]]]], atol=1e-9)
+    capped = lines_of_ranges(R[:1], A[:1], rmax[:1], replace_cfg(cfg, max_range=3.2))
+    np.testing.assert_array_equal(capped.n_points, [near])
+    assert lines_of_ranges(R[:1], A[:1], rmax[:1], replace_cfg(cfg, max_range=2.9)).alpha.size \
+        == 0
+    # min_length against the line's own end points
+    length = float(np.hypot(*(L.p1[0] - L.p0[0])))
+    assert length == pytest.approx(3 * 2 * math.tan(0.6), rel=1e-12)
+    keep = lines_of_ranges(R[:1], A[:1], rmax[:1], replace_cfg(cfg, min_length=length - 1e-9))
+    drop = lines_of_ranges(R[:1], A[:1], rmax[:1], replace_cfg(cfg, min_length=length + 1e-9))
+    assert len(keep) == 1 and len(drop) == 0
+    # a wall closer than 1 m: every beam valid
+    near_wall = lines_of_ranges(0.6 / np.cos(th)[None], A[:1], rmax[:1],
+                                replace_cfg(cfg, min_length=0.0))
+    np.testing.assert_array_equal(near_wall.n_points, [60])
+    np.testing.assert_allclose(near_wall.r, [0.6], rtol=1e-12)
+
+
+def replace_cfg(cfg, **kw):
+    """cfg with some fields replaced."""
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)
+
+
+@pytest.mark.parametrize("extractor", ["split_and_merge", "incremental", "ransac"])
+def test_scans_without_a_valid_beam_give_no_lines(extractor):
+    """Scans whose beams are all NaN or beyond range_max have no line (split-and-merge raised
+    numpy's "need at least one array to concatenate" on them)."""
+    th = np.tile(np.linspace(-1.0, 1.0, 60), (2, 1))
+    R = np.stack([np.full(60, np.nan), np.full(60, 12.0)])
+    L = lines_of_ranges(R, th, np.array([10.0, 10.0]), LinesConfig(extractor=extractor))
+    assert len(L) == 0 and L.cov.shape == (0, 2, 2)
+
+
+def test_wall_lines_hand_case():
+    """wall_lines: from the sensor pose (1, 1, π/2) the wall (3, 0)–(3, 5) runs from (−1, −2)
+    to (4, −2) in the sensor frame, the line y = −2: α = −π/2, r = 2; from (0, 0, 0) the wall
+    (2, 1)–(2, −1) is α = 0, r = 2 and, drawn the other way, still α = 0, r = 2."""
+    from loctool.pipeline.lines import wall_lines
+
+    a, r, p, q = wall_lines(np.array([[3.0, 0.0, 3.0, 5.0]]), np.array([1.0, 1.0, math.pi / 2]))
+    assert a[0] == pytest.approx(-math.pi / 2, abs=1e-12) and r[0] == pytest.approx(2.0)
+    np.testing.assert_allclose(p, [[-1.0, -2.0]], atol=1e-12)
+    np.testing.assert_allclose(q, [[4.0, -2.0]], atol=1e-12)
+    segs = np.array([[2.0, 1.0, 2.0, -1.0], [2.0, -1.0, 2.0, 1.0], [-1.0, 3.0, 1.0, 3.0]])
+    a, r, p, q = wall_lines(segs, np.zeros(3))
+    np.testing.assert_allclose(a, [0.0, 0.0, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(r, [2.0, 2.0, 3.0], rtol=1e-12)
+    np.testing.assert_allclose(p, segs[:, :2], atol=1e-12)
+    np.testing.assert_allclose(q, segs[:, 2:], atol=1e-12)
+
+
+def test_score_lines_hand_case():
+    """score_lines on five lines of two scans (sensor at the origin) against five walls, by
+    hand: L0 (α 0.01, r 2.02) matches W0 (x = 2, r 2) rather than W4 (x = 2.05, farther in
+    r), 79% of it on the wall; L1 is 0.1 m off in r; L2 has 1/6 of its length on W1; L3
+    (α π − 0.02, r 3.03, its ends given backwards) matches W2; L4 (α π/4 + 0.01, r 0.01)
+    matches W3 through the origin as (α + π, −r). Precision 3/5, recall 3/4 (W1 unseen),
+    mean |Δα| = 0.04/3, mean |Δr| = 0.06/3, NEES Δᵀ C⁻¹ Δ = 2, 13, 2; with an empty scan and
+    a scan of one exact line after them, 4/6 and 4/6."""
+    from loctool.pipeline.lines import Lines
+
+    walls = np.array([[2.0, -1.0, 2.0, 1.0], [-1.0, 3.0, 1.0, 3.0], [-3.0, -1.0, -3.0, 1.0],
+                      [-1.0, 1.0, 1.0, -1.0], [2.05, -1.0, 2.05, 1.0]])
+    d = np.diag
+    L = Lines(np.array([0, 0, 0, 1, 1, 3]),
+              np.array([0.01, math.pi / 2, math.pi / 2 - 0.02, math.pi - 0.02,
+                        math.pi / 4 + 0.01, 0.0]),
+              np.array([2.02, 3.1, 3.0, 3.03, 0.01, 2.0]),
+              np.stack([d([1e-4, 4e-4]), d([1e-4, 1e-4]), d([1e-4, 1e-4]), d([1e-4, 1e-4]),
+                        d([1e-4, 1e-4]), d([1e-4, 1e-4])]),
+              np.array([[2.0, -1.4], [0.0, 3.1], [0.5, 3.0], [-3.0, 0.6], [0.0, 0.0],
+                        [2.0, -0.5]]),
+              np.array([[2.0, 0.5], [0.5, 3.1], [3.5, 3.0], [-3.0, -1.0], [1.2, -1.2],
+                        [2.0, 0.5]]),
+              np.full(6, 20))
+    # scans 0 and 1 as above, scan 2 without lines, scan 3 one exact line on W0
+    sc = score_lines(L, walls, np.zeros((4, 3)), [{0, 1}, {2, 3}, {0}, {0}])
+    assert (sc.matched, sc.extracted, sc.visible_walls) == (4, 6, 6)
+    assert sc.precision == pytest.approx(4 / 6, rel=1e-12)
+    assert sc.recall == pytest.approx(4 / 6, rel=1e-12)
+    np.testing.assert_allclose(sc.nees, [2.0, 13.0, 2.0, 0.0], rtol=1e-9, atol=1e-12)
+    L = Lines(*(v[:5] for v in (L.scan, L.alpha, L.r, L.cov, L.p0, L.p1, L.n_points)))
+    sc = score_lines(L, walls, np.zeros((2, 3)), [{0, 1}, {2, 3}])
+    assert (sc.matched, sc.extracted, sc.visible_walls) == (3, 5, 4)
+    assert sc.precision == pytest.approx(3 / 5, rel=1e-12)
+    assert sc.recall == pytest.approx(3 / 4, rel=1e-12)
+    assert sc.mean_abs_alpha_error_rad == pytest.approx(0.04 / 3, rel=1e-9)
+    assert sc.mean_abs_r_error_m == pytest.approx(0.06 / 3, rel=1e-9)
+    np.testing.assert_allclose(sc.nees, [2.0, 13.0, 2.0], rtol=1e-9)
+    # with W0 out of the world L0 matches W4: Δr = −0.03
+    sc4 = score_lines(L, walls[[4, 1, 2, 3]], np.zeros((2, 3)), [{0, 1}, {2, 3}])
+    assert sc4.mean_abs_r_error_m == pytest.approx(0.07 / 3, rel=1e-9)
+    # a line of no length (both ends at (2, 0.5) on W0) has no share on any wall
+    dot = Lines(np.zeros(1, np.int64), np.zeros(1), np.full(1, 2.0), np.eye(2)[None] * 1e-4,
+                np.array([[2.0, 0.5]]), np.array([[2.0, 0.5]]), np.full(1, 20))
+    assert score_lines(dot, walls, np.zeros((1, 3)), [{0}]).matched == 0
+    empty = score_lines(Lines(*(np.zeros((0,) + v.shape[1:], v.dtype) for v in (
+        L.scan, L.alpha, L.r, L.cov, L.p0, L.p1, L.n_points))), walls, np.zeros((1, 3)),
+        [set()])
+    assert math.isnan(empty.precision) and math.isnan(empty.recall)
+    assert math.isnan(empty.mean_abs_alpha_error_rad) and empty.nees.size == 0
+
+
+def test_lines_of_scans_equals_lines_of_ranges_per_scan():
+    """lines_of_scans over a stream of scans of 60, 5 (fewer than min_points: none; two such), 8 (as
+    many as min_points: one line) and 90 beams, batched by 2, gives for each scan what
+    lines_of_ranges gives on it alone, ordered by scan; its progress counts every scan once
+    and ends with the number of lines."""
+    import contextlib
+
+    from loctool.pipeline.lines import lines_of_scans
+    from loctool.pipeline.streams import Stream
+
+    rng = np.random.default_rng(9)
+    nb = [60, 5, 90, 60, 90, 60, 8, 5]
+    amin = np.array([-0.6, -0.1, -0.9, -0.5, -0.8, -0.7, -0.2, -0.1])
+    inc = np.array([0.02, 0.05, 0.02, 0.02, 0.02, 0.025, 0.05, 0.05])
+    rmax = np.array([10.0, 10.0, 10.0, 3.2, 10.0, 10.0, 10.0, 10.0])
+    ranges = [2.5 / np.cos(amin[k] + inc[k] * np.arange(n) - 0.1 * ((3 * k) % 7))  # α unsorted
+              + 0.005 * rng.standard_normal(n) for k, n in enumerate(nb)]
+    cols = {"offsets": np.concatenate([[0], np.cumsum(nb)]).astype(np.int64),
+            "angle_min": amin, "angle_increment": inc, "range_max": rmax,
+            "ranges": np.concatenate(ranges)}
+    st = Stream("scan", "/scan", "sensor_msgs/LaserScan", "laser", "", np.arange(8) * 10**8,
+                cols)
+    cfg = LinesConfig(min_length=0.0)
+    ticks = []
+
+    @contextlib.contextmanager
+    def record(label, total=None):
+        yield lambda n=1, **c: ticks.append((label, total, n, c))
+
+    got = lines_of_scans(st, cfg, batch=2, progress=record)
+    assert {t[:2] for t in ticks} == {("lines", 8)} and sum(t[2] for t in ticks) == 8
+    assert ticks[-1][3]["lines"] == len(got) and ticks[0] == ("lines", 8, 2, {"lines": 0})
+    want_scan, want_a, want_r = [], [], []
+    for k, n in enumerate(nb):
+        if n < cfg.min_points:
+            continue
+        one = lines_of_ranges(ranges[k][None], (amin[k] + inc[k] * np.arange(n))[None],
+                              rmax[k:k + 1], cfg)
+        want_scan += [k] * len(one)
+        want_a += one.alpha.tolist()
+        want_r += one.r.tolist()
+    assert len(want_scan) >= 6 and {1, 7}.isdisjoint(want_scan) and want_scan.count(6) == 1
+    np.testing.assert_array_equal(got.scan, want_scan)
+    np.testing.assert_allclose(got.alpha, want_a, rtol=1e-12)
+    np.testing.assert_allclose(got.r, want_r, rtol=1e-12)
+    none = lines_of_scans(Stream("scan", "/scan", "", "", "", np.zeros(1, np.int64), {
+        **cols, "offsets": np.array([0, 5])}), cfg)
+    shapes = {f: (getattr(none, f).shape, getattr(none, f).dtype) for f in (
+        "scan", "alpha", "r", "cov", "p0", "p1", "n_points")}
+    assert shapes == {"scan": ((0,), np.int64), "alpha": ((0,), np.float64),
+                      "r": ((0,), np.float64), "cov": ((0, 2, 2), np.float64),
+                      "p0": ((0, 2), np.float64), "p1": ((0, 2), np.float64),
+                      "n_points": ((0,), np.int64)}
+    # RANSAC draws from the generator given: one batch of one beam count is one
+    # lines_of_ranges call with it (one sample per line: the draws show in the lines)
+    rc = LinesConfig(extractor="ransac", ransac_iterations=1, min_length=0.0)
+    six = Stream("scan", "/scan", "", "", "", np.arange(3) * 10**8, {
+        "offsets": np.array([0, 60, 120, 180]), "angle_min": amin[[0, 0, 0]],
+        "angle_increment": inc[[0, 0, 0]], "range_max": rmax[[0, 0, 0]],
+        "ranges": np.concatenate([ranges[0], ranges[0][::-1], ranges[0] * 1.1])
+        + 0.02 * rng.standard_normal(180)})
+    R3 = np.asarray(six["ranges"]).reshape(3, 60)
+    A3 = np.tile(amin[0] + inc[0] * np.arange(60), (3, 1))
+    for seed in (5, 6):
+        got = lines_of_scans(six, rc, np.random.default_rng(seed))
+        want = lines_of_ranges(R3, A3, rmax[[0, 0, 0]], rc, np.random.default_rng(seed))
+        np.testing.assert_array_equal(got.alpha, want.alpha)
+        np.testing.assert_array_equal(got.n_points, want.n_points)
+    other = lines_of_ranges(R3, A3, rmax[[0, 0, 0]], rc, np.random.default_rng(0))
+    assert not np.array_equal(lines_of_scans(six, rc, np.random.default_rng(5)).alpha,
+                              other.alpha)
+
+
+@pytest.mark.parametrize("extractor, loose", [
+    ("split_and_merge", {"split_distance": 10.0}), ("incremental", {"incremental_rms": 5.0}),
+    ("ransac", {"ransac_inlier": 10.0})])
+def test_each_extractor_runs_its_own_rule(extractor, loose):
+    """A corner (walls x = 3 and y = 1 seen from the origin) is two lines for every extractor;
+    loosening the extractor's own rule (split distance, RMS, inlier distance) makes it one
+    line: the configured extractor is the one that runs."""
+    th = np.linspace(math.atan2(-1.9, 3.0), math.atan2(1.0, 0.2), 80)
+    on_x3 = 3.0 * np.tan(th) <= 1.0
+    R = np.where(on_x3, 3.0 / np.cos(th), 1.0 / np.sin(th))[None]
+    cfg = LinesConfig(extractor=extractor, min_length=0.0)
+    two = lines_of_ranges(R, th[None], np.array([10.0]), cfg)
+    assert len(two) == 2
+    np.testing.assert_allclose(sorted(two.r), [1.0, 3.0], rtol=1e-3)   # a corner point may join
+    one = lines_of_ranges(R, th[None], np.array([10.0]), replace_cfg(cfg, **loose))
+    assert len(one) == 1
+
+
+def test_fit_of_points_without_a_direction():
+    """Four points at the corners of a square, (2, ±1) and (4, ±1), have no preferred
+    direction (s_xx = s_yy, s_xy = 0): α = ½ atan2(0, 0) = 0, r = mean x = 3, ∂α = 0, and
+    var r = σ_ρ² Σ cos²θᵢ / n² (r = x̄ with α held), all finite."""
+    from loctool.pipeline.lines import _fit_points
+
+    x, y = np.array([2.0, 2.0, 4.0, 4.0]), np.array([-1.0, 1.0, 1.0, -1.0])
+    th = np.arctan2(y, x)
+    alpha, r, cov, _, _ = _fit_points(x, y, th, np.arange(4), np.zeros(4, np.int64), 1,
+                                      LinesConfig(sigma_range=0.01))
+    assert alpha[0] == 0.0 and r[0] == pytest.approx(3.0, rel=1e-15)
+    np.testing.assert_allclose(cov[0], [[0.0, 0.0], [0.0, 1e-4 * np.sum(np.cos(th) ** 2) / 16]],
+                               rtol=1e-12, atol=0)
