@@ -2,3 +2,640 @@
 test_multihyp.py)."""
 
 from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+from scipy.special import softmax
+
+from loctool.pipeline.errors import DataError
+from loctool.pipeline.gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from loctool.pipeline.mcl import (
+    FreeSpace,
+    MclConfig,
+    SensorModel,
+    _kld_prefix,
+    _kld_size,
+    kld_count,
+    low_variance,
+    odometry_decomposition,
+    run_mcl,
+    sample_motion,
+    tempered_weights,
+    weighted_estimate,
+)
+from tests.oracles import wrap
+
+Z99 = 2.3263478740408408          # the standard normal's 0.99 quantile (tables)
+
+
+# -- KLD-sampling ------------------------------------------------------------------------
+
+def test_kld_count_is_fox_wilson_hilferty_bound():
+    """kld_count against Fox (2003), eq. 12, evaluated by hand for k = 2 and k = 11 and
+    with scipy's normal quantile for others; within 0.2 % of the exact χ² quantile
+    χ²_{k−1, 1−δ} / (2ε) for k ≥ 20; k below 2 counts as 2."""
+    # k = 2: (1/(2·0.05)) · (1 − 2/9 + sqrt(2/9)·z)³ = 10 · (0.77778 + 1.09665)³
+    b2 = 10.0 * (1.0 - 2.0 / 9.0 + math.sqrt(2.0 / 9.0) * Z99) ** 3
+    assert b2 == pytest.approx(65.8577, abs=1e-3)
+    assert float(kld_count(2, 0.05, 0.99)) == pytest.approx(b2, rel=1e-12)
+    # k = 11, ε = 0.2, z(0.95) = 1.6448536…: 10/0.4 · (1 − 2/90 + sqrt(2/90) · z)³
+    z95 = 1.6448536269514722
+    b11 = 25.0 * (1.0 - 2.0 / 90.0 + math.sqrt(2.0 / 90.0) * z95) ** 3
+    assert float(kld_count(11, 0.2, 0.95)) == pytest.approx(b11, rel=1e-12)
+    got = kld_count(np.array([0, 1, 2, 50]), 0.05, 0.99)
+    np.testing.assert_allclose(got[:2], [b2, b2], rtol=1e-12)
+    for k in (20, 200, 2000):
+        assert float(kld_count(k, 0.03, 0.995)) == pytest.approx(
+            stats.chi2.ppf(0.995, k - 1) / 0.06, rel=2e-3)
+
+
+class _FixedU:
+    """A generator stand-in whose one uniform draw is chosen (low_variance draws once)."""
+
+    def __init__(self, u: float):
+        self.u = u
+
+    def random(self) -> float:
+        return self.u
+
+
+def test_low_variance_is_thruns_table_4_4():
+    """Systematic resampling against a loop written as table 4.4 (one r, pointers
+    r + m/M walked along the cumulative weights), on unnormalised weights, for several
+    draws r; each index is drawn ⌊M w⌋ or ⌈M w⌉ times."""
+    w = np.array([0.5, 3.0, 0.0, 1.5, 2.0, 0.25, 0.75])    # sum 8
+    M = 16
+    for r in (0.03, 0.31, 0.4999, 0.77, 0.99):    # r = 0.5 would land on a boundary
+        got = low_variance(w, M, _FixedU(r))
+        want, i, c = [], 0, w[0] / w.sum()
+        for m in range(M):
+            U = (r + m) / M
+            while U > c:
+                i += 1
+                c += w[i] / w.sum()
+            want.append(i)
+        assert got.tolist() == want
+        counts = np.bincount(got, minlength=w.size)
+        assert np.all(np.abs(counts - M * w / w.sum()) < 1.0)
+    # a real generator: one draw, reproducible
+    a = low_variance(w, 5, np.random.default_rng(3))
+    u = np.random.default_rng(3).random()
+    assert a.tolist() == low_variance(w, 5, _FixedU(u)).tolist()
+    assert low_variance(w, 0, _FixedU(0.5)).size == 0
+
+
+def test_low_variance_never_returns_past_the_last_index():
+    """A draw that rounds onto the top of the cumulative sum still picks the last particle."""
+    w = np.array([0.1, 0.2, 0.3])
+    got = low_variance(w, 3, _FixedU(1.0))       # U = 1/3, 2/3, 1 (the top)
+    assert got.tolist() == [1, 2, 2]
+
+
+def _cfg(**kw) -> MclConfig:
+    base = dict(particles_min=10, particles_max=5000, kld_err=0.05, kld_z=0.99,
+                kld_bin=(0.5, 0.5, 0.1745))
+    base.update(kw)
+    return MclConfig(**base)
+
+
+def _kld_brute(p, w, cfg, rng, nmax):
+    """The KLD stopping point by a loop: draw, add the draw's bin to a set, stop at the
+    first n with n ≥ (k−1)/(2ε) (1 − 2/(9(k−1)) + sqrt(2/(9(k−1))) z)³, k ≥ 2."""
+    draws = rng.choice(len(p), size=nmax, p=w)
+    z = stats.norm.ppf(cfg.kld_z)
+    bins = set()
+    for n, d in enumerate(draws, start=1):
+        bins.add(tuple(math.floor(v / b) for v, b in zip(p[d], cfg.kld_bin)))
+        k = max(len(bins), 2)
+        if n >= (k - 1) / (2 * cfg.kld_err) * (1 - 2 / (9 * (k - 1))
+                                                + math.sqrt(2 / (9 * (k - 1))) * z) ** 3:
+            return n
+    return nmax
+
+
+def test_kld_prefix_one_bin_stops_at_66():
+    """All particles in one bin: k = 1 counts as 2, the bound 65.858 (hand value above),
+    so KLD-sampling stops at the 66th draw; a limit below that returns the limit."""
+    p = np.column_stack([np.full(40, 0.2), np.full(40, 0.3), np.full(40, 0.05)])
+    w = np.full(40, 1 / 40)
+    cfg = _cfg()
+    assert _kld_prefix(p, w, cfg, np.random.default_rng(0), 500) == 66
+    assert _kld_prefix(p, w, cfg, np.random.default_rng(0), 50) == 50
+    assert _kld_size(p, w, cfg, np.random.default_rng(0)) == 66
+    assert _kld_size(p, w, _cfg(particles_min=100), np.random.default_rng(0)) == 100
+    assert _kld_size(p, w, _cfg(particles_max=60, particles_min=10),
+                     np.random.default_rng(0)) == 60
+
+
+def test_kld_prefix_matches_a_loop_over_draws():
+    """Particles spread over many bins (negative coordinates too, each axis's bin size
+    distinct): the stopping point is the brute-force loop's, for the same draws."""
+    rng = np.random.default_rng(4)
+    p = np.column_stack([rng.uniform(-6, 6, 300), rng.uniform(-3, 9, 300),
+                         rng.uniform(-np.pi, np.pi, 300)])
+    w = rng.uniform(0.1, 1.0, 300)
+    w /= w.sum()
+    cfg = _cfg(kld_bin=(0.7, 1.3, 0.4), kld_err=0.08, kld_z=0.95)
+    for seed in (1, 2):
+        want = _kld_brute(p, w, cfg, np.random.default_rng(seed), 4000)
+        got = _kld_prefix(p, w, cfg, np.random.default_rng(seed), 4000)
+        assert 66 < want < 4000 and got == want
+
+
+def test_kld_size_second_pass_with_particles_max():
+    """Ten particles in ten bins need k = 10's bound (about 217) draws, more than the first
+    pass's 8 × 10 = 80: the count comes from a second pass of particles_max draws (the
+    loop replays both passes' draws from the same generator)."""
+    p = np.column_stack([np.arange(10) * 2.0 + 0.1, np.full(10, 0.1), np.full(10, 0.1)])
+    w = np.full(10, 0.1)
+    cfg = _cfg(particles_min=10, particles_max=1000)
+    rng = np.random.default_rng(9)
+    rng2 = copy.deepcopy(rng)
+    assert _kld_brute(p, w, cfg, rng2, 80) == 80            # the first pass falls short
+    want = _kld_brute(p, w, cfg, rng2, 1000)
+    assert 200 < want < 1000
+    assert _kld_size(p, w, cfg, rng) == want
+    # a first pass long enough (8 × particles_min = 800) decides alone
+    cfg = _cfg(particles_min=100, particles_max=1000)
+    rng = np.random.default_rng(9)
+    want = _kld_brute(p, w, cfg, copy.deepcopy(rng), 800)
+    assert _kld_size(p, w, cfg, rng) == want
+
+
+# -- motion --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("delta, want", [
+    ((1.0, 1.0, math.pi / 2), (math.pi / 4, math.sqrt(2), math.pi / 4)),
+    ((0.0, 2.0, 0.0), (math.pi / 2, 2.0, -math.pi / 2)),          # 90°: still forwards
+    ((-1.0, 0.0, 0.0), (0.0, -1.0, 0.0)),                           # straight back
+    ((-1.0, -1.0, 0.0), (math.pi / 4, -math.sqrt(2), -math.pi / 4)),
+    ((-0.5, 0.5, 3.0), (-math.pi / 4, -math.sqrt(0.5), 3.0 + math.pi / 4 - 2 * math.pi)),
+    ((5e-7, 5e-7, 0.3), (0.0, math.hypot(5e-7, 5e-7), 0.3)),      # no heading of its own
+    ((0.0, 0.0, -2.5), (0.0, 0.0, -2.5)),
+])
+def test_odometry_decomposition_hand_cases(delta, want):
+    """δrot1, δtrans, δrot2 worked out by hand (backwards: δtrans < 0, δrot1 within
+    ±π/2); recomposed, δtrans (cos δrot1, sin δrot1), δrot1 + δrot2 give the motion back."""
+    got = odometry_decomposition(np.array(delta))
+    assert all(isinstance(v, float) for v in got)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    r1, t, r2 = got
+    if abs(t) > 1e-6:
+        np.testing.assert_allclose([t * math.cos(r1), t * math.sin(r1)], delta[:2],
+                                   atol=1e-15)
+    assert wrap(r1 + r2 - delta[2]) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_sample_motion_backwards_moments():
+    """Driving backwards: the sampled δtrans read back have mean −|δ| and the variance
+    α3 δtrans² + α4 (δrot1² + δrot2²) of table 5.6 (δrot1 = −0.2, δtrans = −0.8 by
+    hand); headings wrapped into (−π, π]."""
+    rng = np.random.default_rng(2)
+    n = 100_000
+    p = np.tile([1.0, -2.0, 3.0], (n, 1))
+    delta = np.array([-0.8 * math.cos(0.2), 0.8 * math.sin(0.2), 0.5])
+    a = (0.04, 0.03, 0.02, 0.01)
+    q = sample_motion(p, delta, a, rng)
+    assert np.all(np.abs(q[:, 2]) <= np.pi)
+    d = q[:, :2] - p[:, :2]
+    h = 3.0 - 0.2                                   # the heading of the (backward) travel
+    assert np.all(d @ [math.cos(h), math.sin(h)] < 0)      # every sample went backwards
+    tr = -np.hypot(d[:, 0], d[:, 1])
+    var = 0.02 * 0.64 + 0.01 * (0.04 + 0.7 ** 2)   # δrot2 = 0.5 + 0.2
+    assert abs(tr.mean() + 0.8) < 5 * math.sqrt(var / n)
+    assert abs(tr.var() - var) < 5 * var * math.sqrt(2 / n)
+
+
+# -- sensor models -------------------------------------------------------------------------
+
+def _room(res=0.1, origin=(-0.35, 0.4)):
+    """A 20 × 30 grid: a wall ring, one pillar, an unknown corner outside."""
+    cells = np.full((20, 30), FREE, np.int8)
+    cells[0, :] = cells[-1, :] = cells[:, 0] = cells[:, -1] = OCCUPIED
+    cells[8:11, 12:14] = OCCUPIED
+    cells[15:19, 25:29] = UNKNOWN
+    return OccupancyGrid(cells, res, (origin[0], origin[1], 0.0))
+
+
+def _field_by_hand(grid, sigma, z_hit, z_rand, zmax):
+    """log(z_hit exp(−d²/2σ²) + z_rand/z_max), d by brute force over the occupied cell
+    centres, capped at 3σ + one cell (unknown cells at the cap)."""
+    H, W = grid.shape
+    rr, cc = np.nonzero(grid.occupied)
+    R, C = np.mgrid[0:H, 0:W]
+    d = grid.resolution * np.sqrt((R[..., None] - rr) ** 2 + (C[..., None] - cc) ** 2
+                                  ).min(axis=-1)
+    cap = 3 * sigma + grid.resolution
+    d = np.where(grid.cells == UNKNOWN, cap, np.minimum(d, cap))
+    return np.log(z_hit * np.exp(-0.5 * (d / sigma) ** 2) + z_rand / zmax)
+
+
+def test_likelihood_field_loglik_against_world_end_points():
+    """Σ_b log p(z_b | pose): each beam's end point pose ⊕ mount ⊕ (r cos a, r sin a) in the
+    map frame, in float64, looked up in a field computed by brute force (outside the grid:
+    the farthest distance's value); non-finite ranges are not counted."""
+    g = _room()
+    cfg = MclConfig(sigma_hit=0.12, z_hit=0.7, z_rand=0.3)
+    zmax = 5.0
+    mount = (0.13, -0.07)
+    sm = SensorModel(g, cfg, zmax, mount)
+    llf = _field_by_hand(g, 0.12, 0.7, 0.3, zmax)
+    rng = np.random.default_rng(8)
+    ang = np.array([-2.5, -1.0, -0.3, 0.0, 0.4, 1.2, 2.0, 3.0, 0.7, 1.7])
+    rngs = np.array([0.5, 1.1, 2.7, 0.8, 4.5, 0.35, 1.9, 0.9, np.nan, np.inf])
+    poses = np.column_stack([rng.uniform(-0.5, 3.0, 200), rng.uniform(0.2, 2.6, 200),
+                             rng.uniform(-np.pi, np.pi, 200)])
+    got, nb = sm.loglik(poses, ang, rngs)
+    assert nb == 8
+    want = np.zeros(len(poses))
+    near_border = np.zeros(len(poses), bool)
+    for i, (x, y, th) in enumerate(poses):
+        sx = x + math.cos(th) * mount[0] - math.sin(th) * mount[1]
+        sy = y + math.sin(th) * mount[0] + math.cos(th) * mount[1]
+        for a, r in zip(ang[:8], rngs[:8]):
+            u = (sx + r * math.cos(th + a) - g.origin[0]) / g.resolution
+            v = (sy + r * math.sin(th + a) - g.origin[1]) / g.resolution
+            near_border[i] |= min(u % 1, 1 - u % 1, v % 1, 1 - v % 1) < 1e-4
+            c, rr = math.floor(u), math.floor(v)
+            inside = 0 <= rr < g.shape[0] and 0 <= c < g.shape[1]
+            want[i] += llf[rr, c] if inside else llf.min()
+    ok = ~near_border                          # float32 end points: a cell either side
+    assert ok.sum() > 190
+    np.testing.assert_allclose(got[ok], want[ok], rtol=1e-5)
+    assert sm.ll_out == pytest.approx(llf.min(), rel=1e-6)
+    # beams with no finite range: a zero log-likelihood over no beams
+    z, nb = sm.loglik(poses[:3], ang[:2], np.array([np.nan, np.inf]))
+    assert nb == 0 and z.tolist() == [0.0, 0.0, 0.0]
+
+
+def _wall_grid():
+    """Origin (0, 0), 0.1 m cells, 40 × 40: column 30 occupied (its face towards the
+    robot at x = 3.05, the cell's centre) from row 5 to row 34 (y 0.5 … 3.5)."""
+    cells = np.zeros((40, 40), np.int8)
+    cells[5:35, 30] = OCCUPIED
+    return OccupancyGrid(cells, 0.1)
+
+
+def _thick_walls():
+    """Origin (0, 0), 0.1 m cells, 40 × 40: a wall two cells thick (columns 30-31, rows 5-34)
+    and one along the grid's bottom edge (rows 0-1, columns 5-20)."""
+    cells = np.zeros((40, 40), np.int8)
+    cells[5:35, 30:32] = OCCUPIED
+    cells[0:2, 5:21] = OCCUPIED
+    return OccupancyGrid(cells, 0.1)
+
+
+#: the faces of _thick_walls' occupied cells towards free (or outside) cells, by hand:
+#: through the cells' centres, spanning the cells (x0, y0, x1, y1)
+_FACES = np.array([
+    [3.05, 0.5, 3.05, 3.5], [3.15, 0.5, 3.15, 3.5],      # the wall's west and east sides
+    [3.0, 0.55, 3.2, 0.55], [3.0, 3.45, 3.2, 3.45],      # its south and north ends
+    [0.5, 0.05, 2.1, 0.05], [0.5, 0.15, 2.1, 0.15],      # the bottom wall's south (outside
+    [0.55, 0.0, 0.55, 0.2], [2.05, 0.0, 2.05, 0.2],      # the grid) and north sides, ends
+])
+
+
+def test_expected_ranges_against_the_faces_by_exact_ray_casting():
+    """open3d's ray casting against the occupied cells' faces agrees with exact ray-segment
+    intersection (simulate.raycast) on the faces listed by hand: from either side of a
+    thick wall, past its ends, and from outside the grid onto its edge; range_max when
+    nothing is hit."""
+    from loctool.pipeline.simulate import raycast
+    from loctool.pipeline.worlds import World
+
+    sm = SensorModel(_thick_walls(), MclConfig(model="beam"), 6.0)
+    poses = np.array([[1.0, 2.0, 0.0], [3.7, 2.0, math.pi], [3.1, 0.25, math.pi / 2],
+                      [3.1, 3.8, -math.pi / 2], [1.3, -0.4, math.pi / 2], [1.3, 0.6, 0.1]])
+    ang = np.linspace(-1.2, 1.2, 41) + 0.0123
+    got = sm.expected_ranges(poses, ang)
+    assert got.dtype == np.float32 and got.shape == (6, 41)
+    want, _ = raycast(World(_FACES), poses[:, :2], poses[:, 2:3] + ang[None], 6.0)
+    want = np.minimum(want, 6.0)
+    assert (want < 6.0).mean() > 0.5 and (want == 6.0).any()
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_beam_model_is_the_four_part_mixture():
+    """log p(z | pose) of the beam model for ranges below, at and past the expected one
+    and a no-return, by hand: z_hit N(z; z*, σ) (scipy.stats.norm) + z_short λ e^{−λz} for
+    z < z* + z_max at z = z_max + z_rand / z_max; NaN ranges dropped."""
+    cfg = MclConfig(model="beam", sigma_hit=0.2, z_hit=0.6, z_short=0.15, z_max=0.1,
+                    z_rand=0.15, lambda_short=0.7)
+    zmax = 6.0
+    sm = SensorModel(_wall_grid(), cfg, zmax)
+    pose = np.array([[1.0, 2.0, 0.0]])
+    ang = np.array([0.0, 0.0, 0.0, 0.0, np.pi, 0.0, 0.0])
+    z = np.array([1.2, 2.05, 2.4, np.inf, np.inf, np.nan, 5.5])   # z* = 2.05 ahead, 6 behind
+    got, nb = sm.loglik(pose, ang, z)
+    assert nb == 6
+    zs = np.array([2.05, 2.05, 2.05, 2.05, 6.0, 2.05])
+    zz = np.array([1.2, 2.05, 2.4, 6.0, 6.0, 5.5])
+    p = (0.6 * stats.norm.pdf(zz, zs, 0.2) + 0.15 * stats.expon.pdf(zz, scale=1 / 0.7)
+         * (zz < zs) + 0.1 * (zz >= zmax) + 0.15 / zmax)
+    assert got[0] == pytest.approx(np.log(p).sum(), rel=1e-5)
+    one, nb1 = sm.loglik(pose, ang[2:3], z[2:3])                  # a single beam
+    assert nb1 == 1 and one[0] == pytest.approx(np.log(p[2]), rel=1e-5)
+    # the mount offset moves the sensor: 0.25 m forward, the wall 0.25 m nearer
+    sm2 = SensorModel(_wall_grid(), cfg, zmax, (0.25, 0.0))
+    a, _ = sm2.loglik(pose, ang[:1], np.array([1.8]))
+    b, _ = sm.loglik(pose + [0.25, 0.0, 0.0], ang[:1], np.array([1.8]))
+    assert a[0] == pytest.approx(b[0], rel=1e-6)
+    z0, nb0 = sm.loglik(pose, ang[:1], np.array([np.nan]))
+    assert nb0 == 0 and z0.tolist() == [0.0]
+
+
+# -- weights -------------------------------------------------------------------------------
+
+def test_tempered_weights_without_tempering_is_a_softmax():
+    """min_ess = 0, or an ESS already above it: w · p^β normalised, as scipy's softmax of
+    log w + β ll."""
+    rng = np.random.default_rng(1)
+    w = rng.uniform(0.1, 1, 50)
+    w /= w.sum()
+    ll = rng.normal(-40, 3, 50)
+    want = softmax(np.log(w) + 0.2 * ll)
+    np.testing.assert_allclose(tempered_weights(w, ll, 0.2, 0.0), want, rtol=1e-10)
+    assert 1 / np.sum(want ** 2) > 0.05 * 50
+    np.testing.assert_allclose(tempered_weights(w, ll, 0.2, 0.05), want, rtol=1e-10)
+
+
+def test_tempered_weights_bisects_to_the_target_ess():
+    """An ESS below min_ess · N at β = power: β is lowered to where the ESS meets the target,
+    found here by scipy's brentq on the softmax's ESS; never below it."""
+    rng = np.random.default_rng(5)
+    N = 200
+    w = np.full(N, 1 / N)
+    w[:10] *= 1e-302                       # a prior weight the 1e-300 floor lifts
+    w /= w.sum()
+    ll = rng.normal(-100, 30, N)
+    lw = np.log(np.maximum(w, 1e-300))
+
+    def ess(beta):
+        q = softmax(lw + beta * ll)
+        return 1 / np.sum(q ** 2)
+
+    target = 0.3 * N
+    assert ess(1.0) < target
+    beta = optimize_brentq(lambda b: ess(b) - target, 0.0, 1.0)
+    got = tempered_weights(w, ll, 1.0, 0.3)
+    np.testing.assert_allclose(got, softmax(lw + beta * ll), rtol=1e-5)
+    assert 1 / np.sum(got ** 2) >= target
+    assert got.sum() == pytest.approx(1.0, rel=1e-12)
+
+
+def optimize_brentq(f, a, b):
+    from scipy.optimize import brentq
+
+    return brentq(f, a, b, xtol=1e-14)
+
+
+# -- estimates and free space ---------------------------------------------------------------
+
+def test_weighted_estimate_picks_the_heaviest_bin_not_the_heaviest_cluster():
+    """Three particles of 0.2 in three neighbouring 0.5 m bins against one of 0.4 alone: the
+    estimate is the lone one's pose (the heaviest 0.5 m × 0.5 m × 30° bin), its covariance
+    zero; the spread is the whole set's: sqrt(var x + var y) and the wrapped heading's
+    standard deviation about the circular mean (numpy's weighted moments)."""
+    p = np.array([[0.1, 0.1, 0.0], [0.6, 0.1, 0.0], [1.1, 0.1, 0.0], [5.2, -3.3, 3.0]])
+    w = np.array([2.0, 2.0, 2.0, 4.0])        # unnormalised
+    mean, cov, spread = weighted_estimate(p, w)
+    np.testing.assert_allclose(mean, [5.2, -3.3, 3.0], rtol=1e-12)
+    np.testing.assert_allclose(cov, np.zeros((3, 3)), atol=1e-20)
+    wn = w / w.sum()
+    c = np.cov(p[:, :2].T, aweights=wn, bias=True)
+    mt = np.angle(wn @ np.exp(1j * p[:, 2]))
+    vt = wn @ wrap(p[:, 2] - mt) ** 2
+    np.testing.assert_allclose(spread, [math.sqrt(c[0, 0] + c[1, 1]), math.sqrt(vt)],
+                               rtol=1e-12)
+
+
+def test_weighted_estimate_heading_bins_and_the_cluster_radius():
+    """Bins split by heading (30° from −π) and a cluster around the heaviest bin: the mean
+    and covariance are those of the particles within 1 m and 0.5 rad of that bin's mean,
+    by numpy's weighted moments and the circular mean, headings across ±π."""
+    p = np.array([
+        [2.1, 2.1, 3.10], [2.2, 2.3, -3.12], [2.3, 2.2, 3.00], [2.4, 2.4, 3.05],
+        [2.9, 2.2, 2.80],               # 0.63 m from the seed, in the cluster
+        [3.2, 2.2, 2.90],               # 0.93 m from the seed, in the cluster
+        [3.25, 2.2, 2.20],              # heading 0.85 rad off: not in it
+        [2.2, 3.4, -3.00],              # 1.17 m away: not in it
+        [-4.2, 2.0, 0.10], [-4.3, 2.0, 0.15],
+    ])
+    # bins (⌊x/0.5⌋, ⌊y/0.5⌋, ⌊(θ+π)/0.5236⌋), by hand: (4, 4, 11) for particles 0, 2, 3,
+    # (4, 4, 0) for 1 (−3.12 is across ±π), (5, 4, 11), (6, 4, 11), (6, 4, 10), (4, 6, 0),
+    # and (−9, 4, 6) for the last two
+    assert math.floor((-3.12 + math.pi) / 0.5236) == 0
+    assert math.floor((3.10 + math.pi) / 0.5236) == 11
+    w = np.array([1.0, 1.0, 1.0, 1.0, 1.5, 0.5, 1.0, 1.0, 1.7, 1.7])
+    mean, cov, _ = weighted_estimate(p, w)
+    # the heaviest bin is (−9, 4, 6), 1.7 + 1.7 = 3.4 against 3.0: its two particles alone
+    m = np.array([8, 9])
+    wn = w[m] / w[m].sum()
+    np.testing.assert_allclose(mean[:2], wn @ p[m, :2], rtol=1e-12)
+    assert mean[2] == pytest.approx(np.angle(wn @ np.exp(1j * p[m, 2])), rel=1e-12)
+    # lighter: bin (4, 4, 11) wins and its cluster takes every particle within 1 m, 0.5 rad
+    w[8:] = 0.5
+    mean, cov, _ = weighted_estimate(p, w)
+    seed_m = np.array([0, 2, 3])
+    sw = w[seed_m] / w[seed_m].sum()
+    seed = np.array([*(sw @ p[seed_m, :2]), np.angle(sw @ np.exp(1j * p[seed_m, 2]))])
+    d = np.hypot(p[:, 0] - seed[0], p[:, 1] - seed[1])
+    near = (d < 1.0) & (np.abs(wrap(p[:, 2] - seed[2])) < 0.5)
+    assert near.tolist() == [True] * 6 + [False] * 4
+    wn = w[near] / w[near].sum()
+    mt = np.angle(wn @ np.exp(1j * p[near, 2]))
+    np.testing.assert_allclose(mean, [*(wn @ p[near, :2]), mt], rtol=1e-12)
+    dev = np.column_stack([p[near, :2] - mean[:2], wrap(p[near, 2] - mt)])
+    np.testing.assert_allclose(cov, np.einsum("n,ni,nj->ij", wn, dev, dev), rtol=1e-10,
+                               atol=1e-15)
+    np.testing.assert_allclose(cov[:2, :2], np.cov(p[near, :2].T, aweights=wn, bias=True),
+                               rtol=1e-10)
+
+
+def test_free_space_samples_free_cells_uniformly():
+    """Uniform over the free cells (χ² test on the counts per cell), uniform within a cell
+    (offset mean 1/2, variance 1/12) and in heading over [−π, π); a grid without a free
+    cell is refused."""
+    cells = np.full((4, 5), OCCUPIED, np.int8)
+    free_rc = [(0, 1), (1, 3), (2, 0), (3, 4), (3, 2)]
+    for r, c in free_rc:
+        cells[r, c] = FREE
+    cells[1, 1] = UNKNOWN
+    g = OccupancyGrid(cells, 0.2, (1.5, -0.7, 0.0))
+    n = 50_000
+    s = FreeSpace(g).sample(n, np.random.default_rng(6))
+    u = (s[:, 0] - 1.5) / 0.2
+    v = (s[:, 1] + 0.7) / 0.2
+    col, row = np.floor(u).astype(int), np.floor(v).astype(int)
+    assert set(zip(row.tolist(), col.tolist())) == set(free_rc)
+    counts = [np.sum((row == r) & (col == c)) for r, c in free_rc]
+    assert stats.chisquare(counts).pvalue > 1e-3
+    for f in (u - col, v - row, (s[:, 2] + np.pi) / (2 * np.pi)):
+        assert abs(f.mean() - 0.5) < 5 * math.sqrt(1 / 12 / n)
+        assert abs(f.var() - 1 / 12) < 5 * math.sqrt(1 / 180 / n)
+    assert s[:, 2].min() >= -np.pi and s[:, 2].max() < np.pi
+    with pytest.raises(DataError, match="no free cell"):
+        FreeSpace(OccupancyGrid(np.full((2, 2), OCCUPIED, np.int8), 0.1))
+
+
+# -- the filter -----------------------------------------------------------------------------
+
+def test_config_validation():
+    """The documented limits of MclConfig are enforced."""
+    MclConfig(particles_min=10, particles_max=10)
+    for kw in (dict(particles_min=600, particles_max=500), dict(particles_fixed=5),
+               dict(particles_max=1_000_000, beams=60), dict(kld_bin=(0.5, 0.0, 0.1)),
+               dict(alpha=(0.1, -0.1, 0.1, 0.1)), dict(alpha_slow=0.2, alpha_fast=0.1),
+               dict(z_hit=0.0, z_rand=0.0, z_short=0.0, z_max=0.0),
+               dict(initial_sigma=(0.1, -1.0, 0.1))):
+        with pytest.raises(ValueError):
+            MclConfig(**kw)
+    MclConfig(particles_fixed=10)
+    MclConfig(z_hit=0.0, z_rand=0.0, z_short=0.0, z_max=0.1)
+    MclConfig(particles_max=50_000, particles_fixed=0, beams=1000)
+
+
+_ROOM = np.array([[0, 0, 4.5, 0], [4.5, 0, 4.5, 3], [4.5, 3, 0, 3], [0, 3, 0, 0],
+                  [1.5, 1.0, 2.1, 1.6]])
+
+
+def _drive(S=16, step=(0.12, 0.0, 0.06), start=(1.0, 2.3, -0.2), beams=30, mount=(0.0, 0.0)):
+    """Truth, odometry and beams ray-cast exactly on the room's walls from the sensor."""
+    from loctool.pipeline.geometry import compose2
+    from loctool.pipeline.simulate import raycast
+    from loctool.pipeline.worlds import World
+
+    truth = np.zeros((S, 3))
+    truth[0] = start
+    deltas = np.zeros((S, 3))
+    deltas[1:] = step
+    for k in range(1, S):
+        truth[k] = compose2(truth[k - 1], deltas[k])
+    sensor = compose2(truth, np.array([mount[0], mount[1], 0.0]))
+    ang = np.tile(np.linspace(-np.pi, np.pi, beams, endpoint=False), (S, 1))
+    r, _ = raycast(World(_ROOM), sensor[:, :2], sensor[:, 2:3] + ang, 6.0)
+    return truth, deltas, ang, r
+
+
+def _room_grid():
+    from loctool.pipeline.gridmap import rasterise_segments
+
+    return rasterise_segments(_ROOM, 0.05, margin=0.3)
+
+
+def test_run_mcl_tracks_a_short_drive_with_a_fixed_count():
+    """From a given pose, beams ray-cast from a sensor mounted off the base: the estimate
+    stays within 10 cm and 3° of the truth; scans between updates are dead-reckoned from
+    the last estimate (compose2); the count stays particles_fixed; the initial set is the
+    given pose's Gaussian (its moments); snapshots are the particles and their weights."""
+    from loctool.pipeline.geometry import compose2
+
+    mount = (0.2, -0.05)
+    truth, deltas, ang, r = _drive(mount=mount)
+    r[4, :6] = np.nan
+    cfg = MclConfig(particles_fixed=800, update_min_d=0.2, update_min_a=1.0,
+                    alpha=(0.05, 0.05, 0.05, 0.05), map_resolution=0.05)
+    sig = np.array([0.1, 0.08, 0.05])
+    res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(0),
+                  initial=(truth[0], sig), mount_xy=mount, snapshot_at=(0, 7))
+    assert res.updated.tolist() == [True, False] + [True, False] * 7
+    err = np.hypot(*(res.poses[:, :2] - truth[:, :2]).T)
+    assert err.max() < 0.1
+    assert np.abs(wrap(res.poses[:, 2] - truth[:, 2])).max() < math.radians(3)
+    for k in np.nonzero(~res.updated)[0]:
+        np.testing.assert_allclose(res.poses[k], compose2(res.poses[k - 1], deltas[k]),
+                                   atol=1e-12)
+    assert res.count.tolist() == [800] * 16
+    assert sorted(res.snapshots) == [0, 8]
+    p0, w0 = res.snapshots[0]
+    assert p0.shape == (800, 3) and w0.shape == (800,)
+    assert w0.sum() == pytest.approx(1.0, rel=1e-12) and w0.std() > 0
+    # no motion before scan 0: the initial Gaussian itself (5 standard errors)
+    np.testing.assert_array_less(np.abs(p0.mean(axis=0) - truth[0]), 5 * sig / math.sqrt(800))
+    np.testing.assert_array_less(np.abs(p0.std(axis=0) / sig - 1), 5 * math.sqrt(0.5 / 800))
+    assert res.recoveries == []
+    np.testing.assert_array_equal(res.converged,
+                                  (res.spread[:, 0] < 0.3) & (res.spread[:, 1] < 0.15))
+    assert res.converged[-1] and res.work_s > 0
+    # without the mount the beams are read from the wrong place: the estimate is worse
+    bad = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(0),
+                  initial=(truth[0], sig))
+    assert np.hypot(*(bad.poses[:, :2] - truth[:, :2]).T).mean() > 2 * err.mean()
+
+
+@pytest.mark.parametrize("pmin, pmax, n0", [(100, 5000, 2000), (100, 1500, 1500),
+                                            (2500, 5000, 2500)])
+def test_run_mcl_initial_count_and_kld_afterwards(pmin, pmax, n0):
+    """A given pose starts max(particles_min, min(particles_max, 2000)) particles; after
+    each update KLD-sampling's count lies within [particles_min, particles_max]."""
+    truth, deltas, ang, r = _drive(S=5)
+    cfg = MclConfig(particles_min=pmin, particles_max=pmax, update_min_d=0.0,
+                    update_min_a=0.0)
+    res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(1),
+                  initial=(truth[0], np.array([0.1, 0.1, 0.05])), snapshot_at=(0,))
+    assert len(res.snapshots[0][0]) == n0
+    assert np.all((res.count >= pmin) & (res.count <= pmax))
+    assert res.count[-1] < pmax or pmax == pmin
+
+
+def test_run_mcl_global_start_converges_with_kld():
+    """Unknown start: particles_max particles over the free space, then fewer as the
+    belief concentrates (KLD-sampling), ending within 10 cm of the truth."""
+    truth, deltas, ang, r = _drive(S=24, step=(0.1, 0.0, 0.1), beams=40)
+    cfg = MclConfig(particles_min=300, particles_max=20000, update_min_d=0.0,
+                    update_min_a=0.0, alpha=(0.05, 0.05, 0.05, 0.05))
+    g = _room_grid()
+    res = run_mcl(deltas, ang, r, 6.0, g, cfg, np.random.default_rng(3), snapshot_at=(0,))
+    p0, _ = res.snapshots[0]
+    assert len(p0) == 20000
+    rr, cc = g.to_cell(p0[:, 0], p0[:, 1])
+    assert np.all(g.cells[rr, cc] == FREE)
+    assert res.count[-1] < 2000
+    assert np.hypot(*(res.poses[-1, :2] - truth[-1, :2])) < 0.1
+    assert res.recoveries == []
+
+
+def test_run_mcl_restarts_globally_when_lost():
+    """Scans from a pose far from the given start: the fast average of the beam likelihood
+    falls below the slow one, the injection share reaches reset_share and the filter starts
+    over with particles_max particles; a recovery is recorded and the truth found."""
+    truth, deltas, ang, r = _drive(S=40, step=(0.0, 0.0, 0.1), start=(3.4, 0.8, 2.0))
+    good = _drive(S=1, step=(0.0, 0.0, 0.0), start=(1.0, 2.3, 0.0))[3]
+    r[:3] = good[0]                          # the first scans agree with the start (roughly)
+    cfg = MclConfig(particles_min=300, particles_max=8000, update_min_d=0.0,
+                    update_min_a=0.0, alpha_fast=0.5, alpha_slow=0.01)
+    res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(4),
+                  initial=(np.array([1.0, 2.3, 0.0]), np.array([0.05, 0.05, 0.02])))
+    assert len(res.recoveries) >= 1 and res.recoveries[0] >= 1
+    assert 8000 in res.count.tolist()                # the global restart
+    assert res.count[-1] == 300
+    assert np.hypot(*(res.poses[-1, :2] - truth[-1, :2])) < 0.05
+
+
+def test_kld_size_on_weighted_spread_sets():
+    """Unequal weights over many bins, where the stopping point depends on the draws: the
+    count is the brute-force loop's over the first pass (8 × N draws) when that pass
+    reaches the bound, else over a second pass of particles_max draws after it."""
+    rng = np.random.default_rng(4)
+    p = np.column_stack([rng.uniform(-6, 6, 300), rng.uniform(-3, 9, 300),
+                         rng.uniform(-np.pi, np.pi, 300)])
+    w = rng.uniform(0.1, 1.0, 300) ** 3
+    w /= w.sum()
+    # the first pass decides: m = 8 · 300 = 2400 < particles_max
+    cfg = _cfg(kld_bin=(0.7, 1.3, 0.4), kld_err=0.15, kld_z=0.9, particles_max=5000)
+    g = np.random.default_rng(21)
+    want = _kld_brute(p, w, cfg, copy.deepcopy(g), 2400)
+    assert 100 < want < 2400
+    assert _kld_size(p, w, cfg, g) == want
+    # the first pass falls short: the second, after it, decides
+    cfg = _cfg(kld_bin=(0.7, 1.3, 0.4), kld_err=0.03, kld_z=0.95, particles_max=9000)
+    g = np.random.default_rng(22)
+    g2 = copy.deepcopy(g)
+    assert _kld_brute(p, w, cfg, g2, 2400) == 2400
+    want = _kld_brute(p, w, cfg, g2, 9000)
+    assert 2400 < want < 9000
+    assert _kld_size(p, w, cfg, g) == want
