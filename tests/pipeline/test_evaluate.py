@@ -622,3 +622,37 @@ def test_interpolate_se3_clamps_outside_and_slerps_inside():
     np.testing.assert_allclose(got[1], poses[0], atol=1e-12)
     np.testing.assert_allclose(got[2], poses[1], atol=1e-12)
     np.testing.assert_array_equal(got[:, 3], np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
+
+
+@pytest.mark.parametrize("mode", ["none", "origin", "se3", "sim3"])
+@pytest.mark.parametrize("n", [-1, 0, 6, 1000])
+def test_align_is_evos(mode, n):
+    """align against evo's PoseTrajectory3D.align (Umeyama on the first n poses, with scale
+    for sim3; n ≤ 0: all) and align_origin, on a trajectory that is the reference moved by a
+    rigid transform and a scale 1.3 plus noise; the returned scale is evo's (1 unless sim3)."""
+    from evo.core.trajectory import PoseTrajectory3D
+    from scipy.spatial.transform import Rotation
+
+    from loctool.pipeline.evaluate import align
+
+    rng = np.random.default_rng(7)
+    ref = _random_path(3, 30)
+    G = np.eye(4)
+    G[:3, :3] = Rotation.from_rotvec([0.2, -0.4, 1.1]).as_matrix()
+    G[:3, 3] = [4.0, -2.0, 0.5]
+    est = G @ ref
+    est[:, :3, 3] = 1.3 * est[:, :3, 3] + rng.normal(0, 0.05, (30, 3))
+    got, scale = align(est, ref, mode, n)
+    t = np.arange(30.0)
+    theirs = PoseTrajectory3D(poses_se3=list(est), timestamps=t)
+    want_scale = 1.0
+    if mode == "origin":
+        theirs.align_origin(PoseTrajectory3D(poses_se3=list(ref), timestamps=t))
+    elif mode != "none":
+        _, _, s = theirs.align(PoseTrajectory3D(poses_se3=list(ref), timestamps=t),
+                               correct_scale=mode == "sim3", n=n if n > 0 else -1)
+        want_scale = s if mode == "sim3" else 1.0
+    np.testing.assert_allclose(got, np.array(theirs.poses_se3), rtol=1e-9, atol=1e-9)
+    assert scale == pytest.approx(want_scale, rel=1e-9)
+    if mode == "none":
+        assert got is not est
