@@ -458,6 +458,8 @@ def test_rpe_pairs_are_evos(seed, all_pairs):
                                     all_pairs)
         assert list(zip(i.tolist(), j.tolist())) == [tuple(p) for p in want], delta
         assert i.dtype == np.int64 and j.dtype == np.int64
+    i, j = rpe_pairs_by_path(T, 1e6, all_pairs)          # longer than the path: no pair
+    assert i.size == j.size == 0 and i.dtype == np.int64 and j.dtype == np.int64
 
 
 def test_rpe_refuses_fractional_frames_and_no_pairs():
@@ -507,6 +509,21 @@ def test_association_hint_names_the_cause(est, ref, want):
     from loctool.pipeline.evaluate import association_hint
 
     assert association_hint(np.array(est), np.array(ref), 0.01) == want
+
+
+@pytest.mark.parametrize("est_step, ref_step, unit", [
+    (500.0, 1.0, None), (2000.0, 1.0, None), (1.0, 500.0, None), (1.0, 2000.0, None),
+    (1.0, 2500.0, None), (2_000_000_001.0, 1.0, None), (1_999_999_999.0, 1.0, "ns"),
+    (501.0, 1.0, "ms"), (1.0, 1999.0, "ms"),
+])
+def test_association_hint_units_only_strictly_within_a_factor_of_two(est_step, ref_step,
+                                                                      unit):
+    """A spacing ratio is read as ms, µs or ns only strictly between half and twice 10³,
+    10⁶, 10⁹ (either way round): 500 and 2,000 times are not, 501 and 1,999 are."""
+    from loctool.pipeline.evaluate import association_hint
+
+    hint = association_hint(np.array([0.0, est_step]), np.array([0.0, ref_step]), 0.01)
+    assert (hint.endswith(f"stamps in {unit}?") if unit else "stamps in" not in hint), hint
 
 
 def test_associate_takes_the_shorter_trajectorys_stamps():
