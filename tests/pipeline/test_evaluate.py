@@ -673,3 +673,25 @@ def test_align_is_evos(mode, n):
     assert scale == pytest.approx(want_scale, rel=1e-9)
     if mode == "none":
         assert got is not est
+
+
+def test_association_on_ties_and_exact_bounds_equals_evos():
+    """associate_nearest against evo's matching_time_indices where its rules decide: stamps
+    on a 0.125 s grid (exact in binary) with max_diff 0.25 s, so differences of exactly
+    max_diff, stamps halfway between two (ties), and stamps exactly max_diff outside the
+    other's range all occur; and empty or one-stamp trajectories (int64 indices)."""
+    from evo.core.sync import matching_time_indices
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        a = np.unique(rng.integers(0, 40, rng.integers(1, 12)) * 0.125)
+        b = np.unique(rng.integers(-4, 44, rng.integers(1, 12)) * 0.125)
+        i, j = associate_nearest(a, b, 0.25)
+        ei, ej = matching_time_indices(a, b, 0.25)
+        assert (i.tolist(), j.tolist()) == (list(ei), list(ej)), (a, b)
+        assert i.dtype == np.int64 and j.dtype == np.int64
+    for a, b in (([], [1.0]), ([1.0], []), ([], [])):
+        i, j = associate_nearest(np.array(a), np.array(b), 0.25)
+        assert i.shape == j.shape == (0,) and i.dtype == j.dtype == np.int64
+    i, j = associate_nearest(np.array([1.0]), np.array([1.25]), 0.25)
+    assert (i.tolist(), j.tolist()) == ([0], [0])
