@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.faults import terminal_signals
 from tests.logs_helpers import simulate
 
 REPO = Path(__file__).resolve().parents[2]
@@ -267,7 +268,7 @@ def test_interrupted_batch_stops_cleanly_and_keeps_completed_jobs(log, tmp_path,
     out = tmp_path / "b"
     p = subprocess.Popen([LOCTOOL, "batch", str(m), "-o", str(out), "--jobs", jobs],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
+                         start_new_session=True, preexec_fn=terminal_signals)
     folder = out / "jobs"
     if moment == "starting":
         _wait_for(lambda: len(_workers(p.pid)) == int(jobs))

@@ -22,6 +22,7 @@ import yaml
 
 from loctool.formats.runfolder import clear_stale, is_run_folder, output_lock
 from loctool.pipeline.errors import UsageError
+from tests.faults import terminal_signals
 from tests.logs_helpers import simulate
 
 LOCTOOL = str(Path(sys.executable).with_name("loctool"))
@@ -415,7 +416,8 @@ def test_signals_leave_nothing_behind(log, tmp_path):
         out.parent.mkdir()
         p = subprocess.Popen([LOCTOOL, "build-map", str(log), "-o", str(out)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             env={**os.environ, "TMPDIR": str(systmp)})
+                             env={**os.environ, "TMPDIR": str(systmp)},
+                             preexec_fn=terminal_signals)
         runs.append((sig, moment, p, out, systmp))
     try:
         waiting, t0 = list(runs), time.monotonic()
