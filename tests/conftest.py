@@ -74,10 +74,12 @@ def pytest_collection_modifyitems(config, items):
 
 
 class ProgressLog:
-    """A Progress that records every bar: label, total, the units ticked, the counters."""
+    """A Progress that records every bar: label, total, the units ticked, the counters; and
+    every tick as it came, (label, total, n, counters)."""
 
     def __init__(self) -> None:
         self.bars: list[dict] = []
+        self.ticks: list[tuple] = []
 
     def __call__(self, label: str, total: int | None = None):
         import contextlib
@@ -88,6 +90,7 @@ class ProgressLog:
         def tick(n: int = 1, **counters) -> None:
             bar["done"] += n
             bar["counters"].update(counters)
+            self.ticks.append((label, total, n, counters))
 
         return contextlib.nullcontext(tick)
 

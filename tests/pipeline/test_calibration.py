@@ -580,7 +580,7 @@ def _yaw(q):
     return Rotation.from_quat(np.asarray(q, float)).as_euler("zyx")[..., 0]
 
 
-def test_return_error_of_a_log(office_log):
+def test_return_error_of_a_log(office_log, progress_log):
     """return_error of the office sample: the truth's final minus start position rotated
     into the start heading (scipy's quaternion yaw), less the odometry's final position; the
     direction as the truth says, else the sign of the odometry's unwrapped turning; without
@@ -646,16 +646,10 @@ def test_return_error_of_a_log(office_log):
         wheel_diameter_left=0.14, wheel_diameter_right=0.16, wheelbase=0.4))
     assert (nominal.square_side, nominal.wheelbase) == (3.0, 0.4)
     assert nominal.wheel_diameter == pytest.approx(0.15, rel=1e-15)
-    ticks = []
-    import contextlib
-
-    @contextlib.contextmanager
-    def record(label, total=None):
-        yield lambda n=1, **kw: ticks.append((label, total, n, kw))
-
+    ticks = progress_log.ticks
     runs = square_runs_from_logs([CalibrationLog("r1", ds, "cw"), CalibrationLog("r2", ds, "ccw"),
                                   CalibrationLog("r3", ds, "cw")], nominal, robot, total=3,
-                                 progress=record)
+                                 progress=progress_log)
     np.testing.assert_allclose(runs.cw, [want, want], rtol=1e-9)
     np.testing.assert_allclose(runs.ccw, [want], rtol=1e-9)
     assert runs.square_side == 3.0 and runs.wheelbase == 0.4
@@ -940,10 +934,9 @@ def test_calibration_run_associates_truth_to_the_encoders(office_log):
                                                            np.arange(9))), 0.05)
 
 
-def test_calibrate_odometry_stage_reports_the_fit(office_log):
+def test_calibrate_odometry_stage_reports_the_fit(office_log, progress_log):
     """calibrate_odometry on the office sample's first 15 s: its metrics and robot fragment
     are fit_odometry's values on calibration_run's association; the progress counts logs."""
-    import contextlib
 
     from loctool.pipeline.calibration import (
         CalibrateConfig,
@@ -955,14 +948,9 @@ def test_calibrate_odometry_stage_reports_the_fit(office_log):
     first = np.arange(300)
     ds = _with_stream(_with_stream(office_log, "wheels", first), "ground_truth", first)
     cfg, robot = CalibrateConfig(window_m=0.5), RobotProfile()
-    ticks = []
-
-    @contextlib.contextmanager
-    def record(label, total=None):
-        yield lambda n=1, **kw: ticks.append((label, total, n))
-
     log = CalibrationLog("first", ds)
-    res = calibrate_odometry([log], cfg, robot, total=1, progress=record)
+    res = calibrate_odometry([log], cfg, robot, total=1, progress=progress_log)
+    ticks = [t[:3] for t in progress_log.ticks]            # (label, total, n)
     c = fit_odometry([calibration_run(log, cfg.max_diff_s)], robot, 0.5)
     m = res.metrics
     assert ticks == [("logs", 1, 1)] and m["logs"] == 1 and m["windows"] == c.windows

@@ -236,21 +236,15 @@ def test_lines_stage_keeps_the_csv_bytes(tmp_path):
         "scans"]) == 4
 
 
-def test_lines_progress_ticks_every_scan():
+def test_lines_progress_ticks_every_scan(progress_log):
     """lines_of_scans ticks the progress bar per batch until every scan is counted."""
-    import contextlib
 
     from loctool.formats import load_dataset
     from loctool.pipeline.lines import lines_of_scans
 
-    ticks: list[tuple[str, int | None, int, dict]] = []
-
-    @contextlib.contextmanager
-    def record(label, total=None):
-        yield lambda n=1, **c: ticks.append((label, total, n, c))
-
+    ticks = progress_log.ticks
     scans = load_dataset(REPO / "samples/office/run_000/log.mcap").require("scan")
-    L = lines_of_scans(scans, LinesConfig(), batch=100, progress=record)
+    L = lines_of_scans(scans, LinesConfig(), batch=100, progress=progress_log)
     assert {t[0] for t in ticks} == {"lines"} and ticks[0][1] == len(scans)
     assert sum(t[2] for t in ticks) == len(scans) and ticks[-1][3]["lines"] == len(L)
 
@@ -739,12 +733,11 @@ def test_score_lines_hand_case():
     assert math.isnan(empty.mean_abs_alpha_error_rad) and empty.nees.size == 0
 
 
-def test_lines_of_scans_equals_lines_of_ranges_per_scan():
+def test_lines_of_scans_equals_lines_of_ranges_per_scan(progress_log):
     """lines_of_scans over a stream of scans of 60, 5 (fewer than min_points: none; two such), 8 (as
     many as min_points: one line) and 90 beams, batched by 2, gives for each scan what
     lines_of_ranges gives on it alone, ordered by scan; its progress counts every scan once
     and ends with the number of lines."""
-    import contextlib
 
     from loctool.pipeline.lines import lines_of_scans
     from loctool.pipeline.streams import Stream
@@ -762,13 +755,8 @@ def test_lines_of_scans_equals_lines_of_ranges_per_scan():
     st = Stream("scan", "/scan", "sensor_msgs/LaserScan", "laser", "", np.arange(8) * 10**8,
                 cols)
     cfg = LinesConfig(min_length=0.0)
-    ticks = []
-
-    @contextlib.contextmanager
-    def record(label, total=None):
-        yield lambda n=1, **c: ticks.append((label, total, n, c))
-
-    got = lines_of_scans(st, cfg, batch=2, progress=record)
+    ticks = progress_log.ticks
+    got = lines_of_scans(st, cfg, batch=2, progress=progress_log)
     assert {t[:2] for t in ticks} == {("lines", 8)} and sum(t[2] for t in ticks) == 8
     assert ticks[-1][3]["lines"] == len(got) and ticks[0] == ("lines", 8, 2, {"lines": 0})
     want_scan, want_a, want_r = [], [], []
