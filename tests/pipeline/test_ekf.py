@@ -559,13 +559,15 @@ _X_SCENE = np.array([1.0, 6.0, 0.6])
 _MOUNT_SCENE = (0.3, -0.2, 0.4)
 
 
-def _segment_scene(Q0, Q1, W0, W1, cfg):
+def _segment_scene(Q0, Q1, W0, W1, cfg, others=()):
     """A map line from world point Q0 to Q1 (offsets from the sensor of _X_SCENE through
-    _MOUNT_SCENE) and one observation of the segment W0–W1 of it, its (α, r) and end points
-    by plain geometry in the laser frame: run_ekf's result for the one scan."""
+    _MOUNT_SCENE), the map segments ``others`` beside it, and one observation of the segment
+    W0–W1 of it, its (α, r) and end points by plain geometry in the laser frame: run_ekf's
+    result for the one scan."""
     xs, ys, _ = _sensor(_X_SCENE, _MOUNT_SCENE)
     Q0, Q1, W0, W1 = (np.asarray(p, float) + [xs, ys] for p in (Q0, Q1, W0, W1))
-    m = _line_map([_normal_form(Q0, Q1)], ends=[(Q0, Q1)])
+    segs = [(Q0, Q1)] + [tuple(np.asarray(p, float) + [xs, ys] for p in o) for o in others]
+    m = _line_map([_normal_form(*q) for q in segs], ends=segs)
     w = _to_laser([W0, W1], _X_SCENE, _MOUNT_SCENE)
     a, r = _normal_form(w[0], w[1])
     obs = _obs([0], [a], [r], [np.diag([1e-4, 1e-4])], w[:1], w[1:])
@@ -576,6 +578,7 @@ def _segment_scene(Q0, Q1, W0, W1, cfg):
     ((3, 1), (3, 9), True),        # Q0 at √10 = 3.2 m, Q1 at 9.5 m, the middle (3, 5) 5.8 m
     ((3, 9), (3, 1), True),        # the same wall given the other way round
     ((-6, 2), (6, 2), True),       # both ends at √40 = 6.3 m, the middle at 2 m
+    ((-6, 4.5), (6, 4.5), True),   # ends at 7.5 m, the middle at 4.5 m
     ((-6, 5.5), (6, 5.5), False),  # ends at 8.1 m, the middle at 5.5 m: all beyond 5 m
     ((7, -2), (7, 2), False),      # ends at 7.3 m, the middle at 7 m
 ])
@@ -606,17 +609,25 @@ def _along(t, dist=2.0, normal=0.3):
     (-2.8, -1.7, False),   # 0.7 m before its start
     (-1.4, -2.8, True),    # 0.4 m before its start
     (-4.0, 6.0, True),     # covering it
+    (3.55, 5.0, False),    # 0.55 m beyond its end
 ])
-def test_observed_segments_must_overlap_the_map_segment(t0, t1, seen):
+@pytest.mark.parametrize("normal", [0.3, 0.8])
+def test_observed_segments_must_overlap_the_map_segment(t0, t1, seen, normal):
     """overlap_margin 0.5 m: an observed segment along the map line (parameters t of the
     points along it, the map segment t ∈ [−1, 3]) matches when its gap to the map segment
     is below the margin, whatever the order of either's end points — the observed end
-    points moved from the laser frame to the map frame through a rotated, offset sensor."""
+    points moved from the laser frame to the map frame through a rotated, offset sensor;
+    walls at two slants (normals 0.3 and 0.8 rad), alone in the map or beside a second
+    segment far from the observation (4 m away, across it)."""
     from loctool.pipeline.ekf import EkfConfig
 
-    for q0, q1 in ((-1, 3), (3, -1)):
-        res = _segment_scene(_along(q0), _along(q1), _along(t0), _along(t1), EkfConfig())
-        assert (res.matched[0], res.rejected[0]) == (int(seen), int(not seen))
+    across = (_along(-1, 4.0, normal + 1.5), _along(2, 4.0, normal + 1.5))
+    for others in ((), (across,)):
+        for q0, q1 in ((-1, 3), (3, -1)):
+            res = _segment_scene(_along(q0, normal=normal), _along(q1, normal=normal),
+                                 _along(t0, normal=normal), _along(t1, normal=normal),
+                                 EkfConfig(), others)
+            assert (res.matched[0], res.rejected[0]) == (int(seen), int(not seen))
 
 
 def test_a_map_line_needs_both_end_points_to_be_gated_by_them():
