@@ -15,7 +15,12 @@ equivalent (no caller can tell them from the code) are listed with their reason 
 ``tools/mutants_equivalent.yaml`` and counted apart. Hypothesis does not shrink a failing
 example under mutation (the ``mutate`` profile of tests/conftest.py): one kills the mutant.
 
-    python tools/mutate.py [MODULE ...] [--max-children N]
+``--survivors`` runs a module's last run again for its live mutants only (survivors and
+equivalents), against the tests as they are now: tests written for the survivors are judged
+without mutating the whole module again (the code must be what was staged; the mutants
+killed before stay killed, since tests are only added). result.json keeps both wall times.
+
+    python tools/mutate.py [MODULE ...] [--max-children N] [--survivors]
 """
 
 from __future__ import annotations
@@ -92,17 +97,53 @@ def stage(module: str) -> Path:
     return root
 
 
-def run(module: str, children: int) -> dict:
-    """mutmut run in the module's staging folder; its counts and survivors."""
-    root = stage(module)
+def _env() -> dict[str, str]:
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "LOCTOOL_MUTATE": "1"}
     if env.get("LOCTOOL_DATA"):       # the tests run in the staging folder, not the repository
         env["LOCTOOL_DATA"] = str((REPO / env["LOCTOOL_DATA"]).resolve())
-    mutmut = str(Path(sys.executable).with_name("mutmut"))
+    return env
+
+
+MUTMUT = str(Path(sys.executable).with_name("mutmut"))
+
+
+def run(module: str, children: int) -> dict:
+    """mutmut run in the module's staging folder; its counts and survivors."""
+    root, env = stage(module), _env()
     t = time.perf_counter()
-    subprocess.run([mutmut, "run", "--max-children", str(children)], cwd=root, env=env,
+    subprocess.run([MUTMUT, "run", "--max-children", str(children)], cwd=root, env=env,
                    check=False)
-    secs = time.perf_counter() - t
+    return _collect(module, root, env, children, {"wall_time_s": time.perf_counter() - t})
+
+
+def rerun_survivors(module: str, children: int) -> dict:
+    """The last run's live mutants of MODULE (survivors and equivalents) tested again with
+    the tests as they are now, copied into the staging folder and mutmut's copy of it."""
+    root = BUILD / module
+    if not (root / "result.json").is_file():
+        raise SystemExit(f"mutate: {module} has no run to take up; run it first")
+    src = f"pipeline/{module}.py"
+    if (REPO / src).read_bytes() != (root / "loctool" / src).read_bytes():
+        raise SystemExit(f"mutate: {src} changed since {module} was staged; run it again whole")
+    last = json.loads((root / "result.json").read_text())
+    for dst in (root / "tests", root / "mutants" / "tests"):
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.copytree(REPO / "tests", dst, ignore=shutil.ignore_patterns(
+            "__pycache__", "golden"))
+    env = _env()
+    t = time.perf_counter()
+    subprocess.run([MUTMUT, "run", "--max-children", str(children),
+                    *last["survived"], *last["equivalent"]], cwd=root, env=env, check=False)
+    return _collect(module, root, env, children,
+                    {"wall_time_s": last["wall_time_s"],
+                     "survivors_rerun_s": last.get("survivors_rerun_s", 0.0)
+                     + time.perf_counter() - t})
+
+
+def _collect(module: str, root: Path, env: dict[str, str], children: int,
+             times: dict[str, float]) -> dict:
+    """result.json and survivors.txt of the module's mutmut results as they stand."""
+    mutmut = MUTMUT
     out = subprocess.run([mutmut, "results", "--all", "true"], cwd=root, env=env,
                          capture_output=True, text=True, check=False).stdout
     status = dict(line.strip().rpartition(": ")[::2] for line in out.splitlines()
@@ -110,9 +151,11 @@ def run(module: str, children: int) -> dict:
     counts = Counter(status.values())
     killed = counts["killed"] + counts["timeout"]
     total = sum(counts.values())
-    res = {"module": module, "mutants": total, "killed": killed, "counts": dict(counts),
-           "score": killed / total if total else None, "wall_time_s": round(secs, 1),
+    res: dict = {"module": module, "mutants": total, "killed": killed, "counts": dict(counts),
+           "score": killed / total if total else None,
+           **{k: round(v, 1) for k, v in times.items()},
            **_split(n for n, s in status.items() if s in ("survived", "no tests"))}
+    survived: list[str] = res["survived"]
     (root / "result.json").write_text(json.dumps(res, indent=1) + "\n")
 
     # each survivor's diff, to write the test that kills it (or to judge it equivalent);
@@ -126,7 +169,7 @@ def run(module: str, children: int) -> dict:
                               text=True, check=False).stdout
 
     with ThreadPoolExecutor(children) as pool:
-        diffs = list(pool.map(show, [n for n in res["survived"] if n not in untested]))
+        diffs = list(pool.map(show, [n for n in survived if n not in untested]))
     head = [f"# no test calls {f}: {k} mutants" for f, k in sorted(by_function.items())]
     (root / "survivors.txt").write_text("\n".join(head + diffs))
     return res
@@ -161,12 +204,15 @@ def _done() -> list[dict]:
 def summary(results: list[dict]) -> str:
     """The table the README reports: survivors are the mutants no test killed (untested
     code included), less those listed as equivalent."""
-    rows = ["| module | mutants | killed | equivalent | survived | killed % | wall time |",
+    rows = ["| module | mutants | killed | equivalent | survived | killed % | wall time "
+            "(+ survivors again) |",
             "|---|---|---|---|---|---|---|"]
     for r in results:
         rows.append(f"| {r['module']} | {r['mutants']} | {r['killed']} | "
                     f"{len(r['equivalent'])} | {len(r['survived'])} | "
-                    f"{100 * (r['score'] or 0):.1f}% | {r['wall_time_s']:.0f} s |")
+                    f"{100 * (r['score'] or 0):.1f}% | {r['wall_time_s']:.0f} s"
+                    + (f" + {r['survivors_rerun_s']:.0f} s" if "survivors_rerun_s" in r else "")
+                    + " |")
     return "\n".join(rows) + "\n"
 
 
@@ -177,6 +223,9 @@ def main() -> int:
     ap.add_argument("--summary", action="store_true",
                     help="only print the table of the modules run so far (equivalents as "
                          "tools/mutants_equivalent.yaml lists them now)")
+    ap.add_argument("--survivors", action="store_true",
+                    help="test only the last run's live mutants again, with the tests as "
+                         "they are now")
     a = ap.parse_args()
     if a.summary:
         print(summary(_done()))
@@ -187,7 +236,7 @@ def main() -> int:
         return 2
     results = []
     for m in a.modules or list(MODULES):
-        results.append(run(m, a.max_children))
+        results.append((rerun_survivors if a.survivors else run)(m, a.max_children))
         print(f"mutate: {m}: {results[-1]['killed']}/{results[-1]['mutants']} killed",
               file=sys.stderr)
     (BUILD / "summary.md").write_text(summary(_done()))
