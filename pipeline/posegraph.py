@@ -36,7 +36,8 @@ class OptimizeConfig:
 
     max_iterations: int = param(100, "Levenberg–Marquardt iterations at most", min=1)
     lambda_initial: float = param(1e-5, "initial damping (GTSAM's default)", min=0.0)
-    lambda_factor: float = param(10.0, "damping multiplier on a rejected step", min=1.0)
+    lambda_factor: float = param(10.0, "damping multiplier on a rejected step", min=1.0,
+                                 min_exclusive=True)    # 1 would never raise it
     relative_tolerance: float = param(1e-5, "stop when the error falls by less than this "
                                       "share", min=0.0)
     absolute_tolerance: float = param(1e-5, "... or by less than this", min=0.0)
@@ -497,7 +498,7 @@ def _damped_step(g: PoseGraph, pat: _Pattern, vals: F64, b: F64, lam: float, err
             new_err = graph_error(trial, cfg.robust, cfg.robust_width)
             if new_err < err:
                 return trial, new_err, lam
-        lam *= cfg.lambda_factor
+        lam = max(lam * cfg.lambda_factor, 1e-12)     # from 0 (Gauss–Newton) too
         if lam > 1e10:
             return None, err, lam
 

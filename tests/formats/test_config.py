@@ -51,6 +51,18 @@ def test_wrong_type_and_range_rejected(tmp_path, text, match):
         load_config(SimulateStage, [f])
 
 
+def test_a_damping_factor_of_1_is_refused(tmp_path):
+    """lambda_factor 1 would leave the damping where it is after a rejected step, and the
+    optimiser would try the same step for ever: the config refuses it."""
+    from loctool.pipeline.stages import OptimizeStage
+
+    f = write(tmp_path, "o.yaml", "optimize:\n  lambda_factor: 1.0\n")
+    with pytest.raises(ConfigError, match=r"`optimize\.lambda_factor` .* must be > 1\.0"):
+        load_config(OptimizeStage, [f])
+    assert load_config(OptimizeStage, [], ["optimize.lambda_factor=1.5"]).optimize.lambda_factor \
+        == 1.5
+
+
 def test_literal_choice_suggests(tmp_path):
     from loctool.pipeline.stages import IngestStage
     f = write(tmp_path, "i.yaml", "ingest:\n  time_source: heder\n")
