@@ -648,6 +648,7 @@ def relative_covariances(g: PoseGraph, a: NDArray[np.int64], b: NDArray[np.int64
     and only the blocks the pairs need are kept."""
     if g.dim != 2:
         raise ValueError("relative_covariances: 2D graphs only")
+    check_connected(g)      # a floating part makes H singular: say which vertex, not SuperLU
     a, b = np.asarray(a, np.int64), np.asarray(b, np.int64)
     diag, cross = _marginal_blocks(g, a, b, robust, width, chunk_columns)
     # ξ_rel = ξ_a − Ad(rel⁻¹) ξ_b

@@ -337,8 +337,10 @@ def test_nearest_psd_clips_only_the_indefinite():
 
 
 def test_a_graph_in_two_parts_is_refused_naming_a_vertex():
+    """check_connected, optimize and relative_covariances refuse a graph whose edges leave
+    vertices 13–14 apart from the fixed vertex 10 with one DataError naming them."""
     from loctool.pipeline.errors import DataError
-    from loctool.pipeline.posegraph import check_connected
+    from loctool.pipeline.posegraph import check_connected, relative_covariances
 
     poses = np.zeros((5, 3))
     z = np.tile([1.0, 0.0, 0.0], (3, 1))
@@ -349,6 +351,9 @@ def test_a_graph_in_two_parts_is_refused_naming_a_vertex():
     with pytest.raises(DataError, match=r"falls into 2 disconnected parts: no chain of edges "
                                         r"links vertex 13 to vertex 10 \(the fixed"):
         check_connected(g)
+    for call in (lambda: optimize(g), lambda: relative_covariances(g, [1], [3])):
+        with pytest.raises(DataError, match=r"2 disconnected parts.* vertex 13 to vertex 10"):
+            call()
     g.i, g.j = np.array([0, 1, 2, 3]), np.array([1, 2, 3, 4])
     g.z, g.info = np.tile([1.0, 0.0, 0.0], (4, 1)), np.tile(np.eye(3), (4, 1, 1))
     check_connected(g)
