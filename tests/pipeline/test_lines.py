@@ -64,6 +64,7 @@ def office_scans():
     return sc.world, run, sensor, beam, cfg.laser.range_max
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extractor, min_pr", [("split_and_merge", 0.95), ("ransac", 0.95),
                                                ("incremental", 0.95)])
 def test_lines_match_the_walls(office_scans, extractor, min_pr):

@@ -43,6 +43,7 @@ def _travelled_when_within(folder, metrics):
     return metrics["within_20cm_5deg_after_m"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["grid", "mcl"])
 def test_global_localization_in_the_office(loctool, tmp_path, method):
     """Unknown start: within 20 cm and 5° before 10 m of travel, ATE after convergence
@@ -91,6 +92,7 @@ def test_recovers_from_kidnapping_within_15_s(loctool, tmp_path, kidnap_sim, met
     assert not bad[(t > t[0] + 20e9) & (t < kidnap_ns)].any()   # tracked until then
 
 
+@pytest.mark.slow
 def test_topological_corridor(loctool, tmp_path):
     """Dervish's corridor there and back: the most likely node is the true one at ≥ 95% of
     the percept events after the first three."""
@@ -418,6 +420,7 @@ def test_beam_model_ranges_match_exact_ray_casting():
     assert (err > 0.1).mean() < 0.03
 
 
+@pytest.mark.slow
 def test_mcl_beam_model_tracks_from_a_given_pose(loctool, tmp_path):
     out = tmp_path / "beam"
     r = loctool("localize", SAMPLE / "run_001" / "log.mcap", "--method", "mcl", "--map",
