@@ -695,3 +695,418 @@ def test_association_on_ties_and_exact_bounds_equals_evos():
         assert i.shape == j.shape == (0,) and i.dtype == j.dtype == np.int64
     i, j = associate_nearest(np.array([1.0]), np.array([1.25]), 0.25)
     assert (i.tolist(), j.tolist()) == ([0], [0])
+
+
+# -- the survivors of `make mutate MODULE=evaluate`: defaults, bounds and the stage's output
+
+def _devkit_drift(est, ref, lengths, step=10):
+    """KITTI's devkit (evaluate_odometry.cpp) in plain loops: trajectoryDistances,
+    lastFrameFromSegmentLength (first frame whose distance exceeds the start's + len),
+    pose_error = (res_i⁻¹ res_j)⁻¹ (gt_i⁻¹ gt_j), rotationError = acos of the clamped
+    ½(trace − 1), translationError = |t|; errors divided by len, all of them averaged."""
+    dist = [0.0]
+    for k in range(1, len(ref)):
+        dist.append(dist[-1] + float(np.linalg.norm(ref[k, :3, 3] - ref[k - 1, :3, 3])))
+    errors = []
+    for first in range(0, len(ref), step):
+        for length in lengths:
+            last = next((k for k in range(first, len(ref)) if dist[k] > dist[first] + length),
+                        -1)
+            if last == -1:
+                continue
+            d_gt = np.linalg.inv(ref[first]) @ ref[last]
+            d_res = np.linalg.inv(est[first]) @ est[last]
+            err = np.linalg.inv(d_res) @ d_gt
+            c = 0.5 * (err[0, 0] + err[1, 1] + err[2, 2] - 1.0)
+            r = np.arccos(max(min(c, 1.0), -1.0))
+            t = np.sqrt(err[0, 3] ** 2 + err[1, 3] ** 2 + err[2, 3] ** 2)
+            errors.append((length, t / length, r / length))
+    return errors
+
+
+@pytest.mark.parametrize("step", [10, 3])
+def test_kitti_drift_is_the_devkits_loops(step):
+    """kitti_drift on a 3D path (uneven steps, all three rotation axes) and a noisy,
+    drifting estimate of it, against the devkit's loops above: the means over all segments
+    (translation %, rotation deg/m), the segment counts, and each length's own means; the
+    lengths in any order (a length too long for the path is skipped, not the end)."""
+    from scipy.spatial.transform import Rotation
+
+    from loctool.pipeline.evaluate import kitti_drift
+
+    rng = np.random.default_rng(21)
+    ref = _random_path(4, 80)
+    est = ref.copy()
+    est[:, :3, 3] += np.cumsum(rng.normal(0, 0.05, (80, 3)), axis=0)
+    est[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.05, (80, 3))).as_matrix() @ ref[
+        :, :3, :3]
+    lengths = (1000.0, 9.0, 2.0, 5.0)                   # 1000 m: longer than the path
+    want = _devkit_drift(est, ref, lengths, step)
+    got = kitti_drift(est, ref, lengths) if step == 10 else kitti_drift(est, ref, lengths,
+                                                                          step)
+    assert got["segments"] == len(want) > 20
+    t = np.array([w[1] for w in want])
+    r = np.array([w[2] for w in want])
+    assert got["translation_pct"] == pytest.approx(100 * t.mean(), rel=1e-12)
+    assert got["rotation_deg_per_m"] == pytest.approx(np.degrees(r.mean()), rel=1e-10)
+    assert sorted(got["per_length"]) == ["2", "5", "9"]
+    for L in (2.0, 5.0, 9.0):
+        mine = [w for w in want if w[0] == L]
+        v = got["per_length"][f"{L:g}"]
+        assert v["segments"] == len(mine) > 0
+        assert v["translation_pct"] == pytest.approx(100 * np.mean([w[1] for w in mine]),
+                                                     rel=1e-12)
+        assert v["rotation_deg_per_m"] == pytest.approx(
+            np.degrees(np.mean([w[2] for w in mine])), rel=1e-10)
+
+
+def test_kitti_drift_half_turn_and_no_error_are_clamped():
+    """Round-off pushes ½(trace − 1) past ±1 and the devkit clamps it: an estimate that
+    turns by π (about (9, 1, 1)/√83, where scipy's matrix gives ½(trace − 1) < −1) halfway
+    along a straight 12 m path gives each 5 m segment (6 frames) the rotation error π / 5
+    rad/m = 36 °/m and no translation error; an estimate equal to a reference turning
+    about all axes gives a finite drift of zero (½(trace − 1) > 1 there by round-off)."""
+    from scipy.spatial.transform import Rotation
+
+    from loctool.pipeline.evaluate import kitti_drift
+
+    ref = np.tile(np.eye(4), (12, 1, 1))
+    ref[:, 0, 3] = np.arange(12.0)
+    est = ref.copy()
+    half = Rotation.from_rotvec(np.pi * np.array([9.0, 1.0, 1.0]) / np.sqrt(83.0))
+    est[6:, :3, :3] = half.as_matrix()
+    assert 0.5 * (np.trace(half.as_matrix()) - 1.0) < -1.0    # the case the clamp is for
+    got = kitti_drift(est, ref, (5.0,), step=1)
+    assert got["segments"] == 6                              # from frames 0..5 to 6..11
+    assert got["rotation_deg_per_m"] == pytest.approx(36.0, rel=1e-12)
+    assert got["translation_pct"] == pytest.approx(0.0, abs=1e-12)
+    rng = np.random.default_rng(0)
+    T = np.tile(np.eye(4), (40, 1, 1))
+    T[:, 0, 3] = np.arange(40.0)
+    T[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 1.0, (40, 3))).as_matrix()
+    same = kitti_drift(T, T.copy(), (5.0,))
+    assert np.isfinite(same["rotation_deg_per_m"]) and same["rotation_deg_per_m"] < 1e-6
+    assert same["translation_pct"] < 1e-12 and same["segments"] == 4
+
+
+def test_path_pairs_on_exact_distances_are_evos():
+    """rpe_pairs_by_path where evo's comparisons decide, on positions whose path lengths are
+    exact in binary: 0.5 m steps reach delta = 1 m exactly (a pair, as evo's >=), 11 m
+    steps are exactly the tolerance 0.1 · 10 m from delta = 10 m (a pair, as evo's
+    <=), delta 0 pairs every pose with the next; ties are broken as evo's; consecutive
+    pairs by default."""
+    from evo.core.filters import filter_pairs_by_path
+
+    from loctool.pipeline.evaluate import rpe_pairs_by_path
+
+    def line(step, n):
+        T = np.tile(np.eye(4), (n, 1, 1))
+        T[:, 0, 3] = np.arange(n) * step
+        return T
+
+    def pairs(i, j):
+        return list(zip(i.tolist(), j.tolist()))
+
+    half = line(0.5, 9)
+    assert pairs(*rpe_pairs_by_path(half, 1.0)) == [(0, 2), (2, 4), (4, 6), (6, 8)]
+    assert pairs(*rpe_pairs_by_path(half, 1.0)) == filter_pairs_by_path(list(half), 1.0)
+    for T in (half, _random_path(2, 20)):
+        assert pairs(*rpe_pairs_by_path(T, 0.0)) == filter_pairs_by_path(list(T), 0.0) \
+            == [(k, k + 1) for k in range(len(T) - 1)]
+    eleven = line(11.0, 4)
+    got = pairs(*rpe_pairs_by_path(eleven, 10.0, True))
+    assert got == [(0, 1), (1, 2), (2, 3)]
+    assert got == [tuple(p) for p in filter_pairs_by_path(list(eleven), 10.0, 1.0, True)]
+    # 0.1 m steps and delta 0.25 m: two candidates tie (0.2 and 0.3 m), the rounding of the
+    # path distances, summed from 0 as evo sums them, decides (tolerance 0.5 · delta)
+    tenth = line(0.1, 40)
+    got = pairs(*rpe_pairs_by_path(tenth, 0.25, True, rel_tol=0.5))
+    assert got == [tuple(p) for p in filter_pairs_by_path(list(tenth), 0.25, 0.125, True)]
+    assert {j - i for i, j in got} == {2, 3}
+
+
+def test_rpe_defaults_and_all_pairs_are_evos():
+    """rpe's defaults are one frame and consecutive pairs, rpe_pairs' consecutive pairs;
+    with all_pairs (frames and metres) rpe gives evo's RPE (all_pairs=True, relative
+    tolerance 0.1) translation and rotation errors, pair for pair."""
+    from evo.core import metrics
+    from evo.core.trajectory import PosePath3D
+
+    from loctool.pipeline.evaluate import rpe, rpe_pairs
+
+    ref = _random_path(5, 30)
+    est = _random_path(6, 30)
+    t, r, i = rpe(est, ref)
+    assert i.tolist() == list(range(29))
+    t1, r1, _ = rpe(est, ref, 1, False)
+    np.testing.assert_array_equal(t, t1)
+    np.testing.assert_array_equal(r, r1)
+    assert [a.tolist() for a in rpe_pairs(7, 2)] == [[0, 2, 4], [2, 4, 6]]
+    assert rpe(est, ref, 2)[2].tolist() == list(range(0, 28, 2))
+    paths = (PosePath3D(poses_se3=list(ref)), PosePath3D(poses_se3=list(est)))
+    for delta, unit, u in ((3, "frames", metrics.Unit.frames), (1.5, "m", metrics.Unit.meters)):
+        tr, rr, i = rpe(est, ref, delta, True, unit)
+        assert len(i) > len(rpe(est, ref, delta, False, unit)[2])       # more than consecutive
+        for rel, mine in ((metrics.PoseRelation.translation_part, tr),
+                          (metrics.PoseRelation.rotation_angle_rad, rr)):
+            m = metrics.RPE(rel, delta=delta, delta_unit=u, rel_delta_tol=0.1, all_pairs=True)
+            m.process_data(paths)
+            assert len(mine) == len(m.error), unit
+            np.testing.assert_allclose(mine, m.error, rtol=1e-9, atol=1e-12)
+
+
+def test_associate_defaults_precision_and_duplicate_stamps():
+    """associate without an offset pairs equal stamps as they are; integer stamps give float
+    stamps (F64); float32 estimate stamps are shifted in double precision (an offset of
+    0.3 s on 1000, 1001, … s meets the reference's 1000.3, 1001.3, … s within 1 µs, where
+    float32 would be 12 µs off); a duplicated stamp of the longer trajectory is paired as
+    evo pairs it (its last copy)."""
+    from evo.core.sync import matching_time_indices
+
+    from loctool.pipeline.evaluate import associate
+
+    est, ref = _random_path(1, 6), _random_path(2, 6)
+    t = np.arange(6)
+    pair = associate(t, est, t, ref)
+    assert pair.est_index.tolist() == list(range(6))
+    np.testing.assert_array_equal(pair.stamps, t)
+    assert pair.stamps.dtype == np.float64
+    e32 = (1000.0 + np.arange(6)).astype(np.float32)
+    pair = associate(e32, est, 1000.3 + np.arange(6), ref, max_diff=1e-6, offset=0.3)
+    assert pair.est_index.tolist() == list(range(6))
+    np.testing.assert_array_equal(pair.ref, ref)
+    short = np.array([0.0, 1.0, 2.0, 3.0])
+    long = np.array([0.0, 1.0, 1.0, 2.0, 2.0, 2.0, 3.0, 4.0])
+    i, j = associate_nearest(short, long, 0.01)
+    ei, ej = matching_time_indices(short, long, 0.01)
+    assert (i.tolist(), j.tolist()) == (list(ei), list(ej)) == ([0, 1, 2, 3], [0, 2, 5, 6])
+
+
+def test_align_se2_keeps_height_and_one_pose_shifts():
+    """se2 alignment on a 3D path: the estimate is the reference turned by 0.7 rad about z,
+    shifted by (3, −1) in the plane and lifted by 0.4 m: aligned, x, y and the rotations are
+    the reference's again, the height stays 0.4 m off (se2 does not touch z), the scale 1.
+    se3 on n = 1 pose (evo refuses one: degenerate): one point fixes no rotation, the
+    estimate is only shifted to put the first positions together."""
+    from scipy.spatial.transform import Rotation
+
+    from loctool.pipeline.evaluate import align
+
+    ref = _random_path(8, 25)
+    G = np.eye(4)
+    G[:3, :3] = Rotation.from_euler("z", 0.7).as_matrix()
+    G[:3, 3] = [3.0, -1.0, 0.4]
+    est = G @ ref
+    got, scale = align(est, ref, "se2")
+    assert scale == 1.0
+    np.testing.assert_allclose(got[:, :2, 3], ref[:, :2, 3], atol=1e-12)
+    np.testing.assert_allclose(got[:, 2, 3], ref[:, 2, 3] + 0.4, atol=1e-12)
+    np.testing.assert_allclose(got[:, :3, :3], ref[:, :3, :3], atol=1e-12)
+    got, scale = align(est, ref, "se3", 1)
+    assert scale == 1.0
+    np.testing.assert_allclose(got[:, :3, :3], est[:, :3, :3], atol=1e-15)
+    np.testing.assert_allclose(got[:, :3, 3], est[:, :3, 3] + (ref[0, :3, 3] - est[0, :3, 3]),
+                               atol=1e-12)
+
+
+def test_statistics_in_double_precision_and_angle_of_one_matrix():
+    """statistics of a float32 vector are those of its values in double precision (Python's
+    statistics module: fmean, median, pstdev; sums by math.fsum); rotation_angle of a single
+    3 × 3 matrix is its angle (Rz(0.3): 0.3 rad)."""
+    import math
+    import statistics as st
+
+    from scipy.spatial.transform import Rotation
+
+    from loctool.pipeline.evaluate import rotation_angle, statistics
+
+    e = np.random.default_rng(4).uniform(0, 1, 101).astype(np.float32)
+    v = [float(x) for x in e]
+    got = statistics(e)
+    sse = math.fsum(x * x for x in v)
+    want = {"rmse": math.sqrt(sse / len(v)), "mean": st.fmean(v), "median": st.median(v),
+            "std": st.pstdev(v), "min": min(v), "max": max(v), "sse": sse}
+    for key, w in want.items():
+        assert got[key] == pytest.approx(w, rel=1e-12), key
+    assert rotation_angle(Rotation.from_euler("z", 0.3).as_matrix()) == pytest.approx(
+        0.3, rel=1e-12)
+
+
+def _planar(x, y, th):
+    """(N, 4, 4) planar poses from arrays of x, y and heading."""
+    x, y, th = np.broadcast_arrays(*(np.asarray(v, float) for v in (x, y, th)))
+    T = np.tile(np.eye(4), (x.size, 1, 1))
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(th), -np.sin(th), np.sin(th), \
+        np.cos(th)
+    T[:, 0, 3], T[:, 1, 3] = x, y
+    return T
+
+
+def test_planar_nees_singularity_is_relative_to_each_covariance():
+    """planar_nees judges each covariance by its own scale: a tiny but well-conditioned one
+    (1e-14 m², errors 1e-7 m: NEES 1 + 1 + 1 = 3) counts, as does a 1e-7 one beside a 1e6
+    one (per pose, not over all); a smallest eigenvalue exactly 1e-12 of the largest is
+    singular (strictly above is required); the interval follows level (0.9: scipy's
+    χ²₃ 5 % and 95 % points)."""
+    from scipy.stats import chi2
+
+    from loctool.pipeline.evaluate import planar_nees
+
+    ref = _planar([0.0, 1.0], [0.0, 2.0], [0.1, -3.0])
+    est = _planar([1e-7, 1.0 + 2e-7], [-2e-7, 2.0 - 1e-7], [0.1 + 1e-7, -3.0 - 3e-7])
+    tiny = np.stack([np.diag([1e-14, 4e-14, 1e-14]), np.diag([4e-14, 1e-14, 9e-14])])
+    out = planar_nees(est, ref, tiny)
+    assert out["poses"] == 2 and out["singular_covariances"] == 0
+    assert out["nees_mean"] == pytest.approx(3.0, rel=1e-6)
+    mixed = np.stack([np.diag([1e6, 1e6, 1e6]), np.diag([1e-7, 1e-7, 1e-7])])
+    out = planar_nees(est, ref, mixed)
+    assert out["poses"] == 2        # NEES (1 + 4 + 1)·1e-14 / 1e6 and (4 + 1 + 9)·1e-14 / 1e-7
+    assert out["nees_mean"] == pytest.approx((6e-14 / 1e6 + 14e-14 / 1e-7) / 2, rel=1e-6)
+    edge = np.stack([np.diag([1.0, 1.0, 1e-12]), np.diag([1.0, 1.0, 1.0])])
+    assert np.linalg.eigvalsh(edge[0]).min() == 1e-12 * 1.0
+    out = planar_nees(est, ref, edge)
+    assert out["poses"] == 1 and out["singular_covariances"] == 1
+    out = planar_nees(est, ref, tiny, level=0.9)
+    assert (out["nees_bound_low"], out["nees_bound_high"]) == pytest.approx(
+        (chi2.ppf(0.05, 3), chi2.ppf(0.95, 3)), rel=1e-12)
+
+
+def test_relations_metric_default_order_and_two_relations():
+    """relations_metric's default order is expected_first (error 0.5 m on the by-hand case
+    of test_relations_metric_by_hand); two relations are enough: the errors 0 and 0.5 m
+    have mean 0.25 and n − 1 standard deviation 0.5/√2."""
+    from loctool.pipeline.evaluate import relations_metric
+
+    stamps = np.array([0.0, 1.0, 2.0])
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, 0, 3] = [0.0, 1.0, 3.0]
+    rel = np.array([[0, 1, 1.0, 0, 0, 0, 0, 0], [0, 2, 2.5, 0, 0, 0, 0, 0.1]])
+    out = relations_metric(stamps, poses, rel)
+    assert out["order"] == "expected_first" and out["relations"] == 2
+    assert out["translation_m"]["mean"] == pytest.approx(0.25, rel=1e-12)
+    assert out["translation_m"]["std"] == pytest.approx(0.5 / np.sqrt(2), rel=1e-12)
+
+
+def test_association_hint_two_million_is_not_microseconds():
+    """A spacing ratio of exactly 2·10⁶ lies outside µs's open interval (5·10⁵, 2·10⁶)."""
+    from loctool.pipeline.evaluate import association_hint
+
+    hint = association_hint(np.array([0.0, 2e6]), np.array([0.0, 1.0]), 0.01)
+    assert "stamps in" not in hint and hint.startswith("the stamps are 2000000.0000 s")
+
+
+def _line_tracks(n=20, stretch=1.1, est_stamps=None):
+    """A reference along x at 1 m per 0.1 s frame and an estimate stretched by `stretch`
+    (pose k at x = stretch · k), as PoseTracks e.tum and r.tum."""
+    from loctool.pipeline.evaluate import PoseTrack
+
+    t = np.arange(n) * 0.1
+    ref = np.tile(np.eye(4), (n, 1, 1))
+    ref[:, 0, 3] = np.arange(n)
+    est = ref.copy()
+    est[:, 0, 3] *= stretch
+    return (PoseTrack("e.tum", "e", t if est_stamps is None else est_stamps, est, "tum"),
+            PoseTrack("r.tum", "r", t, ref, "kitti"))
+
+
+def test_evaluate_stage_metrics_summary_table_and_figure_by_hand():
+    """evaluate on a 10 % stretched straight estimate (20 poses): APE of pose k 0.1 k m (RMSE
+    0.1·√(Σk²/20) = 0.1·√123.5), RPE over 2 frames 0.2 m each; the metrics name the tracks
+    (path, format, poses), the alignment, scale and RPE delta; the summary says so in one
+    line; errors.csv holds the 0.2 m where each pair starts (every 2nd pose, or every pose
+    with rpe_all_pairs); the figure gets the positions; no warning."""
+    from loctool.pipeline.evaluate import EvaluateConfig, evaluate
+
+    est, ref = _line_tracks()
+    res = evaluate(est, ref, EvaluateConfig(rpe_delta=2))
+    m = res.metrics
+    assert m["estimate"] == {"path": "e.tum", "format": "tum", "poses": 20}
+    assert m["reference"] == {"path": "r.tum", "format": "kitti", "poses": 20}
+    assert (m["associated"], m["align"], m["scale"]) == (20, "none", 1.0)
+    assert (m["rpe_delta"], m["rpe_delta_unit"]) == (2, "frames")
+    rmse = 0.1 * np.sqrt(123.5)
+    assert m["ate_rmse_m"] == pytest.approx(rmse, rel=1e-12)
+    assert m["rpe_translation_m"]["rmse"] == pytest.approx(0.2, rel=1e-12)
+    assert res.summary == (f"20 poses associated; APE RMSE {rmse:.6g} m, RPE RMSE 0.2 m / 2 "
+                           "frames")
+    assert res.warnings == []
+    rpe_t = res.tables["errors.csv"].columns["rpe_translation_m"]
+    starts = np.arange(0, 17, 2)                                 # pairs (0, 2) … (16, 18)
+    np.testing.assert_allclose(rpe_t[starts], 0.2, rtol=1e-12)
+    assert np.isnan(np.delete(rpe_t, starts)).all()
+    args = res.figures["evaluate.png"].args
+    np.testing.assert_array_equal(args["est_xyz"], est.poses[:, :3, 3])
+    np.testing.assert_array_equal(args["ref_xyz"], ref.poses[:, :3, 3])
+    every = evaluate(est, ref, EvaluateConfig(rpe_delta=2, rpe_all_pairs=True))
+    rpe_t = every.tables["errors.csv"].columns["rpe_translation_m"]
+    np.testing.assert_allclose(rpe_t[:18], 0.2, rtol=1e-12)   # pairs (0, 2) … (17, 19)
+    assert np.isnan(rpe_t[18:]).all()
+
+
+def test_evaluate_aligns_on_the_first_n_poses():
+    """align_n: an estimate equal to a 3D reference for its first 5 poses and 1 m off in x
+    after them, aligned (se3) on those 5, stays put: APE 0 m five times and 1 m fifteen
+    times (RMSE √0.75, mean 0.75, median 1)."""
+    from loctool.pipeline.evaluate import EvaluateConfig, PoseTrack, evaluate
+
+    k = np.arange(20.0)
+    t = 0.1 * k
+    ref = np.tile(np.eye(4), (20, 1, 1))
+    ref[:, :3, 3] = np.column_stack([k, np.sin(k), 0.1 * k ** 2])
+    est = ref.copy()
+    est[5:, 0, 3] += 1.0
+    res = evaluate(PoseTrack("e", "e", t, est, "tum"), PoseTrack("r", "r", t, ref, "tum"),
+                   EvaluateConfig(align="se3", align_n=5))
+    ape = res.metrics["ape_translation_m"]
+    assert ape["rmse"] == pytest.approx(np.sqrt(0.75), rel=1e-9)
+    assert ape["mean"] == pytest.approx(0.75, rel=1e-9)
+    assert ape["median"] == pytest.approx(1.0, rel=1e-9)
+    assert ape["min"] == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("matched, warned", [(10, False), (9, True)])
+def test_evaluate_warns_when_under_half_the_poses_match(matched, warned):
+    """Of 20 estimate stamps only the first `matched` are within 0.01 s of the reference's
+    (the rest lie halfway between two): fewer than half (9 of 20) is a warning, half (10)
+    is not; a relation stamp outside the estimate's time range is a warning too, listed
+    first, and with a reference the summary is the relations line, "; ", then the rest."""
+    from loctool.pipeline.evaluate import EvaluateConfig, evaluate
+
+    t = np.arange(20) * 0.1
+    est, ref = _line_tracks(est_stamps=np.where(np.arange(20) < matched, t, t + 0.05))
+    cfg = EvaluateConfig()
+    res = evaluate(est, ref, cfg)
+    assert res.metrics["associated"] == matched
+    want = [f"only {matched} of 20 poses associated within 0.01 s"] if warned else []
+    assert res.warnings == want
+    rel = np.array([[0.0, 0.5, 5.5, 0, 0, 0, 0, 0], [0.1, 9.0, 2.0, 0, 0, 0, 0, 0]])
+    alone = evaluate(est, None, cfg, relations=rel)
+    outside = ("1 relation stamps lie outside e.tum's time range (the nearest end pose is "
+               "used)")
+    assert alone.warnings == [outside]
+    both = evaluate(est, ref, cfg, relations=rel)
+    assert both.warnings == [outside, *want]
+    assert both.summary == f"{alone.summary}; {res.summary}"
+    assert both.metrics["relations"] == alone.metrics["relations"]
+
+
+def test_evaluate_passes_the_associated_poses_covariances():
+    """With covariances (one per estimate pose) evaluate's NEES uses those of the associated
+    poses: an estimate at twice the reference's rate whose poses at the reference's stamps
+    are off by (0.1, −0.2) m and 0.05 rad, covariance diag(0.01, 0.04, 0.0025) there: NEES
+    1 + 1 + 1 = 3 each; the poses between (far off, covariance 1e-6) are not associated."""
+    from loctool.pipeline.evaluate import EvaluateConfig, PoseTrack, evaluate
+
+    t = np.arange(20) * 0.1
+    te = np.arange(40) * 0.05
+    yaw = 0.1 * np.arange(20)
+    ref = _planar(np.arange(20.0), np.ones(20), yaw)
+    est = _planar(np.arange(0, 20, 0.5) + 5.0, np.zeros(40), np.zeros(40))
+    est[::2] = _planar(np.arange(20.0) + 0.1, np.ones(20) - 0.2, yaw + 0.05)
+    cov = np.tile(np.eye(3) * 1e-6, (40, 1, 1))
+    cov[::2] = np.diag([0.01, 0.04, 0.0025])
+    res = evaluate(PoseTrack("e", "e", te, est, "tum"), PoseTrack("r", "r", t, ref, "tum"),
+                   EvaluateConfig(), covariances=cov)
+    c = res.metrics["consistency"]
+    assert (c["poses"], c["singular_covariances"]) == (20, 0)
+    assert c["nees_mean"] == pytest.approx(3.0, rel=1e-9)
