@@ -163,6 +163,8 @@ class GridMarkov:
         llf = log_likelihood_field(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)
         self.pad = int(math.ceil(range_max / self.res)) + 2
         self.ll_out = float(llf.min())
+        # the field's spread about 0: z_hit + z_rand / range_max > 1 puts cells above 0
+        self.ll_span = max(float(llf.max()), 0.0) - min(self.ll_out, 0.0)
         self.llpad = np.full((self.H + 2 * self.pad, self.W + 2 * self.pad), self.ll_out,
                              np.float32)
         self.llpad[self.pad:self.pad + self.H, self.pad:self.pad + self.W] = llf
@@ -272,8 +274,9 @@ class GridMarkov:
     def _fixed(self, nb: int) -> tuple[NDArray, float]:
         """The padded log-likelihood field in fixed point for sums of ``nb`` beams: int16 as
         fine as the sum allows (1/111 nat for 60 beams; 2.4× faster adds than float32)
-        while that is 1/4 nat or finer, else int32 at 1/64 nat."""
-        scale = min(1024.0, 32000.0 / (nb * max(-self.ll_out, 1e-6)))
+        while that is 1/4 nat or finer, else int32 at 1/64 nat. Sums of nb beams then lie
+        within 32000 of 0 and of each other, whatever the sign of the field."""
+        scale = min(1024.0, 32000.0 / (nb * max(self.ll_span, 1e-6)))
         dt = np.int16 if scale >= 4.0 else np.int32
         if dt is np.int32:
             scale = 64.0
@@ -345,8 +348,8 @@ class GridMarkov:
         q = prior[sub]
         w_avg = float(np.sum(q * np.exp(acc[sub] * np.float32(1.0 / (scale * nb))))
                       / max(float(q.sum()), 1e-300))
-        # sums of log-likelihoods are ≤ 0, so acc − top cannot overflow; cells without
-        # prior may score above the top: clip them (they are multiplied by 0 anyway)
+        # the sums lie within 32000 of each other (_fixed), so acc − top cannot overflow;
+        # cells without prior may score above the top: clip them (multiplied by 0 anyway)
         acc -= acc.dtype.type(top)
         np.minimum(acc, 0, out=acc)
         ll = self._work("posterior", acc.shape, np.float32)

@@ -287,6 +287,12 @@ loctool.pipeline.markov.xǁGridMarkovǁestimate__mutmut_123: "a float32 instead 
 loctool.pipeline.markov.xǁGridMarkovǁestimate__mutmut_117: "Σ (x − x̄) p = 0: adding 2ȳ to (y − ȳ) adds 2ȳ Σ (x − x̄) p = 0 (rounding only)"
 loctool.pipeline.markov.xǁGridMarkovǁestimate__mutmut_118: "Σ (y − ȳ) p = 0: adding 2x̄ to (x − x̄) adds 2x̄ Σ (y − ȳ) p = 0 (rounding only)"
 
+loctool.pipeline.markov.xǁGridMarkovConfigǁ__post_init____mutmut_14: "check_order tests `strict` for truth only: strict=None is strict=False, the same comparison and message"
+loctool.pipeline.markov.xǁGridMarkovǁ__init____mutmut_25: "arange(T) of int64 plus 0.5 is float64: the same whole-number-plus-half values exactly"
+loctool.pipeline.markov.xǁGridMarkovǁ__init____mutmut_27: "arange(T) of int64 plus 0.5 is float64: the same whole-number-plus-half values exactly"
+loctool.pipeline.markov.xǁGridMarkovǁperceive__mutmut_227: "after acc -= top every cell with prior is <= 0, so a cap at 1 changes only cells without prior, whose exp(<= β/scale) is multiplied by 0"
+loctool.pipeline.markov.xǁGridMarkovǁperceive__mutmut_229: "the name only keys the work-array cache: None is another unique key"
+loctool.pipeline.markov.xǁGridMarkovǁperceive__mutmut_235: "the name only keys the work-array cache: another unique name is another buffer"
 # mcl
 loctool.pipeline.mcl.xǁSensorModelǁ_beam__mutmut_23: "the range compared in float64 instead of float32: log p differs by float32 rounding of z (1e-7 relative) only"
 loctool.pipeline.mcl.xǁSensorModelǁ_beam__mutmut_62: "a range exactly range_max − 1e-6 is a set of measure zero; no-returns are range_max itself: > and >= agree"

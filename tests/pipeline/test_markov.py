@@ -420,13 +420,13 @@ def _endpoints(n=20, seed=3):
     return r * np.cos(a), r * np.sin(a)
 
 
-def _float_reference(gm, win, ex, ey):
+def _float_reference(gm, win, ex, ey, range_max=3.0):
     """log p(s | l) for every cell of the window, end points looked up cell by cell in the
     float field (outside the grid: its minimum)."""
     from loctool.pipeline.gridmap import log_likelihood_field
 
     cfg, g = gm.cfg, gm.grid
-    llf = log_likelihood_field(g, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, 3.0).astype(float)
+    llf = log_likelihood_field(g, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max).astype(float)
     n, h, w = win.p.shape
     ref = np.zeros((n, h, w))
     for kk in range(n):
@@ -921,3 +921,242 @@ def test_predict_keeps_mass_moved_into_row_and_column_zero():
     assert south.r0 == 0 and south.p.sum() > 0.9
     west = gm.predict(_point(gm, 0, 6, 2), np.array([0.3, 0.0, 0.0]))     # θ = −175°
     assert west.c0 == 0 and west.p.sum() > 0.9
+
+
+# -- boundaries, messages, work arrays, the monitor's sample -------------------------------
+
+def test_config_errors_are_one_line_and_name_the_key():
+    """GridMarkovConfig's cross-field errors: one line each, naming the keys (the messages
+    written out by hand); alpha_slow equal to alpha_fast is allowed (<=, not <)."""
+    cases = (
+        (dict(z_hit=0.0, z_rand=0.0),
+         "z_hit + z_rand must be > 0 (the likelihood of every scan would be 0)"),
+        (dict(alpha=(0.1, -0.1, 0.1, 0.1)), "alpha values must be >= 0, got [0.1, -0.1, 0.1, 0.1]"),
+        (dict(initial_sigma=(0.1, 0.1, -0.1)),
+         "initial_sigma values must be >= 0, got [0.1, 0.1, -0.1]"),
+        (dict(alpha_slow=0.2, alpha_fast=0.1),
+         "alpha_slow (0.2) must be <= alpha_fast (0.1); raise alpha_fast or lower alpha_slow"),
+    )
+    for kw, msg in cases:
+        with pytest.raises(ValueError) as err:
+            GridMarkovConfig(**kw)
+        assert str(err.value) == msg and "\n" not in msg
+    cfg = GridMarkovConfig(alpha_slow=0.05, alpha_fast=0.05)
+    assert cfg.alpha_slow == cfg.alpha_fast == 0.05
+
+
+def test_grid_markov_limits_are_inclusive():
+    """The resolution check's tolerance 1e-9 m is inclusive: cells of 2e-9 m against a belief
+    of 1e-9 m differ by exactly the double 1e-9 (2d − d = d) and are accepted. A belief of
+    exactly MAX_BELIEF_CELLS cells (250 × 400 × 2500, 0.144°) is accepted, one row more
+    (251 × 400 × 2500) refused. The padded field is float32 like the belief (memory)."""
+    import loctool.pipeline.markov as mk
+
+    tiny = np.full((3, 3), FREE, np.int8)
+    tiny[0, 0] = OCCUPIED
+    assert 2e-9 - 1e-9 == 1e-9
+    gm = GridMarkov(OccupancyGrid(tiny, 2e-9), GridMarkovConfig(resolution=1e-9), 1e-8)
+    assert gm.pad == 7                                    # ⌈1e-8 / 2e-9⌉ + 2
+    with pytest.raises(DataError, match="resolution"):
+        GridMarkov(OccupancyGrid(tiny, 3e-9), GridMarkovConfig(resolution=1e-9), 1e-8)
+    cfg = GridMarkovConfig(angular_resolution=0.144)
+    assert 250 * 400 * 2500 == mk.MAX_BELIEF_CELLS
+    cells = np.full((250, 400), FREE, np.int8)
+    cells[0, 0] = OCCUPIED
+    gm = GridMarkov(OccupancyGrid(cells, RES), cfg, 3.0)
+    assert gm.T == 2500 and gm.llpad.dtype == np.float32
+    cells = np.full((251, 400), FREE, np.int8)
+    cells[0, 0] = OCCUPIED
+    with pytest.raises(DataError, match="belief is more than"):
+        GridMarkov(OccupancyGrid(cells, RES), cfg, 3.0)
+
+
+def _one_wall_cell(h, w, r, c, range_max=3.0, **kw):
+    """A grid of free cells but one wall cell at (r, c)."""
+    cells = np.full((h, w), FREE, np.int8)
+    cells[r, c] = OCCUPIED
+    return GridMarkov(OccupancyGrid(cells, RES), GridMarkovConfig(**kw), range_max)
+
+
+def test_fixed_point_scale_of_shallow_and_flat_fields():
+    """The fixed-point scale 32000 / (nb L) with L the field's spread about 0, by hand for
+    fields below 1 nat deep: z_rand / range_max = 0.5 gives a floor −ln(0.9 e^{−(0.75/0.2)²/2}
+    + 0.5) = −0.6914 and a top ln(0.9 + 0.5) = 0.3365 on the walls, L = 1.0279 and 518.8
+    steps a nat at 60 beams; a flat field (z_hit = 0, z_rand /
+    range_max = 1: L = 0) keeps 1024. A floor of exactly −4 nats (z_hit = 0, z_rand =
+    3 e^{−4}, range_max 3) at 2000 beams is a scale of exactly 4: still int16 (≥ 4)."""
+    shallow = GridMarkov(_box(), GridMarkovConfig(angular_resolution=10.0, z_rand=0.5), 1.0)
+    L = -math.log(0.9 * math.exp(-0.5 * (0.75 / 0.2) ** 2) + 0.5)
+    assert -shallow.ll_out == pytest.approx(L, rel=1e-6)
+    t, s = shallow._fixed(60)
+    assert s == pytest.approx(32000 / (60 * (L + math.log(1.4))), rel=1e-6)
+    assert t.dtype == np.int16
+    flat = _one_wall_cell(5, 5, 0, 0, 0.3, z_hit=0.0, z_rand=0.3, angular_resolution=10.0)
+    assert flat.ll_out == 0.0
+    t, s = flat._fixed(60)
+    assert s == 1024.0 and t.dtype == np.int16 and not t.any()
+    four = _one_wall_cell(5, 5, 0, 0, z_hit=0.0, z_rand=3 * math.exp(-4.0),
+                          angular_resolution=10.0)
+    assert four.ll_out == -4.0
+    t, s = four._fixed(2000)
+    assert s == 4.0 and t.dtype == np.int16
+    np.testing.assert_array_equal(t, np.full(four.llpad.shape, -16))
+
+
+def test_work_arrays_are_reused():
+    """_work hands out one array per name, reused while it is large enough and of the same
+    dtype (np.shares_memory), a new one otherwise; so a window returned by perceive or
+    predict lives in its work array until the next call of the same method."""
+    gm = _gm()
+    a = gm._work("x", (3, 4), np.float32)
+    assert a.shape == (3, 4) and a.dtype == np.float32
+    b = gm._work("x", (3, 4), np.float32)                # the same size: the same memory
+    assert np.shares_memory(a, b)
+    c = gm._work("x", (2, 5), np.float32)                # smaller: a view of it
+    assert c.shape == (2, 5) and np.shares_memory(a, c)
+    d = gm._work("x", (4, 4), np.float32)                # larger: a new array
+    assert d.shape == (4, 4) and not np.shares_memory(a, d)
+    e = gm._work("x", (2, 2), np.int16)                  # another dtype: a new one of it
+    assert e.dtype == np.int16 and not np.shares_memory(d, e)
+    f = gm._work("y", (2, 2), np.int16)                  # another name: another array
+    assert not np.shares_memory(e, f)
+    assert np.shares_memory(e, gm._work("x", (4,), np.int16))
+    one = gm._work("z", (1,), np.float32)                # a 1-cell array: too small for 2
+    assert not np.shares_memory(one, gm._work("z", (2,), np.float32))
+    ex, ey = _endpoints(8)
+    w1 = gm.perceive(gm.uniform(), ex, ey)[0]
+    w2 = gm.perceive(gm.uniform(), ex, ey)[0]
+    assert np.shares_memory(w1.p, w2.p) and w2.p.dtype == np.float32
+    u = gm.predict(_point(gm, 3, 6, 4), np.zeros(3))
+    v = gm.predict(_point(gm, 3, 6, 4), np.zeros(3))
+    assert np.shares_memory(u.p, v.p)
+
+
+def test_perceive_counts_cells_on_top_of_the_caller_s_count():
+    """cells_updated is a running count the caller resets (run_grid, per scan): two coarse
+    to fine updates of the whole 14 × 18 × 36 belief add twice the cells of one (the coarse
+    pass's 36 · 14 · 18 plus the fine pass's 36 · 12 · 16, the free cells' box)."""
+    gm = _gm(coarse_beams=4, coarse_min_cells=0, coarse_margin=1e6, prune=0.0)
+    ex, ey = _endpoints()
+    gm.perceive(gm.uniform(), ex, ey)
+    gm.perceive(gm.uniform(), ex, ey)
+    assert gm.cells_updated == 2 * (36 * 14 * 18 + 36 * 12 * 16)
+
+
+def test_perceive_clips_the_scores_of_cells_without_prior():
+    """Two cells of prior mass whose 100 beams all end 7 and 8 cells from the only wall cell
+    (the field's floor, the same for both), and between them (the box scored) a cell
+    without prior whose beams all end on the wall: it scores β · 100 · 3.31 = 99 nats above
+    the top, past float32's exp (88.7). The posterior is 0.5 at both prior cells (exp(0)
+    × 0.5, by hand) and exactly 0 elsewhere, not exp(99) × 0 = NaN."""
+    gm = _one_wall_cell(24, 24, 12, 16, angular_resolution=10.0, coarse_beams=0)
+    th = gm.theta[18]                                     # 5°
+    ex = np.full(100, 9 * RES * math.cos(th))             # 9 cells east in the map frame
+    ey = np.full(100, -9 * RES * math.sin(th))
+    p = np.zeros((1, 24, 24), np.float32)
+    p[0, 12, 0] = p[0, 4, 7] = 0.5                      # end points (12, 9), (4, 16)
+    hit = math.log(0.9 + 0.1 / 3)                         # the cell (12, 7): on the wall
+    floor = math.log(0.9 * math.exp(-0.5 * (0.75 / 0.2) ** 2) + 0.1 / 3)
+    assert gm.cfg.likelihood_power * 100 * (hit - floor) > 89.0
+    post, w_avg = gm.perceive(Window(p, 18, 0, 0), ex, ey)
+    want = np.zeros_like(p)
+    want[0, 12, 0] = want[0, 4, 7] = 0.5
+    np.testing.assert_array_equal(post.p, want)
+    assert post.p.dtype == np.float32
+    _, scale = gm._fixed(100)
+    assert w_avg == pytest.approx(math.exp(floor), rel=1.0 / scale)
+
+
+def test_perceive_monitor_sample_is_every_4th_slice_3rd_row_3rd_column():
+    """The monitor's average Σ p(l) p(s|l)^{1/B} / Σ p(l) over a window of more than 10⁶ cells
+    is taken on the cells of every 4th slice, 3rd row and 3rd column; at 10⁶ cells exactly,
+    on all of them. One zero-length beam: p(s|l) is the likelihood field at the cell, by
+    brute-force nearest-obstacle distance over 60 wall cells. The prior is 1 on the sampled
+    cells and 6 elsewhere where the field is above its median, so any other sample shifts
+    the average by over 60 % (fixed point: rtol 1e-3)."""
+    rng = np.random.default_rng(5)
+    cells = np.full((200, 200), FREE, np.int8)
+    walls = rng.integers(0, 200, (60, 2))
+    cells[walls[:, 0], walls[:, 1]] = OCCUPIED
+    gm = GridMarkov(OccupancyGrid(cells, RES),
+                    GridMarkovConfig(angular_resolution=10.0, coarse_beams=0), 3.0)
+    ii, jj = np.mgrid[0:200, 0:200]
+    d = np.full((200, 200), np.inf)
+    for r, c in np.argwhere(cells == OCCUPIED):
+        d = np.minimum(d, np.hypot(ii - r, jj - c) * RES)
+    f = 0.9 * np.exp(-0.5 * (np.minimum(d, 0.75) / 0.2) ** 2) + 0.1 / 3.0
+    high = f > np.median(f)
+    for n in (25, 26):                                    # 10⁶ cells, 1.04 · 10⁶
+        k, i, j = np.meshgrid(np.arange(n), np.arange(200), np.arange(200), indexing="ij")
+        sample = (k % 4 == 0) & (i % 3 == 0) & (j % 3 == 0)
+        q = np.where(sample, 1.0, 1.0 + 5.0 * high[None]).astype(np.float32)
+        _, w_avg = gm.perceive(Window(q, 7, 0, 0), np.zeros(1), np.zeros(1))
+        F = np.broadcast_to(f, q.shape)
+        want = F[sample].mean() if n == 26 else (q * F).sum() / q.sum()
+        assert w_avg == pytest.approx(want, rel=1e-3)
+
+
+def test_prune_threshold_is_relative_and_a_partial_window_is_not_circular():
+    """prune × the maximum, not prune / it: of a window whose maximum is 0.25, cells of
+    0.004 stay (≥ 0.0025) and 0.002 go. A window of 30 of the 36 slices with mass in its
+    first and last slice only keeps all 30 in order (its slices do not wrap: the gap of 28
+    inside is not skipped)."""
+    gm = _gm(prune=0.01)
+    p = np.zeros((2, 3, 4), np.float32)
+    p[0, 0, 0], p[1, 2, 3], p[0, 1, 1] = 0.25, 0.004, 0.002
+    out = gm.prune(Window(p, 5, 2, 3))
+    assert (out.t0, out.r0, out.c0) == (5, 2, 3) and out.p.shape == (2, 3, 4)
+    want = np.zeros((2, 3, 4))
+    want[0, 0, 0], want[1, 2, 3] = 0.25 / 0.254, 0.004 / 0.254
+    np.testing.assert_allclose(out.p, want, rtol=1e-6)
+    q = np.zeros((30, 2, 2), np.float32)
+    q[0, 0, 0], q[29, 1, 1] = 0.6, 0.4
+    part = gm.prune(Window(q, 3, 4, 5))
+    assert (part.t0, part.r0, part.c0) == (3, 4, 5) and part.p.shape == (30, 2, 2)
+    np.testing.assert_allclose(part.p, q, rtol=1e-6)
+
+
+def test_run_grid_from_the_uniform_prior_localizes_globally():
+    """Without an initial pose the belief starts uniform over the free cells: the first
+    estimate's spread is that of the free cells' centres (np.var, plus the heading spread's
+    cap for R = 0) before any scan, and scans ray-cast in the room with its pillar (no
+    symmetry) from (3.4, 0.8, 2.0) put the estimate within a cell and a θ bin of it."""
+    from loctool.pipeline.gridmap import rasterise_segments
+
+    g = rasterise_segments(_ROOM, RES, margin=0.3)
+    cfg = GridMarkovConfig(angular_resolution=6.0, update_min_d=0.0, update_min_a=0.0,
+                           prune=0.0)
+    nan = np.full((1, 4), np.nan)
+    blind = run_grid(np.zeros((1, 3)), nan, nan, 6.0, g, cfg)
+    xs, ys = g.centres()
+    r, c = np.nonzero(g.cells == FREE)
+    assert blind.spread[0, 0] == pytest.approx(math.sqrt(xs[c].var() + ys[r].var()), rel=1e-6)
+    assert blind.spread[0, 1] == pytest.approx(math.sqrt(-2 * math.log(1e-12)), rel=1e-9)
+    truth = np.tile([3.4, 0.8, 2.0], (3, 1))
+    ex, ey = _scans(truth, np.linspace(-np.pi, np.pi, 30, endpoint=False), 6.0)
+    res = run_grid(np.zeros((3, 3)), ex, ey, 6.0, g, cfg)
+    assert np.hypot(*(res.poses[:, :2] - truth[:, :2]).T).max() < RES
+    assert np.abs(wrap(res.poses[:, 2] - truth[:, 2])).max() < math.radians(6)
+
+
+def test_perceive_of_a_field_above_zero_does_not_wrap():
+    """z_rand 1 over range_max 1 m lifts the field to log(z_hit e^{−d²/2σ²} + 1) ∈ [0,
+    0.64]: 60 end points on a wall sum to 38.5 nats, past int16 at the flat field's 1024
+    steps a nat (39,420 > 32,767). The fixed point is sized by the field's spread, and the
+    posterior is the float reference's to its rounding, as for a field below 0."""
+    gm = _gm(range_max=1.0, z_rand=1.0, coarse_beams=0, prune=0.0)
+    assert gm.ll_out >= 0.0 and gm.ll_span == pytest.approx(math.log(1.9), rel=1e-6)
+    table, scale = gm._fixed(60)
+    assert table.dtype == np.int16 and 60 * int(np.abs(table).max()) <= 32767
+    p = (gm.grid.cells[1:13, 1:17] == FREE).astype(np.float32)
+    win = Window(np.repeat(p[None], 3, axis=0) / (3 * p.sum()), 0, 1, 1)
+    ex, ey = np.full(60, 0.6), np.zeros(60)        # 4 cells ahead: on the wall for some
+    post, _ = gm.perceive(win, ex, ey)
+    ref = _float_reference(gm, win, ex, ey, range_max=1.0)
+    assert ref.max() > 38.0                        # the case that wrapped
+    live = win.p > 0
+    q = win.p * np.exp(gm.cfg.likelihood_power * (ref - ref[live].max()))
+    q /= q[live].max()
+    got = post.p / post.p[live].max()
+    bound = gm.cfg.likelihood_power * 60 * 0.5 / scale * 2 + 1e-5
+    assert np.abs(np.log(got[live] / q[live])).max() <= bound
