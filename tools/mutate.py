@@ -49,7 +49,8 @@ MODULES: dict[str, list[str]] = {
     "lines": ["tests/pipeline/test_lines.py"],
     "linemap": ["tests/pipeline/test_linemap.py", "tests/pipeline/test_lines.py"],
     "ekf": ["tests/pipeline/test_ekf.py"],
-    "beacons": ["tests/pipeline/test_triangulation.py", "tests/pipeline/test_ekf.py"],
+    "beacons": ["tests/pipeline/test_beacons.py", "tests/pipeline/test_triangulation.py",
+                "tests/pipeline/test_ekf.py"],
     "triangulation": ["tests/pipeline/test_triangulation.py"],
     "markov": ["tests/pipeline/test_multihyp.py", "tests/pipeline/test_markov.py"],
     "mcl": ["tests/pipeline/test_multihyp.py", "tests/pipeline/test_mcl.py"],
@@ -79,6 +80,12 @@ def stage(module: str) -> Path:
         "__pycache__", "golden"))
     for d in ("samples", "configs"):      # as the tests find them from the repository root
         (root / d).symlink_to(REPO / d)
+    _configure(root, module)
+    return root
+
+
+def _configure(root: Path, module: str) -> None:
+    """mutmut's settings in the staging folder: the module, its tests, what not to mutate."""
     tests = MODULES[module]
     toml = "\n".join([
         "[tool.mutmut]",
@@ -94,7 +101,6 @@ def stage(module: str) -> Path:
         "",
     ])
     (root / "pyproject.toml").write_text(toml)
-    return root
 
 
 def _env() -> dict[str, str]:
@@ -126,28 +132,34 @@ def rerun_survivors(module: str, children: int) -> dict:
     if (REPO / src).read_bytes() != (root / "loctool" / src).read_bytes():
         raise SystemExit(f"mutate: {src} changed since {module} was staged; run it again whole")
     last = json.loads((root / "result.json").read_text())
+    _configure(root, module)             # the module's tests as MODULES lists them now
     for dst in (root / "tests", root / "mutants" / "tests"):
         shutil.rmtree(dst, ignore_errors=True)
         shutil.copytree(REPO / "tests", dst, ignore=shutil.ignore_patterns(
             "__pycache__", "golden"))
     env = _env()
+    alive = [*last["survived"], *last["equivalent"]]
     t = time.perf_counter()
-    subprocess.run([MUTMUT, "run", "--max-children", str(children),
-                    *last["survived"], *last["equivalent"]], cwd=root, env=env, check=False)
+    subprocess.run([MUTMUT, "run", "--max-children", str(children), *alive], cwd=root,
+                   env=env, check=False)
     return _collect(module, root, env, children,
                     {"wall_time_s": last["wall_time_s"],
                      "survivors_rerun_s": last.get("survivors_rerun_s", 0.0)
-                     + time.perf_counter() - t})
+                     + time.perf_counter() - t}, set(alive))
 
 
 def _collect(module: str, root: Path, env: dict[str, str], children: int,
-             times: dict[str, float]) -> dict:
-    """result.json and survivors.txt of the module's mutmut results as they stand."""
+             times: dict[str, float], rerun: set[str] | None = None) -> dict:
+    """result.json and survivors.txt of the module's mutmut results as they stand; after
+    ``rerun`` (the live mutants of the last run), every other mutant is one that run killed
+    (mutmut marks them "not checked" once the tests changed)."""
     mutmut = MUTMUT
     out = subprocess.run([mutmut, "results", "--all", "true"], cwd=root, env=env,
                          capture_output=True, text=True, check=False).stdout
     status = dict(line.strip().rpartition(": ")[::2] for line in out.splitlines()
                   if ": " in line)
+    if rerun is not None:
+        status = {n: s if n in rerun else "killed" for n, s in status.items()}
     counts = Counter(status.values())
     killed = counts["killed"] + counts["timeout"]
     total = sum(counts.values())
