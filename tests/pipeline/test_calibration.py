@@ -821,6 +821,25 @@ def _brute_windows(run, b, window_m):
     return np.array(sorted(set(marks + [len(run.truth) - 1])))
 
 
+def test_windows_of_steps_longer_than_the_window():
+    """Stamps 1 m apart cut into 0.5 m windows: a bound at every stamp (the first reaching
+    each multiple of 0.5 m below the 3.5 m total: 0, 1, 1, 2, 2, 3, 3) and at the last one,
+    [0, 1, 2, 3, 4] by hand and by the running sum; and with a turn on the spot counted as
+    |Δθ|·b/2 of travel."""
+    from loctool.pipeline.calibration import CalibrationRun, _windows
+
+    x = np.array([0.0, 1.0, 2.0, 3.0, 3.5])
+    run = CalibrationRun(np.arange(5, dtype=np.int64), np.zeros((5, 2)),
+                         np.column_stack([x, np.zeros(5), np.zeros(5)]))
+    np.testing.assert_array_equal(_windows(run, 0.34, 0.5), [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(_windows(run, 0.34, 0.5), _brute_windows(run, 0.34, 0.5))
+    turn = CalibrationRun(run.stamps, run.wheel_angles,
+                          np.column_stack([np.zeros(5), np.zeros(5), [0, 2, 4, 6, 7]]))
+    # |Δθ| 2, 2, 2, 1 rad at b/2 = 0.5 m: 1, 1, 1, 0.5 m of travel, the same bounds
+    np.testing.assert_array_equal(_windows(turn, 1.0, 0.5), [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(_windows(turn, 1.0, 0.5), _brute_windows(turn, 1.0, 0.5))
+
+
 def test_fit_odometry_is_the_weighted_least_squares_of_its_windows():
     """On three noisy drives (k_r = 2e-5, k_l = 1e-5 m): the geometry first fitted unweighted
     (scipy least_squares on the windows' pose errors dead-reckoned here) gives the window
