@@ -58,7 +58,8 @@ golden: venv
 	$(BIN)/python tests/golden/run_golden.py $(if $(UPDATE),--update)
 
 # Mutation testing of the formula modules, each against its own fast tests (slow: not in CI).
-# MODULE=ekf (or several, space-separated) for some; the README has the figures.
+# MODULE=ekf (or several, space-separated) for some; SURVIVORS=1 tests only the last run's
+# live mutants again, with the tests as they are now. The README has the figures.
 MUTATE_STAMP := $(VENV)/.installed-mutate
 $(MUTATE_STAMP): $(STAMP)
 	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,bench,mutate]'
@@ -66,7 +67,7 @@ $(MUTATE_STAMP): $(STAMP)
 
 mutate: venv $(MUTATE_STAMP)
 	@# LOCTOOL_DATA (relative to the repository, as .ci/run sets it) runs the data tests too
-	$(BIN)/python tools/mutate.py $(MODULE)
+	$(BIN)/python tools/mutate.py $(MODULE) $(if $(SURVIVORS),--survivors)
 
 # Regenerates the bundled sample logs (committed; see samples/README.md).
 samples: venv
