@@ -639,3 +639,354 @@ def test_kld_size_on_weighted_spread_sets():
     want = _kld_brute(p, w, cfg, g2, 9000)
     assert 2400 < want < 9000
     assert _kld_size(p, w, cfg, g) == want
+
+
+# -- survivors of the mutation run: exact cases --------------------------------------------
+
+def test_kld_prefix_fine_bins_count_every_bin_apart():
+    """Bins of 1 µm × 1 µm × 1 mrad give bin indices up to 10⁶ (x, y) and ±1500 (θ): twelve
+    particles in twelve distinct bins, chosen in pairs that differ in two indices at once,
+    are still twelve bins, so the stopping point is the loop's over the same draws (the set
+    of index tuples), k = 12's bound (about 247), not k = 11's (about 232)."""
+    u = 1e-6
+    p = np.array([
+        [0.5 * u, 0.5 * u, -1.4995], [0.5 * u, 1.5 * u, -0.4905],  # (0, 0, −1500), (0, 1, −491)
+        [0.5 * u, 1009.5 * u, 0.0005], [0.5 * u, 0.5 * u, 0.0015],  # (0, 1009, 0), (0, 0, 1)
+        [1.5 * u, 1.0000035, 0.0025], [0.5 * u, 0.5 * u, 0.0025],  # (1, 1000003, 2), (0, 0, 2)
+        [1.0000035, 0.5 * u, 0.0035], [0.5 * u, 1.5 * u, 0.0035],  # (1000003, 0, 3), (0, 1, 3)
+        [0.5 * u, 1.0000045, 0.0045], [1.5 * u, 0.5 * u, 0.0045],  # (0, 1000004, 4), (1, 0, 4)
+        [0.5 * u, 0.5 * u, 1.0105], [0.5 * u, 1.5 * u, 0.0005],  # (0, 0, 1010), (0, 1, 0)
+    ])
+    cfg = _cfg(kld_bin=(u, u, 0.001))
+    bins = {tuple(math.floor(v / b) for v, b in zip(q, cfg.kld_bin)) for q in p}
+    assert len(bins) == 12
+    w = np.full(12, 1 / 12)
+    for seed in (0, 1, 2):
+        want = _kld_brute(p, w, cfg, np.random.default_rng(seed), 1000)
+        assert want == math.ceil(float(kld_count(12, 0.05, 0.99)))
+        assert _kld_prefix(p, w, cfg, np.random.default_rng(seed), 1000) == want
+
+
+def test_kld_size_first_pass_of_eight_times_the_set():
+    """Thirty particles (ten of them rare): the first pass has 8 × 30 = 240 draws, which fall
+    short of the bound here although 9 × 30 draws would reach it (at 242); the count is
+    then the loop's over a second pass of particles_max draws after the first."""
+    N = 30
+    p = np.column_stack([np.arange(N) * 0.6 + 0.1, np.full(N, 0.1), np.full(N, 0.05)])
+    w = np.where(np.arange(N) < 20, 1.0, 0.12)
+    w /= w.sum()
+    cfg = _cfg(kld_err=0.1, particles_min=10, particles_max=3000)
+    g = np.random.default_rng(1)
+    assert _kld_brute(p, w, cfg, copy.deepcopy(g), 9 * N) == 242
+    g2 = copy.deepcopy(g)
+    assert _kld_brute(p, w, cfg, g2, 8 * N) == 8 * N
+    want = _kld_brute(p, w, cfg, g2, 3000)
+    assert want == 229
+    assert _kld_size(p, w, cfg, g) == want
+
+
+def test_kld_count_of_integer_and_float_counts():
+    """Integer counts (numpy int64, Python int) and the same counts as floats give the same
+    bound (hand value for k = 2 in the first test)."""
+    ks = np.array([1, 2, 3, 40], np.int64)
+    np.testing.assert_array_equal(kld_count(ks, 0.05, 0.99), kld_count(ks.astype(float), 0.05,
+                                                                       0.99))
+
+
+def test_low_variance_draw_zero_skips_a_zero_weight_particle():
+    """A draw r = 0 (Generator.random() may return 0.0): pointer m at m/M takes the particle
+    whose cumulative interval [c_{i−1}, c_i) holds it, so a leading particle of weight 0 is
+    never drawn: w = (0, 1/4, 1/4, 1/2), c = (0, 1/4, 1/2, 1), pointers 0, 1/4, 1/2, 3/4 →
+    particles 1, 2, 3, 3."""
+    w = np.array([0.0, 0.25, 0.25, 0.5])
+    assert low_variance(w, 4, _FixedU(0.0)).tolist() == [1, 2, 3, 3]
+
+
+def test_odometry_decomposition_at_the_heading_threshold():
+    """A motion of exactly 1 µm (hypot(0, 1e−6) = 1e−6) is below the threshold of a heading
+    of its own (δtrans > 1e−6): δrot1 = 0, δtrans = 1e−6, δrot2 = dθ."""
+    got = odometry_decomposition(np.array([0.0, 1e-6, 0.3]))
+    assert got == (0.0, 1e-6, pytest.approx(0.3, rel=1e-15))
+
+
+def test_sample_motion_moments_of_all_three_parts():
+    """Forward motion with δrot1 = −0.5, δtrans = 0.5, δrot2 = 0.3 (by construction): the
+    sampled parts read back from the poses (δrot1 from the direction of travel, δtrans its
+    length, δrot2 the rest of the turn) have table 5.6's means and variances
+    α1 δrot1² + α2 δtrans², α3 δtrans² + α4 (δrot1² + δrot2²), α1 δrot2² + α2 δtrans²
+    (Monte Carlo, 5 standard errors)."""
+    n = 100_000
+    th0 = 0.7
+    p = np.tile([0.3, -1.2, th0], (n, 1))
+    r1, t, r2 = -0.5, 0.5, 0.3
+    # the motion in the robot frame: δtrans along δrot1, then the rest of the turn
+    delta = np.array([t * math.cos(r1), t * math.sin(r1), r1 + r2])
+    a = (0.02, 0.01, 0.01, 0.02)
+    q = sample_motion(p, delta, a, np.random.default_rng(11))
+    d = q[:, :2] - p[:, :2]
+    g1 = wrap(np.arctan2(d[:, 1], d[:, 0]) - th0)
+    gt = np.hypot(d[:, 0], d[:, 1])
+    g2 = wrap(q[:, 2] - th0 - g1)
+    var = [0.02 * 0.25 + 0.01 * 0.25, 0.01 * 0.25 + 0.02 * (0.25 + 0.09),
+           0.02 * 0.09 + 0.01 * 0.25]
+    for g, mu, v in zip((g1, gt, g2), (r1, t, r2), var):
+        assert abs(g.mean() - mu) < 5 * math.sqrt(v / n)
+        assert abs(g.var() - v) < 5 * v * math.sqrt(2 / n)
+
+
+def test_likelihood_field_mount_on_one_axis_and_a_single_beam():
+    """A mount of exactly (1, 0) or (0, 1) moves the sensor to pose ⊕ mount (complex numbers:
+    x + iy + e^{iθ}(mx + i my)), as a pose moved there reads without a mount; a single beam
+    counts (nb = 1) and the beams' log-likelihoods add up."""
+    g = _room()
+    cfg = MclConfig(sigma_hit=0.12, z_hit=0.7, z_rand=0.3)
+    rng = np.random.default_rng(3)
+    poses = np.column_stack([rng.uniform(0.0, 2.0, 50), rng.uniform(0.8, 2.0, 50),
+                             rng.uniform(-np.pi, np.pi, 50)])
+    ang = np.array([0.3, -1.1, 2.2])
+    r = np.array([0.7, 1.3, 0.45])
+    plain = SensorModel(g, cfg, 5.0)
+    for mount in ((1.0, 0.0), (0.0, 1.0)):
+        s = poses[:, 0] + 1j * poses[:, 1] + np.exp(1j * poses[:, 2]) * complex(*mount)
+        moved = np.column_stack([s.real, s.imag, poses[:, 2]])
+        got, nb = SensorModel(g, cfg, 5.0, mount).loglik(poses, ang, r)
+        want, _ = plain.loglik(moved, ang, r)
+        assert nb == 3
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+        assert np.abs(got - plain.loglik(poses, ang, r)[0]).max() > 1.0
+    ones = [plain.loglik(poses, ang[i:i + 1], r[i:i + 1]) for i in range(3)]
+    assert all(nb == 1 for _, nb in ones)
+    assert all(v.max() < 0 for v, _ in ones)
+    np.testing.assert_allclose(sum(v for v, _ in ones), plain.loglik(poses, ang, r)[0],
+                               rtol=1e-12)
+
+
+def test_config_accepts_its_boundaries():
+    """Equal slow and fast rates are allowed (alpha_slow <= alpha_fast), as is any one of the
+    four mixture weights alone."""
+    MclConfig(alpha_slow=0.1, alpha_fast=0.1)
+    MclConfig(particles_min=300, particles_max=300)
+    for z in ("z_hit", "z_rand", "z_short", "z_max"):
+        MclConfig(**{"z_hit": 0.0, "z_rand": 0.0, "z_short": 0.0, "z_max": 0.0, z: 0.1})
+    with pytest.raises(ValueError, match="alpha_slow"):
+        MclConfig(alpha_slow=0.3, alpha_fast=0.2)
+
+
+def test_tempered_weights_extreme_prior_and_offset():
+    """A prior weight of 1e−250 on the only likely particle, the other 1000 nats below:
+    w p normalised is (1, r)/(1 + r), r = exp(−1000 + 250 ln 10) (by hand), not NaN; and a
+    common offset of −10⁶ on the log-likelihoods (many beams) changes no weight beyond
+    rounding (softmax of log w + β d with the offsets d, dyadic so ll − max ll is exact)."""
+    got = tempered_weights(np.array([1e-250, 1.0]), np.array([0.0, -1000.0]), 1.0, 0.0)
+    r = math.exp(-1000 + 250 * math.log(10))
+    np.testing.assert_allclose(got, [1 / (1 + r), r / (1 + r)], rtol=1e-12)
+    rng = np.random.default_rng(2)
+    d = np.round(rng.normal(0, 8, 40) * 64) / 64
+    d -= d.max()
+    w = rng.uniform(0.2, 1.0, 40)
+    want = softmax(np.log(w) + 0.3 * d)
+    np.testing.assert_allclose(tempered_weights(w, -1e6 + d, 0.3, 0.0), want, rtol=1e-12)
+
+
+def test_tempered_weights_bisection_from_just_below_the_target():
+    """ESS at β = power = 1 between half the target and the target (30 of 50): β is lowered;
+    25 halvings of [0, 1] give the largest multiple of 2^−25 below the β* where the ESS
+    meets the target (scipy's brentq), exactly: the weights are softmax(log w + β ll)."""
+    rng = np.random.default_rng(7)
+    N = 100
+    w = np.full(N, 1 / N)
+    ll = rng.normal(-50, 1.6, N)
+
+    def ess(beta):
+        return 1 / np.sum(softmax(np.log(w) + beta * ll) ** 2)
+
+    target = 0.5 * N
+    assert target / 2 < ess(1.0) < target
+    bstar = optimize_brentq(lambda b: ess(b) - target, 0.0, 1.0)
+    beta = math.floor(bstar * 2 ** 25) / 2 ** 25
+    assert math.floor(bstar * 2 ** 26) % 2 == 1          # a 26th halving would move it
+    got = tempered_weights(w, ll, 1.0, 0.5)
+    np.testing.assert_allclose(got, softmax(np.log(w) + beta * ll), rtol=1e-11)
+
+
+def test_weighted_estimate_bins_by_y_and_heading_and_any_weight_scale():
+    """The heaviest bin told apart along y (0.5 m), along the heading (30° from −π; θ = 0
+    lies in bin 5, just below the edge at −π + 6 · 0.5236), and over 500 m of map: each
+    case by hand, as in the x case above; weights of any scale (1e−200) give the same."""
+    # y: three of 0.2 in bins y = 0, 1, 2 against one of 0.4: the lone one's pose
+    p = np.array([[0.1, 0.1, 0.0], [0.1, 0.6, 0.0], [0.1, 1.1, 0.0], [-3.3, 5.2, 3.0]])
+    w = np.array([2.0, 2.0, 2.0, 4.0])
+    np.testing.assert_allclose(weighted_estimate(p, w)[0], [-3.3, 5.2, 3.0], rtol=1e-12)
+    tiny = weighted_estimate(p, w * 1e-200)
+    for a, b in zip(tiny, weighted_estimate(p, w)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-300)
+    # heading: 0.35 in bin 6 (θ = 0.1), 0.35 in bin 7 (0.7), 0.4 in bin 8 (1.3) alone
+    p = np.array([[1.0, 1.0, 0.1], [1.0, 1.0, 0.7], [1.0, 1.0, 1.3]])
+    mean, cov, _ = weighted_estimate(p, np.array([0.35, 0.35, 0.4]))
+    np.testing.assert_allclose(mean, [1.0, 1.0, 1.3], rtol=1e-12)
+    # θ = 0 and −0.4 share bin 5 (0.3 + 0.3) against θ = 0.4 in bin 6 (0.45): the seed is
+    # at −0.2, its cluster (within 0.5 rad) the two; the mean −0.2
+    assert math.floor(math.pi / 0.5236) == 5
+    p = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, -0.4], [1.0, 1.0, 0.4]])
+    mean, _, _ = weighted_estimate(p, np.array([0.3, 0.3, 0.45]))
+    np.testing.assert_allclose(mean, [1.0, 1.0, -0.2], rtol=1e-12)
+    # 504.5 m apart in y, headings in bins 6 and 5: two bins of 0.3, a third of 0.4 wins
+    p = np.array([[0.1, 0.1, 0.1], [0.1, 504.6, -0.1], [50.2, 50.2, 0.0]])
+    mean, _, _ = weighted_estimate(p, np.array([0.3, 0.3, 0.4]))
+    np.testing.assert_allclose(mean, [50.2, 50.2, 0.0], rtol=1e-12, atol=1e-15)
+
+
+def test_run_mcl_progress_timing_and_convergence_flags(progress_log):
+    """One tick per scan on a bar "mcl" of S scans, each with the particle count and the
+    position spread after it; work_s is positive and within the call's wall time; the
+    convergence flags are strict comparisons with the thresholds (a threshold set to the
+    widest scan's own spread, so that scan alone is not converged), both spreads needed."""
+    import time
+
+    truth, deltas, ang, r = _drive(S=6)
+    base = dict(particles_fixed=300, update_min_d=0.0, update_min_a=0.0)
+    init = (truth[0], np.array([0.1, 0.1, 0.05]))
+    ref = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base),
+                  np.random.default_rng(5), initial=init)
+    sp = ref.spread
+    k, j = int(np.argmax(sp[:, 0])), int(np.argmax(sp[:, 1]))   # the widest scans
+    assert sp[k, 1] < sp[k, 0]          # scan k's heading spread (rad) below its position's (m)
+    cfg = MclConfig(**base, converged_spread=float(sp[k, 0]), converged_heading=3.0)
+    t0 = time.perf_counter()
+    res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(5),
+                  initial=init, progress=progress_log)
+    elapsed = time.perf_counter() - t0
+    np.testing.assert_array_equal(res.spread, sp)          # the thresholds only flag
+    assert res.converged.tolist() == [bool(s < sp[k, 0]) for s in sp[:, 0]]
+    assert not res.converged[k] and res.converged.any()
+    cfg = MclConfig(**base, converged_spread=5.0, converged_heading=float(sp[j, 1]))
+    res2 = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(5),
+                   initial=init)
+    assert res2.converged.tolist() == [bool(s < sp[j, 1]) for s in sp[:, 1]]
+    assert not res2.converged[j] and res2.converged.any()
+    assert 0 < res.work_s <= elapsed
+    assert progress_log.ticks == [("mcl", 6, 1, {"particles": int(res.count[k]),
+                                                 "spread_m": float(sp[k, 0])})
+                                  for k in range(6)]
+    assert [(b["label"], b["total"], b["done"]) for b in progress_log.bars] == [("mcl", 6, 6)]
+
+
+def test_run_mcl_scans_without_a_finite_range_keep_the_weights():
+    """An update whose scan has no finite range leaves the weights as they were: the
+    uniform 1/N of the initial set (N = 2000) or of the resampled one, summing to 1 (and
+    KLD-sampling draws from them); a scan with ranges weights the particles."""
+    truth, deltas, ang, r = _drive(S=4)
+    r[0] = np.nan
+    r[2] = np.nan
+    cfg = MclConfig(particles_min=100, particles_max=3000, update_min_d=0.0,
+                    update_min_a=0.0)
+    res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(2),
+                  initial=(truth[0], np.array([0.1, 0.1, 0.05])), snapshot_at=(0, 1, 2))
+    for k, n in ((0, 2000), (2, int(res.count[1]))):
+        p, w = res.snapshots[k]
+        assert len(p) == n and np.all(w == 1.0 / n)
+    assert res.snapshots[1][1].std() > 0
+    assert np.all((res.count >= 100) & (res.count <= 3000))
+
+
+def _replay_injection(res, sensor, ang, r, cfg):
+    """The counts and recoveries of a run with particles_fixed by augmented MCL (Thrun et
+    al., table 8.3) written out over the run's snapshots: w_avg the mean per-beam likelihood
+    exp(ll/nb) over the particles not injected at the last resampling (the set's leading
+    ones; ll from SensorModel), w_slow and w_fast its running averages (starting at the
+    first w_avg, w_slow never below w_fast), the share max(0, 1 − w_fast/(ratio w_slow)) of
+    particles_max added, or a global restart at reset_share; a recovery is noted at an
+    injection more than 20 scans after the last one noted."""
+    slow = fast = 0.0
+    counts, rec, fresh = [], [], 0
+    for k in range(len(ang)):
+        p, _ = res.snapshots[k]
+        ll, nb = sensor.loglik(p, ang[k], r[k])
+        old = len(p) - fresh
+        if nb and old:
+            avg = float(np.mean(np.exp(ll[:old] / nb)))
+            slow = avg if slow == 0 else (1 - cfg.alpha_slow) * slow + cfg.alpha_slow * avg
+            fast = avg if fast == 0 else (1 - cfg.alpha_fast) * fast + cfg.alpha_fast * avg
+            slow = max(slow, fast)
+        share = max(0.0, 1 - fast / (cfg.recovery_ratio * slow)) if slow > 0 else 0.0
+        if share >= cfg.reset_share:
+            kept, fresh, slow, fast = 0, cfg.particles_max, 0.0, 0.0
+        else:
+            kept, fresh = cfg.particles_fixed, round(share * cfg.particles_max)
+        counts.append(kept + fresh)
+        if fresh and (not rec or k - rec[-1] > 20):
+            rec.append(k)
+    return counts, rec
+
+
+@pytest.mark.parametrize("reset_share", [1.0, 0.2])
+def test_run_mcl_injection_bookkeeping(reset_share):
+    """Three scans that fit, then 27 that fit nowhere (0.3 m all round): the counts
+    (particles_fixed + the injected) and the recoveries are those of augmented MCL replayed
+    over the snapshots (_replay_injection); without a restart the injection goes on and a
+    recovery is noted at its start and 21 scans later; with reset_share 0.2 a global
+    restart puts particles_max particles exactly."""
+    S = 30
+    truth, deltas, ang, r = _drive(S=S, step=(0.05, 0.0, 0.05))
+    r[3:] = 0.3
+    cfg = MclConfig(particles_fixed=200, particles_min=10, particles_max=400,
+                    update_min_d=0.0, update_min_a=0.0, alpha_slow=0.001, alpha_fast=0.5,
+                    reset_share=reset_share)
+    grid = _room_grid()
+    res = run_mcl(deltas, ang, r, 6.0, grid, cfg, np.random.default_rng(6),
+                  initial=(truth[0], np.array([0.05, 0.05, 0.02])),
+                  snapshot_at=tuple(range(S)))
+    counts, rec = _replay_injection(res, SensorModel(grid, cfg, 6.0), ang, r, cfg)
+    assert res.count.tolist() == counts
+    assert res.recoveries == rec
+    if reset_share == 1.0:
+        assert np.all(res.count[3:] > 200) and rec == [3, 24]
+    else:
+        assert 400 in counts and len(set(counts)) > 2
+
+
+def test_weighted_estimate_cluster_bounds_are_strict():
+    """The cluster is the particles strictly within 1 m and 0.5 rad of the seed: a particle
+    exactly 1 m away (hypot(1, 0)) and one exactly 0.5 rad off (dyadic values, exact in
+    floats) are left out, so the estimate is the seed particle itself."""
+    p = np.array([[0.25, 0.25, 0.0], [1.25, 0.25, 0.0], [0.25, 0.25, 0.5]])
+    mean, cov, _ = weighted_estimate(p, np.array([0.5, 0.25, 0.25]))
+    assert mean.tolist() == [0.25, 0.25, 0.0]
+    assert np.all(cov == 0.0)
+
+
+def test_run_mcl_kld_count_draws_by_the_weights():
+    """A wide initial set (0.6 m, 0.6 rad) weighted by one sharp scan (power 1, no
+    tempering): KLD-sampling's count after the update draws by the weights (the loop over
+    the snapshot's weights stops below 200 draws for every seed), far below the count of
+    uniform draws over the same particles (over 5000)."""
+    truth, deltas, ang, r = _drive(S=1)
+    cfg = MclConfig(particles_min=50, particles_max=20000, likelihood_power=1.0,
+                    min_ess=0.0)
+    res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(3),
+                  initial=(truth[0], np.array([0.6, 0.6, 0.6])), snapshot_at=(0,))
+    p, w = res.snapshots[0]
+    by_w = [_kld_brute(p, w, cfg, np.random.default_rng(s), 20000) for s in range(5)]
+    flat = np.full(len(p), 1 / len(p))
+    uniform = [_kld_brute(p, flat, cfg, np.random.default_rng(s), 20000) for s in range(2)]
+    assert max(by_w) < 200 and min(uniform) > 5000
+    assert res.count[0] < 200
+
+
+def test_expected_ranges_do_not_depend_on_reused_memory():
+    """The scene's every vertex is written: built right after float32 buffers of the
+    vertex array's size (100 faces × 4 vertices × 3) holding −5 are freed (so the allocator
+    hands that memory back), the ranges are still exact ray-segment intersections with the
+    faces listed by hand (simulate.raycast)."""
+    from loctool.pipeline.simulate import raycast
+    from loctool.pipeline.worlds import World
+
+    poses = np.array([[1.0, 2.0, 0.0], [3.7, 2.0, math.pi], [1.3, 0.6, 0.1]])
+    ang = np.linspace(-1.2, 1.2, 41) + 0.0123
+    want, _ = raycast(World(_FACES), poses[:, :2], poses[:, 2:3] + ang[None], 6.0)
+    for _ in range(3):
+        junk = [np.full(1200, -5.0, np.float32) for _ in range(50)]
+        del junk
+        sm = SensorModel(_thick_walls(), MclConfig(model="beam"), 6.0)
+        np.testing.assert_allclose(sm.expected_ranges(poses, ang), np.minimum(want, 6.0),
+                                   rtol=1e-5, atol=1e-5)
