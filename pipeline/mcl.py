@@ -327,13 +327,23 @@ class FreeSpace:
                                 rng.uniform(-np.pi, np.pi, n)])
 
 
+def _bin_key(b: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One integer per row of bin indices (n, k), distinct for distinct rows and in their
+    lexicographic order: each column shifted to start at 0, packed by the spans of the
+    columns after it (a fixed multiplier lets rows collide once a column spans more)."""
+    b = b - b.min(axis=0)
+    key = b[:, 0].copy()
+    for c in range(1, b.shape[1]):
+        key = key * (int(b[:, c].max()) + 1) + b[:, c]
+    return key
+
+
 def weighted_estimate(p: F64, w: F64) -> tuple[F64, F64, F64]:
     """Mean of the heaviest cluster (particles within 1 m and 0.5 rad of the heaviest
     0.5 m × 0.5 m × 30° bin's mean), its covariance, and the overall spread."""
     w = w / w.sum()
-    key = np.floor(p[:, 0] / 0.5).astype(np.int64) * 1_000_003 + np.floor(
-        p[:, 1] / 0.5).astype(np.int64) * 1009 + np.floor((p[:, 2] + np.pi) / 0.5236).astype(
-        np.int64)
+    key = _bin_key(np.floor(np.column_stack([p[:, 0] / 0.5, p[:, 1] / 0.5,
+                                             (p[:, 2] + np.pi) / 0.5236])).astype(np.int64))
     _, inv = np.unique(key, return_inverse=True)
     best = np.argmax(np.bincount(inv, weights=w))
     m = inv == best
@@ -451,8 +461,7 @@ def _kld_prefix(p: F64, w: F64, cfg: MclConfig, rng: np.random.Generator, nmax: 
     draw = rng.choice(len(p), size=nmax, p=w)
     q = p[draw]
     b = np.floor(q / np.asarray(cfg.kld_bin)).astype(np.int64)
-    key = (b[:, 0] * 1_000_003 + b[:, 1]) * 1009 + b[:, 2]
-    _, first = np.unique(key, return_index=True)
+    _, first = np.unique(_bin_key(b), return_index=True)
     is_first = np.zeros(nmax, bool)
     is_first[first] = True
     k_n = np.cumsum(is_first)

@@ -667,6 +667,24 @@ def test_kld_prefix_fine_bins_count_every_bin_apart():
         assert _kld_prefix(p, w, cfg, np.random.default_rng(seed), 1000) == want
 
 
+def test_kld_prefix_heading_bins_wider_than_1009_apart():
+    """Headings in 0.005 rad bins run from −629 to 628: bins (0, i, 600) and (0, i + 1, −409)
+    are distinct, and a key packing y by a fixed 1009 heading bins took them for one (the
+    count was half). Twelve particles in twelve such bins: the loop's stopping point over the
+    same draws, k = 12's bound."""
+    y = 0.25 + 0.5 * np.arange(6)
+    p = np.concatenate([np.column_stack([np.full(6, 0.25), y, np.full(6, 600.5 * 0.005)]),
+                        np.column_stack([np.full(6, 0.25), y + 0.5,
+                                         np.full(6, -408.5 * 0.005)])])
+    cfg = _cfg(kld_bin=(0.5, 0.5, 0.005))
+    assert len({tuple(math.floor(v / b) for v, b in zip(q, cfg.kld_bin)) for q in p}) == 12
+    w = np.full(12, 1 / 12)
+    for seed in (0, 1):
+        want = _kld_brute(p, w, cfg, np.random.default_rng(seed), 1000)
+        assert want == math.ceil(float(kld_count(12, cfg.kld_err, cfg.kld_z)))
+        assert _kld_prefix(p, w, cfg, np.random.default_rng(seed), 1000) == want
+
+
 def test_kld_size_first_pass_of_eight_times_the_set():
     """Thirty particles (ten of them rare): the first pass has 8 × 30 = 240 draws, which fall
     short of the bound here although 9 × 30 draws would reach it (at 242); the count is
