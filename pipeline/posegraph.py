@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -481,6 +481,13 @@ def _normal_equations(g: PoseGraph, pat: _Pattern, cfg: OptimizeConfig) -> tuple
     return vals, pat.vector(bi, bj)
 
 
+def _spd_factor(M: sparse.csc_matrix) -> Any:
+    """SuperLU of a symmetric positive-definite matrix as a Cholesky solver would take it:
+    a fill-reducing order of its pattern, pivots on the diagonal, the symmetric mode."""
+    return splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True})
+
+
 def _damped_step(g: PoseGraph, pat: _Pattern, vals: F64, b: F64, lam: float, err: float,
                  cfg: OptimizeConfig) -> tuple[PoseGraph | None, float, float]:
     """One Levenberg–Marquardt step: the damping raised until the step lowers the error.
@@ -488,8 +495,7 @@ def _damped_step(g: PoseGraph, pat: _Pattern, vals: F64, b: F64, lam: float, err
     d = 3 if g.dim == 2 else 6
     while True:
         try:
-            lu = splu(pat.matrix(vals, lam), permc_spec="MMD_AT_PLUS_A",
-                      diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            lu = _spd_factor(pat.matrix(vals, lam))
             dx = lu.solve(b)
         except RuntimeError:
             dx = None
@@ -605,8 +611,7 @@ def initialize_rotations_3d(g: PoseGraph) -> None:
                           shape=(3 * E, 3 * n)).tocsc()
     A0, A1 = A[:, :3], A[:, 3:]
     M = (A1.T @ A1).tocsc()
-    lu = splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-              options={"SymmetricMode": True})
+    lu = _spd_factor(M)
     R = np.empty((n, 3, 3))
     R[0] = g.R[0]
     for m in range(3):
@@ -629,8 +634,7 @@ def _translations_3d(g: PoseGraph, R: F64) -> F64:
     B = sparse.csr_matrix((np.concatenate([-wt, wt]), (np.concatenate([e_idx] * 2),
                            np.concatenate([g.i, g.j]))), shape=(E, n)).tocsc()
     B0, B1 = B[:, :1], B[:, 1:]
-    lu = splu((B1.T @ B1).tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-              options={"SymmetricMode": True})
+    lu = _spd_factor((B1.T @ B1).tocsc())
     t = np.empty((n, 3))
     t[0] = g.t[0]
     for c in range(3):
@@ -672,8 +676,7 @@ def _marginal_blocks(g: PoseGraph, a: NDArray[np.int64], b: NDArray[np.int64], r
     JiW, JjW = np.swapaxes(Ji, -1, -2) @ W, np.swapaxes(Jj, -1, -2) @ W
     Hij = JiW @ Jj
     vals = np.concatenate([JiW @ Ji, Hij, np.swapaxes(Hij, -1, -2), JjW @ Jj]).ravel()
-    lu = splu(pat.matrix(vals, 0.0), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-              options={"SymmetricMode": True})
+    lu = _spd_factor(pat.matrix(vals, 0.0))
     n = g.n
     diag = np.zeros((n, d, d))
     cross = np.zeros((len(a), d, d))                 # Σ_{b a}

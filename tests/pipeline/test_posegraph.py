@@ -275,7 +275,8 @@ def test_robust_kernels_are_gtsams(d, k):
     for kind, model in (("huber", est.Huber.Create(k)), ("cauchy", est.Cauchy.Create(k))):
         assert _loss(m, kind, k)[0] == pytest.approx(model.loss(d), rel=1e-9, abs=1e-12), kind
         assert _weights(m, kind, k)[0] == pytest.approx(model.weight(d), rel=1e-9), kind
-    assert _loss(m, "none", k)[0] == pytest.approx(0.5 * d * d, rel=1e-12, abs=0)
+    # abs: below 2.2e-308 (d < 1.5e-154) d² is subnormal, its relative precision gone
+    assert _loss(m, "none", k)[0] == pytest.approx(0.5 * d * d, rel=1e-12, abs=1e-300)
     assert _weights(m, "none", k).tolist() == [1.0]
 
 
