@@ -832,3 +832,306 @@ def test_fit_of_points_without_a_direction():
     assert alpha[0] == 0.0 and r[0] == pytest.approx(3.0, rel=1e-15)
     np.testing.assert_allclose(cov[0], [[0.0, 0.0], [0.0, 1e-4 * np.sum(np.cos(th) ** 2) / 16]],
                                rtol=1e-12, atol=0)
+
+
+def test_merge_gap_is_between_the_facing_end_points():
+    """_merge measures the gap from the last point of one segment to the first of the next:
+    points k = 0…21 on y = x/2 at x = 0.1k, beams 10 and 11 (between the segments [0, 10)
+    and [12, 22)) far away at (50, 50); the facing ends (0.9, 0.45) and (1.2, 0.6) are
+    hypot(0.3, 0.15) = 0.33541 m apart: joined with merge_gap 0.34, apart with 0.33."""
+    from loctool.pipeline.lines import _merge
+
+    x = 0.1 * np.arange(22.0)
+    y = 0.5 * x
+    x[10:12] = y[10:12] = 50.0
+    args = (np.full(2, 0.3), np.full(2, 1.0), np.tile(np.eye(2) * 1e-4, (2, 1, 1)),
+            np.zeros(2, np.int64), np.array([0, 12]), np.array([10, 22]))
+    assert math.hypot(0.3, 0.15) == pytest.approx(0.33541, abs=1e-5)
+    assert _merge(*args, LinesConfig(merge_gap=0.34), x, y)[2].tolist() == [0, 0]
+    assert _merge(*args, LinesConfig(merge_gap=0.33), x, y)[2].tolist() == [0, 1]
+
+
+def _wall_x3(n=61):
+    """Bearings 0.02 k, k = −30…30 (bearing 0 exactly at beam 30), ranges to the wall x = 3."""
+    th = 0.02 * np.arange(-(n // 2), n // 2 + 1)
+    return 3.0 / np.cos(th), th
+
+
+def test_max_range_below_one_metre():
+    """max_range caps range_max also below 1 m: the wall x = 0.9 over bearings ±0.6 rad
+    (ranges 0.9/cos θ up to 1.088 m) with max_range 0.95 keeps the beams with
+    0.9/cos θ < 0.95 only, counted here by brute force."""
+    _, th = _wall_x3()
+    R = 0.9 / np.cos(th)
+    cfg = LinesConfig(min_length=0.0, max_range=0.95)
+    L = lines_of_ranges(R[None], th[None], np.array([10.0]), cfg)
+    want = sum(1 for t in th if 0.9 / math.cos(t) < 0.95)
+    assert 8 <= want < th.size
+    np.testing.assert_array_equal(L.n_points, [want])
+    np.testing.assert_allclose(L.r, [0.9], rtol=1e-12)
+
+
+def test_zero_ranges_are_no_points():
+    """A range of 0 is no return: the wall x = 3 on beams 0–23 and 37–60 with 13 zero ranges
+    between them is two lines of 24 points (r = 3, the 0.78 m gap keeps them apart), even with
+    min_length 0 (the zeros are no zero-length line at the origin); n_points is int64."""
+    R, th = _wall_x3()
+    R[24:37] = 0.0
+    L = lines_of_ranges(R[None], th[None], np.array([10.0]), LinesConfig(min_length=0.0))
+    np.testing.assert_array_equal(L.n_points, [24, 24])
+    assert L.n_points.dtype == np.int64
+    np.testing.assert_allclose(L.r, [3.0, 3.0], rtol=1e-12)
+
+
+def test_no_valid_beam_no_line_even_with_min_length_zero():
+    """All beams NaN and min_length 0: no line at all (not one line of no points)."""
+    _, th = _wall_x3()
+    L = lines_of_ranges(np.full((1, th.size), np.nan), th[None], np.array([10.0]),
+                        LinesConfig(min_length=0.0))
+    assert len(L) == 0 and L.n_points.size == 0 and L.p0.shape == (0, 2)
+
+
+def test_infinite_ranges_raise_no_numpy_warning():
+    """Lasers report no return as +inf (REP 117); inf at bearing 0 (inf · sin 0) must not
+    warn: with warnings as errors the wall x = 3 with beams 25–35 at inf is the two lines of
+    25 points on either side, r = 3."""
+    import warnings
+
+    R, th = _wall_x3()
+    R[25:36] = np.inf
+    assert th[30] == 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        L = lines_of_ranges(R[None], th[None], np.array([10.0]), LinesConfig(min_length=0.0))
+    np.testing.assert_array_equal(L.n_points, [25, 25])
+    np.testing.assert_allclose(L.r, [3.0, 3.0], rtol=1e-12)
+
+
+def test_float32_bearings_are_taken_as_float64():
+    """Bearings given as float32 give exactly the lines of their float64 values (cos and sin
+    evaluated in float64), on a noisy wall x = 3."""
+    R, th = _wall_x3()
+    R = R + 0.01 * np.random.default_rng(3).standard_normal(R.size)
+    t32 = (th + 0.001).astype(np.float32)
+    cfg = LinesConfig(min_length=0.0)
+    a = lines_of_ranges(R[None], t32[None], np.array([10.0]), cfg)
+    b = lines_of_ranges(R[None], t32.astype(np.float64)[None], np.array([10.0]), cfg)
+    assert len(b) == 1
+    np.testing.assert_array_equal(a.alpha, b.alpha)
+    np.testing.assert_array_equal(a.r, b.r)
+    np.testing.assert_array_equal(a.cov, b.cov)
+
+
+def test_ransac_without_a_generator_is_seeded():
+    """RANSAC without a generator uses default_rng(0): on a noisy corner with one sample per
+    line, two calls agree with each other and with default_rng(0), and default_rng(1) draws
+    other lines (the draws show)."""
+    th = np.linspace(math.atan2(-1.9, 3.0), math.atan2(1.0, 0.2), 80)
+    R = np.where(3.0 * np.tan(th) <= 1.0, 3.0 / np.cos(th), 1.0 / np.sin(th))
+    R = (R + 0.01 * np.random.default_rng(4).standard_normal(R.size))[None]
+    cfg = LinesConfig(extractor="ransac", ransac_iterations=1, min_length=0.0)
+    rmax = np.array([10.0])
+    a, b = lines_of_ranges(R, th[None], rmax, cfg), lines_of_ranges(R, th[None], rmax, cfg)
+    c = lines_of_ranges(R, th[None], rmax, cfg, np.random.default_rng(0))
+    d = lines_of_ranges(R, th[None], rmax, cfg, np.random.default_rng(1))
+    assert len(a) >= 1
+    np.testing.assert_array_equal(a.alpha, b.alpha)
+    np.testing.assert_array_equal(a.alpha, c.alpha)
+    np.testing.assert_array_equal(a.n_points, c.n_points)
+    assert not (a.alpha.shape == d.alpha.shape and np.array_equal(a.alpha, d.alpha))
+
+
+def test_wall_lines_near_and_through_the_sensor():
+    """wall_lines flips only a negative r: the wall (0.5, 1)–(0.5, −1) has the normal
+    atan2(0, 2) = 0 and r = 0.5 (no flip below 1 m); drawn (0.5, −1)–(0.5, 1) it is
+    atan2(0, −2) = π, r = −0.5, flipped to α = 0, r = 0.5; the wall (0, 1)–(0, −1) through the
+    sensor keeps α = atan2(0, 2) = 0 with r = 0."""
+    from loctool.pipeline.lines import wall_lines
+
+    segs = np.array([[0.5, 1.0, 0.5, -1.0], [0.5, -1.0, 0.5, 1.0], [0.0, 1.0, 0.0, -1.0]])
+    a, r, _, _ = wall_lines(segs, np.zeros(3))
+    np.testing.assert_allclose(a, [0.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(r, [0.5, 0.5, 0.0], rtol=1e-12, atol=1e-15)
+
+
+def _one_line(alpha, r, p0, p1):
+    """Lines of one line in scan 0 with covariance 10⁻⁴ I."""
+    from loctool.pipeline.lines import Lines
+
+    return Lines(np.zeros(1, np.int64), np.array([alpha]), np.array([r]),
+                 np.eye(2)[None] * 1e-4, np.array([p0], float), np.array([p1], float),
+                 np.full(1, 20))
+
+
+def test_score_lines_boundaries_by_hand():
+    """score_lines, sensor at the origin, by hand:
+    (a) the line x = 1 from (1, 0) to (1, 2) on the wall (1, −1)–(1, 1): t = 0.5 … 1.5 along
+    the wall, exactly half of it on the wall: matched (“at least half”);
+    (b) the wall x = 0.03 (α 0, r 0.03) and the line (π, 0.03), i.e. x = −0.03: as
+    (α + π, −r) it is 0.06 m off > r_tol: unmatched; the line (π, 0.01) is 0.04 m off:
+    matched with Δr = −0.01 − 0.03, |Δr| = 0.04;
+    (c) walls x = 0.02 (α 0, r 0.02) and x = −0.03 (α π, r 0.03), the line (π, 0.02): 0.04 m
+    from the first (through the flip), 0.01 m from the second: the second wins, |Δr| = 0.01;
+    (d) the same wall twice: the first listed is credited (recall 1 with visible {0})."""
+    pose = np.zeros((1, 3))
+    sc = score_lines(_one_line(0.0, 1.0, (1, 0), (1, 2)), np.array([[1.0, -1.0, 1.0, 1.0]]),
+                     pose, [{0}])
+    assert sc.matched == 1 and sc.recall == 1.0
+    w = np.array([[0.03, -1.0, 0.03, 1.0]])
+    assert score_lines(_one_line(math.pi, 0.03, (-0.03, -0.5), (-0.03, 0.5)), w, pose,
+                       [{0}]).matched == 0
+    sc = score_lines(_one_line(math.pi, 0.01, (-0.01, -0.5), (-0.01, 0.5)), w, pose, [{0}])
+    assert sc.matched == 1 and sc.mean_abs_r_error_m == pytest.approx(0.04, rel=1e-12)
+    assert sc.mean_abs_alpha_error_rad == pytest.approx(0.0, abs=1e-12)
+    w = np.array([[0.02, -1.0, 0.02, 1.0], [-0.03, -1.0, -0.03, 1.0]])
+    sc = score_lines(_one_line(math.pi, 0.02, (-0.02, -0.5), (-0.02, 0.5)), w, pose, [{1}])
+    assert sc.matched == 1 and sc.recall == 1.0
+    assert sc.mean_abs_r_error_m == pytest.approx(0.01, rel=1e-9)
+    w = np.array([[2.0, -1.0, 2.0, 1.0], [2.0, -1.0, 2.0, 1.0]])
+    sc = score_lines(_one_line(0.0, 2.0, (2, -0.5), (2, 0.5)), w, pose, [{0}])
+    assert sc.matched == 1 and sc.recall == 1.0
+
+
+def test_score_lines_without_a_match_raises_no_warning():
+    """No line matching any wall: the mean errors are NaN without numpy's “mean of empty
+    slice” warning (warnings as errors)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sc = score_lines(_one_line(0.0, 5.0, (5, -1), (5, 1)),
+                         np.array([[2.0, -1.0, 2.0, 1.0]]), np.zeros((1, 3)), [{0}])
+    assert sc.matched == 0 and sc.recall == 0.0
+    assert math.isnan(sc.mean_abs_alpha_error_rad) and math.isnan(sc.mean_abs_r_error_m)
+
+
+def _corner_stream(nbs):
+    """A Stream of corner scans (walls x = 3 and y = 1 from the origin), scan k of nbs[k]
+    beams over the same arc; two lines each."""
+    from loctool.pipeline.streams import Stream
+
+    a0, a1 = math.atan2(-1.9, 3.0), math.atan2(1.0, 0.2)
+    inc = np.array([(a1 - a0) / (n - 1) for n in nbs])
+    rs = []
+    for n, d in zip(nbs, inc):
+        th = a0 + d * np.arange(n)
+        rs.append(np.where(3.0 * np.tan(th) <= 1.0, 3.0 / np.cos(th), 1.0 / np.sin(th)))
+    cols = {"offsets": np.concatenate([[0], np.cumsum(nbs)]).astype(np.int64),
+            "angle_min": np.full(len(nbs), a0), "angle_increment": inc,
+            "range_max": np.full(len(nbs), 10.0), "ranges": np.concatenate(rs)}
+    return Stream("scan", "/scan", "sensor_msgs/LaserScan", "laser", "",
+                  np.arange(len(nbs)) * 10**8, cols), rs, inc, a0
+
+
+def test_lines_of_scans_keeps_each_scans_line_order():
+    """40 corner scans of alternately 80 and 81 beams (two batches of beam counts): the lines
+    come ordered by scan and, within a scan, in lines_of_ranges' order for that scan alone."""
+    from loctool.pipeline.lines import lines_of_scans
+
+    nbs = [80 + k % 2 for k in range(40)]
+    st, rs, inc, a0 = _corner_stream(nbs)
+    cfg = LinesConfig(min_length=0.0)
+    got = lines_of_scans(st, cfg)
+    want = []
+    for k, n in enumerate(nbs):
+        one = lines_of_ranges(rs[k][None], (a0 + inc[k] * np.arange(n))[None],
+                              np.array([10.0]), cfg)
+        want += one.r.tolist()
+    assert len(want) == 80
+    np.testing.assert_array_equal(got.scan, np.repeat(np.arange(40), 2))
+    np.testing.assert_allclose(got.r, want, rtol=1e-12)
+
+
+def test_lines_of_scans_batches_2048_scans_by_default(progress_log):
+    """By default lines_of_scans takes 2048 scans per lines_of_ranges call: 2049 scans of one
+    beam count tick the progress twice, 2048 then 1."""
+    from loctool.pipeline.lines import lines_of_scans
+
+    st, _, _, _ = _corner_stream([16] * 2049)
+    lines_of_scans(st, LinesConfig(min_length=0.0, min_points=4), progress=progress_log)
+    assert [t[2] for t in progress_log.ticks] == [2048, 1]
+
+
+def test_float32_ranges_segment_as_their_float64_values():
+    """LaserScan ranges are float32; they are compared as float64: the float32 pair
+    2.402092456817627, 2.672197103500366 m at bearings 0 and 0.01 jumps by 0.27010464668 >
+    0.15 + 0.05 · 2.402092456817627 = 0.27010462284 (float64 arithmetic), so with
+    min_points 2 each beam is a run of one and there is no line, as for the same pair in
+    float64."""
+    R = np.array([[2.402092456817627, 2.672197103500366]], np.float32)
+    assert float(R[0, 1]) - float(R[0, 0]) > 0.15 + 0.05 * float(R[0, 0])
+    th = np.array([[0.0, 0.01]])
+    cfg = LinesConfig(min_points=2, min_length=0.0)
+    assert len(lines_of_ranges(R.astype(np.float64), th, np.array([10.0]), cfg)) == 0
+    assert len(lines_of_ranges(R, th, np.array([10.0]), cfg)) == 0
+    # a step below the threshold is one line of both points
+    near = np.array([[2.4, 2.5]], np.float32)
+    np.testing.assert_array_equal(lines_of_ranges(near, th, np.array([10.0]), cfg).n_points,
+                                  [2])
+
+
+def test_min_length_keeps_a_line_exactly_that_long():
+    """min_length is the shortest line kept: the wall x = 3 over bearings ±0.6 rad is one line
+    3 (tan 0.6 + tan 0.6) = 4.1052 m long; with min_length equal to its length it stays."""
+    R, th = _wall_x3()
+    one = lines_of_ranges(R[None], th[None], np.array([10.0]), LinesConfig(min_length=0.0))
+    length = float(np.hypot(*(one.p1[0] - one.p0[0])))
+    assert length == pytest.approx(6.0 * math.tan(0.6), rel=1e-12)
+    same = lines_of_ranges(R[None], th[None], np.array([10.0]), LinesConfig(min_length=length))
+    assert len(same) == 1
+
+
+def test_merge_thresholds_of_zero_never_merge():
+    """merge_chi2 = 0 (χ²₂ quantile 0: an empty region) and merge_gap = 0 (no gap is shorter)
+    leave even two identical segments (d = 0, m² = 0) with coinciding facing ends (gap 0)
+    apart; with the defaults they are one line."""
+    from loctool.pipeline.lines import _merge
+
+    x = np.concatenate([0.1 * np.arange(10.0), 0.1 * np.arange(9.0, 19.0)])
+    y = np.zeros(20)
+    args = (np.zeros(2), np.full(2, 1.0), np.tile(np.eye(2) * 1e-4, (2, 1, 1)),
+            np.zeros(2, np.int64), np.array([0, 10]), np.array([10, 20]))
+    assert chi2.ppf(0.0, 2) == 0.0
+    assert _merge(*args, LinesConfig(), x, y)[2].tolist() == [0, 0]
+    assert _merge(*args, LinesConfig(merge_chi2=0.0), x, y)[2].tolist() == [0, 1]
+    assert _merge(*args, LinesConfig(merge_gap=0.0), x, y)[2].tolist() == [0, 1]
+
+
+def test_a_jump_of_exactly_the_threshold_is_no_break():
+    """A new segment starts where the range jumps by more than discontinuity + 5 % of the
+    range: 2.0 → 2.25 m jumps by 0.25 = 0.15 + 0.05 · 2.0 exactly (all in binary: 0.15 + 0.1
+    rounds to 0.25): one line of both points with min_points 2; 2.0 → 2.2500000000000004 (one
+    ulp more) is two runs of one beam, no line."""
+    assert 2.25 - 2.0 == 0.15 + 0.05 * 2.0
+    th = np.array([[0.0, 0.01]])
+    cfg = LinesConfig(min_points=2, min_length=0.0)
+    same = lines_of_ranges(np.array([[2.0, 2.25]]), th, np.array([10.0]), cfg)
+    np.testing.assert_array_equal(same.n_points, [2])
+    apart = lines_of_ranges(np.array([[2.0, np.nextafter(2.25, 3.0)]]), th, np.array([10.0]), cfg)
+    assert len(apart) == 0
+
+
+def test_fit_points_with_lines_without_points():
+    """_fit_points over nseg line ids, some of them (every odd one, the last included) without
+    points: it returns nseg rows, the six walls' (α, r) are eigh's TLS lines of their points
+    and their covariances and end points are those of the fit without the empty ids; the
+    empty lines' α, r and covariance are finite (no 0/0)."""
+    from loctool.pipeline.lines import _fit_points
+    from tests.oracles import wrap
+
+    x, y, th, _, sid = _wall_points(np.random.default_rng(8))
+    cfg = LinesConfig(sigma_bearing=0.003)
+    idx = np.arange(x.size)
+    k = len(_WALLS)
+    alpha, r, cov, p0, p1 = _fit_points(x, y, th, idx, 2 * sid, 2 * k, cfg)
+    a1, r1, c1, q0, q1 = _fit_points(x, y, th, idx, sid, k, cfg)
+    assert alpha.shape == r.shape == (2 * k,) and cov.shape == (2 * k, 2, 2)
+    assert p0.shape == p1.shape == (2 * k, 2)
+    np.testing.assert_array_equal(cov[::2], c1)
+    np.testing.assert_array_equal(np.stack([p0[::2], p1[::2]]), np.stack([q0, q1]))
+    for j in range(k):
+        a_k, r_k, _ = _tls(x[sid == j], y[sid == j])
+        assert wrap(alpha[2 * j] - a_k) == pytest.approx(0.0, abs=1e-12)
+        assert r[2 * j] == pytest.approx(r_k, rel=1e-12)
+    assert np.isfinite(alpha[1::2]).all() and np.isfinite(r[1::2]).all()
+    assert np.isfinite(cov[1::2]).all()
