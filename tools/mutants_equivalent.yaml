@@ -167,6 +167,7 @@ loctool.pipeline.odometry.x_relative_motion__mutmut_96: "with one query the inte
 loctool.pipeline.odometry.x_propagate__mutmut_23: "np.array copies P0 either way and P is rebuilt from float products at the first step; out is float64"
 loctool.pipeline.odometry.x_propagate__mutmut_25: "np.array copies P0 either way and P is rebuilt from float products at the first step; out is float64"
 
+loctool.pipeline.odometry.x__dead_reckon_3d__mutmut_146: "a variance of exactly 0 has zero correlations in any positive semi-definite covariance: zeroing its row and column as well changes nothing"
 # calibration
 loctool.pipeline.calibration.x_umbmark__mutmut_12: "numpy's reshape takes any negative size as the unknown one: -2 is -1"
 loctool.pipeline.calibration.x_square_path_error__mutmut_24: "final is float64: numpy promotes the odometry's position exactly in the subtraction"
