@@ -37,6 +37,7 @@ from loctool.pipeline.posegraph import (
     se3_exp,
     se3_log,
 )
+from tests.oracles import central
 
 gtsam = pytest.importorskip("gtsam", reason="gtsam is in the test extra")
 
@@ -841,10 +842,10 @@ def test_relative_covariances_are_the_inverse_of_gtsams_hessian_propagated():
             pa, pb = v.atPose2(int(a[k])), v.atPose2(int(b[k]))
             rel = pb.between(pa)
             J = np.hstack([
-                _central(lambda d, pa=pa, pb=pb, rel=rel:
-                         _relative_log(pa.compose(gtsam.Pose2.Expmap(d)), pb, rel)),
-                _central(lambda d, pa=pa, pb=pb, rel=rel:
-                         _relative_log(pa, pb.compose(gtsam.Pose2.Expmap(d)), rel))])
+                central(lambda d, pa=pa, pb=pb, rel=rel:
+                        _relative_log(pa.compose(gtsam.Pose2.Expmap(d)), pb, rel), np.zeros(3)),
+                central(lambda d, pa=pa, pb=pb, rel=rel:
+                        _relative_log(pa, pb.compose(gtsam.Pose2.Expmap(d)), rel), np.zeros(3))])
             idx = np.r_[3 * a[k]:3 * a[k] + 3, 3 * b[k]:3 * b[k] + 3]
             want = J @ Sigma[np.ix_(idx, idx)] @ J.T
             np.testing.assert_allclose(S[k], want, rtol=0, atol=2e-3 * np.abs(want).max(),
@@ -852,11 +853,6 @@ def test_relative_covariances_are_the_inverse_of_gtsams_hessian_propagated():
         np.testing.assert_array_equal(S, np.swapaxes(S, 1, 2))
     np.testing.assert_array_equal(relative_covariances(g, a.astype(float), b.astype(float)),
                                   relative_covariances(g, a, b))
-
-
-def _central(f, eps=1e-6):
-    """The 3 × 3 Jacobian of f at 0 by central differences."""
-    return np.column_stack([(f(e) - f(-e)) / (2 * eps) for e in np.eye(3) * eps])
 
 
 def test_gauss_newton_from_no_damping_ends():
