@@ -41,6 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 BUILD = REPO / "build" / "mutate"
 #: mutants that change nothing observable, each with its one-line reason (mutant: reason)
 EQUIVALENT = REPO / "tools" / "mutants_equivalent.yaml"
+MUTMUT = str(Path(sys.executable).with_name("mutmut"))
 
 #: module of loctool.pipeline → the tests that exercise it (its own fast tests)
 MODULES: dict[str, list[str]] = {
@@ -76,12 +77,17 @@ def stage(module: str) -> Path:
     for d in ("cli", "pipeline", "formats", "configs"):
         shutil.copytree(REPO / d, root / "loctool" / d,
                         ignore=shutil.ignore_patterns("__pycache__"))
-    shutil.copytree(REPO / "tests", root / "tests", ignore=shutil.ignore_patterns(
-        "__pycache__", "golden"))
+    _copy_tests(root / "tests")
     for d in ("samples", "configs"):      # as the tests find them from the repository root
         (root / d).symlink_to(REPO / d)
     _configure(root, module)
     return root
+
+
+def _copy_tests(dst: Path) -> None:
+    """The repository's tests (without the golden files) as the staged tests, replacing any."""
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(REPO / "tests", dst, ignore=shutil.ignore_patterns("__pycache__", "golden"))
 
 
 def _configure(root: Path, module: str) -> None:
@@ -110,9 +116,6 @@ def _env() -> dict[str, str]:
     return env
 
 
-MUTMUT = str(Path(sys.executable).with_name("mutmut"))
-
-
 def run(module: str, children: int) -> dict:
     """mutmut run in the module's staging folder; its counts and survivors."""
     root, env = stage(module), _env()
@@ -134,9 +137,7 @@ def rerun_survivors(module: str, children: int) -> dict:
     last = json.loads((root / "result.json").read_text())
     _configure(root, module)             # the module's tests as MODULES lists them now
     for dst in (root / "tests", root / "mutants" / "tests"):
-        shutil.rmtree(dst, ignore_errors=True)
-        shutil.copytree(REPO / "tests", dst, ignore=shutil.ignore_patterns(
-            "__pycache__", "golden"))
+        _copy_tests(dst)
     env = _env()
     alive = [*last["survived"], *last["equivalent"]]
     t = time.perf_counter()
@@ -153,8 +154,7 @@ def _collect(module: str, root: Path, env: dict[str, str], children: int,
     """result.json and survivors.txt of the module's mutmut results as they stand; after
     ``rerun`` (the live mutants of the last run), every other mutant is one that run killed
     (mutmut marks them "not checked" once the tests changed)."""
-    mutmut = MUTMUT
-    out = subprocess.run([mutmut, "results", "--all", "true"], cwd=root, env=env,
+    out = subprocess.run([MUTMUT, "results", "--all", "true"], cwd=root, env=env,
                          capture_output=True, text=True, check=False).stdout
     status = dict(line.strip().rpartition(": ")[::2] for line in out.splitlines()
                   if ": " in line)
@@ -163,10 +163,10 @@ def _collect(module: str, root: Path, env: dict[str, str], children: int,
     counts = Counter(status.values())
     killed = counts["killed"] + counts["timeout"]
     total = sum(counts.values())
-    res: dict = {"module": module, "mutants": total, "killed": killed, "counts": dict(counts),
-           "score": killed / total if total else None,
-           **{k: round(v, 1) for k, v in times.items()},
-           **_split(n for n, s in status.items() if s in ("survived", "no tests"))}
+    res: dict = {"module": module, "mutants": total, "killed": killed,
+                 "counts": dict(counts), "score": killed / total if total else None,
+                 **{k: round(v, 1) for k, v in times.items()},
+                 **_split(n for n, s in status.items() if s in ("survived", "no tests"))}
     survived: list[str] = res["survived"]
     (root / "result.json").write_text(json.dumps(res, indent=1) + "\n")
 
@@ -177,7 +177,7 @@ def _collect(module: str, root: Path, env: dict[str, str], children: int,
     by_function = Counter(n.rsplit("__mutmut_", 1)[0] for n in untested)
 
     def show(name: str) -> str:
-        return subprocess.run([mutmut, "show", name], cwd=root, env=env, capture_output=True,
+        return subprocess.run([MUTMUT, "show", name], cwd=root, env=env, capture_output=True,
                               text=True, check=False).stdout
 
     with ThreadPoolExecutor(children) as pool:
