@@ -16,9 +16,18 @@ grid:
   coarse_beams: 12  # beams of the coarse pass (0: no coarse-to-fine)
   coarse_min_cells: 200000  # the coarse pass runs while the window holds more cells than this
   coarse_margin: 12.0  # cells whose coarse log score is this far below the best are discarded
-  alpha_slow: 0.01  # recovery: slow average's rate (0: no recovery)
+  alpha_slow: 0.01  # convergence.recovery: augmented: slow average's rate (0: no recovery)
   alpha_fast: 0.1  # recovery: fast average's rate
   recovery_ratio: 0.7  # uniform belief is mixed in, a share max(0, 1 − w_fast / (ratio · w_slow)), once the fast average falls below this ratio of the slow one
   initial_sigma: [0.2, 0.2, 0.1]  # std of the Gaussian prior around a given initial pose [m, m, rad]
   converged_spread: 0.3  # converged when the belief's position spread is below this [m]
   converged_heading: 0.15  # ... and its heading spread below this [rad]
+  recovery_share: 0.5  # a recovery on evidence mixes this share of uniform belief in
+  convergence:  # map fit, convergence and recovery (the same keys as mcl's)
+    fit_tolerance: 0.2  # a beam is explained when its end point lies this close to an occupied cell [m]
+    converged_mass: 0.9  # converged: the heaviest mode holds this share of the posterior at least
+    converged_fit: 0.5  # ... and the map explains this share of the scan's beams at the estimate
+    recovery: evidence  # when to recover: evidence (the map stops explaining the scans), augmented (augmented MCL's w_slow / w_fast) or off
+    recovery_drop: 0.25  # evidence: the fit has fallen this far (a share of the beams) below the converged filter's average fit ...
+    recovery_updates: 10  # ... for this many filter updates in a row
+    baseline_rate: 0.05  # rate of the converged fit's running average

@@ -20,11 +20,20 @@ mcl:
   min_ess: 0.1  # adaptive tempering: the likelihood's exponent is lowered below likelihood_power where needed to keep the effective sample size at this share of the particles (0: off)
   update_min_d: 0.1  # translation between filter updates [m]
   update_min_a: 0.1  # rotation between filter updates [rad]
-  alpha_slow: 0.01  # augmented MCL: slow average's rate (0: no recovery)
+  alpha_slow: 0.01  # augmented MCL (convergence.recovery: augmented): slow average's rate (0: no recovery)
   alpha_fast: 0.1  # augmented MCL: fast average's rate
   recovery_ratio: 0.7  # augmented MCL's dead band: particles are injected, a share max(0, 1 − w_fast / (ratio · w_slow)), only once the fast average has fallen below this ratio of the slow one
   reset_share: 0.3  # an injection share this large restarts global localization (all particles drawn anew)
   initial_sigma: [0.2, 0.2, 0.1]  # spread around a given initial pose [m, m, rad]
   map_resolution: 0.05  # a world file or line map is rasterised at this cell size (a map_server map keeps its own) [m]
-  converged_spread: 0.3  # converged when the particles' position spread (sqrt of the covariance's trace) is below this [m]
-  converged_heading: 0.15  # ... and their heading spread below this [rad]
+  converged_spread: 0.3  # converged when the heaviest cluster's position spread (sqrt of its covariance's trace) is below this [m]
+  converged_heading: 0.15  # ... and its heading spread below this [rad]
+  particles_unconverged: 20000  # until the filter has converged the particle count stays at least this (capped by particles_max): no commitment to a mode before the map fits it
+  convergence:  # map fit, convergence and recovery (the same keys as grid's)
+    fit_tolerance: 0.2  # a beam is explained when its end point lies this close to an occupied cell [m]
+    converged_mass: 0.9  # converged: the heaviest mode holds this share of the posterior at least
+    converged_fit: 0.5  # ... and the map explains this share of the scan's beams at the estimate
+    recovery: evidence  # when to recover: evidence (the map stops explaining the scans), augmented (augmented MCL's w_slow / w_fast) or off
+    recovery_drop: 0.25  # evidence: the fit has fallen this far (a share of the beams) below the converged filter's average fit ...
+    recovery_updates: 10  # ... for this many filter updates in a row
+    baseline_rate: 0.05  # rate of the converged fit's running average

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from .geometry import compose2
 from .gridmap import OccupancyGrid
+from .mapfit import fit_metrics
 from .metrics import filter_metrics, pose_errors
 from .results import Figure, StageResult, Table, Trajectory
 
@@ -30,12 +31,17 @@ class FilterResult:
     covariances: F64 = field(default_factory=lambda: np.zeros((0, 3, 3)))  # (S, 3, 3)
     snapshots: dict[int, tuple[Any, ...]] = field(default_factory=dict)
     work_s: float = 0.0             # time in the filter, excluding set-up
+    fit: F64 = field(default_factory=lambda: np.zeros(0))          # (S,) map fit (NaN: none)
+    fit_loglik: F64 = field(default_factory=lambda: np.zeros(0))   # (S,) per-beam log-lik
+    mode_mass: F64 = field(default_factory=lambda: np.zeros(0))    # (S,) heaviest mode's mass
 
     @classmethod
     def blank(cls, updated: NDArray[np.bool_]) -> FilterResult:
         S = len(updated)
         return cls(np.zeros((S, 3)), np.zeros((S, 2)), np.zeros(S, np.int64), updated,
-                   np.zeros(S, bool), covariances=np.zeros((S, 3, 3)))
+                   np.zeros(S, bool), covariances=np.zeros((S, 3, 3)),
+                   fit=np.full(S, np.nan), fit_loglik=np.full(S, np.nan),
+                   mode_mass=np.full(S, np.nan))
 
 
 class RecoveryMonitor:
@@ -95,6 +101,9 @@ def status_table(stamps: NDArray[np.int64], res: FilterResult, err: F64 | None, 
         "spread_rad": res.spread[:, 1], unit: res.count.astype(np.int64)}
     fmts: dict[str, str | None] = {"stamp_ns": "%d", "updated": "%d", "converged": "%d",
                                    "spread_m": "%.4f", "spread_rad": "%.4f", unit: "%d"}
+    if res.fit.size:
+        cols.update(map_fit=res.fit, map_fit_loglik=res.fit_loglik, mode_mass=res.mode_mass)
+        fmts.update(map_fit="%.4f", map_fit_loglik="%.4f", mode_mass="%.4f")
     if err is not None:
         cols.update(error_m=np.hypot(err[:, 0], err[:, 1]), error_rad=np.abs(err[:, 2]))
         fmts.update(error_m="%.4f", error_rad="%.4f")
@@ -108,6 +117,8 @@ def filter_run_result(method: str, res: FilterResult, stamps: NDArray[np.int64],
     snapshots (belief_TTTT.TTs.png) and localize.png."""
     err = pose_errors(res.poses, truth) if truth is not None else None
     metrics = filter_metrics(method, res, stamps, dist, err, unit)
+    if res.fit.size:
+        metrics.update(fit_metrics(res.fit, res.converged, res.updated))
     t_rel = (stamps - stamps[0]) * 1e-9
     figures = {}
     for k, snap in res.snapshots.items():
@@ -135,4 +146,18 @@ def filter_run_result(method: str, res: FilterResult, stamps: NDArray[np.int64],
         line += f", ATE after convergence {metrics['ate_rmse_m']:.3f} m"
     return StageResult(metrics, line, Trajectory.planar(stamps, res.poses),
                        tables={"status.csv": status_table(stamps, res, err, unit)},
-                       figures=figures)
+                       figures=figures, warnings=filter_warnings(method, metrics))
+
+
+def filter_warnings(method: str, metrics: dict[str, Any]) -> list[str]:
+    """One line when the run did not work: it never converged, or at its end the map did
+    not explain the scans (not converged over the last updates)."""
+    if metrics.get("converged_at_s") is None:
+        return [f"{method} never converged: the map never explained the scans from one pose "
+                "(wrong map, wrong laser mounting, or a start the map does not show)"]
+    if not metrics.get("converged_at_end", True):
+        fit = metrics.get("map_fit_median")
+        return [f"{method} lost its pose: not converged at the end of the log (median map fit "
+                f"{fit:.2f}); check the map and the recoveries in status.csv"
+                if fit is not None else f"{method} lost its pose: not converged at the end"]
+    return []

@@ -16,8 +16,12 @@ The chapter's complexity warning is met by pruning and coarse-to-fine updates: o
 window (the θ slices and the x-y box holding all cells above ``prune`` × the maximum) is
 ever updated; while the window is large, a first pass with a few beams discards cells
 whose coarse score is hopeless before the remaining beams are evaluated on the rest.
-Recovery mirrors augmented MCL: when the fast average of the per-beam likelihood falls
-below ``recovery_ratio`` of the slow one, a share of uniform belief is mixed back in.
+Convergence and recovery follow `pipeline.mapfit`: converged when the mass within 1 m and
+0.5 rad of the estimate is ``convergence.converged_mass``, the belief is tight and the map
+explains the scan at the estimate; a recovery (``recovery_share`` of uniform belief mixed
+back in) starts only when the map stops explaining the scans. ``convergence.recovery:
+augmented`` mirrors augmented MCL instead: when the fast average of the per-beam likelihood
+falls below ``recovery_ratio`` of the slow one, a share of uniform belief is mixed back in.
 """
 
 from __future__ import annotations
@@ -35,9 +39,10 @@ from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, log_likelihood_field
+from .mapfit import ConvergenceConfig, FitMonitor, MapFit
 from .mcl import odometry_decomposition
 from .progress import Progress, no_progress
-from .schema import check_items, check_order, param, require
+from .schema import check_items, check_order, param, require, section
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -76,7 +81,8 @@ class GridMarkovConfig:
                                   "cells than this", min=0)
     coarse_margin: float = param(12.0, "cells whose coarse log score is this far below the "
                                  "best are discarded", min=0.0, min_exclusive=True)
-    alpha_slow: float = param(0.01, "recovery: slow average's rate (0: no recovery)", min=0.0,
+    alpha_slow: float = param(0.01, "convergence.recovery: augmented: slow average's rate (0: "
+                              "no recovery)", min=0.0,
                               max=1.0)
     alpha_fast: float = param(0.1, "recovery: fast average's rate", min=0.0, max=1.0)
     recovery_ratio: float = param(0.7, "uniform belief is mixed in, a share max(0, 1 − "
@@ -90,6 +96,10 @@ class GridMarkovConfig:
                                     "below this", unit="m", min=0.0, min_exclusive=True)
     converged_heading: float = param(0.15, "... and its heading spread below this",
                                      unit="rad", min=0.0, min_exclusive=True)
+    recovery_share: float = param(0.5, "a recovery on evidence mixes this share of uniform "
+                                  "belief in", min=0.0, min_exclusive=True, max=1.0)
+    convergence: ConvergenceConfig = section(ConvergenceConfig, "map fit, convergence and "
+                                             "recovery (the same keys as mcl's)")
 
     def __post_init__(self) -> None:
         check_items(self, "alpha")
@@ -423,6 +433,22 @@ class GridMarkov:
                         [0.0, 0.0, st ** 2 + self.res_t ** 2 / 12.0]])
         return np.array([mx, my, mt]), cov, np.array([math.sqrt(vx + vy), st])
 
+    def mode_mass(self, win: Window, pose: F64, radius_m: float = 1.0,
+                  radius_rad: float = 0.5) -> float:
+        """The share of the window's mass in cells whose centre lies within ``radius_m``
+        (x-y) and ``radius_rad`` (θ) of ``pose``."""
+        n, h, w = win.p.shape
+        xs, ys = self.grid.centres()
+        xs, ys = xs[win.c0:win.c0 + w], ys[win.r0:win.r0 + h]
+        th = self.theta[(win.t0 + np.arange(n)) % self.T]
+        near_xy = np.hypot(xs[None, :] - pose[0], ys[:, None] - pose[1]) < radius_m
+        near_t = np.abs(wrap_angle(th - pose[2])) < radius_rad
+        total = float(win.p.sum(dtype=np.float64))
+        if total <= 0:
+            return 0.0
+        inner = win.p[near_t][:, near_xy].sum(dtype=np.float64)
+        return float(inner) / total
+
 
 def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGrid,
              cfg: GridMarkovConfig, initial: tuple[F64, F64] | None = None,
@@ -432,14 +458,20 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
     ``ey`` (S, B) in base_link (NaN: no end point). ``count`` is the cells updated per
     scan."""
     S = len(deltas)
+    cc = cfg.convergence
     gm = GridMarkov(grid, cfg, range_max)
+    fitter = MapFit(grid, cc.fit_tolerance, range_max, (0.0, 0.0), cfg.sigma_hit, cfg.z_hit,
+                    cfg.z_rand)
     win = gm.uniform() if initial is None else gm.gaussian(np.asarray(initial[0], float),
                                                            np.asarray(initial[1], float))
     upd = accumulate_updates(deltas, cfg.update_min_d, cfg.update_min_a)
     res = FilterResult.blank(upd)
     acc = np.zeros(3)
     mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
+    evidence = FitMonitor(cc)
     est, cov, sp = gm.estimate(win)             # every run updates at its first scan
+    fit = fit_ll = float("nan")
+    converged = False
     pending = sorted(snapshot_at)
     t0 = time.perf_counter()
     with progress("grid", S) as tick:
@@ -455,22 +487,33 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
                     win, w_avg = gm.perceive(win, ex[k][ok], ey[k][ok])
                     mon.update(w_avg)
                 est, cov, sp = gm.estimate(win)
+                mass = gm.mode_mass(win, est)
+                fit, fit_ll = fitter.score_points(est, ex[k], ey[k])
+                conc = bool(mass >= cc.converged_mass and sp[0] < cfg.converged_spread
+                            and sp[1] < cfg.converged_heading)
+                converged = conc and fit >= cc.converged_fit
+                lost = evidence.update(fit, conc)
+                res.mode_mass[k] = mass
                 if pending and k >= pending[0]:
                     res.snapshots[k] = gm_snapshot(gm, win)
                     pending = [s for s in pending if s > k]
-                share = mon.share()
+                share = mon.share() if cc.recovery == "augmented" else (
+                    cfg.recovery_share if lost else 0.0)
                 if share > 0:
                     win = gm.mix_uniform(win, share)
-                    if not res.recoveries or k - res.recoveries[-1] > 20:
+                    converged = False
+                    if lost or not res.recoveries or k - res.recoveries[-1] > 20:
                         res.recoveries.append(k)
                 else:
                     win = gm.prune(win)
             else:
                 est = compose2(est, deltas[k])
             res.poses[k], res.covariances[k], res.spread[k] = est, cov, sp
+            res.fit[k], res.fit_loglik[k] = (fit, fit_ll) if upd[k] else (np.nan, np.nan)
             res.count[k] = gm.cells_updated
-            res.converged[k] = sp[0] < cfg.converged_spread and sp[1] < cfg.converged_heading
-            tick(1, cells=int(res.count[k]), spread_m=float(sp[0]))
+            res.converged[k] = converged
+            tick(1, cells=int(res.count[k]), spread_m=float(sp[0]),
+                 fit=None if not np.isfinite(fit) else round(fit, 2))
     res.work_s = time.perf_counter() - t0
     return res
 

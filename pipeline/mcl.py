@@ -13,8 +13,13 @@
   beams' assumed independence).
 - Resampling: low variance (systematic); the particle count by KLD-sampling (Fox 2003):
   n = (k−1)/(2ε) · (1 − 2/(9(k−1)) + sqrt(2/(9(k−1))) z)³ for k occupied histogram bins.
-- Recovery: augmented MCL: w_slow, w_fast follow the average per-beam likelihood; a share
-  max(0, 1 − w_fast/w_slow) of the particles is drawn anew over the free space.
+- Convergence and recovery (`pipeline.mapfit`): converged when the heaviest cluster of the
+  weighted particles holds ``convergence.converged_mass`` of the weight, is tight, and the
+  map explains the scan at its mean; until then the particle count stays at least
+  ``particles_unconverged``. A recovery (a global start beside the current set) starts
+  only when the map stops explaining the scans (``convergence.recovery: evidence``);
+  ``augmented`` keeps augmented MCL: w_slow, w_fast follow the average per-beam
+  likelihood and a share max(0, 1 − w_fast/w_slow) of the particles is drawn anew.
 Everything is vectorised over particles and beams; only the loop over scans is Python.
 """
 
@@ -32,8 +37,9 @@ from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, log_likelihood_field
+from .mapfit import ConvergenceConfig, FitMonitor, MapFit, concentrated
 from .progress import Progress, no_progress
-from .schema import check_items, check_order, param, require
+from .schema import check_items, check_order, param, require, section
 
 F64 = NDArray[np.float64]
 
@@ -87,7 +93,8 @@ class MclConfig:
     update_min_d: float = param(0.1, "translation between filter updates", unit="m",
                                 min=0.0)
     update_min_a: float = param(0.1, "rotation between filter updates", unit="rad", min=0.0)
-    alpha_slow: float = param(0.01, "augmented MCL: slow average's rate (0: no recovery)",
+    alpha_slow: float = param(0.01, "augmented MCL (convergence.recovery: augmented): slow "
+                              "average's rate (0: no recovery)",
                               min=0.0, max=1.0)
     alpha_fast: float = param(0.1, "augmented MCL: fast average's rate", min=0.0, max=1.0)
     recovery_ratio: float = param(0.7, "augmented MCL's dead band: particles are injected, a "
@@ -101,11 +108,17 @@ class MclConfig:
     map_resolution: float = param(0.05, "a world file or line map is rasterised at this cell "
                                   "size (a map_server map keeps its own)", unit="m",
                                   min=0.005)
-    converged_spread: float = param(0.3, "converged when the particles' position spread "
-                                    "(sqrt of the covariance's trace) is below this",
+    converged_spread: float = param(0.3, "converged when the heaviest cluster's position "
+                                    "spread (sqrt of its covariance's trace) is below this",
                                     unit="m", min=0.0, min_exclusive=True)
-    converged_heading: float = param(0.15, "... and their heading spread below this",
+    converged_heading: float = param(0.15, "... and its heading spread below this",
                                      unit="rad", min=0.0, min_exclusive=True)
+    particles_unconverged: int = param(
+        20000, "until the filter has converged the particle count stays at least this "
+        "(capped by particles_max): no commitment to a mode before the map fits it", min=0,
+        max=MAX_PARTICLES)
+    convergence: ConvergenceConfig = section(ConvergenceConfig, "map fit, convergence and "
+                                             "recovery (the same keys as grid's)")
 
     def __post_init__(self) -> None:
         check_order(self, "particles_min", "particles_max", strict=False)
@@ -343,6 +356,11 @@ def _bin_key(b: NDArray[np.int64]) -> NDArray[np.int64]:
 def weighted_estimate(p: F64, w: F64) -> tuple[F64, F64, F64]:
     """Mean of the heaviest cluster (particles within 1 m and 0.5 rad of the heaviest
     0.5 m × 0.5 m × 30° bin's mean), its covariance, and the overall spread."""
+    return weighted_mode(p, w)[:3]
+
+
+def weighted_mode(p: F64, w: F64) -> tuple[F64, F64, F64, float]:
+    """:func:`weighted_estimate` and the share of the weight its cluster holds."""
     w = w / w.sum()
     key = _bin_key(np.floor(np.column_stack([p[:, 0] / 0.5, p[:, 1] / 0.5,
                                              (p[:, 2] + np.pi) / 0.5236])).astype(np.int64))
@@ -357,7 +375,7 @@ def weighted_estimate(p: F64, w: F64) -> tuple[F64, F64, F64]:
     allm = _mean(p, w)
     allc = _cov(p, w, allm)
     spread = np.array([np.sqrt(allc[0, 0] + allc[1, 1]), np.sqrt(allc[2, 2])])
-    return mean, cov, spread
+    return mean, cov, spread, float(w[m].sum())
 
 
 def _mean(p: F64, w: F64) -> F64:
@@ -381,7 +399,10 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
     ``rng_`` (S, B) the selected beams (angles in base_link, from the sensor at
     ``mount_xy``). ``initial`` (pose, sigmas) or None: global localization."""
     S = len(deltas)
+    cc = cfg.convergence
     sensor = SensorModel(grid, cfg, range_max, mount_xy)
+    fitter = MapFit(grid, cc.fit_tolerance, range_max, mount_xy, cfg.sigma_hit, cfg.z_hit,
+                    cfg.z_rand)
     free = FreeSpace(grid)
     if initial is None:
         p = free.sample(cfg.particles_fixed or cfg.particles_max, rng)
@@ -398,7 +419,10 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                                         res.converged)
     acc = np.zeros(3)
     mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
-    est, cov, sp = weighted_estimate(p, w)      # every run updates at its first scan
+    evidence = FitMonitor(cc)
+    est, cov, sp, mass = weighted_mode(p, w)    # every run updates at its first scan
+    fit = fit_ll = float("nan")
+    converged = False
     pending = sorted(snapshot_at)
     t0 = time.perf_counter()
     with progress("mcl", S) as tick:
@@ -416,34 +440,55 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                     if q.sum() > 0:
                         mon.update(float(np.exp(ll / nb) @ q) / float(q.sum()))
                     w = tempered_weights(w, ll, cfg.likelihood_power, cfg.min_ess)
-                est, cov, sp = weighted_estimate(p, w)
+                est, cov, sp, mass = weighted_mode(p, w)
+                fit, fit_ll = fitter.score(est, ang[k], rng_[k])
+                mode_sp = np.sqrt([cov[0, 0] + cov[1, 1], cov[2, 2]])
+                conc = concentrated(mass, mode_sp, cc, cfg.converged_spread,
+                                    cfg.converged_heading)
+                converged = conc and fit >= cc.converged_fit
+                lost = evidence.update(fit, conc)
                 if pending and k >= pending[0]:
                     res.snapshots[k] = (p.copy(), w.copy())
                     pending = [s for s in pending if s > k]
-                # resample: count by KLD, share injected by augmented MCL
-                p_inject = mon.share()
+                # resample: count by KLD (no fewer than particles_unconverged before the
+                # filter has converged), share injected by augmented MCL
                 n = _kld_size(p, w, cfg, rng) if not cfg.particles_fixed else cfg.particles_fixed
-                # augmented MCL's share of random particles, drawn at the density of a global
-                # start (a share of a tracking set's few hundred would rarely land near the truth)
-                n_new = int(round(p_inject * cfg.particles_max))
-                if p_inject >= cfg.reset_share:      # plainly lost: start over, globally
-                    n, n_new = 0, cfg.particles_max
-                    mon.slow = mon.fast = 0.0
+                if not converged and not cfg.particles_fixed:
+                    n = max(n, min(cfg.particles_unconverged, cfg.particles_max))
+                n_new = 0
+                if cc.recovery == "augmented":
+                    p_inject = mon.share()
+                    # augmented MCL's share of random particles, drawn at the density of a
+                    # global start (a share of a tracking set's few hundred would rarely land
+                    # near the truth)
+                    n_new = int(round(p_inject * cfg.particles_max))
+                    if p_inject >= cfg.reset_share:      # plainly lost: start over, globally
+                        n, n_new = 0, cfg.particles_max
+                        mon.slow = mon.fast = 0.0
+                elif lost:
+                    # the map stopped explaining the scans: a global start beside the
+                    # current hypothesis (kept, should the drop have been passing)
+                    n_new = cfg.particles_max
+                    converged = False
                 idx = low_variance(w, n, rng)
                 p = p[idx]
                 fresh = np.zeros(n + n_new, bool)
                 fresh[n:] = True
                 if n_new:
                     p = np.concatenate([p, free.sample(n_new, rng)])
-                    if not res.recoveries or k - res.recoveries[-1] > 20:
+                    if lost or not res.recoveries or k - res.recoveries[-1] > 20:
                         res.recoveries.append(k)
                 w = np.full(len(p), 1.0 / len(p))
+                res.mode_mass[k] = mass
             else:
                 est = compose2(est, deltas[k])
+                res.mode_mass[k] = np.nan
             poses[k], covs[k], spread[k] = est, cov, sp
+            res.fit[k], res.fit_loglik[k] = (fit, fit_ll) if upd[k] else (np.nan, np.nan)
             count[k] = len(p)
-            conv[k] = sp[0] < cfg.converged_spread and sp[1] < cfg.converged_heading
-            tick(1, particles=len(p), spread_m=float(sp[0]))
+            conv[k] = converged
+            tick(1, particles=len(p), spread_m=float(sp[0]),
+                 fit=None if not np.isfinite(fit) else round(fit, 2))
     res.work_s = time.perf_counter() - t0
     return res
 

@@ -172,6 +172,7 @@ def filter_metrics(method: str, res: Any, stamps: NDArray[np.int64], dist: F64,
         f"{unit}_per_update_max": int(res.count[upd].max()) if upd.any() else 0,
         "steps_per_second": float(stamps.size / res.work_s) if res.work_s > 0 else None,
         "updates_per_second": float(upd.sum() / res.work_s) if res.work_s > 0 else None,
+        "converged_at_end": bool(res.converged[-1]) if stamps.size else False,
     }
     if err is not None:
         ok = (np.hypot(err[:, 0], err[:, 1]) < 0.2) & (np.abs(err[:, 2]) < np.radians(5))

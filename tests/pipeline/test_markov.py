@@ -11,6 +11,7 @@ from scipy import ndimage, stats
 
 from loctool.pipeline.errors import DataError
 from loctool.pipeline.gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from loctool.pipeline.mapfit import ConvergenceConfig
 from loctool.pipeline.markov import (
     GridMarkov,
     GridMarkovConfig,
@@ -739,7 +740,8 @@ def test_run_grid_recovers_with_uniform_mass_when_the_scans_disagree():
     ex, ey = _scans(truth, ang, 6.0)
     deltas = np.zeros((S, 3))
     cfg = GridMarkovConfig(angular_resolution=6.0, update_min_d=0.0, update_min_a=0.0,
-                           alpha_fast=0.5, alpha_slow=0.01)
+                           alpha_fast=0.5, alpha_slow=0.01,
+                           convergence=ConvergenceConfig(recovery="augmented"))
     good = np.tile(_scans(np.array([[1.0, 2.3, 0.0]]), ang, 6.0), (1, 1, 1))
     ex[:5], ey[:5] = good[0], good[1]                 # the first scans agree with the start
     res = run_grid(deltas, ex, ey, 6.0, g, cfg,
@@ -798,11 +800,13 @@ def test_run_grid_without_end_points_keeps_the_prior_and_moves_it(progress_log):
     assert (bar["label"], bar["total"], bar["done"]) == ("grid", 3, 3)
     assert bar["counters"]["cells"] == 0
     assert bar["counters"]["spread_m"] == pytest.approx(res.spread[-1, 0])
-    # looser thresholds: converged
+    # looser thresholds: concentrated enough, but a scan without end points says nothing of
+    # the map fit (NaN), so not converged either
     loose = run_grid(deltas[:1], ex[:1], ey[:1], 3.0, g,
                      GridMarkovConfig(angular_resolution=10.0, converged_spread=0.5,
                                       converged_heading=0.1), initial=(pose, sig))
-    assert loose.converged.tolist() == [True]
+    assert loose.mode_mass[0] > 0.9 and np.isnan(loose.fit[0])
+    assert loose.converged.tolist() == [False]
 
 
 def _lost_scans(S, good, seed=0):
@@ -827,7 +831,8 @@ def test_run_grid_records_a_recovery_at_most_every_21_scans():
     S = 50
     ex, ey = _lost_scans(S, 5)
     cfg = GridMarkovConfig(resolution=0.3, angular_resolution=30.0, update_min_d=0.0,
-                           update_min_a=0.0, alpha_fast=0.5, alpha_slow=0.001)
+                           update_min_a=0.0, alpha_fast=0.5, alpha_slow=0.001,
+                           convergence=ConvergenceConfig(recovery="augmented"))
     res = run_grid(np.zeros((S, 3)), ex, ey, 6.0, g, cfg,
                    initial=(np.array([1.0, 2.3, 0.0]), np.array([0.1, 0.1, 0.05])))
     rec = res.recoveries

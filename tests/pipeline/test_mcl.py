@@ -13,6 +13,7 @@ from scipy.special import softmax
 
 from loctool.pipeline.errors import DataError
 from loctool.pipeline.gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from loctool.pipeline.mapfit import ConvergenceConfig
 from loctool.pipeline.mcl import (
     FreeSpace,
     MclConfig,
@@ -607,7 +608,8 @@ def test_run_mcl_restarts_globally_when_lost():
     good = _drive(S=1, step=(0.0, 0.0, 0.0), start=(1.0, 2.3, 0.0))[3]
     r[:3] = good[0]                          # the first scans agree with the start (roughly)
     cfg = MclConfig(particles_min=300, particles_max=8000, update_min_d=0.0,
-                    update_min_a=0.0, alpha_fast=0.5, alpha_slow=0.01)
+                    update_min_a=0.0, alpha_fast=0.5, alpha_slow=0.01,
+                    convergence=ConvergenceConfig(recovery="augmented"))
     res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(4),
                   initial=(np.array([1.0, 2.3, 0.0]), np.array([0.05, 0.05, 0.02])))
     assert len(res.recoveries) >= 1 and res.recoveries[0] >= 1
@@ -855,10 +857,12 @@ def test_weighted_estimate_bins_by_y_and_heading_and_any_weight_scale():
 
 
 def test_run_mcl_progress_timing_and_convergence_flags(progress_log):
-    """One tick per scan on a bar "mcl" of S scans, each with the particle count and the
-    position spread after it; work_s is positive and within the call's wall time; the
-    convergence flags are strict comparisons with the thresholds (a threshold set to the
-    widest scan's own spread, so that scan alone is not converged), both spreads needed."""
+    """One tick per scan on a bar "mcl" of S scans, each with the particle count, the
+    position spread and the map fit after it; work_s is positive and within the call's
+    wall time; a scan is converged exactly when its heaviest cluster holds converged_mass
+    of the weight, the cluster's spreads (from its covariance) are strictly below the
+    thresholds and the map explains converged_fit of the beams at the estimate (each
+    threshold set to the widest scan's own value, so that scan alone is not converged)."""
     import time
 
     truth, deltas, ang, r = _drive(S=6)
@@ -866,25 +870,36 @@ def test_run_mcl_progress_timing_and_convergence_flags(progress_log):
     init = (truth[0], np.array([0.1, 0.1, 0.05]))
     ref = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base),
                   np.random.default_rng(5), initial=init)
-    sp = ref.spread
-    k, j = int(np.argmax(sp[:, 0])), int(np.argmax(sp[:, 1]))   # the widest scans
-    assert sp[k, 1] < sp[k, 0]          # scan k's heading spread (rad) below its position's (m)
+    assert ref.converged.all() and np.all(ref.mode_mass >= 0.9) and np.all(ref.fit >= 0.5)
+    sp = np.sqrt(np.column_stack([ref.covariances[:, 0, 0] + ref.covariances[:, 1, 1],
+                                  ref.covariances[:, 2, 2]]))
+    k, j = int(np.argmax(sp[:, 0])), int(np.argmax(sp[:, 1]))   # the widest clusters
     cfg = MclConfig(**base, converged_spread=float(sp[k, 0]), converged_heading=3.0)
     t0 = time.perf_counter()
     res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(5),
                   initial=init, progress=progress_log)
     elapsed = time.perf_counter() - t0
-    np.testing.assert_array_equal(res.spread, sp)          # the thresholds only flag
+    np.testing.assert_array_equal(res.spread, ref.spread)      # the thresholds only flag
     assert res.converged.tolist() == [bool(s < sp[k, 0]) for s in sp[:, 0]]
     assert not res.converged[k] and res.converged.any()
     cfg = MclConfig(**base, converged_spread=5.0, converged_heading=float(sp[j, 1]))
     res2 = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(5),
                    initial=init)
     assert res2.converged.tolist() == [bool(s < sp[j, 1]) for s in sp[:, 1]]
-    assert not res2.converged[j] and res2.converged.any()
+    m = int(np.argmin(ref.mode_mass))
+    cc = ConvergenceConfig(converged_mass=float(ref.mode_mass[m]) + 1e-12)
+    res3 = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base, convergence=cc),
+                   np.random.default_rng(5), initial=init)
+    assert res3.converged.tolist() == [bool(x > ref.mode_mass[m]) for x in ref.mode_mass]
+    f = int(np.argmin(ref.fit))
+    cc = ConvergenceConfig(converged_fit=float(ref.fit[f]) + 1e-12)
+    res4 = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base, convergence=cc),
+                   np.random.default_rng(5), initial=init)
+    assert res4.converged.tolist() == [bool(x > ref.fit[f]) for x in ref.fit]
     assert 0 < res.work_s <= elapsed
     assert progress_log.ticks == [("mcl", 6, 1, {"particles": int(res.count[k]),
-                                                 "spread_m": float(sp[k, 0])})
+                                                 "spread_m": float(ref.spread[k, 0]),
+                                                 "fit": round(float(res.fit[k]), 2)})
                                   for k in range(6)]
     assert [(b["label"], b["total"], b["done"]) for b in progress_log.bars] == [("mcl", 6, 6)]
 
@@ -949,7 +964,7 @@ def test_run_mcl_injection_bookkeeping(reset_share):
     r[3:] = 0.3
     cfg = MclConfig(particles_fixed=200, particles_min=10, particles_max=400,
                     update_min_d=0.0, update_min_a=0.0, alpha_slow=0.001, alpha_fast=0.5,
-                    reset_share=reset_share)
+                    reset_share=reset_share, convergence=ConvergenceConfig(recovery="augmented"))
     grid = _room_grid()
     res = run_mcl(deltas, ang, r, 6.0, grid, cfg, np.random.default_rng(6),
                   initial=(truth[0], np.array([0.05, 0.05, 0.02])),

@@ -1,0 +1,209 @@
+"""pipeline/mapfit.py: the map-fit score against ray-cast scans (simulate.raycast) and the
+grid's own cells, the recovery-on-evidence rule over hand-made fit sequences, and what MCL
+and grid Markov localization do with them."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from loctool.pipeline.gridmap import (
+    UNKNOWN,
+    OccupancyGrid,
+    log_likelihood_field,
+    rasterise_segments,
+)
+from loctool.pipeline.mapfit import ConvergenceConfig, FitMonitor, MapFit, fit_metrics
+from loctool.pipeline.markov import GridMarkovConfig, run_grid
+from loctool.pipeline.mcl import MclConfig, run_mcl
+from loctool.pipeline.simulate import raycast
+from loctool.pipeline.worlds import World
+
+#: an L-shaped room 6 × 4 m with a box and a partition: no pose looks like another
+_ROOM = np.array([[0, 0, 6, 0], [6, 0, 6, 2.5], [6, 2.5, 4, 2.5], [4, 2.5, 4, 4],
+                  [4, 4, 0, 4], [0, 4, 0, 0], [1.0, 1.0, 1.6, 1.0], [1.6, 1.0, 1.6, 1.5],
+                  [1.6, 1.5, 1.0, 1.5], [1.0, 1.5, 1.0, 1.0], [2.5, 4, 2.5, 3.0]], float)
+ANG = np.linspace(-np.pi, np.pi, 90, endpoint=False)
+
+
+def _scan(pose, mount=(0.0, 0.0), range_max=8.0):
+    """Ranges of ANG from the laser at ``mount`` on the robot at ``pose`` (raycast)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    o = np.array([[pose[0] + c * mount[0] - s * mount[1], pose[1] + s * mount[0] + c * mount[1]]])
+    r, _ = raycast(World(_ROOM), o, (pose[2] + ANG)[None, :], range_max)
+    return r[0]
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return rasterise_segments(_ROOM, 0.05, margin=0.5)
+
+
+def test_fit_is_one_at_the_true_pose_and_falls_away_from_it(grid):
+    """Ray-cast beams from the true pose all end on a wall cell (share 1); the same scan
+    read 0.5 m or 20° off explains far fewer; a range cut short by 1 m (a person) is not
+    explained; the mean log-likelihood is the field's own value at the end cells."""
+    pose = np.array([3.0, 1.8, 0.4])
+    r = _scan(pose)
+    fit = MapFit(grid, 0.2, 8.0)
+    share, ll = fit.score(pose, ANG, r)
+    assert share == 1.0
+    llf = log_likelihood_field(grid, 0.15, 0.9, 0.1, 8.0)
+    ex, ey = pose[0] + r * np.cos(pose[2] + ANG), pose[1] + r * np.sin(pose[2] + ANG)
+    rows, cols = grid.to_cell(ex, ey)
+    assert ll == pytest.approx(float(llf[rows, cols].mean()), rel=1e-6)
+    for off in ([0.5, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, math.radians(20)]):
+        assert fit.score(pose + off, ANG, r)[0] < 0.6
+    short = r.copy()
+    short[:30] -= 1.0
+    assert fit.score(pose, ANG, short)[0] == pytest.approx(60 / 90, abs=0.02)
+
+
+def test_fit_counts_mounting_unknown_space_and_missing_returns(grid):
+    """A laser 0.3 m ahead and 0.1 m left: scored with its mounting the fit is 1, without it
+    not; beams without a return (inf, NaN) are left out of the share; end points in unknown
+    cells or outside the map explain nothing; a scan with no end point scores NaN."""
+    pose = np.array([2.0, 2.0, -0.7])
+    mount = (0.3, 0.1)
+    r = _scan(pose, mount)
+    assert MapFit(grid, 0.2, 8.0, mount).score(pose, ANG, r)[0] == 1.0
+    assert MapFit(grid, 0.2, 8.0).score(pose, ANG, r)[0] < 0.9
+    r2 = r.copy()
+    r2[:45] = np.inf
+    r2[45:50] = np.nan
+    assert MapFit(grid, 0.2, 8.0, mount).score(pose, ANG, r2)[0] == 1.0
+    cells = grid.cells.copy()
+    cells[:, : grid.shape[1] // 2] = UNKNOWN        # the left half of the map unknown
+    half = OccupancyGrid(cells, grid.resolution, grid.origin)
+    ox = pose[0] + math.cos(pose[2]) * mount[0] - math.sin(pose[2]) * mount[1]
+    ex = ox + r * np.cos(pose[2] + ANG)
+    share = MapFit(half, 0.2, 8.0, mount).score(pose, ANG, r)[0]
+    x_mid = grid.origin[0] + (grid.shape[1] // 2) * grid.resolution
+    assert share < 1.0 and share == pytest.approx(float(np.mean(ex >= x_mid)), abs=0.012)
+    far = np.full(90, 50.0)                                  # every end point off the map
+    assert MapFit(grid, 0.2, 8.0).score(pose, ANG, far)[0] == 0.0
+    assert all(math.isnan(v) for v in MapFit(grid, 0.2, 8.0).score(pose, ANG,
+                                                                    np.full(90, np.inf)))
+
+
+def test_tolerance_is_the_distance_to_the_nearest_wall(grid):
+    """End points placed 0.1 m and 0.3 m from the room's south wall (y = 0, far from the
+    rest): explained with a 0.2 m tolerance at 0.1 m only; with 0.35 m at both."""
+    pose = np.array([3.0, 1.0, 0.0])
+    ex = np.array([0.0, 0.5])
+    for d, want in ((0.1, 1.0), (0.3, 0.0)):
+        ey = np.full(2, -(1.0 - d))
+        assert MapFit(grid, 0.2, 8.0).score_points(pose, ex, ey)[0] == want
+        assert MapFit(grid, 0.35, 8.0).score_points(pose, ex, ey)[0] == 1.0
+
+
+def _feed(mon, fits, conc=True):
+    return [mon.update(f, conc) for f in fits]
+
+
+def test_recovery_needs_a_sustained_drop_below_the_converged_fit():
+    """Converged at 0.95: nine updates 0.3 below start nothing, the tenth in a row starts a
+    recovery; one good update in between starts the count again; a drop of 0.2 (within
+    recovery_drop 0.25) never does; the drop does not pull the baseline down; NaN fits are
+    skipped."""
+    cfg = ConvergenceConfig()
+    mon = FitMonitor(cfg)
+    assert not any(_feed(mon, [0.95] * 20))
+    base = mon.baseline
+    assert base == pytest.approx(0.95)
+    assert _feed(mon, [0.65] * 10) == [False] * 9 + [True]
+    assert mon.baseline is None                                # starts afresh
+    mon = FitMonitor(cfg)
+    _feed(mon, [0.95] * 20)
+    assert not any(_feed(mon, [0.65] * 9 + [0.95] + [0.65] * 9))
+    assert not any(_feed(mon, [float("nan")] * 5))
+    assert _feed(mon, [0.65]) == [True]                        # NaN left the run unbroken
+    mon = FitMonitor(cfg)
+    _feed(mon, [0.95] * 20)
+    assert not any(_feed(mon, [0.75] * 100))                   # 0.2 below: no evidence
+    mon = FitMonitor(cfg)
+    _feed(mon, [0.95] * 20)
+    _feed(mon, [0.6] * 5)
+    assert mon.baseline == pytest.approx(base)                 # not pulled down by a drop
+
+
+def test_recovery_when_committed_where_the_map_does_not_fit():
+    """Never converged, but concentrated on a pose the map explains at 0.4 (< converged_fit):
+    recovery after recovery_updates in a row; spread out (not concentrated) it waits; off
+    and augmented never start one here."""
+    cfg = ConvergenceConfig(recovery_updates=5)
+    assert _feed(FitMonitor(cfg), [0.4] * 5) == [False] * 4 + [True]
+    assert not any(_feed(FitMonitor(cfg), [0.4] * 50, conc=False))
+    for mode in ("off", "augmented"):
+        mon = FitMonitor(ConvergenceConfig(recovery=mode, recovery_updates=5))
+        assert not any(_feed(mon, [0.95] * 10 + [0.1] * 20))
+
+
+def test_fit_metrics():
+    fit = np.array([np.nan, 0.9, 0.2, 0.8, 0.7, np.nan])
+    conv = np.array([False, True, False, True, True, True])
+    upd = np.array([True, True, True, True, False, True])
+    m = fit_metrics(fit, conv, upd)
+    assert m == pytest.approx({"map_fit_median": 0.8, "map_fit_converged_median": 0.85,
+                               "map_fit_low_share": 1 / 3}, rel=1e-12)
+    assert fit_metrics(np.full(3, np.nan), conv[:3], upd[:3])["map_fit_median"] is None
+
+
+def _drive(start, S, step=(0.1, 0.0, 0.03)):
+    """S poses from ``start`` by a constant body-frame step, their odometry and scans."""
+    poses = [np.asarray(start, float)]
+    for _ in range(S - 1):
+        x, y, t = poses[-1]
+        poses.append(np.array([x + step[0] * math.cos(t), y + step[0] * math.sin(t),
+                               t + step[2]]))
+    truth = np.array(poses)
+    deltas = np.zeros((S, 3))
+    deltas[1:] = step
+    r = np.array([_scan(p) for p in truth])
+    return truth, deltas, np.tile(ANG, (S, 1)), r
+
+
+def test_mcl_recovers_on_evidence_not_on_a_passing_occlusion(grid):
+    """Tracking from the true pose: half the beams cut short for 5 updates (a passing
+    crowd) start no recovery; scans from 2 m away for 15 updates (a kidnapping) start one,
+    and the filter ends within 15 cm of the new truth, converged."""
+    truth, deltas, ang, r = _drive((1.0, 2.5, 0.0), 40, step=(0.05, 0.0, 0.02))
+    cfg = MclConfig(particles_min=300, particles_max=20000, particles_unconverged=3000,
+                    update_min_d=0.0, update_min_a=0.0)
+    init = (truth[0], np.array([0.05, 0.05, 0.02]))
+    occl = r.copy()
+    occl[10:15, ::2] = 0.4
+    res = run_mcl(deltas, ang, occl, 8.0, grid, cfg, np.random.default_rng(1), init)
+    assert res.recoveries == [] and res.converged[-1]
+    assert np.all(res.fit[10:15] < 0.7) and np.nanmin(res.fit[20:]) > 0.9
+    far, fd, _, fr = _drive((4.5, 1.2, 2.0), 25, step=(0.05, 0.0, 0.02))
+    kid = r.copy()
+    kid[15:] = fr
+    truth2 = truth.copy()
+    truth2[15:] = far
+    res = run_mcl(deltas, ang, kid, 8.0, grid, cfg, np.random.default_rng(1), init)
+    assert len(res.recoveries) == 1 and 15 <= res.recoveries[0] < 15 + 12
+    assert res.converged[-1]
+    assert np.hypot(*(res.poses[-1, :2] - truth2[-1, :2])) < 0.15
+
+
+def test_grid_recovers_on_evidence_and_mass_decides_convergence():
+    """Grid Markov: the same kidnapping starts one recovery and ends at the new truth; a
+    belief that spreads over two poses (mode mass below converged_mass) is not converged
+    however small each mode is."""
+    g = rasterise_segments(_ROOM, 0.15, margin=0.5)
+    truth, deltas, ang, r = _drive((1.0, 2.5, 0.0), 40, step=(0.05, 0.0, 0.02))
+    far, _, _, fr = _drive((4.5, 1.2, 2.0), 25, step=(0.05, 0.0, 0.02))
+    r[15:] = fr
+    ex, ey = r * np.cos(ang), r * np.sin(ang)
+    ex[~np.isfinite(r)] = np.nan
+    ey[~np.isfinite(r)] = np.nan
+    cfg = GridMarkovConfig(angular_resolution=3.0, update_min_d=0.0, update_min_a=0.0)
+    res = run_grid(deltas, ex, ey, 8.0, g, cfg,
+                   initial=(truth[0], np.array([0.1, 0.1, 0.05])))
+    assert len(res.recoveries) == 1 and 15 <= res.recoveries[0] < 15 + 12
+    assert res.converged[:15].all() and res.converged[-1]
+    assert np.hypot(*(res.poses[-1, :2] - far[-1, :2])) < 0.2
+    assert np.all(res.mode_mass[res.converged] >= 0.9)
