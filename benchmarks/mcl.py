@@ -14,6 +14,7 @@ import numpy as np
 
 from loctool.formats.gridmap import grid_from_map_file
 from loctool.pipeline.gridmap import select_beams
+from loctool.pipeline.mapfit import ConvergenceConfig
 from loctool.pipeline.mcl import MclConfig, run_mcl
 from loctool.pipeline.odometry import integrate
 from loctool.pipeline.stages import LocalizeStage
@@ -84,7 +85,8 @@ def main() -> None:
     scans, stamps, deltas, truth, odo = load()
     grid = grid_from_map_file(WORLD, "world", 0.05)
     # (1) throughput: likelihood field, 10,000 particles x 60 beams
-    lf = MclConfig(particles_fixed=10000, beams=60, alpha_slow=0.0)
+    lf = MclConfig(particles_fixed=10000, beams=60,
+                   convergence=ConvergenceConfig(recovery="off"))
     A, R, rmax = select_beams(scans, np.arange(len(scans)), lf.beams, 0.0)
     res = run_mcl(deltas, A, R, float(rmax[0]), grid, lf, np.random.default_rng(0),
                   (truth[0], np.array(lf.initial_sigma)), MOUNT)
@@ -92,7 +94,8 @@ def main() -> None:
     print(f"MCL likelihood field, 10000 particles x 60 beams: {ups:.0f} updates/s "
           f"(target >= 50), ATE {ate(res.poses, truth):.3f} m")
     # (2) beam model against AMCL, same particle count, tracking from the true pose
-    bm = MclConfig(model="beam", particles_fixed=N_FIXED, beams=60, alpha_slow=0.0,
+    bm = MclConfig(model="beam", particles_fixed=N_FIXED, beams=60,
+                   convergence=ConvergenceConfig(recovery="off"),
                    update_min_d=0.0, update_min_a=0.0)
     res = run_mcl(deltas, A, R, float(rmax[0]), grid, bm, np.random.default_rng(0),
                   (truth[0], np.array([0.02, 0.02, 0.01])), MOUNT)

@@ -2,6 +2,7 @@
 # Units in brackets. `loctool config show STAGE` prints the same with every section.
 ekf:
   gate_chi2: 0.99  # matching gate g^2 as a chi2(2) quantile
+  association: nearest  # one-to-many conflicts: nearest neighbour, or joint compatibility branch and bound (Neira & Tardos 2001)
   initial_sigma: [0.1, 0.1, 0.05]  # initial pose standard deviations (x, y, theta) [m, m, rad]
   initial_pose: null  # initial pose (x, y, theta) in the map frame; null: --initial-pose or the first ground-truth pose [m, m, rad]
   overlap_margin: 0.5  # an observed segment must come this close to the map segment along the line [m]
@@ -10,3 +11,11 @@ ekf:
   lost_nis_window_s: 2.0  # ... or when most updates in this window had a NIS above its 99.9% bound [s]
   lost_reject_share: 0.3  # ... or when more than this share of the lines observed in that window matched no map line
   min_credibility: 0.0  # map lines below this credibility are ignored
+  convergence:  # the map fit of the scans at the estimate (fit_tolerance, converged_fit); the same keys as mcl's and grid's
+    fit_tolerance: 0.2  # a beam is explained when its end point lies this close to an occupied cell [m]
+    converged_mass: 0.9  # converged: the heaviest mode holds this share of the posterior at least
+    converged_fit: 0.5  # ... and the map explains this share of the scan's beams at the estimate
+    recovery: evidence  # when to recover: evidence (the map stops explaining the scans), augmented (augmented MCL's w_slow / w_fast) or off
+    recovery_drop: 0.25  # evidence: the fit has fallen this far (a share of the beams) below the converged filter's average fit ...
+    recovery_updates: 10  # ... for this many filter updates in a row
+    baseline_rate: 0.05  # rate of the converged fit's running average

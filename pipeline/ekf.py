@@ -27,8 +27,9 @@ from .errors import DataError
 from .geometry import mount_pose, wrap_angle
 from .linemap import LineMap
 from .lines import Lines
+from .mapfit import ConvergenceConfig
 from .progress import Progress, no_progress
-from .schema import check_items, param
+from .schema import check_items, param, section
 
 F64 = NDArray[np.float64]
 
@@ -60,6 +61,9 @@ class EkfConfig:
                                      "observed in that window matched no map line", min=0.0,
                                      max=1.0)
     min_credibility: float = param(0.0, "map lines below this credibility are ignored")
+    convergence: ConvergenceConfig = section(ConvergenceConfig, "the map fit of the scans at "
+                                             "the estimate (fit_tolerance, converged_fit); the "
+                                             "same keys as mcl's and grid's")
 
     def __post_init__(self) -> None:
         check_items(self, "initial_sigma")

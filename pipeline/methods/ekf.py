@@ -11,6 +11,7 @@ import numpy as np
 from ..beacons import BeaconConfig, detections
 from ..ekf import EkfConfig, EkfResult, lost_intervals, run_beacon_ekf, run_ekf
 from ..errors import DataError
+from ..gridmap import rasterise_segments, select_beams
 from ..lines import Lines, LinesConfig, lines_of_scans
 from ..localization import (
     KnownStart,
@@ -20,11 +21,15 @@ from ..localization import (
     known_start,
     trajectory_figure,
 )
+from ..mapfit import ConvergenceConfig, MapFit
 from ..metrics import localization_metrics, nis_share_inside
 from ..progress import Progress
 from ..results import StageResult, Trajectory
 from ..sensors import ScanMotion, planar_mount, scan_motion
 from ..streams import Dataset
+
+#: beams of each scan the map fit is scored on (as many as MCL and grid use by default)
+FIT_BEAMS = 60
 
 
 def _scan_lines(motion: ScanMotion, cfg: LinesConfig, rng: np.random.Generator, first: int
@@ -57,12 +62,35 @@ def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Prog
                       start.pose, start.covariance, cfg.ekf, progress)
         segs = np.column_stack([m.line_map.p0, m.line_map.p1])
         segs = segs[np.all(np.isfinite(segs), axis=1)]
-        return _result(ds, start, res, time.perf_counter() - t0, "ekf", segs, len(m.line_map))
+        out = _result(ds, start, res, time.perf_counter() - t0, "ekf", segs, len(m.line_map))
+        if len(segs):
+            _add_map_fit(out, s, mount, segs, res.poses, cfg.ekf.convergence)
+        return out
     if m.beacons is None:
         raise DataError(f"{m.source}: no beacons")
     res = _beacon_run(start, m.beacons, mount, cfg.ekf, cfg.beacons, progress)
     return _result(ds, start, res, time.perf_counter() - t0, "ekf-beacons", None,
                    len(m.beacons))
+
+
+def _add_map_fit(out: StageResult, motion: ScanMotion, mount: tuple[float, float, float],
+                 segs: np.ndarray, poses: np.ndarray, cc: ConvergenceConfig) -> None:
+    """metrics.json's map fit of the scans at the EKF's poses against the line map's
+    segments (rasterised at 5 cm), and one warning line when the map explains less than
+    converged_fit of the beams at most of them: the filter is lost, whatever it reports."""
+    grid = rasterise_segments(segs, 0.05)
+    ang, rng_, rmax = select_beams(motion.scans, motion.index, FIT_BEAMS, mount[2])
+    fitter = MapFit(grid, cc.fit_tolerance, float(np.nanmax(rmax)), (mount[0], mount[1]))
+    fit = np.array([fitter.score(poses[k], ang[k], rng_[k])[0] for k in range(len(poses))])
+    ok = np.isfinite(fit)
+    med = float(np.median(fit[ok])) if ok.any() else None
+    low = float((fit[ok] < cc.converged_fit).mean()) if ok.any() else None
+    out.metrics.update(map_fit_median=med, map_fit_low_share=low)
+    if med is not None and med < cc.converged_fit:
+        out.warnings.append(
+            f"ekf: the map explains only {med:.0%} of the beams at its poses (median; "
+            f"{low:.0%} of the scans below {cc.converged_fit:.0%}): the filter is lost or "
+            "the map does not match the log; check the initial pose and the map")
 
 
 def _beacon_run(start: KnownStart, beacons: np.ndarray, mount: tuple[float, float, float],

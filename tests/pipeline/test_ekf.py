@@ -43,6 +43,8 @@ def test_office_accuracy_and_consistency(loctool, line_map, tmp_path):
     assert 0.8 < m["nis_mean_normalised"] < 1.2 and m["nis_share_inside_95"] > 0.9
     assert m["lost_intervals_ns"] == []
     assert m["match_rate"] > 0.9
+    assert m["map_fit_median"] > 0.9 and m["map_fit_low_share"] < 0.02
+    assert "ekf: the map explains only" not in r.err
     cov = np.load(out / "covariances.npy")
     assert np.all(np.linalg.eigvalsh(cov) > 0)  # Joseph form: symmetric positive definite
     rows = (out / "trajectory.tum").read_text().splitlines()
@@ -63,6 +65,21 @@ def test_kidnapping_is_reported_within_2_s(loctool, line_map, tmp_path):
     starts = [a for a, _ in m["lost_intervals_ns"]]
     assert starts and all(a > kidnap for a in starts)
     assert (starts[0] - kidnap) * 1e-9 <= 2.0
+
+
+@pytest.mark.slow
+def test_a_wrong_start_is_reported_by_the_map_fit(loctool, line_map, tmp_path):
+    """Started 4.5 m south of the truth, facing north (the run starts at 18.5, 10.5 facing
+    west): whatever the filter's own bookkeeping says, the map explains few beams at its
+    poses, and one warning line says so (exit 0). (From 1.5, 1.5, 0, the office's 180°
+    image of the true start, it tracks the mirrored run and the map fits: 0.88.)"""
+    out = tmp_path / "loc"
+    r = loctool("localize", SAMPLE / "run_001/log.mcap", "--method", "ekf", "--map", line_map,
+                "--initial-pose", "18.5,6.0,1.5708", "-o", out)
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["map_fit_median"] < 0.5
+    assert sum("ekf: the map explains only" in x for x in r.err.splitlines()) == 1
 
 
 @pytest.mark.slow
