@@ -183,5 +183,8 @@ def filter_metrics(method: str, res: Any, stamps: NDArray[np.int64], dist: F64,
         m["within_20cm_5deg_after_m"] = float(dist[k1]) if k1 is not None else None
         if k0 is not None:
             m.update(localization_metrics(err[k0:], res.covariances[k0:]))
-        m["error_share_over_0.5m"] = float((np.hypot(err[:, 0], err[:, 1]) > 0.5).mean())
+        far = np.hypot(err[:, 0], err[:, 1]) > 0.5
+        m["error_share_over_0.5m"] = float(far.mean())
+        # the filter says converged while it is more than 0.5 m off: the worst failure
+        m["false_convergence_share"] = float((far & res.converged).mean())
     return m

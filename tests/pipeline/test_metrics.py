@@ -474,11 +474,13 @@ def test_filter_metrics_every_key():
         "particles_per_update_max": 106,
         "steps_per_second": 600.0,
         "updates_per_second": 200.0,
+        "converged_at_end": bool(res.converged[-1]),
         "within_20cm_5deg_at_s": pytest.approx(31 * 0.101, abs=1e-9),
         "within_20cm_5deg_after_m": dist[31],
         "ate_rmse_m": tail["ate_rmse_m"], "matched_poses": S - 25,
         "nees_mean": tail["nees_mean"], "nees_share_inside_95": tail["nees_share_inside_95"],
         "error_share_over_0.5m": 18 / S,          # scans 0-19 but 3 and 6
+        "false_convergence_share": 0.0,           # all before the first converged scan
     }
     assert out == want
     assert list(out) == list(want)
@@ -508,6 +510,10 @@ def test_filter_metrics_within_window_edges():
     out = m.filter_metrics("grid", res, stamps, dist, err, "cells")
     assert out["within_20cm_5deg_at_s"] == pytest.approx(51 * 0.101, abs=1e-9)
     assert out["within_20cm_5deg_after_m"] == dist[51]
+    # scans 130 and 131 are 1 m off: converged at both, they are false convergence
+    far_conv = [k for k in range(S) if math.hypot(*err[k, :2]) > 0.5 and res.converged[k]]
+    assert far_conv == [130, 131]
+    assert out["false_convergence_share"] == 2 / S
     assert "cells_per_update_mean" in out and "cells_per_update_max" in out
 
 
@@ -532,9 +538,9 @@ def test_filter_metrics_nothing_converges_no_work_no_updates():
         "method": "grid", "scans": S, "updates": 0, "converged_at_s": None,
         "converged_after_m": None, "converged_share": 0.0, "recoveries": 0,
         "recovery_stamps_ns": [], "cells_per_update_mean": 0.0, "cells_per_update_max": 0,
-        "steps_per_second": None, "updates_per_second": None,
+        "steps_per_second": None, "updates_per_second": None, "converged_at_end": False,
         "within_20cm_5deg_at_s": None, "within_20cm_5deg_after_m": None,
-        "error_share_over_0.5m": 0.0}
+        "error_share_over_0.5m": 0.0, "false_convergence_share": 0.0}
     assert isinstance(out["cells_per_update_max"], int)
 
 
@@ -546,7 +552,7 @@ def test_filter_metrics_without_truth():
     assert set(out) == {"method", "scans", "updates", "converged_at_s", "converged_after_m",
                         "converged_share", "recoveries", "recovery_stamps_ns",
                         "particles_per_update_mean", "particles_per_update_max",
-                        "steps_per_second", "updates_per_second"}
+                        "steps_per_second", "updates_per_second", "converged_at_end"}
     assert out["converged_at_s"] == 0.0 and out["converged_after_m"] == dist[0]
     assert out["converged_share"] == 1.0
     assert out["steps_per_second"] == S / 2.0 and out["updates_per_second"] == 50.0
