@@ -16,6 +16,10 @@ grid:
   coarse_beams: 12  # beams of the coarse pass (0: no coarse-to-fine)
   coarse_min_cells: 200000  # the coarse pass runs while the window holds more cells than this
   coarse_margin: 12.0  # cells whose coarse log score is this far below the best are discarded
+  pyramid_above_cells: 10000000  # a map whose full-resolution belief has more (x, y, θ) cells than this is localized on a pyramid: a coarse belief while the mass is spread, full resolution once it fits a small window (0: always)
+  pyramid_factor: 4  # the pyramid's coarse cell in x and y, in fine cells
+  pyramid_angular_factor: 4  # ... and in θ, in fine bins (the largest divisor of the fine bins' count not above this)
+  pyramid_refine_cells: 2000000  # the coarse belief goes to full resolution once its window covers at most this many fine cells; a fine window of more than 4 × this goes back to coarse
   alpha_slow: 0.01  # convergence.recovery: augmented: slow average's rate (0: no recovery)
   alpha_fast: 0.1  # recovery: fast average's rate
   recovery_ratio: 0.7  # uniform belief is mixed in, a share max(0, 1 − w_fast / (ratio · w_slow)), once the fast average falls below this ratio of the slow one

@@ -16,6 +16,12 @@ The chapter's complexity warning is met by pruning and coarse-to-fine updates: o
 window (the θ slices and the x-y box holding all cells above ``prune`` × the maximum) is
 ever updated; while the window is large, a first pass with a few beams discards cells
 whose coarse score is hopeless before the remaining beams are evaluated on the rest.
+On a map whose full-resolution belief has more than ``pyramid_above_cells`` cells (a
+60 × 90 m building at 15 cm and 1° is 86 M, seconds per dense update), `make_belief` gives
+a `BeliefPyramid` instead: the same updates on a coarse level (4 × the cell in x, y and θ,
+the likelihood field widened to the coarse cell) while the mass is spread, refined to full
+resolution once the window covers at most ``pyramid_refine_cells`` fine cells, and back
+to coarse when uniform belief is mixed in or the fine window outgrows 4 × that.
 Convergence and recovery follow `pipeline.mapfit`: converged when the mass within 1 m and
 0.5 rad of the estimate is ``convergence.converged_mass``, the belief is tight and the map
 explains the scan at the estimate; a recovery (``recovery_share`` of uniform belief mixed
@@ -28,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,7 +44,7 @@ from scipy.linalg.blas import saxpy as _saxpy
 from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
-from .gridmap import OccupancyGrid, log_likelihood_field
+from .gridmap import OccupancyGrid, log_likelihood_field, resample_grid
 from .mapfit import ConvergenceConfig, FitMonitor, MapFit
 from .mcl import odometry_decomposition
 from .progress import Progress, no_progress
@@ -81,6 +87,20 @@ class GridMarkovConfig:
                                   "cells than this", min=0)
     coarse_margin: float = param(12.0, "cells whose coarse log score is this far below the "
                                  "best are discarded", min=0.0, min_exclusive=True)
+    pyramid_above_cells: int = param(10_000_000, "a map whose full-resolution belief has more "
+                                     "(x, y, θ) cells than this is localized on a pyramid: "
+                                     "a coarse belief while the mass is spread, full "
+                                     "resolution once it fits a small window (0: always)",
+                                     min=0)
+    pyramid_factor: int = param(4, "the pyramid's coarse cell in x and y, in fine cells",
+                                min=2, max=16)
+    pyramid_angular_factor: int = param(4, "... and in θ, in fine bins (the largest divisor "
+                                        "of the fine bins' count not above this)", min=1,
+                                        max=30)
+    pyramid_refine_cells: int = param(2_000_000, "the coarse belief goes to full resolution "
+                                      "once its window covers at most this many fine cells; "
+                                      "a fine window of more than 4 × this goes back to "
+                                      "coarse", min=1, max=50_000_000)
     alpha_slow: float = param(0.01, "convergence.recovery: augmented: slow average's rate (0: "
                               "no recovery)", min=0.0,
                               max=1.0)
@@ -152,19 +172,24 @@ class Window:
     t0: int
     r0: int
     c0: int
+    level: int = 0          # a BeliefPyramid's level: 0 full resolution, 1 coarse
 
 
 class GridMarkov:
     """The belief and its two updates on one occupancy grid."""
 
-    def __init__(self, grid: OccupancyGrid, cfg: GridMarkovConfig, range_max: float):
+    def __init__(self, grid: OccupancyGrid, cfg: GridMarkovConfig, range_max: float,
+                 window_only: bool = False):
+        """``window_only``: the fine level of a BeliefPyramid, which only ever holds a
+        window, so the whole grid's belief may exceed MAX_BELIEF_CELLS (uniform() and
+        mix_uniform() would then allocate it: the pyramid never calls them)."""
         if abs(grid.resolution - cfg.resolution) > 1e-9:
             raise DataError(f"grid resolution {grid.resolution} m differs from the belief's "
                             f"{cfg.resolution} m; rasterise the map at the belief's resolution")
         self.grid, self.cfg = grid, cfg
         self.H, self.W = grid.shape
         self.T = int(round(360.0 / cfg.angular_resolution))
-        if self.H * self.W * self.T > MAX_BELIEF_CELLS:
+        if not window_only and self.H * self.W * self.T > MAX_BELIEF_CELLS:
             raise DataError(f"a {self.W} × {self.H} × {self.T} belief is more than the "
                             f"{MAX_BELIEF_CELLS:.0e} cells grid Markov localization holds; "
                             "raise grid.resolution or grid.angular_resolution")
@@ -449,6 +474,229 @@ class GridMarkov:
         inner = win.p[near_t][:, near_xy].sum(dtype=np.float64)
         return float(inner) / total
 
+    def marginal_xy(self, win: Window) -> F64:
+        """The window's x-y marginal over the whole grid (H, W)."""
+        out = np.zeros((self.H, self.W))
+        n, h, w = win.p.shape
+        out[win.r0:win.r0 + h, win.c0:win.c0 + w] = win.p.sum(axis=0)
+        return out
+
+
+def _largest_divisor(n: int, at_most: int) -> int:
+    """The largest divisor of ``n`` that is at most ``at_most`` (1 at least)."""
+    return max(d for d in range(1, max(min(at_most, n), 1) + 1) if n % d == 0)
+
+
+class BeliefPyramid:
+    """Grid Markov localization on a map too big for one dense belief: the same updates on
+    two levels of one grid. Level 1 has cells ``pyramid_factor`` f × the fine cell in x and
+    y and g = ``pyramid_angular_factor`` fine bins in θ (a coarse cell is occupied if any
+    of its fine cells is, as `gridmap.resample_grid` pools, and the likelihood field's σ is
+    widened to the coarse cell, since a beam's end point from the coarse cell's centre may
+    lie that far from the one of any pose inside it); it holds the belief while the mass is
+    spread. Once the pruned coarse window covers at most ``pyramid_refine_cells`` fine cells,
+    each coarse cell's mass is spread evenly over its free fine cells and the window goes
+    on at full resolution (level 0); it comes back to level 1 when uniform belief is mixed
+    in (a recovery) or the fine window outgrows 4 × that. A coarse cell's share of the
+    uniform belief is its share of the free fine cells, so refining a uniform coarse belief
+    gives the fine uniform belief.
+
+    The interface is GridMarkov's (run_grid and gm_snapshot use either); each Window says
+    its level. The per-beam likelihood handed to the recovery monitor is always the fine
+    field's (at a coarse level, at the coarse cells' centres), so that the monitor does not
+    see the wider coarse field's higher likelihoods drop as the belief is refined.
+    """
+
+    #: a fine window holding more than this × pyramid_refine_cells goes back to coarse
+    COARSEN_RATIO = 4
+
+    def __init__(self, grid: OccupancyGrid, cfg: GridMarkovConfig, range_max: float):
+        self.fine = GridMarkov(grid, cfg, range_max, window_only=True)
+        fine = self.fine
+        self.grid, self.cfg = grid, cfg
+        self.H, self.W, self.T = fine.H, fine.W, fine.T
+        self.res, self.res_t, self.theta, self.free = fine.res, fine.res_t, fine.theta, fine.free
+        self.f = f = int(cfg.pyramid_factor)
+        self.g = g = _largest_divisor(self.T, int(cfg.pyramid_angular_factor))
+        cgrid = resample_grid(grid, f * grid.resolution)
+        ccfg = replace(cfg, resolution=cgrid.resolution,
+                       angular_resolution=360.0 / (self.T // g),
+                       sigma_hit=max(cfg.sigma_hit, cgrid.resolution))
+        self.coarse = GridMarkov(cgrid, ccfg, range_max)
+        hc, wc = cgrid.shape
+        pad = np.zeros((hc * f, wc * f), bool)
+        pad[:self.H, :self.W] = self.free
+        #: free fine cells in each coarse cell (hc, wc); the coarse belief's support
+        self.nfree: NDArray[np.int64] = pad.reshape(hc, f, wc, f).sum(axis=(1, 3))
+        self.coarse.free = self.nfree > 0
+        self.refine_cells = int(cfg.pyramid_refine_cells)
+        self.coarsen_cells = self.COARSEN_RATIO * self.refine_cells
+        self._llmon: F32 | None = None
+
+    # -- the two levels ------------------------------------------------------------------
+    @property
+    def cells_updated(self) -> int:
+        """Cells updated at both levels since the caller last reset the count."""
+        return self.fine.cells_updated + self.coarse.cells_updated
+
+    @cells_updated.setter
+    def cells_updated(self, value: int) -> None:
+        self.fine.cells_updated, self.coarse.cells_updated = int(value), 0
+
+    def _gm(self, win: Window) -> GridMarkov:
+        return self.coarse if win.level else self.fine
+
+    @staticmethod
+    def _at(win: Window, level: int) -> Window:
+        win.level = level
+        return win
+
+    def fine_cells(self, win: Window) -> int:
+        """The fine cells a window covers (its size at full resolution)."""
+        n = win.p.size
+        return n * self.g * self.f * self.f if win.level else n
+
+    def refine(self, win: Window) -> Window:
+        """A coarse window at full resolution: each coarse cell's mass spread evenly over
+        its free fine cells (θ bins and x-y cells alike), then pruned."""
+        f, g = self.f, self.g
+        n, h, w = win.p.shape
+        nfree = self.nfree[win.r0:win.r0 + h, win.c0:win.c0 + w]
+        share: F32 = win.p * (1.0 / (g * np.maximum(nfree, 1))).astype(np.float32)
+        r0, c0 = win.r0 * f, win.c0 * f
+        hh, ww = min(h * f, self.H - r0), min(w * f, self.W - c0)
+        up = np.broadcast_to(share[:, None, :, None, :, None], (n, g, h, f, w, f))
+        p: F32 = up.reshape(n * g, h * f, w * f)[:, :hh, :ww] * self.free[r0:r0 + hh,
+                                                                          c0:c0 + ww]
+        return self._at(self.fine.prune(Window(p, (win.t0 * g) % self.T, r0, c0)), 0)
+
+    def coarsen(self, win: Window) -> Window:
+        """A fine window summed into the coarse cells holding its cells (mass kept)."""
+        f, g, Tc = self.f, self.g, self.coarse.T
+        n, h, w = win.p.shape
+        dt, dr, dc = win.t0 % g, win.r0 % f, win.c0 % f
+        nc, hc, wc = -(-(dt + n) // g), -(-(dr + h) // f), -(-(dc + w) // f)
+        buf = np.zeros((nc * g, hc * f, wc * f), np.float32)
+        buf[dt:dt + n, dr:dr + h, dc:dc + w] = win.p
+        p = buf.reshape(nc, g, hc, f, wc, f).sum(axis=(1, 3, 5), dtype=np.float32)
+        if nc > Tc:                         # a whole circle not starting on a coarse bin
+            p[:nc - Tc] += p[Tc:]
+            p = np.ascontiguousarray(p[:Tc])
+        return Window(p, win.t0 // g, win.r0 // f, win.c0 // f, level=1)
+
+    # -- priors --------------------------------------------------------------------------
+    def uniform(self) -> Window:
+        """The uniform belief over the free fine cells, at the coarse level."""
+        q = (self.nfree / (self.coarse.T * float(self.nfree.sum()))).astype(np.float32)
+        return Window(np.broadcast_to(q, (self.coarse.T,) + q.shape).copy(), 0, 0, 0, level=1)
+
+    def gaussian(self, pose: F64, sigma: F64) -> Window:
+        """GridMarkov.gaussian at full resolution, or at the coarse level for a prior whose
+        4σ box would be more than a fine window holds."""
+        r = int(math.ceil(4 * max(sigma[0], sigma[1]) / self.res)) + 1
+        nt = min(int(math.ceil(4 * sigma[2] / self.res_t)) * 2 + 1, self.T)
+        if (2 * r + 1) ** 2 * nt <= self.coarsen_cells:
+            return self._at(self.fine.gaussian(pose, sigma), 0)
+        return self._at(self.coarse.gaussian(pose, sigma), 1)
+
+    # -- updates -------------------------------------------------------------------------
+    def predict(self, win: Window, delta: F64) -> Window:
+        """GridMarkov.predict at the window's level."""
+        return self._at(self._gm(win).predict(win, delta), win.level)
+
+    def perceive(self, win: Window, ex: F64, ey: F64) -> tuple[Window, float]:
+        """GridMarkov.perceive at the window's level; the average per-beam likelihood is
+        the fine field's at either."""
+        if not win.level:
+            post, w_avg = self.fine.perceive(win, ex, ey)
+            return self._at(post, 0), w_avg
+        w_avg = self._fine_beam_likelihood(win, ex, ey)
+        post, _ = self.coarse.perceive(win, ex, ey)
+        return self._at(post, 1), w_avg
+
+    def _fine_beam_likelihood(self, win: Window, ex: F64, ey: F64) -> float:
+        """Σ p(l) p(s|l)^(1/B) / Σ p(l) over a coarse window with p(s|l) the fine field's
+        at each coarse cell's centre (the fine cell f//2 in from its corner) and heading,
+        on every s-th slice, row and column, s chosen for a sample of about 30000 cells
+        (a monitor: a sample will do)."""
+        fine, f = self.fine, self.f
+        if self._llmon is None:       # the fine field with f more cells of pad: the last
+            self._llmon = np.pad(fine.llpad, f, constant_values=fine.ll_out)  # centres
+        n, h, w = win.p.shape
+        s = max(1, int(math.ceil((win.p.size / 30_000) ** (1 / 3))))
+        q = win.p[::s, ::s, ::s]
+        m, hq, wq = q.shape
+        th = self.coarse.theta[(win.t0 + s * np.arange(m)) % self.coarse.T]
+        ox, oy = fine._offsets(th, ex, ey)
+        y0 = f + fine.pad + win.r0 * f + f // 2
+        x0 = f + fine.pad + win.c0 * f + f // 2
+        st = s * f
+        acc = np.zeros(q.shape, np.float32)
+        live = q.reshape(m, -1).any(axis=1)
+        for k in np.nonzero(live)[0]:
+            for dx, dy in zip(ox[k].tolist(), oy[k].tolist()):
+                acc[k] += self._llmon[y0 + dy:y0 + dy + st * (hq - 1) + 1:st,
+                                      x0 + dx:x0 + dx + st * (wq - 1) + 1:st]
+        tot = float(q.sum(dtype=np.float64))
+        if tot <= 0:
+            return 0.0
+        return float(np.sum(q * np.exp(acc * np.float32(1.0 / max(ex.size, 1))),
+                            dtype=np.float64) / tot)
+
+    def prune(self, win: Window) -> Window:
+        """GridMarkov.prune at the window's level; then a coarse window small enough is
+        refined, a fine window grown too big coarsened."""
+        if win.level:
+            out = self._at(self.coarse.prune(win), 1)
+            return self.refine(out) if self.fine_cells(out) <= self.refine_cells else out
+        out = self._at(self.fine.prune(win), 0)
+        return self.coarsen(out) if out.p.size > self.coarsen_cells else out
+
+    def mix_uniform(self, win: Window, share: float) -> Window:
+        """share × the uniform belief + (1 − share) × the window, at the coarse level."""
+        c = win if win.level else self.coarsen(win)
+        full = self.uniform()
+        full.p *= np.float32(share)
+        n, h, w = c.p.shape
+        idx = (c.t0 + np.arange(n)) % self.coarse.T
+        full.p[idx, c.r0:c.r0 + h, c.c0:c.c0 + w] += \
+            np.float32((1 - share) / c.p.sum(dtype=np.float64)) * c.p
+        full.p /= full.p.sum()
+        return full
+
+    # -- read-outs -----------------------------------------------------------------------
+    def estimate(self, win: Window) -> tuple[F64, F64, F64]:
+        """GridMarkov.estimate at the window's level."""
+        return self._gm(win).estimate(win)
+
+    def mode_mass(self, win: Window, pose: F64, radius_m: float = 1.0,
+                  radius_rad: float = 0.5) -> float:
+        """GridMarkov.mode_mass at the window's level (at level 1, by the coarse cells'
+        centres)."""
+        return self._gm(win).mode_mass(win, pose, radius_m, radius_rad)
+
+    def marginal_xy(self, win: Window) -> F64:
+        """The x-y marginal over the fine grid (H, W); a coarse cell's mass spread evenly
+        over its free fine cells."""
+        if not win.level:
+            return self.fine.marginal_xy(win)
+        mc = self.coarse.marginal_xy(win) / np.maximum(self.nfree, 1)
+        up = np.repeat(np.repeat(mc, self.f, axis=0), self.f, axis=1)
+        return up[:self.H, :self.W] * self.free
+
+
+#: what run_grid updates: one dense belief, or the two-level pyramid of a big map
+Belief = GridMarkov | BeliefPyramid
+
+
+def make_belief(grid: OccupancyGrid, cfg: GridMarkovConfig, range_max: float) -> Belief:
+    """The belief for ``grid``: a GridMarkov while the full-resolution belief holds at most
+    ``pyramid_above_cells`` cells, else a BeliefPyramid."""
+    h, w = grid.shape
+    if h * w * int(round(360.0 / cfg.angular_resolution)) <= cfg.pyramid_above_cells:
+        return GridMarkov(grid, cfg, range_max)
+    return BeliefPyramid(grid, cfg, range_max)
+
 
 def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGrid,
              cfg: GridMarkovConfig, initial: tuple[F64, F64] | None = None,
@@ -459,7 +707,7 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
     scan."""
     S = len(deltas)
     cc = cfg.convergence
-    gm = GridMarkov(grid, cfg, range_max)
+    gm = make_belief(grid, cfg, range_max)
     fitter = MapFit(grid, cc.fit_tolerance, range_max, (0.0, 0.0), cfg.sigma_hit, cfg.z_hit,
                     cfg.z_rand)
     win = gm.uniform() if initial is None else gm.gaussian(np.asarray(initial[0], float),
@@ -518,9 +766,6 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
     return res
 
 
-def gm_snapshot(gm: GridMarkov, win: Window) -> tuple[F64, tuple[int, int]]:
+def gm_snapshot(gm: Belief, win: Window) -> tuple[F64, tuple[int, int]]:
     """The belief's x-y marginal over the whole grid (H, W), for a heat map."""
-    out = np.zeros((gm.H, gm.W))
-    n, h, w = win.p.shape
-    out[win.r0:win.r0 + h, win.c0:win.c0 + w] = win.p.sum(axis=0)
-    return out, (gm.H, gm.W)
+    return gm.marginal_xy(win), (gm.H, gm.W)

@@ -1165,3 +1165,342 @@ def test_perceive_of_a_field_above_zero_does_not_wrap():
     got = post.p / post.p[live].max()
     bound = gm.cfg.likelihood_power * 60 * 0.5 / scale * 2 + 1e-5
     assert np.abs(np.log(got[live] / q[live])).max() <= bound
+
+
+# -- the pyramid of a big map (BeliefPyramid, make_belief) ---------------------------------
+
+def _pyramid(grid=None, range_max=3.0, **kw):
+    """A BeliefPyramid on ``grid`` (default: a 30 × 34-cell room, 10° bins), whatever its
+    size."""
+    from loctool.pipeline.markov import BeliefPyramid
+
+    kw.setdefault("angular_resolution", 10.0)
+    return BeliefPyramid(grid or _box(30, 34), GridMarkovConfig(**kw), range_max)
+
+
+def _placed(win, T, shape):
+    """A window placed in the whole (T, H, W) belief of its level."""
+    out = np.zeros((T,) + shape)
+    n, h, w = win.p.shape
+    out[(win.t0 + np.arange(n)) % T, win.r0:win.r0 + h, win.c0:win.c0 + w] = win.p
+    return out
+
+
+def test_make_belief_keeps_one_dense_belief_on_small_maps():
+    """make_belief: a plain GridMarkov while the full-resolution belief has at most
+    pyramid_above_cells cells (14 × 18 × 36 = 9072: inclusive), a BeliefPyramid above
+    and for 0; the default sends the 30 m square of the dense benchmark (14.4 M cells) and
+    the office sample to the plain filter (their results stay), a 60 × 90 m building
+    (86 M cells) to the pyramid."""
+    from loctool.pipeline.markov import BeliefPyramid, make_belief
+
+    g = _box()
+    for above, kind in ((9072, GridMarkov), (9071, BeliefPyramid), (0, BeliefPyramid)):
+        gm = make_belief(g, GridMarkovConfig(angular_resolution=10.0,
+                                             pyramid_above_cells=above), 3.0)
+        assert type(gm) is kind
+    above = GridMarkovConfig().pyramid_above_cells
+    assert 200 * 200 * 360 > above > 150 * 100 * 360 and 400 * 600 * 360 > above
+
+
+def test_pyramid_levels_by_hand():
+    """The coarse level: f = 4 fine cells in x and y, g = the largest divisor of the fine
+    bins' count up to pyramid_angular_factor (36 bins, 5: 4; 51 bins, 4: 3), its θ bins the
+    unions of g fine ones, the likelihood field's σ widened to the coarse cell; a coarse
+    cell is occupied if one of its fine cells is (resample_grid) and holds belief if one of
+    them is free; the fine level is built without the whole-belief size limit."""
+    import loctool.pipeline.markov as mk
+    from loctool.pipeline.gridmap import resample_grid
+
+    pm = _pyramid(pyramid_angular_factor=5)
+    assert (pm.f, pm.g, pm.coarse.T, pm.coarse.res) == (4, 4, 9, pytest.approx(0.6))
+    np.testing.assert_allclose(pm.coarse.theta, pm.theta.reshape(9, 4).mean(axis=1),
+                               atol=1e-12)
+    assert pm.coarse.cfg.sigma_hit == pytest.approx(0.6) and pm.fine.cfg.sigma_hit == 0.2
+    np.testing.assert_array_equal(pm.coarse.grid.cells, resample_grid(pm.grid, 0.6).cells)
+    cells = pm.grid.cells
+    pad = np.zeros((32, 36), bool)
+    pad[:30, :34] = cells == FREE
+    for R in range(8):
+        for C in range(9):
+            assert pm.nfree[R, C] == pad[4 * R:4 * R + 4, 4 * C:4 * C + 4].sum()
+    np.testing.assert_array_equal(pm.coarse.free, pm.nfree > 0)
+    assert (pm.coarse.free & (pm.coarse.grid.cells == OCCUPIED)).any()   # walls and room
+    assert _pyramid(angular_resolution=360 / 51).g == 3
+    cells = np.full((1500, 1200), FREE, np.int8)                # 648 M fine cells
+    cells[0, 0] = OCCUPIED
+    big = OccupancyGrid(cells, RES)
+    with pytest.raises(DataError, match="belief is more than"):
+        GridMarkov(big, GridMarkovConfig(), 3.0)
+    coarse = mk.BeliefPyramid(big, GridMarkovConfig(), 3.0).coarse          # 10 M cells
+    assert (coarse.H, coarse.W, coarse.T) == (375, 300, 90)
+
+
+def test_pyramid_uniform_and_refine_against_a_loop():
+    """The uniform belief is coarse, each coarse cell holding its share of the free fine
+    cells; refining it gives the fine uniform belief. Refining a coarse window spreads each
+    coarse cell's mass evenly over its g θ bins and its free fine cells (a loop over the
+    fine cells), clipped at the grid's edge (30 rows = 7.5 coarse rows)."""
+    pm = _pyramid(prune=0.0)
+    u = pm.uniform()
+    assert u.level == 1 and u.p.shape == (9, 8, 9) and u.p.sum() == pytest.approx(1.0)
+    fine_u = pm.refine(u)
+    free = pm.grid.cells == FREE
+    want = np.broadcast_to(free / (36.0 * free.sum()), (36, 30, 34))
+    assert fine_u.level == 0
+    np.testing.assert_allclose(_placed(fine_u, 36, (30, 34)), want, rtol=1e-5, atol=1e-12)
+    rng = np.random.default_rng(21)
+    p = rng.random((3, 3, 4)).astype(np.float32) * pm.coarse.free[5:8, 4:8]
+    win = Window(p / p.sum(), 8, 5, 4, level=1)                 # slices 8, 0, 1: wrapping
+    got = _placed(pm.refine(win), 36, (30, 34))
+    want = np.zeros((36, 30, 34))
+    for t in range(36):
+        for r in range(30):
+            for c in range(34):
+                k, i, j = (t // 4 - 8) % 9, r // 4 - 5, c // 4 - 4
+                if k < 3 and 0 <= i < 3 and 0 <= j < 4 and free[r, c]:
+                    want[t, r, c] = win.p[k, i, j] / (4 * pm.nfree[r // 4, c // 4])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-12)
+
+
+@pytest.mark.parametrize("t0, n, r0, c0, h, w", [(6, 7, 5, 9, 11, 13), (3, 36, 1, 2, 6, 5),
+                                                 (0, 36, 0, 0, 30, 34), (34, 4, 26, 30, 4, 4)])
+def test_pyramid_coarsen_against_add_at(t0, n, r0, c0, h, w):
+    """A fine window summed into the coarse cells holding its cells (np.add.at over every
+    cell), for windows off the coarse cells' corners, a whole circle starting inside a coarse
+    bin (its first and last fine bins fall in one coarse bin), and one across the last
+    (partial) coarse row and column; the mass is kept."""
+    pm = _pyramid()
+    rng = np.random.default_rng(n + r0)
+    p = rng.random((n, h, w)).astype(np.float32)
+    out = pm.coarsen(Window(p, t0, r0, c0))
+    assert out.level == 1
+    want = np.zeros((9, 8, 9))
+    t, r, c = np.meshgrid((t0 + np.arange(n)) % 36, r0 + np.arange(h), c0 + np.arange(w),
+                          indexing="ij")
+    np.add.at(want, (t // 4, r // 4, c // 4), p.astype(float))
+    np.testing.assert_allclose(_placed(out, 9, (8, 9)), want, rtol=1e-5)
+    assert out.p.shape[0] <= 9
+
+
+def test_pyramid_refines_a_small_coarse_window_and_coarsens_a_big_fine_one():
+    """prune: a coarse window goes to full resolution once it covers at most
+    pyramid_refine_cells fine cells (2 slices × 2 × 3 coarse cells = 8 × 8 × 12 fine:
+    inclusive); a fine window of more than 4 × that goes back to coarse, mass kept."""
+    p = np.zeros((2, 2, 3), np.float32)
+    p[0, 0, 0], p[1, 1, 2] = 0.75, 0.25
+    for cells, level in ((768, 0), (767, 1)):
+        pm = _pyramid(pyramid_refine_cells=cells, prune=0.0)
+        out = pm.prune(Window(p.copy(), 3, 2, 3, level=1))
+        assert out.level == level and out.p.sum() == pytest.approx(1.0, rel=1e-6)
+        if level == 0:
+            assert (out.t0, out.r0, out.c0) == (12, 8, 12) and out.p.shape == (8, 8, 12)
+    pm = _pyramid(pyramid_refine_cells=100, prune=0.0)
+    q = np.ones((4, 10, 10), np.float32) / 400
+    assert pm.prune(Window(q.copy(), 0, 5, 5)).level == 0          # 400 = 4 × 100 cells
+    big = pm.prune(Window(np.ones((4, 10, 11), np.float32) / 440, 0, 5, 5))
+    assert big.level == 1 and big.p.sum() == pytest.approx(1.0, rel=1e-6)
+
+
+def test_pyramid_mix_uniform_goes_coarse():
+    """A recovery's mix_uniform: share × the coarse uniform belief + (1 − share) × the
+    window summed into coarse cells, whether the window is fine or coarse."""
+    pm = _pyramid()
+    rng = np.random.default_rng(8)
+    p = rng.random((5, 6, 7)).astype(np.float32)
+    fine = Window(p, 34, 9, 13)
+    out = pm.mix_uniform(fine, 0.3)
+    assert out.level == 1 and out.p.shape == (9, 8, 9) and out.t0 == 0
+    c = pm.coarsen(fine)
+    want = 0.3 * _placed(pm.uniform(), 9, (8, 9)) + 0.7 * _placed(c, 9, (8, 9)) / p.sum()
+    np.testing.assert_allclose(out.p, want, rtol=1e-5, atol=1e-9)
+    again = pm.mix_uniform(c, 0.3)
+    np.testing.assert_allclose(again.p, want, rtol=1e-5, atol=1e-9)
+
+
+def test_pyramid_monitor_is_the_fine_field_at_the_coarse_centres():
+    """At the coarse level perceive hands the recovery monitor Σ p(l) p(s|l)^(1/B) / Σ p(l)
+    with p(s|l) the fine field's (float, by a loop over cells and beams) at each coarse cell's
+    centre fine cell (4R + 2, 4C + 2) and the coarse bin's heading, not the wider coarse
+    field's; the posterior is the coarse GridMarkov's."""
+    pm = _pyramid(coarse_beams=0)
+    rng = np.random.default_rng(4)
+    p = rng.random((3, 4, 5)).astype(np.float32) * pm.coarse.free[2:6, 3:8]
+    win = Window(p / p.sum(), 7, 2, 3, level=1)
+    ex, ey = _endpoints(12)
+    post, w_avg = pm.perceive(win, ex, ey)
+    assert post.level == 1
+    got = post.p.copy()                       # perceive's work array: the next call reuses it
+    ref, _ = pm.coarse.perceive(Window(win.p.copy(), 7, 2, 3), ex, ey)
+    np.testing.assert_array_equal(got, ref.p)
+    fine = pm.fine
+    tot = 0.0
+    for k in range(3):
+        th = pm.coarse.theta[(7 + k) % 9]
+        cth, sth = math.cos(th), math.sin(th)
+        for i in range(4):
+            for j in range(5):
+                r, c = 4 * (2 + i) + 2, 4 * (3 + j) + 2
+                ll = [fine.llpad[fine.pad + r + int(np.rint((sth * bx + cth * by) / RES)),
+                                 fine.pad + c + int(np.rint((cth * bx - sth * by) / RES))]
+                      for bx, by in zip(ex, ey)]
+                tot += win.p[k, i, j] * math.exp(np.mean(ll))
+    assert w_avg == pytest.approx(tot / float(win.p.sum()), rel=1e-5)
+    fpost, fw = pm.perceive(Window(np.full((2, 3, 3), 1 / 18, np.float32), 0, 10, 10), ex, ey)
+    assert fpost.level == 0 and 0 < fw <= 1
+
+
+def _brute_mode_mass(gm, win, pose, radius_m, radius_rad):
+    """Σ of the window's cells whose centre is within radius_m and radius_rad of pose (strictly,
+    as GridMarkov.mode_mass), by a loop, over the window's mass."""
+    xs, ys = gm.grid.centres()
+    n, h, w = win.p.shape
+    inner = 0.0
+    for k in range(n):
+        th = gm.theta[(win.t0 + k) % gm.T]
+        if abs(wrap(th - pose[2])) >= radius_rad:
+            continue
+        for i in range(h):
+            for j in range(w):
+                if math.hypot(xs[win.c0 + j] - pose[0], ys[win.r0 + i] - pose[1]) < radius_m:
+                    inner += float(win.p[k, i, j])
+    return inner / float(win.p.sum(dtype=np.float64))
+
+
+@pytest.mark.parametrize("radius_m, radius_rad", [(1.0, 0.5), (0.4, 0.2), (3.0, 3.2)])
+def test_mode_mass_against_a_brute_force_sum(radius_m, radius_rad):
+    """mode_mass, GridMarkov's and the pyramid's at either level (the coarse one by the
+    coarse cells' centres), against a loop over every cell, on an unnormalised window
+    whose slices wrap past θ = ±π."""
+    gm = _gm(_box(30, 34))
+    pm = _pyramid()
+    rng = np.random.default_rng(int(radius_m * 10))
+    pose = np.array([2.3, 1.9, 3.0])
+    p = rng.random((8, 20, 22)).astype(np.float32) * 3.0
+    fine = Window(p, 32, 4, 5)
+    want = _brute_mode_mass(gm, fine, pose, radius_m, radius_rad)
+    assert 0 < want < 1 or radius_rad > math.pi
+    assert gm.mode_mass(fine, pose, radius_m, radius_rad) == pytest.approx(want, rel=1e-6)
+    assert pm.mode_mass(fine, pose, radius_m, radius_rad) == pytest.approx(want, rel=1e-6)
+    coarse = Window(rng.random((4, 5, 6)).astype(np.float32), 7, 1, 2, level=1)
+    want_c = _brute_mode_mass(pm.coarse, coarse, pose, radius_m, radius_rad)
+    assert pm.mode_mass(coarse, pose, radius_m, radius_rad) == pytest.approx(want_c, rel=1e-6)
+
+
+def test_pyramid_snapshot_and_cell_count():
+    """gm_snapshot of a coarse window is the fine grid's (H, W) marginal, each coarse cell's
+    mass spread evenly over its free fine cells; the cell count sums both levels and a reset
+    clears both."""
+    pm = _pyramid()
+    u = pm.uniform()
+    out, shape = gm_snapshot(pm, u)
+    free = pm.grid.cells == FREE
+    assert shape == (30, 34) and out.shape == (30, 34)
+    np.testing.assert_allclose(out, free / free.sum(), rtol=1e-5)
+    fine = Window(np.ones((2, 3, 4), np.float32), 0, 5, 6)
+    np.testing.assert_array_equal(gm_snapshot(pm, fine)[0][5:8, 6:10], np.full((3, 4), 2.0))
+    ex, ey = _endpoints(6)
+    pm.perceive(u, ex, ey)
+    pm.perceive(fine, ex, ey)
+    assert pm.coarse.cells_updated > 0 and pm.fine.cells_updated > 0
+    assert pm.cells_updated == pm.coarse.cells_updated + pm.fine.cells_updated
+    pm.cells_updated = 0
+    assert pm.cells_updated == 0 == pm.coarse.cells_updated
+
+
+def _building(w=42.0, h=30.0, seed=7):
+    """A 42 × 30 m floor: outer walls, four inner walls with doorways, 30 boxes of 0.3 to
+    1.5 m placed at random (none on the drive), as wall segments."""
+    rng = np.random.default_rng(seed)
+    s = [[0, 0, w, 0], [w, 0, w, h], [w, h, 0, h], [0, h, 0, 0]]
+    for x, gap in ((11.0, 6.0), (22.0, 21.0), (31.0, 12.0)):
+        s += [[x, 0, x, gap - 1.0], [x, gap + 1.0, x, h]]
+    s += [[0, 15.0, 4.0, 15.0], [6.0, 15.0, 11.0, 15.0], [31.0, 20.0, 37.0, 20.0]]
+    boxes = 0
+    while boxes < 30:
+        x, y = rng.uniform(1.0, w - 3.0), rng.uniform(1.0, h - 3.0)
+        a, b = rng.uniform(0.3, 1.5, 2)
+        if x < 20 and x + a > 13 and y < 12 and y + b > 6:
+            continue
+        s += [[x, y, x + a, y], [x + a, y, x + a, y + b], [x + a, y + b, x, y + b],
+              [x, y + b, x, y]]
+        boxes += 1
+    return np.array(s, float)
+
+
+def test_pyramid_localizes_globally_on_a_building():
+    """From the uniform belief on a 42 × 30 m floor at 15 cm and 1° (21 M cells: the
+    pyramid), 12 scans of 60 beams over 180° ray-cast along a 3.3 m drive with a turn: the
+    belief starts coarse, is refined to full resolution on the way, and ends within 1.5
+    cells and 1° of the truth, all its mass within 1 m and 0.5 rad and 95 % within 0.3 m
+    and 2° of it (mode_mass).
+    run_grid, through make_belief, ends there too."""
+    from loctool.pipeline.geometry import compose2
+    from loctool.pipeline.gridmap import rasterise_segments
+    from loctool.pipeline.markov import BeliefPyramid, make_belief
+    from loctool.pipeline.simulate import raycast
+    from loctool.pipeline.worlds import World
+
+    seg = _building()
+    cfg = GridMarkovConfig()
+    g = rasterise_segments(seg, cfg.resolution, margin=0.3)
+    pm = make_belief(g, cfg, 10.0)
+    assert isinstance(pm, BeliefPyramid) and g.shape[0] * g.shape[1] * 360 > 2e7
+    S = 12
+    truth = np.zeros((S, 3))
+    truth[0] = [14.0, 8.0, 0.3]
+    deltas = np.zeros((S, 3))
+    deltas[1:] = [0.3, 0.0, 0.06]
+    for k in range(1, S):
+        truth[k] = compose2(truth[k - 1], deltas[k])
+    ang = np.linspace(-np.pi / 2, np.pi / 2, 60)
+    r, _ = raycast(World(seg), truth[:, :2], truth[:, 2:3] + ang[None], 10.0)
+    r = np.where(np.isfinite(r), r, np.nan)
+    ex, ey = r * np.cos(ang)[None], r * np.sin(ang)[None]
+    win = pm.uniform()
+    levels = []
+    for k in range(S):
+        if k:
+            win = pm.predict(win, deltas[k])
+        ok = np.isfinite(ex[k])
+        win, _ = pm.perceive(win, ex[k][ok], ey[k][ok])
+        est, _, _ = pm.estimate(win)
+        levels.append(win.level)
+        win = pm.prune(win)
+    assert levels[0] == 1 and levels[-1] == 0 and win.level == 0
+    assert math.hypot(*(est[:2] - truth[-1, :2])) < 1.5 * RES
+    assert abs(wrap(est[2] - truth[-1, 2])) < math.radians(1.0)
+    assert pm.mode_mass(win, truth[-1]) > 0.999
+    assert pm.mode_mass(win, truth[-1], 0.3, math.radians(2)) > 0.95
+    res = run_grid(deltas, ex, ey, 10.0, g, cfg)
+    assert math.hypot(*(res.poses[-1, :2] - truth[-1, :2])) < 1.5 * RES
+    assert abs(wrap(res.poses[-1, 2] - truth[-1, 2])) < math.radians(1.0)
+
+
+def test_pyramid_gaussian_prior_is_fine_unless_its_box_is_too_big():
+    """gaussian: GridMarkov's prior at full resolution while its 4σ box fits 4 ×
+    pyramid_refine_cells fine cells, else the coarse level's."""
+    pm = _pyramid(pyramid_refine_cells=2000)
+    pose, sigma = np.array([2.0, 2.2, 0.4]), np.array([0.1, 0.1, 0.05])
+    win = pm.gaussian(pose, sigma)          # (2·4 + 1)² cells × 3 bins = 243 ≤ 8000
+    assert win.level == 0
+    np.testing.assert_array_equal(win.p, pm.fine.gaussian(pose, sigma).p)
+    wide = pm.gaussian(pose, np.array([1.0, 1.0, 0.5]))
+    assert wide.level == 1 and wide.p.sum() == pytest.approx(1.0, rel=1e-6)
+    assert pm.estimate(wide)[0][:2] == pytest.approx(pose[:2], abs=0.3)
+
+
+def test_pyramid_monitor_reads_past_the_last_coarse_row():
+    """With f = 8 the centre of the last coarse row of a 25-row grid is fine row 28, past the
+    grid, and a beam of 2.85 m ends 19 cells further, past the field's pad (22 cells): the
+    monitor reads the field's floor there (the table has f more cells of pad) and agrees
+    with a beam that ends inside."""
+    pm = _pyramid(_box(25, 34), pyramid_factor=8, coarse_beams=0)
+    assert pm.coarse.H == 4 and pm.fine.pad == 22
+    assert pm.fine.pad + 3 * 8 + 8 // 2 + 19 >= pm.fine.llpad.shape[0]    # past the field's pad
+    win = Window(np.ones((1, 1, 2), np.float32), 0, 3, 1, level=1)
+    th = pm.coarse.theta[0]
+    ex = np.array([2.85 * math.sin(th)])                  # 19 cells north at heading th
+    ey = np.array([2.85 * math.cos(th)])
+    _, w_avg = pm.perceive(win, ex, ey)
+    assert w_avg == pytest.approx(math.exp(pm.fine.ll_out), rel=1e-6)
