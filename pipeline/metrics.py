@@ -188,3 +188,63 @@ def filter_metrics(method: str, res: Any, stamps: NDArray[np.int64], dist: F64,
         # the filter says converged while it is more than 0.5 m off: the worst failure
         m["false_convergence_share"] = float((far & res.converged).mean())
     return m
+
+
+#: global localization's bar: within this far of the truth ...
+GLOBAL_OK_M, GLOBAL_OK_RAD = 0.2, float(np.radians(5.0))
+#: ... within this much travel from an unknown start, and staying there for this share
+GLOBAL_WITHIN_M, GLOBAL_STAY_SHARE = 10.0, 0.95
+#: a kidnapping is recovered when the estimate is back within the bar this soon
+KIDNAP_WITHIN_S = 15.0
+#: false convergence: converged while further off than this
+FALSE_CONVERGENCE_M = 0.5
+
+
+def global_run_scores(t_s: F64, dist_m: F64, err: F64, converged: NDArray[np.bool_],
+                      recoveries: list[int], kidnap_s: float | None = None
+                      ) -> dict[str, Any]:
+    """How one run from an unknown start did (the world-family benchmark's figures), from
+    the per-scan times (s), distances travelled (m), errors x, y, θ against the truth, the
+    converged flags, the scans where a recovery started and the time of a kidnapping.
+
+    - ``success``: the estimate is within 20 cm and 5° by 10 m of travel and, from the first
+      such scan to the end (or to the kidnapping), at ≥ 95% of the scans;
+      ``success_after_m`` the distance travelled at that scan.
+    - ``false_convergence_steps`` / ``steps``: scans flagged converged while more than
+      0.5 m off, leaving out the 15 s after a kidnapping (the filter cannot know yet).
+    - ``spurious_recoveries``: recoveries before the kidnapping, or in a run without one.
+    - ``kidnap_recovered_s``: seconds from the kidnapping to the first scan from which the
+      estimate stays within the bar at ≥ 95% of the scans to the end; ``kidnap_recovered``
+      whether that is within 15 s.
+    """
+    ok = (np.hypot(err[:, 0], err[:, 1]) < GLOBAL_OK_M) & (np.abs(err[:, 2]) < GLOBAL_OK_RAD)
+    far = np.hypot(err[:, 0], err[:, 1]) > FALSE_CONVERGENCE_M
+    end = len(t_s) if kidnap_s is None else int(np.searchsorted(t_s, kidnap_s))
+    first = _first_staying(ok[:end])
+    success = first is not None and dist_m[first] - dist_m[0] <= GLOBAL_WITHIN_M
+    blind = np.zeros(len(t_s), bool)
+    if kidnap_s is not None:
+        blind = (t_s >= kidnap_s) & (t_s < kidnap_s + KIDNAP_WITHIN_S)
+    out: dict[str, Any] = {
+        "success": bool(success),
+        "success_after_m": float(dist_m[first] - dist_m[0]) if first is not None else None,
+        "steps": int((~blind).sum()),
+        "false_convergence_steps": int((far & converged & ~blind).sum()),
+        "spurious_recoveries": int(sum(1 for k in recoveries if k < end)),
+    }
+    if kidnap_s is not None:
+        back = _first_staying(ok[end:])
+        rec_s = float(t_s[end + back] - kidnap_s) if back is not None else None
+        out.update(kidnap_recovered_s=rec_s,
+                   kidnap_recovered=rec_s is not None and rec_s <= KIDNAP_WITHIN_S)
+    return out
+
+
+def _first_staying(ok: NDArray[np.bool_]) -> int | None:
+    """The first index from which ≥ GLOBAL_STAY_SHARE of the flags to the end are set."""
+    if not ok.size:
+        return None
+    # share of set flags from each index to the end
+    tail = np.cumsum(ok[::-1])[::-1] / np.arange(ok.size, 0, -1)
+    good = np.nonzero(ok & (tail >= GLOBAL_STAY_SHARE))[0]
+    return int(good[0]) if good.size else None

@@ -589,3 +589,60 @@ def test_single_precision_inputs_are_computed_in_double():
     a32, a64 = m.umeyama(est, ref), m.umeyama(est.astype(np.float64), ref.astype(np.float64))
     np.testing.assert_array_equal(a32.rotation, a64.rotation)
     np.testing.assert_array_equal(a32.translation, a64.translation)
+
+
+def _staying_loop(ok):
+    """The first index from which at least 95 % of the flags to the end are set (a loop)."""
+    for k in range(len(ok)):
+        if ok[k] and sum(ok[k:]) / len(ok[k:]) >= 0.95:
+            return k
+    return None
+
+
+def test_global_run_scores_success_false_convergence_and_kidnap():
+    """A run of 400 scans at 10 Hz, 0.05 m apart: lost for 60 scans (converged wrongly at
+    20 of them, 1 m off), then within the bar but for 2 % misses; kidnapped at 25 s and back
+    within the bar 8 s later; against a loop over the same flags."""
+    n = 400
+    t = np.arange(n) * 0.1
+    dist = np.arange(n) * 0.05 + 3.0                   # from 3 m: travel counts from the start
+    err = np.zeros((n, 3))
+    err[:60] = [1.0, 0.0, 0.0]
+    err[65:250:50, 2] = math.radians(6)                # a few heading misses while tracking
+    err[250:330] = [3.0, 1.0, 0.0]                     # kidnapped at 25 s, back at 33 s
+    conv = np.zeros(n, bool)
+    conv[40:] = True
+    recoveries = [10, 255]
+    out = m.global_run_scores(t, dist, err, conv, recoveries, kidnap_s=25.0)
+    ok = [math.hypot(*e[:2]) < 0.2 and abs(e[2]) < math.radians(5) for e in err]
+    first = _staying_loop(ok[:250])
+    assert first == 60
+    assert out["success"] and out["success_after_m"] == pytest.approx(60 * 0.05)
+    blind = (t >= 25.0) & (t < 40.0)
+    assert out["steps"] == n - int(blind.sum())
+    # converged and 1 m off at scans 40-59; the kidnapped stretch is blind until 40 s
+    assert out["false_convergence_steps"] == 20
+    assert out["spurious_recoveries"] == 1             # scan 10; scan 255 follows the kidnapping
+    back = _staying_loop(ok[250:])
+    assert back == 80
+    assert out["kidnap_recovered_s"] == pytest.approx(8.0)
+    assert out["kidnap_recovered"]
+
+
+def test_global_run_scores_failures():
+    """Within the bar only after 12 m of travel: no success; never within: None; a kidnap
+    never recovered; no kidnapping: every recovery is spurious."""
+    n = 300
+    t = np.arange(n) * 0.1
+    dist = np.arange(n) * 0.05
+    err = np.zeros((n, 3))
+    err[:241] = [0.3, 0.0, 0.0]                         # first good scan at 12.05 m
+    out = m.global_run_scores(t, dist, err, np.ones(n, bool), [5, 100])
+    assert not out["success"] and out["success_after_m"] == pytest.approx(241 * 0.05)
+    assert out["false_convergence_steps"] == 0 and out["spurious_recoveries"] == 2
+    assert "kidnap_recovered" not in out
+    err[:] = [1.0, 0.0, 0.0]
+    out = m.global_run_scores(t, dist, err, np.ones(n, bool), [], kidnap_s=20.0)
+    assert not out["success"] and out["success_after_m"] is None
+    assert out["kidnap_recovered_s"] is None and not out["kidnap_recovered"]
+    assert out["false_convergence_steps"] == 200          # blind from 20 s to the end (29.9 s)
