@@ -6,8 +6,14 @@ from pathlib import Path
 
 import click
 
+from loctool.formats.config import nested_settings
 from loctool.formats.logwriter import LOG_NAMES, LogFormat
-from loctool.formats.worldio import load_scenario, write_simulated_run, write_world
+from loctool.formats.worldio import (
+    load_scenario,
+    scenario_files,
+    write_simulated_run,
+    write_world,
+)
 from loctool.pipeline.simulate import (
     run_rng,
     scenario_plans,
@@ -16,7 +22,6 @@ from loctool.pipeline.simulate import (
     simulation_result,
 )
 from loctool.pipeline.stages import SimulateStage
-from loctool.pipeline.worlds import BUILTIN_SCENARIOS
 
 from .common import progress, resolve_config, run_folder, stage_options, write
 
@@ -29,15 +34,17 @@ from .common import progress, resolve_config, run_folder, stage_options, write
 @stage_options
 def simulate(scenario: str, fmt: LogFormat, configs: tuple[Path, ...], overrides: tuple[str, ...],
              out: Path, seed: int, force: bool) -> None:
-    """Simulate SCENARIO (square-path, office, kidnap, corridor, lidar3d, or a scenario
-    YAML) into OUT.
+    """Simulate SCENARIO (square-path, office, kidnap, corridor, parallel, lidar3d, a
+    generated floor plan family:SEED or family:SEED:KIND, or a scenario YAML) into OUT.
 
+    A generated floor plan (KIND rooms, corridors, hall, ring or symmetric) brings its own
+    robot and laser settings, below those of --config and --set.
     OUT gets world.yaml and run_000/, run_001/, … each with its log and truth.yaml.
     """
-    cfg = resolve_config(SimulateStage, configs, overrides)
     sc = load_scenario(scenario)
+    cfg = resolve_config(SimulateStage, configs, overrides, base=nested_settings(sc.overrides))
     plans = scenario_plans(sc, cfg.simulate.runs)
-    inputs = [p for p in [scenario] if scenario not in BUILTIN_SCENARIOS]
+    inputs = scenario_files(scenario)
     with run_folder(out, "simulate", cfg, inputs=inputs, seed=seed, force=force) as rf:
         write_world(rf.path("world.yaml"), sc.world)
         truths = []

@@ -43,6 +43,7 @@ simulate:
     w_max: 0.8  # maximum turn rate [rad/s]
     accel: 0.5  # forward acceleration limit [m/s^2]
     ang_accel: 1.5  # angular acceleration limit [rad/s^2]
+    turn_tolerance: 1.0e-07  # heading error at which a turn on the spot ends (wheel slip keeps a strict one dithering for long: generated worlds use 1e-3) [rad]
   scan_topic: /scan  # LaserScan topic
   odom_topic: /odom  # Odometry topic
   joint_topic: /joint_states  # JointState topic

@@ -306,6 +306,18 @@ def parse_override(text: str) -> dict[str, Any]:
     return node
 
 
+def nested_settings(dotted: Mapping[str, Any]) -> dict[str, Any]:
+    """Settings keyed ``a.b.c`` (a scenario's overrides) as the nested mapping a config file
+    would hold, for :func:`load_config`'s ``base``."""
+    out: dict[str, Any] = {}
+    for key, value in dotted.items():
+        node: Any = value
+        for part in reversed(str(key).split(".")):
+            node = {part: node}
+        out = _merge(out, node)
+    return out
+
+
 def load_config(
     cls: type,
     files: Iterable[Path] = (),

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from loctool.pipeline import floorplans
 from loctool.pipeline.errors import ConfigError, FormatError, LoctoolError
 from loctool.pipeline.robot import RobotProfile
 from loctool.pipeline.simulate import SimulatedRun
@@ -118,17 +119,33 @@ def read_world(path: Path, error: type[LoctoolError] = FormatError) -> World:
     return world_from_dict(read_yaml(path), str(path), error)
 
 
+FAMILY_PREFIX = "family:"
+
+
 def load_scenario(name_or_path: str) -> Scenario:
-    """A built-in scenario by name, or a scenario YAML file (world + runs)."""
+    """A built-in scenario by name, a generated floor plan ``family:SEED`` or
+    ``family:SEED:KIND`` (its default route, its robot's settings as the scenario's
+    overrides), or a scenario YAML file: `world` (a mapping, a world file, or
+    ``{generate: SEED, kind: KIND, size: [w, h]}``) and `runs` (a list of runs; for a
+    generated world also none, its default route, or ``{count, length_m, kidnap}``)."""
     if name_or_path in BUILTIN_SCENARIOS:
         return BUILTIN_SCENARIOS[name_or_path]()
+    if name_or_path.startswith(FAMILY_PREFIX):
+        return _family_scenario(name_or_path)
     path = Path(name_or_path)
     if not path.exists():
-        raise ConfigError(f"unknown scenario {name_or_path!r}: not a file and not one of "
+        raise ConfigError(f"unknown scenario {name_or_path!r}: not a file, not "
+                          f"{FAMILY_PREFIX}SEED[:KIND] and not one of "
                           f"{', '.join(BUILTIN_SCENARIOS)}")
     data = read_yaml(path)
+    if isinstance(data, dict) and isinstance(data.get("world"), dict) \
+            and "generate" in data["world"]:
+        gen = _generated_world(data["world"], f"`world` in {path}")
+        runs = _generated_runs(gen, data.get("runs"), f"`runs` in {path}")
+        return Scenario(path.stem, gen.world, runs, overrides=dict(gen.overrides))
     if not isinstance(data, dict) or "world" not in data or "runs" not in data:
-        raise ConfigError(f"scenario file {path} needs `world` (mapping or world file) and `runs`")
+        raise ConfigError(f"scenario file {path} needs `world` (mapping, world file or "
+                          "{generate: SEED}) and `runs`")
     w = data["world"]
     world = (read_world(path.parent / w, ConfigError) if isinstance(w, str)
              else world_from_dict(w, str(path)))
@@ -142,6 +159,91 @@ def load_scenario(name_or_path: str) -> Scenario:
                           "{start, waypoints}")
     sensor = "lidar3d" if world.wall_height > 0 else "laser"
     return Scenario(path.stem, world, runs, sensor=sensor)
+
+
+def scenario_files(name_or_path: str) -> list[Path]:
+    """The files a scenario is read from (none for a built-in or generated one)."""
+    if name_or_path in BUILTIN_SCENARIOS or name_or_path.startswith(FAMILY_PREFIX):
+        return []
+    return [Path(name_or_path)]
+
+
+def _family_scenario(spec: str) -> Scenario:
+    """``family:SEED[:KIND]``: the generated world's default route and settings."""
+    parts = spec[len(FAMILY_PREFIX):].split(":")
+    usage = (f"scenario {spec!r} must be {FAMILY_PREFIX}SEED or {FAMILY_PREFIX}SEED:KIND, "
+             f"SEED a whole number >= 0 and KIND one of {', '.join(floorplans.KINDS)}")
+    if len(parts) > 2 or not (parts[0].isascii() and parts[0].isdigit()):
+        raise ConfigError(usage)
+    kind = parts[1] if len(parts) == 2 else None
+    if kind is not None and kind not in floorplans.KINDS:
+        raise ConfigError(usage)
+    gen = floorplans.generate(int(parts[0]), kind)
+    return Scenario(gen.name, gen.world, gen.plans(1, floorplans.DEFAULT_ROUTE_M),
+                    overrides=dict(gen.overrides))
+
+
+_GENERATE_KEYS = ("generate", "kind", "size")
+
+
+def _generated_world(w: dict, where: str) -> floorplans.GeneratedWorld:
+    """A scenario's ``world: {generate: SEED, kind: KIND, size: [w, h]}``."""
+    unknown = set(w) - set(_GENERATE_KEYS)
+    if unknown:
+        raise ConfigError(f"unknown key `{sorted(unknown)[0]}` in {where}; a generated world "
+                          f"has {', '.join(_GENERATE_KEYS)}")
+    seed = w["generate"]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"{where}: generate must be a seed (a whole number >= 0), got "
+                          f"{short_repr(seed)}")
+    kind = w.get("kind")
+    if kind is not None and kind not in floorplans.KINDS:
+        raise ConfigError(f"{where}: kind must be one of {', '.join(floorplans.KINDS)}, got "
+                          f"{short_repr(kind)}")
+    size = w.get("size")
+    if size is not None:
+        size = tuple(_finite(_listed(size, f"{where}: size"), 2, f"{where}: size [w, h]",
+                             ConfigError))
+    try:
+        return floorplans.generate(seed, kind, size)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from err
+
+
+_GENERATED_RUN_KEYS = ("count", "length_m", "kidnap")
+
+
+def _generated_runs(gen: floorplans.GeneratedWorld, runs: Any, where: str
+                    ) -> tuple[RunPlan, ...]:
+    """A generated world's runs: the scenario's own list, none (the default route), or
+    ``{count, length_m, kidnap}`` routes planned through the building."""
+    if runs is None:
+        return gen.plans(1, floorplans.DEFAULT_ROUTE_M)
+    if isinstance(runs, list):
+        plans = tuple(_run_plan(r, f"{where}[{i}]") for i, r in enumerate(runs))
+        if not plans:
+            raise ConfigError(f"{where} is empty; give a list of {{start, waypoints}}, "
+                              "{count, length_m, kidnap}, or leave it out for the default route")
+        return plans
+    if not isinstance(runs, dict):
+        raise ConfigError(f"{where} must be a list of runs or {{count, length_m, kidnap}}, got "
+                          f"{short_repr(runs)}")
+    unknown = set(runs) - set(_GENERATED_RUN_KEYS)
+    if unknown:
+        raise ConfigError(f"unknown key `{sorted(unknown)[0]}` in {where}; generated runs have "
+                          f"{', '.join(_GENERATED_RUN_KEYS)}")
+    count = runs.get("count", 1)
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 1000:
+        raise ConfigError(f"{where}: count must be a whole number from 1 to 1000, got "
+                          f"{short_repr(count)}")
+    length = _number(runs.get("length_m", floorplans.DEFAULT_ROUTE_M), f"{where}: length_m",
+                     ConfigError)
+    if not 0 < length <= 10_000:
+        raise ConfigError(f"{where}: length_m must be > 0 and at most 10000 m, got {length:g}")
+    kidnap = runs.get("kidnap", False)
+    if not isinstance(kidnap, bool):
+        raise ConfigError(f"{where}: kidnap must be true or false, got {short_repr(kidnap)}")
+    return gen.plans(count, length, kidnap)
 
 
 _RUN_KEYS = {"start", "waypoints", "final_heading", "controller", "kidnap", "label"}

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from .errors import DataError
+from .worlds import World
 
 F64 = NDArray[np.float64]
 
@@ -73,6 +74,22 @@ class OccupancyGrid:
         return row, col
 
 
+def _wall_cells(seg: F64, lo: F64, resolution: float
+                ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Rows and columns of the cells wall segments (K, 4) cross, on a grid whose lower-left
+    corner is ``lo``: every wall sampled at a quarter cell, all walls at once (np.linspace's
+    t per wall)."""
+    d = seg[:, 2:] - seg[:, :2]
+    n = np.maximum((np.hypot(d[:, 0], d[:, 1]) / (0.25 * resolution)).astype(int) + 2, 2)
+    wall = np.repeat(np.arange(len(seg)), n)
+    ends = np.cumsum(n)
+    t = (np.arange(ends[-1]) - np.repeat(ends - n, n)) * np.repeat(1.0 / (n - 1), n)
+    t[ends - 1] = 1.0
+    c = np.floor((seg[wall, 0] + t * d[wall, 0] - lo[0]) / resolution).astype(np.int64)
+    r = np.floor((seg[wall, 1] + t * d[wall, 1] - lo[1]) / resolution).astype(np.int64)
+    return r, c
+
+
 def rasterise_segments(segments: F64, resolution: float, margin: float = 1.0
                        ) -> OccupancyGrid:
     """A grid from wall segments (K, 4): walls occupied, the space they enclose free, and
@@ -86,21 +103,63 @@ def rasterise_segments(segments: F64, resolution: float, margin: float = 1.0
     w, h = (np.ceil((hi - lo) / resolution).astype(int) + 1)
     check_grid_size(w, h, f"the map rasterised at {resolution:g} m")
     cells = np.zeros((h, w), np.int8)
-    # every wall sampled at a quarter cell, all walls at once (np.linspace's t per wall)
-    d = seg[:, 2:] - seg[:, :2]
-    n = np.maximum((np.hypot(d[:, 0], d[:, 1]) / (0.25 * resolution)).astype(int) + 2, 2)
-    wall = np.repeat(np.arange(len(seg)), n)
-    ends = np.cumsum(n)
-    t = (np.arange(ends[-1]) - np.repeat(ends - n, n)) * np.repeat(1.0 / (n - 1), n)
-    t[ends - 1] = 1.0
-    c = np.floor((seg[wall, 0] + t * d[wall, 0] - lo[0]) / resolution).astype(int)
-    r = np.floor((seg[wall, 1] + t * d[wall, 1] - lo[1]) / resolution).astype(int)
+    r, c = _wall_cells(seg, lo, resolution)
     cells[r, c] = OCCUPIED
     # free space connected to the border is outside: unknown
     labels, _ = ndimage.label(cells != OCCUPIED)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     outside = np.isin(labels, border[border > 0])
     cells[outside] = UNKNOWN
+    return OccupancyGrid(cells, float(resolution), (float(lo[0]), float(lo[1]), 0.0))
+
+
+def world_grid(world: World, resolution: float, unknown_outside: bool = True,
+               margin: float = 1.0, inside: F64 | None = None) -> OccupancyGrid:
+    """The world's walls rasterised at ``resolution`` (m) with ``margin`` (m) around them.
+
+    Cell centres lie on multiples of ``resolution``, so walls on round coordinates fall on
+    cell centres and a mirror-symmetric world gives a mirror-symmetric grid. Every cell that
+    is not a wall is free; with ``unknown_outside`` (a ROS map_server map whose outside is
+    unknown) only those reachable, 4-connected, from the building's inside free space stay
+    free and the rest (outside, inside thick walls and furniture) is unknown. The inside is
+    the free areas holding the ``inside`` points (N, 2), by default the largest free area
+    that does not touch the grid's border.
+    """
+    seg = np.asarray(world.segments, float).reshape(-1, 4)
+    if not len(seg):
+        raise DataError("the world has no wall segments to rasterise")
+    if not resolution > 0:
+        raise DataError(f"a grid's resolution must be > 0 m, got {resolution!r}")
+    pts = seg.reshape(-1, 2)
+    m = int(np.ceil(margin / resolution))
+    k_lo = np.floor(pts.min(axis=0) / resolution + 1e-6).astype(np.int64) - m
+    k_hi = np.ceil(pts.max(axis=0) / resolution - 1e-6).astype(np.int64) + m
+    w, h = (k_hi - k_lo + 1)
+    check_grid_size(float(w), float(h), f"the world rasterised at {resolution:g} m")
+    lo = (k_lo - 0.5) * resolution                    # the lower-left corner of cell (0, 0)
+    cells = np.zeros((int(h), int(w)), np.int8)
+    r, c = _wall_cells(seg, lo, resolution)
+    cells[r, c] = OCCUPIED
+    if unknown_outside:
+        labels, n = ndimage.label(cells != OCCUPIED)
+        if inside is not None:
+            p = np.asarray(inside, float).reshape(-1, 2)
+            rows = np.floor((p[:, 1] - lo[1]) / resolution).astype(np.int64)
+            cols = np.floor((p[:, 0] - lo[0]) / resolution).astype(np.int64)
+            ok = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+            keep = np.unique(labels[rows[ok], cols[ok]])
+        else:
+            border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0],
+                                               labels[:, -1]]))
+            counts = np.bincount(labels.ravel(), minlength=n + 1)
+            counts[0] = 0
+            counts[border] = 0
+            keep = np.array([int(np.argmax(counts))]) if counts.any() else np.zeros(0, int)
+        keep = keep[keep > 0]
+        if not len(keep):
+            raise DataError("the world encloses no free space (no inside to keep free); "
+                            "close its outer walls or give points inside")
+        cells[(cells != OCCUPIED) & ~np.isin(labels, keep)] = UNKNOWN
     return OccupancyGrid(cells, float(resolution), (float(lo[0]), float(lo[1]), 0.0))
 
 

@@ -102,6 +102,10 @@ class MotionSim:
                          min_exclusive=True)
     ang_accel: float = param(1.5, "angular acceleration limit", unit="rad/s^2", min=0.0,
                              min_exclusive=True)
+    turn_tolerance: float = param(
+        1e-7, "heading error at which a turn on the spot ends (wheel slip keeps a strict one "
+        "dithering for long: generated worlds use 1e-3)", unit="rad", min=0.0,
+        min_exclusive=True, max=0.1)
 
 
 @dataclass(frozen=True)
@@ -255,7 +259,7 @@ class _Controller:
             return 0.0, 0.0, False
         if self.phase == "final":
             err = float(wrap_angle(self.final_heading - pose[2]))
-            if abs(err) < 1e-7:
+            if abs(err) < m.turn_tolerance:
                 self.phase = "done"
                 self.w = 0.0
                 return 0.0, 0.0, False
@@ -267,7 +271,7 @@ class _Controller:
             if math.hypot(dxg, dyg) < 1e-6:
                 return self._next()
             err = float(wrap_angle(math.atan2(dyg, dxg) - pose[2]))
-            if abs(err) < 1e-7:
+            if abs(err) < m.turn_tolerance:
                 self.phase = "drive"
                 self.seg_start = pose[:2].copy()
                 self.w = 0.0
@@ -465,10 +469,16 @@ def _laser_scans(world: World, true_pose: F64, cfg: SimulateConfig, nominal: Rob
     world_angles = (p[:, 2] + mount.yaw)[:, None] + beam[None, :]
     ranges = np.empty((len(scan_idx), lz.beams), np.float32)
     inten = np.empty((len(scan_idx), lz.beams), np.float32)
-    chunk = 64                      # scans per raycast: bounds the (chunk, beams, walls) arrays
-    for i in range(0, len(scan_idx), chunk):
-        r, hit_beacon = raycast(world, origin[i:i + chunk], world_angles[i:i + chunk],
-                                lz.range_max)
+    i = 0
+    while i < len(scan_idx):
+        # up to 64 scans per raycast, against the walls within range of them, fewer when
+        # the (scans, beams, walls) arrays would pass _RAYCAST_CELLS (a large world)
+        j = min(i + 64, len(scan_idx))
+        near = _walls_within(world, origin[i:j], lz.range_max)
+        per_scan = lz.beams * max(1, len(near.segments) + len(near.beacons))
+        j = i + max(1, min(j - i, _RAYCAST_CELLS // per_scan))
+        chunk = j - i
+        r, hit_beacon = raycast(near, origin[i:j], world_angles[i:j], lz.range_max)
         noisy = r + lz.sigma * rng.standard_normal(r.shape)
         noisy = np.where(np.isfinite(r), np.maximum(noisy, lz.range_min), np.inf)
         noisy = np.where(noisy > lz.range_max, np.inf, noisy)
@@ -477,7 +487,25 @@ def _laser_scans(world: World, true_pose: F64, cfg: SimulateConfig, nominal: Rob
         ranges[i:i + chunk] = noisy
         inten[i:i + chunk] = np.where(hit_beacon, lz.beacon_intensity,
                                       np.where(np.isfinite(r), lz.wall_intensity, 0.0))
+        i = j
     return scan_idx, ranges, inten, amin, inc
+
+
+#: the most (scans × beams × walls) elements one raycast of the laser allocates per array
+_RAYCAST_CELLS = 1 << 23
+
+
+def _walls_within(world: World, origins: F64, reach: float) -> World:
+    """The world's walls whose bounding boxes come within ``reach`` (m) of the bounding box
+    of ``origins`` (S, 2), and all its beacons: a wall farther away cannot return a range
+    of at most ``reach``, so raycasting against these gives the same ranges."""
+    seg = world.segments
+    lo, hi = origins.min(axis=0) - reach, origins.max(axis=0) + reach
+    keep = np.all((np.maximum(seg[:, :2], seg[:, 2:]) >= lo)
+                  & (np.minimum(seg[:, :2], seg[:, 2:]) <= hi), axis=1)
+    if keep.all():
+        return world
+    return World(seg[keep], world.beacons, world.frame_id, world.wall_height)
 
 
 def _imu(true_twist: F64, plan: RunPlan, cfg: SimulateConfig, rng: np.random.Generator

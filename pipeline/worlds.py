@@ -51,6 +51,9 @@ class Scenario:
     runs: tuple[RunPlan, ...]
     sensor: str = "laser"  # "laser": planar LaserScan; "lidar3d": spinning LiDAR PointCloud2
     topology: dict | None = None  # a topological map of the world (written by simulate)
+    #: settings the world brings (dotted config keys, e.g. a generated world's laser),
+    #: applied below the user's --config and --set
+    overrides: dict[str, object] = field(default_factory=dict)
 
 
 def _box(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
