@@ -10,7 +10,7 @@ mcl:
   kld_z: 0.99  # KLD-sampling's quantile (1 − delta)
   kld_bin: [0.5, 0.5, 0.1745]  # KLD histogram bin size (x, y, theta) [m, m, rad]
   alpha: [0.1, 0.1, 0.1, 0.1]  # motion noise α1–α4 (rot from rot, rot from trans, trans from trans, trans from rot)
-  sigma_hit: 0.15  # likelihood field / beam model hit std [m]
+  sigma_hit: 0.08  # likelihood field / beam model hit std [m]
   z_hit: 0.9  # weight of the hit component
   z_rand: 0.1  # weight of the uniform component
   z_short: 0.05  # beam model: weight of unexpected short readings
@@ -28,6 +28,11 @@ mcl:
   map_resolution: 0.05  # a world file or line map is rasterised at this cell size (a map_server map keeps its own) [m]
   converged_spread: 0.3  # converged when the heaviest cluster's position spread (sqrt of its covariance's trace) is below this [m]
   converged_heading: 0.15  # ... and its heading spread below this [rad]
+  global_candidates: 1000000  # a global start (and a recovery) draws its particles from this many uniform candidates weighed by the scan at hand (sensor resetting; 0: uniform)
+  global_beams: 12  # ... scored on this many of the scan's beams
+  cluster_bin: [2.0, 2.0, 1.5708]  # until converged, particles are resampled within clusters of this cell size, each keeping its mass [m, m, rad]
+  cluster_min_particles: 50  # ... every cluster not refuted keeps at least this many particles (0: plain resampling)
+  cluster_drop: 0.0001  # ... a cluster lighter than this share of the heaviest one is dropped
   particles_unconverged: 20000  # until the filter has converged the particle count stays at least this (capped by particles_max): no commitment to a mode before the map fits it
   convergence:  # map fit, convergence and recovery (the same keys as grid's)
     fit_tolerance: 0.2  # a beam is explained when its end point lies this close to an occupied cell [m]

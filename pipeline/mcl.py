@@ -75,7 +75,7 @@ class MclConfig:
     alpha: tuple[float, float, float, float] = param(
         (0.1, 0.1, 0.1, 0.1), "motion noise α1–α4 (rot from rot, rot from trans, trans from "
         "trans, trans from rot)")
-    sigma_hit: float = param(0.15, "likelihood field / beam model hit std", unit="m", min=0.0,
+    sigma_hit: float = param(0.08, "likelihood field / beam model hit std", unit="m", min=0.0,
                              min_exclusive=True)
     z_hit: float = param(0.9, "weight of the hit component", min=0.0, max=1.0)
     z_rand: float = param(0.1, "weight of the uniform component", min=0.0, max=1.0)
@@ -113,6 +113,20 @@ class MclConfig:
                                     unit="m", min=0.0, min_exclusive=True)
     converged_heading: float = param(0.15, "... and its heading spread below this",
                                      unit="rad", min=0.0, min_exclusive=True)
+    global_candidates: int = param(
+        1_000_000, "a global start (and a recovery) draws its particles from this many "
+        "uniform candidates weighed by the scan at hand (sensor resetting; 0: uniform)",
+        min=0, max=20_000_000)
+    global_beams: int = param(12, "... scored on this many of the scan's beams", min=1,
+                              max=4096)
+    cluster_bin: tuple[float, float, float] = param(
+        (2.0, 2.0, 1.5708), "until converged, particles are resampled within clusters of "
+        "this cell size, each keeping its mass", unit="m, m, rad")
+    cluster_min_particles: int = param(50, "... every cluster not refuted keeps at least this "
+                                       "many particles (0: plain resampling)", min=0,
+                                       max=100000)
+    cluster_drop: float = param(1e-4, "... a cluster lighter than this share of the heaviest "
+                                "one is dropped", min=0.0, max=1.0)
     particles_unconverged: int = param(
         20000, "until the filter has converged the particle count stays at least this "
         "(capped by particles_max): no commitment to a mode before the map fits it", min=0,
@@ -130,6 +144,7 @@ class MclConfig:
                 f"particles_fixed must be 0 (KLD-sampling) or at least 10, got "
                 f"{self.particles_fixed}")
         check_items(self, "kld_bin", positive=True)
+        check_items(self, "cluster_bin", positive=True)
         check_items(self, "alpha")
         check_items(self, "initial_sigma")
         check_order(self, "alpha_slow", "alpha_fast", strict=False)
@@ -405,7 +420,8 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                     cfg.z_rand)
     free = FreeSpace(grid)
     if initial is None:
-        p = free.sample(cfg.particles_fixed or cfg.particles_max, rng)
+        p = informed_sample(free, sensor, cfg.particles_fixed or cfg.particles_max, ang[0],
+                            rng_[0], cfg, rng)
     else:
         n0 = cfg.particles_fixed or max(cfg.particles_min, min(cfg.particles_max, 2000))
         mu, sig = np.asarray(initial[0], float), np.asarray(initial[1], float)
@@ -470,15 +486,27 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                     # current hypothesis (kept, should the drop have been passing)
                     n_new = cfg.particles_max
                     converged = False
-                idx = low_variance(w, n, rng)
-                p = p[idx]
+                clustered = bool(n and cfg.cluster_min_particles and not converged)
+                if n == 0:
+                    p, w = p[:0], w[:0]
+                elif clustered:
+                    # until converged, every hypothesis the evidence has not refuted keeps
+                    # particles: resampled within its cluster, carrying its mass
+                    idx, w = cluster_resample(p, w, n, cfg, rng)
+                    p = p[idx]
+                else:
+                    p = p[low_variance(w, n, rng)]
+                    w = np.full(n, 1.0 / n)
+                n = len(p)
                 fresh = np.zeros(n + n_new, bool)
                 fresh[n:] = True
                 if n_new:
-                    p = np.concatenate([p, free.sample(n_new, rng)])
+                    p = np.concatenate([p, informed_sample(free, sensor, n_new, ang[k],
+                                                           rng_[k], cfg, rng)])
+                    w = np.concatenate([w * n / (n + n_new), np.full(n_new, 1.0 / (n + n_new))])
                     if lost or not res.recoveries or k - res.recoveries[-1] > 20:
                         res.recoveries.append(k)
-                w = np.full(len(p), 1.0 / len(p))
+                w = w / w.sum() if clustered else np.full(len(p), 1.0 / len(p))
                 res.mode_mass[k] = mass
             else:
                 est = compose2(est, deltas[k])
@@ -491,6 +519,62 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                  fit=None if not np.isfinite(fit) else round(fit, 2))
     res.work_s = time.perf_counter() - t0
     return res
+
+
+def informed_sample(free: FreeSpace, sensor: SensorModel, n: int, ang: F64, rng_: F64,
+                    cfg: MclConfig, rng: np.random.Generator) -> F64:
+    """``n`` poses for a global start drawn where the scan at hand fits (sensor resetting,
+    Lenser & Veloso 2000; the proposal of Thrun et al.'s Mixture MCL): ``global_candidates``
+    uniform poses over the free space are weighed by ``global_beams`` of the scan's beams,
+    tempered so that the weights' effective sample size is at least ``n``, and ``n`` of them
+    drawn (low variance) and jittered within a cell. Without candidates or beams: uniform."""
+    m = cfg.global_candidates
+    ok = np.flatnonzero(np.isfinite(rng_))
+    if m <= n or ok.size == 0:
+        return free.sample(n, rng)
+    sel = ok[np.linspace(0, ok.size - 1, min(cfg.global_beams, ok.size)).round().astype(int)]
+    cand = free.sample(m, rng)
+    ll = np.concatenate([sensor.loglik(cand[i:i + 250_000], ang[sel], rng_[sel])[0]
+                         for i in range(0, m, 250_000)])
+    w = tempered_weights(np.full(m, 1.0 / m), ll, cfg.likelihood_power, min(1.0, 2.0 * n / m))
+    out = cand[low_variance(w, n, rng)]
+    # repeated candidates spread anew over their own (free) cell and a little in heading
+    res, (ox, oy, _) = free.grid.resolution, free.grid.origin
+    cell = np.floor((out[:, :2] - [ox, oy]) / res)
+    out[:, :2] = [ox, oy] + (cell + rng.random((n, 2))) * res
+    out[:, 2] = wrap_angle(out[:, 2] + rng.normal(0.0, 0.01, n))
+    return out
+
+
+def cluster_resample(p: F64, w: F64, n: int, cfg: MclConfig, rng: np.random.Generator
+                     ) -> tuple[NDArray[np.int64], F64]:
+    """Resampling that keeps every live hypothesis (clustered particle filtering, Milstein
+    et al. 2002): particles grouped by ``cluster_bin`` cells; a cluster whose mass is below
+    ``cluster_drop`` × the heaviest one's is dropped (the evidence refuted it); each other
+    cluster c of mass W_c draws max(cluster_min_particles, round(n · W_c)) particles
+    systematically from its own, each weighted W_c / count. Returns the indices and the
+    new weights (summing to 1): the clusters' masses are those before resampling."""
+    w = w / w.sum()
+    key = _bin_key(np.floor(p / np.asarray(cfg.cluster_bin)).astype(np.int64))
+    _, inv = np.unique(key, return_inverse=True)
+    order = np.argsort(inv, kind="stable")
+    cl = inv[order]
+    W = np.bincount(cl, weights=w[order])
+    live = W >= cfg.cluster_drop * W.max()
+    floor = min(cfg.cluster_min_particles, max(1, cfg.particles_max // (2 * int(live.sum()))))
+    counts = np.where(live, np.maximum(np.round(n * W / W[live].sum()), floor), 0).astype(
+        np.int64)
+    cw = np.cumsum(w[order])
+    before = np.concatenate([[0.0], cw[:-1]])
+    start = np.searchsorted(cl, np.arange(len(W)))           # each cluster's first particle
+    end = np.append(start[1:], len(cl))
+    c = np.repeat(np.arange(len(W)), counts)
+    j = np.arange(c.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    u = (rng.random(len(W))[c] + j) / counts[c]
+    pos = before[start[c]] + u * W[c]
+    i = np.clip(np.searchsorted(cw, pos, side="right"), start[c], end[c] - 1)
+    Wl = W / W[live].sum()
+    return order[i], Wl[c] / counts[c]
 
 
 def _kld_size(p: F64, w: F64, cfg: MclConfig, rng: np.random.Generator) -> int:

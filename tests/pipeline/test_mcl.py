@@ -20,6 +20,7 @@ from loctool.pipeline.mcl import (
     SensorModel,
     _kld_prefix,
     _kld_size,
+    cluster_resample,
     kld_count,
     low_variance,
     odometry_decomposition,
@@ -866,7 +867,9 @@ def test_run_mcl_progress_timing_and_convergence_flags(progress_log):
     import time
 
     truth, deltas, ang, r = _drive(S=6)
-    base = dict(particles_fixed=300, update_min_d=0.0, update_min_a=0.0)
+    # plain resampling: with a fixed count the flags then change nothing else in the run
+    base = dict(particles_fixed=300, update_min_d=0.0, update_min_a=0.0,
+                cluster_min_particles=0)
     init = (truth[0], np.array([0.1, 0.1, 0.05]))
     ref = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base),
                   np.random.default_rng(5), initial=init)
@@ -886,11 +889,19 @@ def test_run_mcl_progress_timing_and_convergence_flags(progress_log):
     res2 = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(5),
                    initial=init)
     assert res2.converged.tolist() == [bool(s < sp[j, 1]) for s in sp[:, 1]]
-    m = int(np.argmin(ref.mode_mass))
-    cc = ConvergenceConfig(converged_mass=float(ref.mode_mass[m]) + 1e-12)
-    res3 = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base, convergence=cc),
-                   np.random.default_rng(5), initial=init)
-    assert res3.converged.tolist() == [bool(x > ref.mode_mass[m]) for x in ref.mode_mass]
+    # the mass rule, from a wide start (the cluster's mass then varies from scan to scan):
+    # a threshold between the two lightest masses flags exactly the heavier scans
+    wide = (truth[0], np.array([0.5, 0.5, 0.4]))
+    refw = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base),
+                   np.random.default_rng(5), initial=wide)
+    lo, nxt = np.unique(refw.mode_mass)[:2]
+    assert nxt - lo > 1e-6
+    cc = ConvergenceConfig(converged_mass=float(0.5 * (lo + nxt)), converged_fit=0.0)
+    res3 = run_mcl(deltas, ang, r, 6.0, _room_grid(),
+                   MclConfig(**base, convergence=cc, converged_spread=5.0,
+                             converged_heading=5.0), np.random.default_rng(5), initial=wide)
+    assert res3.converged.tolist() == [bool(x > lo) for x in refw.mode_mass]
+    assert not res3.converged.all()
     f = int(np.argmin(ref.fit))
     cc = ConvergenceConfig(converged_fit=float(ref.fit[f]) + 1e-12)
     res4 = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base, convergence=cc),
@@ -912,7 +923,7 @@ def test_run_mcl_scans_without_a_finite_range_keep_the_weights():
     r[0] = np.nan
     r[2] = np.nan
     cfg = MclConfig(particles_min=100, particles_max=3000, update_min_d=0.0,
-                    update_min_a=0.0)
+                    update_min_a=0.0, cluster_min_particles=0)
     res = run_mcl(deltas, ang, r, 6.0, _room_grid(), cfg, np.random.default_rng(2),
                   initial=(truth[0], np.array([0.1, 0.1, 0.05])), snapshot_at=(0, 1, 2))
     for k, n in ((0, 2000), (2, int(res.count[1]))):
@@ -964,7 +975,8 @@ def test_run_mcl_injection_bookkeeping(reset_share):
     r[3:] = 0.3
     cfg = MclConfig(particles_fixed=200, particles_min=10, particles_max=400,
                     update_min_d=0.0, update_min_a=0.0, alpha_slow=0.001, alpha_fast=0.5,
-                    reset_share=reset_share, convergence=ConvergenceConfig(recovery="augmented"))
+                    reset_share=reset_share, convergence=ConvergenceConfig(recovery="augmented"),
+                    cluster_min_particles=0, global_candidates=0)
     grid = _room_grid()
     res = run_mcl(deltas, ang, r, 6.0, grid, cfg, np.random.default_rng(6),
                   initial=(truth[0], np.array([0.05, 0.05, 0.02])),
@@ -1023,3 +1035,61 @@ def test_expected_ranges_do_not_depend_on_reused_memory():
         sm = SensorModel(_thick_walls(), MclConfig(model="beam"), 6.0)
         np.testing.assert_allclose(sm.expected_ranges(poses, ang), np.minimum(want, 6.0),
                                    rtol=1e-5, atol=1e-5)
+
+
+def test_cluster_resample_keeps_every_live_cluster_and_its_mass():
+    """Four clusters of 2 m × 2 m × 90° cells holding 0.7, 0.2999, 1e-4 and 1e-9 of the
+    weight (the last below cluster_drop × the heaviest): the first three keep their mass
+    exactly (the weights of their new particles, renormalised over the live ones), the
+    light ones get at least cluster_min_particles, the heavy one n × its mass; every index
+    drawn belongs to its own cluster (a loop over the particles' cells), the dead one is
+    gone."""
+    rng = np.random.default_rng(0)
+    centres = np.array([[1.0, 1.0, 0.8], [5.0, 1.0, 0.8], [1.0, 5.0, 2.0], [9.0, 9.0, -2.0]])
+    mass = np.array([0.7, 0.2999, 1e-4, 1e-9])
+    sizes = [400, 300, 200, 100]
+    p = np.concatenate([c + rng.uniform(-0.4, 0.4, (k, 3)) for c, k in zip(centres, sizes)])
+    w = np.concatenate([rng.random(k) for k in sizes])
+    label = np.repeat(np.arange(4), sizes)
+    for c in range(4):
+        w[label == c] *= mass[c] / w[label == c].sum()
+    cfg = MclConfig(cluster_min_particles=50, cluster_drop=1e-6)
+    idx, nw = cluster_resample(p, w, 1000, cfg, np.random.default_rng(1))
+    cell = [tuple(np.floor(x / np.array(cfg.cluster_bin)).astype(int)) for x in p]
+    assert len({cell[i] for i in range(len(p)) if label[i] == 0}) == 1   # one cell each
+    live = mass[:3] / mass[:3].sum()
+    assert nw.sum() == pytest.approx(1.0, rel=1e-12)
+    for c in range(4):
+        mine = label[idx] == c
+        if c == 3:
+            assert not mine.any()
+            continue
+        assert nw[mine].sum() == pytest.approx(live[c], rel=1e-9)
+        assert mine.sum() == max(50, round(1000 * live[c]))
+    assert all(cell[i] == cell[j] for i, j in zip(idx, idx))   # drawn within its cluster
+
+
+def test_informed_sample_draws_where_the_scan_fits():
+    """A global start from 200,000 candidates weighed by 12 beams of a scan from (1.0, 2.3,
+    −0.2): over five times as many of the 5,000 particles lie within 0.5 m and 0.3 rad of the
+    truth as uniform draws put there (5.7 % against 0.7 % with these seeds; the weights
+    are tempered to an effective sample size of 2 × 5,000, so the draw stays wide), every
+    one in a free cell; without candidates the draw is uniform."""
+    from loctool.pipeline.mcl import FreeSpace, informed_sample
+    truth, _, ang, r = _drive(S=1, beams=60)
+    g = _room_grid()
+    cfg = MclConfig(global_candidates=200_000, global_beams=12)
+    sensor = SensorModel(g, cfg, 6.0)
+    p = informed_sample(FreeSpace(g), sensor, 5000, ang[0], r[0], cfg,
+                        np.random.default_rng(2))
+    near = (np.hypot(p[:, 0] - truth[0, 0], p[:, 1] - truth[0, 1]) < 0.5) & (
+        np.abs(wrap(p[:, 2] - truth[0, 2])) < 0.3)
+    rr, cc = g.to_cell(p[:, 0], p[:, 1])
+    assert np.all(g.cells[rr, cc] == FREE)
+    u = FreeSpace(g).sample(5000, np.random.default_rng(2))
+    near_u = (np.hypot(u[:, 0] - truth[0, 0], u[:, 1] - truth[0, 1]) < 0.5) & (
+        np.abs(wrap(u[:, 2] - truth[0, 2])) < 0.3)
+    assert near.mean() > 5 * near_u.mean() and near.mean() > 0.03
+    flat = informed_sample(FreeSpace(g), sensor, 5000, ang[0], r[0],
+                           MclConfig(global_candidates=0), np.random.default_rng(2))
+    np.testing.assert_array_equal(flat, u)
