@@ -43,6 +43,7 @@ METRICS: dict[str, frozenset[str]] = {k: frozenset(v | _EVERY_RUN) for k, v in {
                   "map_points", "ate_rmse_anchored_m", "ate_rmse_anchored_odometry_m",
                   "loop_drift_before_m", "loop_drift_after_m"},
     # pipeline.methods: ekf, triangulation; grid and mcl with pipeline.metrics.filter_metrics
+    # and pipeline.mapfit.fit_metrics (ekf: map_fit_median, map_fit_low_share)
     # (cells_*, particles_*); topological with pipeline.topological.node_accuracy
     "localize": _LOCALIZATION | {
         "method", "scans", "updates", "match_rate", "rejected_matches", "nis_mean_normalised",
@@ -52,6 +53,8 @@ METRICS: dict[str, frozenset[str]] = {k: frozenset(v | _EVERY_RUN) for k, v in {
         "recovery_stamps_ns", "cells_per_update_mean", "cells_per_update_max",
         "particles_per_update_mean", "particles_per_update_max", "updates_per_second",
         "within_20cm_5deg_at_s", "within_20cm_5deg_after_m", "error_share_over_0.5m",
+        "converged_at_end", "false_convergence_share", "map_fit_median",
+        "map_fit_converged_median", "map_fit_low_share",
         "events", "nodes", "final_node", "final_belief", "correct_share_after_3",
         "correct_share", "events_at_a_node"},
     # pipeline.optimization.optimize_graph
