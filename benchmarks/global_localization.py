@@ -10,9 +10,11 @@ Cases (fixed before any tuning; `cases()`):
 Each with the robot and laser the seed draws (pipeline.floorplans). The map handed to
 localization cycles over the world file (rasterised by loctool), a map_server map with the
 outside unknown (gridmap.world_grid) and the grid `build-map` makes of another run through
-the same building (slam.anchor=ground_truth, so the map is in the world frame, with SLAM's
-imperfections). Every run goes through `loctool simulate`'s and `loctool localize`'s own
-code (logs written as MCAP, read back); figures by `metrics.global_run_scores`.
+the same building along the same route (slam.anchor=ground_truth, so the map is in the world
+frame, with SLAM's imperfections; kidnappings use the first two kinds only, since their
+route cannot be mapped in one run). Every run goes through `loctool simulate`'s and
+`loctool localize`'s own code (logs written as MCAP, read back); figures by
+`metrics.global_run_scores`.
 
 Per method (mcl, grid): global success (within 20 cm / 5° by 10 m of travel and staying
 there), travel until then, false convergence (share of steps converged while > 0.5 m off),
@@ -92,7 +94,7 @@ def cases() -> list[Case]:
         "robot.laser.y": 0.0}))
     out += [Case(f"s{i}", 3000 + i, "symmetric", None, MAPS[i % 3], role="symmetric")
             for i in range(5)]
-    out += [Case(f"k{i}", 4000 + i, NONSYM[i % 4], None, MAPS[i % 3], kidnap=True,
+    out += [Case(f"k{i}", 4000 + i, NONSYM[i % 4], None, MAPS[i % 2], kidnap=True,
                  length_m=60.0) for i in range(10)]
     return out
 
@@ -129,7 +131,7 @@ def prepare(case: Case, work: Path) -> dict[str, Any]:
         mp = work / "map.yaml"
         write_grid_map(mp, world_grid(gw.world, 0.05, unknown_outside=True))
     else:
-        other = RunPlan(*_other_route(gw, case))
+        other = RunPlan(*_other_route(gw, case, plan))
         log2 = _simulate(work / "other", Scenario(case.name, gw.world, (other,)), settings,
                          case.seed + 1)
         if loctool(["-q", "build-map", str(log2), "--set", "slam.anchor=ground_truth",
@@ -140,8 +142,13 @@ def prepare(case: Case, work: Path) -> dict[str, Any]:
             "settings": settings}
 
 
-def _other_route(gw, case: Case) -> tuple:
-    """Another run through the building (a mapping run), long enough to see most of it."""
+def _other_route(gw, case: Case, plan: RunPlan) -> tuple:
+    """The mapping run: the case's own route driven again (the simulation seeded apart:
+    other odometry and laser noise), so that the map covers where the robot goes. A
+    kidnapped route cannot be driven through in one go: its mapping run is a route of its
+    own, long enough to see most of the building."""
+    if plan.kidnap is None:
+        return plan.start, plan.waypoints
     p = gw.route(np.random.default_rng([case.seed, 2]), max(80.0, 1.5 * sum(gw.size)))
     return p.start, p.waypoints
 
