@@ -4,7 +4,7 @@ grid:
   resolution: 0.15  # cell size in x and y [m]
   angular_resolution: 1.0  # cell size in θ [deg]
   beams: 60  # beams used per scan
-  sigma_hit: 0.2  # likelihood-field std (about a cell or more) [m]
+  sigma_hit: 0.1  # likelihood-field std (about a cell) [m]
   z_hit: 0.9  # weight of the hit component
   z_rand: 0.1  # weight of the uniform component
   likelihood_power: 0.3  # exponent on the scan likelihood (the product over beams overstates their independence)

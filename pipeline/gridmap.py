@@ -173,19 +173,35 @@ def distance_field(grid: OccupancyGrid, max_distance: float = np.inf) -> NDArray
     return np.minimum(d, max_distance).astype(np.float32)
 
 
+def far_distance(grid: OccupancyGrid, sigma_hit: float) -> float:
+    """Where the likelihood field stops growing: 3σ and a cell."""
+    return 3.0 * sigma_hit + grid.resolution
+
+
+def field_floor(grid: OccupancyGrid, sigma_hit: float, z_hit: float, z_rand: float,
+                range_max: float) -> float:
+    """The likelihood field's value at :func:`far_distance`: what an end point off the map
+    scores (a map whose cells all lie near a wall never reaches it inside)."""
+    d = far_distance(grid, sigma_hit)
+    return float(np.float32(np.log(z_hit * np.exp(-0.5 * (d / sigma_hit) ** 2)
+                                    + z_rand / range_max)))
+
+
 def log_likelihood_field(grid: OccupancyGrid, sigma_hit: float, z_hit: float,
                          z_rand: float, range_max: float) -> NDArray[np.float32]:
     """log p(endpoint in a cell) of the likelihood-field model:
-    log(z_hit · exp(−d²/2σ²) + z_rand / range_max), d the distance to the nearest obstacle.
-    Unknown cells (outside the map) score as the farthest distance.
+    log(z_hit · exp(−d²/2σ²) + z_rand / range_max), d the distance to the nearest obstacle,
+    for unknown cells too (AMCL's convention: only an end point off the map scores as the
+    farthest distance). A map_server map leaves the inside of thick walls unknown: an end
+    point a few centimetres into a wall is a hit, not a miss; unknown space far from every
+    wall still scores as far.
 
     AMCL's convention (amcl_laser.cpp): the Gaussian is left unnormalised, without the
     1/(σ√2π) of Thrun et al.'s z_hit · N(d; 0, σ) (table 6.3), so against z_rand / range_max
     the hit part weighs σ√2π times what Thrun's does (0.38 at σ = 0.15 m). MCL and grid
     Markov localization share this field, and their figures in the README were measured
     with it: normalising would change both, and would need them measured again."""
-    d = distance_field(grid, 3.0 * sigma_hit + grid.resolution).astype(np.float64)
-    d[grid.cells == UNKNOWN] = 3.0 * sigma_hit + grid.resolution
+    d = distance_field(grid, far_distance(grid, sigma_hit)).astype(np.float64)
     ll = np.log(z_hit * np.exp(-0.5 * (d / sigma_hit) ** 2) + z_rand / range_max)
     return ll.astype(np.float32)
 

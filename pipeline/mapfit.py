@@ -2,8 +2,10 @@
 
 - **Map fit** of a scan at a pose: the share of its beams (those with an end point) whose
   end point lies within ``fit_tolerance`` of an occupied cell of the map (the likelihood
-  field's distance), and the scan's mean per-beam log-likelihood in that field (what the
-  map predicts for it). Unknown cells and cells outside the map explain nothing.
+  field's distance, unknown cells included: a map_server map leaves the inside of thick
+  walls unknown), and the scan's mean per-beam log-likelihood in that field (what the map
+  predicts for it). End points off the map, or in unknown space far from the walls,
+  explain nothing.
 - **Converged**: one mode holds at least ``converged_mass`` of the posterior (MCL: the
   weighted particles within 1 m and 0.5 rad of the heaviest cluster; grid: the belief's
   mass there), that mode is tight (the method's ``converged_spread`` and
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .gridmap import OccupancyGrid, distance_field, log_likelihood_field
+from .gridmap import OccupancyGrid, distance_field, field_floor, log_likelihood_field
 from .schema import param
 
 F64 = NDArray[np.float64]
@@ -63,10 +65,11 @@ class MapFit:
                  mount_xy: tuple[float, float] = (0.0, 0.0), sigma_hit: float = 0.15,
                  z_hit: float = 0.9, z_rand: float = 0.1):
         self.grid = grid
+        # unknown cells by their distance too: the inside of a map_server map's thick walls
+        # is unknown, and an end point a few cm into a wall is explained
         self.explained = (distance_field(grid, tolerance + grid.resolution) <= tolerance)
-        self.explained &= grid.cells != -1
         self.llf = log_likelihood_field(grid, sigma_hit, z_hit, z_rand, range_max)
-        self.ll_out = float(self.llf.min())
+        self.ll_out = field_floor(grid, sigma_hit, z_hit, z_rand, range_max)
         self.mount = (float(mount_xy[0]), float(mount_xy[1]))
 
     def score(self, pose: F64, ang: F64, rng: F64) -> tuple[float, float]:

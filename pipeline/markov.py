@@ -44,7 +44,7 @@ from scipy.linalg.blas import saxpy as _saxpy
 from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
-from .gridmap import OccupancyGrid, log_likelihood_field, resample_grid
+from .gridmap import OccupancyGrid, field_floor, log_likelihood_field, resample_grid
 from .mapfit import ConvergenceConfig, FitMonitor, MapFit
 from .mcl import odometry_decomposition
 from .progress import Progress, no_progress
@@ -66,7 +66,7 @@ class GridMarkovConfig:
     resolution: float = param(0.15, "cell size in x and y", unit="m", min=0.01)
     angular_resolution: float = param(1.0, "cell size in θ", unit="deg", min=0.1, max=45.0)
     beams: int = param(60, "beams used per scan", min=1, max=4096)
-    sigma_hit: float = param(0.2, "likelihood-field std (about a cell or more)", unit="m",
+    sigma_hit: float = param(0.1, "likelihood-field std (about a cell)", unit="m",
                              min=0.0, min_exclusive=True)
     z_hit: float = param(0.9, "weight of the hit component", min=0.0, max=1.0)
     z_rand: float = param(0.1, "weight of the uniform component", min=0.0, max=1.0)
@@ -197,7 +197,7 @@ class GridMarkov:
         self.theta: F64 = -np.pi + (np.arange(self.T, dtype=np.float64) + 0.5) * self.res_t
         llf = log_likelihood_field(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)
         self.pad = int(math.ceil(range_max / self.res)) + 2
-        self.ll_out = float(llf.min())
+        self.ll_out = field_floor(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)
         # the field's spread about 0: z_hit + z_rand / range_max > 1 puts cells above 0
         self.ll_span = max(float(llf.max()), 0.0) - min(self.ll_out, 0.0)
         self.llpad = np.full((self.H + 2 * self.pad, self.W + 2 * self.pad), self.ll_out,

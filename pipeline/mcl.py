@@ -36,7 +36,7 @@ from scipy.stats import norm
 from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
-from .gridmap import OccupancyGrid, log_likelihood_field
+from .gridmap import OccupancyGrid, field_floor, log_likelihood_field
 from .mapfit import ConvergenceConfig, FitMonitor, MapFit, concentrated
 from .progress import Progress, no_progress
 from .schema import check_items, check_order, param, require, section
@@ -162,7 +162,7 @@ class SensorModel:
         self.mount = (float(mount_xy[0]), float(mount_xy[1]))
         self.llf = log_likelihood_field(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand,
                                         range_max).ravel()
-        self.ll_out = float(self.llf.min())
+        self.ll_out = field_floor(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)
         self.h, self.w = grid.shape
         self.inv_res = 1.0 / grid.resolution
         if cfg.model == "beam":

@@ -63,8 +63,10 @@ def test_fit_is_one_at_the_true_pose_and_falls_away_from_it(grid):
 
 def test_fit_counts_mounting_unknown_space_and_missing_returns(grid):
     """A laser 0.3 m ahead and 0.1 m left: scored with its mounting the fit is 1, without it
-    not; beams without a return (inf, NaN) are left out of the share; end points in unknown
-    cells or outside the map explain nothing; a scan with no end point scores NaN."""
+    not; beams without a return (inf, NaN) are left out of the share; with half the map
+    unknown an end point is explained exactly when its cell lies within 0.2 m of an
+    occupied cell (brute force over the cells), an unknown cell inside a wall included;
+    off the map nothing is explained; a scan with no end point scores NaN."""
     pose = np.array([2.0, 2.0, -0.7])
     mount = (0.3, 0.1)
     r = _scan(pose, mount)
@@ -78,10 +80,28 @@ def test_fit_counts_mounting_unknown_space_and_missing_returns(grid):
     cells[:, : grid.shape[1] // 2] = UNKNOWN        # the left half of the map unknown
     half = OccupancyGrid(cells, grid.resolution, grid.origin)
     ox = pose[0] + math.cos(pose[2]) * mount[0] - math.sin(pose[2]) * mount[1]
-    ex = ox + r * np.cos(pose[2] + ANG)
+    oy = pose[1] + math.sin(pose[2]) * mount[0] + math.cos(pose[2]) * mount[1]
+    ok = np.isfinite(r)
+    ex = ox + r[ok] * np.cos(pose[2] + ANG[ok])
+    ey = oy + r[ok] * np.sin(pose[2] + ANG[ok])
     share = MapFit(half, 0.2, 8.0, mount).score(pose, ANG, r)[0]
-    x_mid = grid.origin[0] + (grid.shape[1] // 2) * grid.resolution
-    assert share < 1.0 and share == pytest.approx(float(np.mean(ex >= x_mid)), abs=0.012)
+    # brute force: an end point's cell centre within 0.2 m of an occupied cell's centre
+    xs, ys = half.centres()
+    rows, cols = np.nonzero(half.occupied)
+    occ = np.column_stack([xs[cols], ys[rows]])
+    er, ec = half.to_cell(ex, ey)
+    cen = np.column_stack([xs[ec], ys[er]])
+    # (a cell exactly 4 cells away, 0.2 m, is explained: 1e-9 of rounding allowed)
+    near = np.array([np.min(np.hypot(*(occ - c).T)) <= 0.2 + 1e-9 for c in cen])
+    assert share < 1.0 and share == pytest.approx(float(near.mean()), abs=1e-12)
+    # the inside of a thick wall is unknown on a map_server map: 5 cm into it is a hit
+    wall = np.array([[3.0, -0.05]])             # 5 cm below the south wall (y = 0)
+    inner = grid.cells.copy()
+    wr, wc = grid.to_cell(wall[:, 0], wall[:, 1])
+    inner[wr, wc] = UNKNOWN
+    g2 = OccupancyGrid(inner, grid.resolution, grid.origin)
+    assert MapFit(g2, 0.2, 8.0).score_points(np.array([3.0, 1.0, 0.0]), np.array([0.0]),
+                                             np.array([-1.05]))[0] == 1.0
     far = np.full(90, 50.0)                                  # every end point off the map
     assert MapFit(grid, 0.2, 8.0).score(pose, ANG, far)[0] == 0.0
     assert all(math.isnan(v) for v in MapFit(grid, 0.2, 8.0).score(pose, ANG,

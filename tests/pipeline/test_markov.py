@@ -14,7 +14,6 @@ from loctool.pipeline.gridmap import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from loctool.pipeline.mapfit import ConvergenceConfig
 from loctool.pipeline.markov import (
     GridMarkov,
-    GridMarkovConfig,
     Window,
     _add_shifted,
     _kernel,
@@ -23,6 +22,15 @@ from loctool.pipeline.markov import (
     run_grid,
 )
 from tests.oracles import wrap
+
+
+def GridMarkovConfig(**kw):
+    """The config with σ_hit = 0.2 m unless given: the hand computations below (fields
+    capped at 3σ + a cell = 0.75 m, their floors and scales) were written for it, the
+    default before it became 0.1 m."""
+    from loctool.pipeline.markov import GridMarkovConfig as Config
+    return Config(**{"sigma_hit": 0.2, **kw})
+
 
 RES = 0.15
 
@@ -130,8 +138,10 @@ def test_grid_markov_set_up():
     np.testing.assert_array_equal(gm.llpad[22:36, 22:40], llf)
     border = np.ones(gm.llpad.shape, bool)
     border[22:36, 22:40] = False
-    assert np.all(gm.llpad[border] == np.float32(llf.min()))
-    assert gm.ll_out == pytest.approx(float(llf.min()))
+    # off the map: the field at 3σ + a cell (0.75 m), by hand
+    floor = math.log(cfg.z_hit * math.exp(-0.5 * (0.75 / cfg.sigma_hit) ** 2) + cfg.z_rand / 3.0)
+    assert np.all(gm.llpad[border] == np.float32(floor))
+    assert gm.ll_out == pytest.approx(floor, rel=1e-6)
     assert GridMarkov(g, GridMarkovConfig(angular_resolution=7.0), 3.0).T == 51   # 360/7
     with pytest.raises(DataError, match="resolution"):
         GridMarkov(OccupancyGrid(g.cells, 0.1), cfg, 3.0)
@@ -423,11 +433,14 @@ def _endpoints(n=20, seed=3):
 
 def _float_reference(gm, win, ex, ey, range_max=3.0):
     """log p(s | l) for every cell of the window, end points looked up cell by cell in the
-    float field (outside the grid: its minimum)."""
+    float field (outside the grid: its value at 3σ + a cell, by hand)."""
     from loctool.pipeline.gridmap import log_likelihood_field
 
     cfg, g = gm.cfg, gm.grid
     llf = log_likelihood_field(g, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max).astype(float)
+    cap = 3 * cfg.sigma_hit + g.resolution
+    floor = math.log(cfg.z_hit * math.exp(-0.5 * (cap / cfg.sigma_hit) ** 2)
+                     + cfg.z_rand / range_max)
     n, h, w = win.p.shape
     ref = np.zeros((n, h, w))
     for kk in range(n):
@@ -440,7 +453,7 @@ def _float_reference(gm, win, ex, ey, range_max=3.0):
                     rr = win.r0 + i + int(np.rint((s * bx + c * by) / RES))
                     cc = win.c0 + j + int(np.rint((c * bx - s * by) / RES))
                     inside = 0 <= rr < g.shape[0] and 0 <= cc < g.shape[1]
-                    tot += llf[rr, cc] if inside else llf.min()
+                    tot += llf[rr, cc] if inside else floor
                 ref[kk, i, j] = tot
     return ref
 

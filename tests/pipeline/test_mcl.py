@@ -225,14 +225,14 @@ def _room(res=0.1, origin=(-0.35, 0.4)):
 
 def _field_by_hand(grid, sigma, z_hit, z_rand, zmax):
     """log(z_hit exp(−d²/2σ²) + z_rand/z_max), d by brute force over the occupied cell
-    centres, capped at 3σ + one cell (unknown cells at the cap)."""
+    centres (unknown cells too), capped at 3σ + one cell."""
     H, W = grid.shape
     rr, cc = np.nonzero(grid.occupied)
     R, C = np.mgrid[0:H, 0:W]
     d = grid.resolution * np.sqrt((R[..., None] - rr) ** 2 + (C[..., None] - cc) ** 2
                                   ).min(axis=-1)
     cap = 3 * sigma + grid.resolution
-    d = np.where(grid.cells == UNKNOWN, cap, np.minimum(d, cap))
+    d = np.minimum(d, cap)
     return np.log(z_hit * np.exp(-0.5 * (d / sigma) ** 2) + z_rand / zmax)
 
 
@@ -246,6 +246,7 @@ def test_likelihood_field_loglik_against_world_end_points():
     mount = (0.13, -0.07)
     sm = SensorModel(g, cfg, zmax, mount)
     llf = _field_by_hand(g, 0.12, 0.7, 0.3, zmax)
+    floor = math.log(0.7 * math.exp(-0.5 * ((0.36 + g.resolution) / 0.12) ** 2) + 0.3 / zmax)
     rng = np.random.default_rng(8)
     ang = np.array([-2.5, -1.0, -0.3, 0.0, 0.4, 1.2, 2.0, 3.0, 0.7, 1.7])
     rngs = np.array([0.5, 1.1, 2.7, 0.8, 4.5, 0.35, 1.9, 0.9, np.nan, np.inf])
@@ -264,11 +265,11 @@ def test_likelihood_field_loglik_against_world_end_points():
             near_border[i] |= min(u % 1, 1 - u % 1, v % 1, 1 - v % 1) < 1e-4
             c, rr = math.floor(u), math.floor(v)
             inside = 0 <= rr < g.shape[0] and 0 <= c < g.shape[1]
-            want[i] += llf[rr, c] if inside else llf.min()
+            want[i] += llf[rr, c] if inside else floor
     ok = ~near_border                          # float32 end points: a cell either side
     assert ok.sum() > 190
     np.testing.assert_allclose(got[ok], want[ok], rtol=1e-5)
-    assert sm.ll_out == pytest.approx(llf.min(), rel=1e-6)
+    assert sm.ll_out == pytest.approx(floor, rel=1e-6)
     # beams with no finite range: a zero log-likelihood over no beams
     z, nb = sm.loglik(poses[:3], ang[:2], np.array([np.nan, np.inf]))
     assert nb == 0 and z.tolist() == [0.0, 0.0, 0.0]

@@ -276,7 +276,7 @@ def test_grid_perception_matches_a_float_reference():
     """The fixed-point sums of shifted likelihood-field images give the posterior that
     looking the field up at every cell's exact world end points gives: the beam (ex, ey)
     from a cell centre (xc, yc) at heading θ ends at (xc + c·ex − s·ey, yc + s·ex + c·ey),
-    in the cell to_cell finds (outside the grid: as an unknown cell)."""
+    in the cell to_cell finds (outside the grid: the field at 3σ + a cell, by hand)."""
     from loctool.pipeline.gridmap import log_likelihood_field
     from loctool.pipeline.markov import GridMarkov, GridMarkovConfig
 
@@ -293,6 +293,8 @@ def test_grid_perception_matches_a_float_reference():
     # reference: every cell's world end points, looked up in the float field
     llf = log_likelihood_field(g, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, 6.0).astype(float)
     assert g.cells[0, 0] == UNKNOWN
+    cap = 3 * cfg.sigma_hit + g.resolution
+    floor = math.log(cfg.z_hit * math.exp(-0.5 * (cap / cfg.sigma_hit) ** 2) + cfg.z_rand / 6.0)
     H, W = g.shape
     xs, ys = g.centres()
     X, Y = np.meshgrid(xs, ys)                    # (H, W) cell centres
@@ -303,7 +305,7 @@ def test_grid_perception_matches_a_float_reference():
         rr, cc = g.to_cell(X + c * bx - s * by, Y + s * bx + c * by)    # (B, H, W)
         inside = (rr >= 0) & (rr < H) & (cc >= 0) & (cc < W)
         ref[k] = np.where(inside, llf[np.clip(rr, 0, H - 1), np.clip(cc, 0, W - 1)],
-                          llf[0, 0]).sum(axis=0)
+                          floor).sum(axis=0)
     free = np.broadcast_to(g.cells == FREE, p.shape)        # the uniform prior's support
     lp = np.where(free, cfg.likelihood_power * ref, -np.inf)
     q = np.exp(lp - lp.max())
