@@ -63,12 +63,16 @@ class MapFit:
 
     def __init__(self, grid: OccupancyGrid, tolerance: float, range_max: float,
                  mount_xy: tuple[float, float] = (0.0, 0.0), sigma_hit: float = 0.15,
-                 z_hit: float = 0.9, z_rand: float = 0.1):
+                 z_hit: float = 0.9, z_rand: float = 0.1,
+                 llf: NDArray[np.float32] | None = None):
+        """``llf``: the filter's own likelihood field of these parameters (H, W), so that it
+        is not computed twice."""
         self.grid = grid
         # unknown cells by their distance too: the inside of a map_server map's thick walls
         # is unknown, and an end point a few cm into a wall is explained
         self.explained = (distance_field(grid, tolerance + grid.resolution) <= tolerance)
-        self.llf = log_likelihood_field(grid, sigma_hit, z_hit, z_rand, range_max)
+        self.llf = (log_likelihood_field(grid, sigma_hit, z_hit, z_rand, range_max)
+                    if llf is None else llf)
         self.ll_out = field_floor(grid, sigma_hit, z_hit, z_rand, range_max)
         self.mount = (float(mount_xy[0]), float(mount_xy[1]))
 
@@ -140,7 +144,7 @@ class FitMonitor:
 def fit_metrics(fit: F64, converged: NDArray[np.bool_], updated: NDArray[np.bool_]
                 ) -> dict[str, float | None]:
     """metrics.json's map-fit figures: the median fit over the updates, over the converged
-    ones, and the share of the converged updates the map explains poorly (< 0.5)."""
+    ones, and the share of the updates the map explains poorly (< 0.5)."""
     f = fit[updated & np.isfinite(fit)]
     fc = fit[updated & converged & np.isfinite(fit)]
     return {"map_fit_median": float(np.median(f)) if f.size else None,

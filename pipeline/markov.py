@@ -45,7 +45,7 @@ from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, field_floor, log_likelihood_field, resample_grid
-from .mapfit import ConvergenceConfig, FitMonitor, MapFit
+from .mapfit import ConvergenceConfig, FitMonitor, MapFit, concentrated
 from .mcl import odometry_decomposition
 from .progress import Progress, no_progress
 from .schema import check_items, check_order, param, require, section
@@ -458,6 +458,11 @@ class GridMarkov:
                         [0.0, 0.0, st ** 2 + self.res_t ** 2 / 12.0]])
         return np.array([mx, my, mt]), cov, np.array([math.sqrt(vx + vy), st])
 
+    @property
+    def field(self) -> F32:
+        """The likelihood field on the grid (H, W): the padded table's inside."""
+        return self.llpad[self.pad:self.pad + self.H, self.pad:self.pad + self.W]
+
     def mode_mass(self, win: Window, pose: F64, radius_m: float = 1.0,
                   radius_rad: float = 0.5) -> float:
         """The share of the window's mass in cells whose centre lies within ``radius_m``
@@ -669,6 +674,11 @@ class BeliefPyramid:
         """GridMarkov.estimate at the window's level."""
         return self._gm(win).estimate(win)
 
+    @property
+    def field(self) -> F32:
+        """The fine level's likelihood field (the map's own)."""
+        return self.fine.field
+
     def mode_mass(self, win: Window, pose: F64, radius_m: float = 1.0,
                   radius_rad: float = 0.5) -> float:
         """GridMarkov.mode_mass at the window's level (at level 1, by the coarse cells'
@@ -709,7 +719,7 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
     cc = cfg.convergence
     gm = make_belief(grid, cfg, range_max)
     fitter = MapFit(grid, cc.fit_tolerance, range_max, (0.0, 0.0), cfg.sigma_hit, cfg.z_hit,
-                    cfg.z_rand)
+                    cfg.z_rand, llf=gm.field)
     win = gm.uniform() if initial is None else gm.gaussian(np.asarray(initial[0], float),
                                                            np.asarray(initial[1], float))
     upd = accumulate_updates(deltas, cfg.update_min_d, cfg.update_min_a)
@@ -737,8 +747,7 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
                 est, cov, sp = gm.estimate(win)
                 mass = gm.mode_mass(win, est)
                 fit, fit_ll = fitter.score_points(est, ex[k], ey[k])
-                conc = bool(mass >= cc.converged_mass and sp[0] < cfg.converged_spread
-                            and sp[1] < cfg.converged_heading)
+                conc = concentrated(mass, sp, cc, cfg.converged_spread, cfg.converged_heading)
                 converged = conc and fit >= cc.converged_fit
                 lost = evidence.update(fit, conc)
                 res.mode_mass[k] = mass

@@ -417,7 +417,7 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
     cc = cfg.convergence
     sensor = SensorModel(grid, cfg, range_max, mount_xy)
     fitter = MapFit(grid, cc.fit_tolerance, range_max, mount_xy, cfg.sigma_hit, cfg.z_hit,
-                    cfg.z_rand)
+                    cfg.z_rand, llf=sensor.llf.reshape(grid.shape))
     free = FreeSpace(grid)
     if initial is None:
         p = informed_sample(free, sensor, cfg.particles_fixed or cfg.particles_max, ang[0],
