@@ -139,7 +139,7 @@ def prepare(case: Case, work: Path) -> dict[str, Any]:
             raise RuntimeError(f"{case.name}: build-map failed")
         mp = work / "slam" / "map.yaml"
     return {"log": log, "map": mp, "kidnap_ns": kid, "world": gw, "plan": plan,
-            "settings": settings}
+            "settings": settings, "travel": _travel(log)}
 
 
 def _other_route(gw, case: Case, plan: RunPlan) -> tuple:
@@ -178,7 +178,7 @@ def localize(case: Case, prep: dict[str, Any], method: str, out: Path,
     err = np.column_stack([[float(r["error_m"]) for r in rows], np.zeros(len(rows)),
                            [float(r["error_rad"]) for r in rows]])
     conv = np.array([r["converged"] == "1" for r in rows])
-    dist = _travel(prep["log"], stamps)
+    dist = np.interp(stamps, *prep["travel"])
     rec = [int(np.searchsorted(stamps, s)) for s in m["recovery_stamps_ns"]]
     kid = prep["kidnap_ns"]
     sc = global_run_scores(t, dist, err, conv, rec,
@@ -188,15 +188,16 @@ def localize(case: Case, prep: dict[str, Any], method: str, out: Path,
             "map_fit_median": m.get("map_fit_median"), **sc}
 
 
-def _travel(log: Path, stamps: np.ndarray) -> np.ndarray:
-    """True distance travelled at each scan stamp (from truth.yaml's folder's ground truth)."""
+def _travel(log: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The log's ground-truth stamps and the true distance travelled at each (read once per
+    case; each method's scans interpolate it)."""
     from loctool.formats import ReadOptions, load_dataset
     from loctool.pipeline.stages import LocalizeStage
     cfg = load_config(LocalizeStage, [], [])
     gt = load_dataset(log, ReadOptions(cfg.ingest, cfg.robot)).require("ground_truth")
     xy = np.asarray(gt["position"])[:, :2]
     d = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
-    return np.interp(stamps, np.asarray(gt.stamps), d)
+    return np.asarray(gt.stamps), d
 
 
 def summarise(results: list[dict[str, Any]], roles: dict[str, Case]) -> dict[str, Any]:
@@ -254,10 +255,8 @@ def amcl_tracking(case: Case, prep: dict[str, Any], out: Path) -> dict[str, Any]
     cfg = MclConfig(model="beam")
     mount = (float(prep["settings"].get("robot.laser.x", 0.1)),
              float(prep["settings"].get("robot.laser.y", 0.0)))
-    import mcl as bench_mcl
-    bench_mcl.MOUNT = mount
     t0 = time.perf_counter()
-    poses, per_update = run_amcl(scans, grid, deltas, truth, odo, cfg)
+    poses, per_update = run_amcl(scans, grid, deltas, truth, odo, cfg, mount)
     theirs = {"amcl_ate_m": ate(poses, truth), "amcl_ms_per_update": per_update * 1e3,
               "amcl_s": time.perf_counter() - t0}
     ours = localize(case, prep, "mcl", out, initial=tuple(truth[0]))

@@ -42,7 +42,7 @@ def ate(poses, truth):
     return float(np.sqrt(np.mean(np.sum((poses[:, :2] - truth[:, :2]) ** 2, axis=1))))
 
 
-def run_amcl(scans, grid, deltas, truth, odo, cfg: MclConfig):
+def run_amcl(scans, grid, deltas, truth, odo, cfg: MclConfig, mount=MOUNT):
     import amcl
 
     mp = amcl.MotionParameters(alpha1=cfg.alpha[0], alpha2=cfg.alpha[1], alpha3=cfg.alpha[2],
@@ -59,7 +59,7 @@ def run_amcl(scans, grid, deltas, truth, odo, cfg: MclConfig):
                                                      grid.origin[1]))
     cov = amcl.Matrix3D()
     loc.set_initial_pose(amcl.Vector3D(*truth[0]), cov)
-    loc.set_laser_pose(amcl.Vector3D(MOUNT[0], MOUNT[1], 0.0))
+    loc.set_laser_pose(amcl.Vector3D(mount[0], mount[1], 0.0))
     off = np.asarray(scans["offsets"])
     amin = np.asarray(scans["angle_min"])
     inc = np.asarray(scans["angle_increment"])
