@@ -39,6 +39,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -263,6 +264,34 @@ def amcl_tracking(case: Case, prep: dict[str, Any], out: Path) -> dict[str, Any]
     return {"case": case.name, **theirs, "mcl_tracking_ate_m": ours.get("ate_rmse_m")}
 
 
+def run_case(c: Case, work: Path, methods: list[str], with_amcl: bool
+             ) -> tuple[list[dict[str, Any]], dict[str, Any] | None, list[str]]:
+    """One case: its log and map, each method's run, AMCL's tracking if asked; the results
+    and the lines to print (a worker process runs it)."""
+    t0 = time.perf_counter()
+    prep = prepare(c, work)
+    sim_s = time.perf_counter() - t0
+    gw = prep["world"]
+    results, lines = [], []
+    for method in methods:
+        r = localize(c, prep, method, work / method)
+        r["sim_s"] = sim_s
+        results.append(r)
+        lines.append(f"{c.name:8s} {gw.kind:9s} {gw.size[0]:4.0f}x{gw.size[1]:<3.0f} "
+                     f"{c.map:10s} {method:4s} " + (r.get("error") or
+                     f"success {r['success']!s:5s} after {_f(r['success_after_m'])} m, "
+                     f"false conv {r['false_convergence_steps']}/{r['steps']}, "
+                     f"spurious rec {r['spurious_recoveries']}, "
+                     + (f"kidnap {_f(r.get('kidnap_recovered_s'))} s, " if c.kidnap else "")
+                     + f"{_f(r['updates_per_second'], 0)} upd/s, {r['wall_s']:.1f} s"))
+    peer = amcl_tracking(c, prep, work / "mcl_tracking") if with_amcl else None
+    if peer is not None:
+        lines.append(f"{c.name:8s} tracking from the true start: AMCL ATE "
+                     f"{peer['amcl_ate_m']:.3f} m ({peer['amcl_ms_per_update']:.1f} ms/update), "
+                     f"loctool MCL ATE {_f(peer['mcl_tracking_ate_m'], 3)} m")
+    return results, peer, lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", default=None)
@@ -272,43 +301,34 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--no-amcl", action="store_true")
     ap.add_argument("--amcl-cases", type=int, default=6, help="cases AMCL tracks")
+    ap.add_argument("--jobs", type=int, default=2, help="cases run side by side (each "
+                    "localization is one process; updates/s are measured under that load)")
     a = ap.parse_args()
     todo = quick_cases() if a.quick else cases()
     if a.only:
         todo = [c for c in todo if c.name in a.only]
     roles = {c.name: c for c in todo}
     work = a.keep or Path(tempfile.mkdtemp(prefix="loctool-family-"))
+    # AMCL tracks the first cases its binding can run (a given map file, no kidnapping)
+    amcl = set() if a.no_amcl else set([c.name for c in todo if not c.kidnap and c.role ==
+                                        "success" and c.map != "build_map"][:a.amcl_cases])
     results, peers = [], []
     t_all = time.perf_counter()
     try:
-        for c in todo:
-            t0 = time.perf_counter()
-            prep = prepare(c, work / c.name)
-            sim_s = time.perf_counter() - t0
-            gw = prep["world"]
-            for method in a.methods:
-                r = localize(c, prep, method, work / c.name / method)
-                r["sim_s"] = sim_s
-                results.append(r)
-                print(f"{c.name:8s} {gw.kind:9s} {gw.size[0]:4.0f}x{gw.size[1]:<3.0f} "
-                      f"{c.map:10s} {method:4s} " + (r.get("error") or
-                      f"success {r['success']!s:5s} after {_f(r['success_after_m'])} m, "
-                      f"false conv {r['false_convergence_steps']}/{r['steps']}, "
-                      f"spurious rec {r['spurious_recoveries']}, "
-                      + (f"kidnap {_f(r.get('kidnap_recovered_s'))} s, " if c.kidnap else "")
-                      + f"{_f(r['updates_per_second'], 0)} upd/s, {r['wall_s']:.1f} s"),
-                      flush=True)
-            if not a.no_amcl and len(peers) < a.amcl_cases and not c.kidnap \
-                    and c.role == "success":
-                p = amcl_tracking(c, prep, work / c.name / "mcl_tracking")
-                if p is not None:
-                    peers.append(p)
-                    print(f"{c.name:8s} tracking from the true start: AMCL ATE "
-                          f"{p['amcl_ate_m']:.3f} m ({p['amcl_ms_per_update']:.1f} ms/update), "
-                          f"loctool MCL ATE {_f(p['mcl_tracking_ate_m'], 3)} m", flush=True)
+        with ProcessPoolExecutor(a.jobs) as pool:
+            futures = [pool.submit(run_case, c, work / c.name, a.methods, c.name in amcl)
+                       for c in todo]
+            for fut in as_completed(futures):
+                rs, peer, lines = fut.result()
+                results += rs
+                peers += [peer] if peer is not None else []
+                print("\n".join(lines), flush=True)
     finally:
         if a.keep is None:
             shutil.rmtree(work, ignore_errors=True)
+    order = {c.name: i for i, c in enumerate(todo)}
+    results.sort(key=lambda r: (order[r["case"]], a.methods.index(r["method"])))
+    peers.sort(key=lambda p: order[p["case"]])
     summary = summarise(results, roles)
     print(f"\n{len(todo)} cases in {time.perf_counter() - t_all:.0f} s")
     for method, s in summary.items():
