@@ -5,6 +5,7 @@ grid:
   angular_resolution: 1.0  # cell size in θ [deg]
   beams: 60  # beams used per scan
   sigma_hit: 0.1  # likelihood-field std (about a cell) [m]
+  sigma_hit_global: 0.2  # the likelihood field's std until the belief has converged (the true pose seldom lies at a cell's centre; a narrow field favours poses the map half explains everywhere) [m]
   z_hit: 0.9  # weight of the hit component
   z_rand: 0.1  # weight of the uniform component
   likelihood_power: 0.3  # exponent on the scan likelihood (the product over beams overstates their independence)
@@ -32,6 +33,9 @@ grid:
     converged_mass: 0.9  # converged: the heaviest mode holds this share of the posterior at least
     converged_fit: 0.5  # ... and the map explains this share of the scan's beams at the estimate
     recovery: evidence  # when to recover: evidence (the map stops explaining the scans), augmented (augmented MCL's w_slow / w_fast) or off
-    recovery_drop: 0.25  # evidence: the fit has fallen this far (a share of the beams) below the converged filter's average fit ...
+    recovery_drop: 0.2  # evidence: the fit's short running mean has fallen this far (a share of the beams) below the converged filter's average fit ...
     recovery_updates: 10  # ... for this many filter updates in a row
-    baseline_rate: 0.05  # rate of the converged fit's running average
+    rival_candidates: 500000  # converged also needs the mode to be the only pose that explains the recent scans: this many poses drawn over the free space look for another (0: no such check)
+    rival_scans: 20  # ... the scans of the last this many updates, each at the pose the odometry since carries the candidate back to
+    rival_margin: 0.05  # ... a pose whose mean fit over them comes within this of the mode's is a rival: not converged while one exists
+    baseline_rate: 0.05  # rate at which the converged fit's running average rises (it falls ten times slower)

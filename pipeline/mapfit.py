@@ -22,12 +22,15 @@
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, distance_field, field_floor, log_likelihood_field
+from .posegraph import se2_between
 from .schema import param
 
 F64 = NDArray[np.float64]
@@ -50,11 +53,21 @@ class ConvergenceConfig:
     recovery: str = param("evidence", "when to recover: evidence (the map stops explaining "
                           "the scans), augmented (augmented MCL's w_slow / w_fast) or off",
                           choices=("evidence", "augmented", "off"))
-    recovery_drop: float = param(0.25, "evidence: the fit has fallen this far (a share of the "
-                                 "beams) below the converged filter's average fit ...",
+    recovery_drop: float = param(0.2, "evidence: the fit's short running mean has fallen this "
+                                 "far (a share of the beams) below the converged filter's "
+                                 "average fit ...",
                                  min=0.0, min_exclusive=True, max=1.0)
     recovery_updates: int = param(10, "... for this many filter updates in a row", min=1)
-    baseline_rate: float = param(0.05, "rate of the converged fit's running average",
+    rival_candidates: int = param(500_000, "converged also needs the mode to be the only pose "
+                                  "that explains the recent scans: this many poses drawn over "
+                                  "the free space look for another (0: no such check)", min=0)
+    rival_scans: int = param(20, "... the scans of the last this many updates, each at the "
+                             "pose the odometry since carries the candidate back to", min=1)
+    rival_margin: float = param(0.05, "... a pose whose mean fit over them comes within this "
+                                "of the mode's is a rival: not converged while one exists",
+                                min=0.0, max=1.0)
+    baseline_rate: float = param(0.05, "rate at which the converged fit's running average rises "
+                                 "(it falls ten times slower)",
                                  min=0.0, min_exclusive=True, max=1.0)
 
 
@@ -80,10 +93,13 @@ class MapFit:
         """(share of the beams explained, mean per-beam log-likelihood) of one scan at
         ``pose``, beams ``ang``, ``rng`` from the laser (NaN, inf: no end point); (nan,
         nan) for a scan without end points."""
+        return self.score_points(pose, *self.end_points(ang, rng))
+
+    def end_points(self, ang: F64, rng: F64) -> tuple[F64, F64]:
+        """The end points in base_link of the beams with one (laser at ``mount_xy``)."""
         ok = np.isfinite(rng)
         mx, my = self.mount
-        return self.score_points(pose, mx + rng[ok] * np.cos(ang[ok]),
-                                 my + rng[ok] * np.sin(ang[ok]))
+        return mx + rng[ok] * np.cos(ang[ok]), my + rng[ok] * np.sin(ang[ok])
 
     def score_points(self, pose: F64, ex: F64, ey: F64) -> tuple[float, float]:
         """:meth:`score` of beam end points (ex, ey) given in base_link."""
@@ -104,6 +120,123 @@ class MapFit:
         return float(hit.mean()), float(ll.mean())
 
 
+    def shares(self, poses: F64, ex: F64, ey: F64) -> F64:
+        """The share of the end points (ex, ey) in base_link (finite) that the map explains,
+        for each of the poses (N, 3) at once."""
+        c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+        x = poses[:, 0:1] + c * ex - s * ey
+        y = poses[:, 1:2] + s * ex + c * ey
+        res, (x0, y0, _) = self.grid.resolution, self.grid.origin
+        col = np.floor((x - x0) / res).astype(np.int64)
+        row = np.floor((y - y0) / res).astype(np.int64)
+        h, w = self.grid.shape
+        inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+        hit = self.explained[np.where(inside, row, 0), np.where(inside, col, 0)] & inside
+        return hit.mean(axis=1) if ex.size else np.zeros(len(poses))
+
+
+class RivalCheck:
+    """The second half of "one mode": no pose outside the filter's mode explains the recent
+    scans as well as the mode does. A filter whose posterior lost a mirror image of its
+    mode (a symmetric building: the evidence could never tell them apart, but discretisation
+    or a particle set's chance drifts one way) is otherwise as sure of the wrong one as of
+    the right one.
+
+    Fed every update's odometry pose and beam end points; asked when the filter would count
+    as converged. ``rival_candidates`` poses drawn uniformly over the free cells are scored
+    on 12 beams of the current scan; the best 32 outside the mode's neighbourhood are
+    refined over a 5 × 5 × 5 lattice (±0.2 m, ±0.06 rad) and, as the mode, scored over the
+    last ``rival_scans`` updates, each candidate carried back by the odometry since. A rival
+    within ``rival_margin`` of the mode's mean fit keeps the filter unconverged; the check
+    is repeated every ``rival_scans`` / 2 updates while one exists, and starts afresh when
+    the estimate jumps (a recovery, another mode winning)."""
+
+    def __init__(self, fitter: MapFit, cfg: ConvergenceConfig, seed: int = 0):
+        self.fitter, self.cfg = fitter, cfg
+        g = fitter.grid
+        self.free = np.argwhere(g.free) if cfg.rival_candidates else np.zeros((0, 2), int)
+        self.hist: deque[tuple[F64, F64, F64]] = deque(maxlen=cfg.rival_scans)
+        self.rng = np.random.default_rng(seed)
+        self.checked: F64 | None = None     # the mode found unique, carried by odometry
+        self.ambiguous_at: int | None = None
+        self.updates = 0
+        self.last_rival: float | None = None
+        self.rivals = np.zeros((0, 3))      # the last check's best rivals, carried along
+
+    def push(self, odo: F64, ex: F64, ey: F64) -> None:
+        """One update's odometry pose and its beam end points in base_link (NaN: none)."""
+        ok = np.isfinite(ex) & np.isfinite(ey)
+        if self.hist:
+            step = se2_between(self.hist[-1][0], odo)
+            if self.checked is not None:
+                self.checked = compose2(self.checked, step)
+            self.rivals = compose2(self.rivals, step)
+        self.hist.append((np.asarray(odo, float).copy(), ex[ok], ey[ok]))
+        self.updates += 1
+
+    def unique(self, est: F64) -> bool:
+        """Whether the filter's mode ``est`` has no rival (checked now if need be)."""
+        cfg = self.cfg
+        if not cfg.rival_candidates or not self.hist or self.free.size == 0:
+            return True
+        if self.checked is not None:
+            d = self.checked - est
+            if np.hypot(d[0], d[1]) < MODE_RADIUS_M and abs(wrap_angle(d[2])) < MODE_RADIUS_RAD:
+                self.checked = np.asarray(est, float).copy()
+                return True
+            self.checked = None               # the estimate jumped: check again
+            self.rivals = np.zeros((0, 3))
+        if (self.ambiguous_at is not None
+                and self.updates - self.ambiguous_at < max(1, cfg.rival_scans // 2)):
+            return False
+        rival, mine = self._best_rival(np.asarray(est, float))
+        self.last_rival = rival
+        if rival >= mine - cfg.rival_margin:
+            self.ambiguous_at = self.updates
+            return False
+        self.ambiguous_at, self.checked = None, np.asarray(est, float).copy()
+        return True
+
+    def _history_fit(self, poses: F64) -> F64:
+        """Mean share explained over the history, for current poses (N, 3)."""
+        odo_now = self.hist[-1][0]
+        tot = np.zeros(len(poses))
+        for odo, ex, ey in self.hist:
+            back = compose2(poses, se2_between(odo_now, odo))
+            tot += self.fitter.shares(back, ex, ey)
+        return tot / len(self.hist)
+
+    def _best_rival(self, est: F64) -> tuple[float, float]:
+        g, n = self.fitter.grid, self.cfg.rival_candidates
+        _, ex, ey = self.hist[-1]
+        if ex.size == 0:
+            return 0.0, 1.0
+        cells = self.free[self.rng.integers(len(self.free), size=n)]
+        xy = np.asarray(g.origin[:2]) + (cells[:, ::-1] + self.rng.random((n, 2))) * g.resolution
+        cand = np.column_stack([xy, self.rng.uniform(-np.pi, np.pi, n)])
+        far = ((np.hypot(cand[:, 0] - est[0], cand[:, 1] - est[1]) >= MODE_RADIUS_M)
+               | (np.abs(wrap_angle(cand[:, 2] - est[2])) >= MODE_RADIUS_RAD))
+        cand = cand[far]
+        sel = np.linspace(0, ex.size - 1, min(12, ex.size)).round().astype(int)
+        top = np.concatenate([self.rivals,
+                              cand[np.argsort(-self.fitter.shares(cand, ex[sel], ey[sel]))[:32]]])
+        o = np.linspace(-1.0, 1.0, 5)
+        lattice = np.stack(np.meshgrid(0.2 * o, 0.2 * o, 0.06 * o, indexing="ij"), -1)
+        near = (top[:, None, :] + lattice.reshape(1, -1, 3)).reshape(-1, 3)
+        near = near[(np.hypot(near[:, 0] - est[0], near[:, 1] - est[1]) >= MODE_RADIUS_M)
+                    | (np.abs(wrap_angle(near[:, 2] - est[2])) >= MODE_RADIUS_RAD)]
+        cur = self.fitter.shares(near, ex, ey)
+        best = near[np.argsort(-cur)[:32]]
+        hf = self._history_fit(best)
+        # the best 8 once more on a lattice four times finer, scored over the history (the
+        # mode is the filter's own best pose; a rival a few cm off would look worse)
+        best = best[np.argsort(-hf)[:8]]
+        fine = (best[:, None, :] + 0.25 * lattice.reshape(1, -1, 3)).reshape(-1, 3)
+        hf = self._history_fit(fine)
+        self.rivals = fine[np.argsort(-hf)[:8]]
+        return float(hf.max()), float(self._history_fit(est[None])[0])
+
+
 def concentrated(mode_mass: float, spread: F64, cfg: ConvergenceConfig, max_spread: float,
                  max_heading: float) -> bool:
     """One tight mode holds most of the posterior (the first half of `converged`)."""
@@ -113,30 +246,47 @@ def concentrated(mode_mass: float, spread: F64, cfg: ConvergenceConfig, max_spre
 
 class FitMonitor:
     """Recovery on evidence: fed each update's fit (share explained) and whether the filter
-    is concentrated and converged; says when to start a recovery."""
+    is concentrated; says when to start a recovery. The fit is judged by its short running
+    mean (over about ``recovery_updates`` updates), so that a fit wavering about the
+    threshold, as at a wrong pose that half fits, is a drop, and one good scan does not
+    restart the count."""
 
     def __init__(self, cfg: ConvergenceConfig):
         self.cfg = cfg
         self.baseline: float | None = None
-        self.low = 0          # updates in a row recovery_drop below the baseline
+        self.recent: float | None = None     # the fit's short running mean
+        self.low = 0          # updates in a row the recent fit is recovery_drop below
         self.unfit = 0        # updates in a row concentrated where the map does not fit
+
+    @property
+    def dropped(self) -> bool:
+        """The recent fit lies ``recovery_drop`` below what the converged filter saw: the
+        filter does not count as converged meanwhile."""
+        return (self.baseline is not None and self.recent is not None
+                and self.recent < self.baseline - self.cfg.recovery_drop)
 
     def update(self, fit: float, is_concentrated: bool) -> bool:
         """True when a recovery should start now (the monitor then starts afresh)."""
         cfg = self.cfg
         if not np.isfinite(fit):
             return False
-        base = self.baseline
-        dropped = base is not None and fit < base - cfg.recovery_drop
+        rate = 2.0 / (cfg.recovery_updates + 1)
+        self.recent = fit if self.recent is None else self.recent + rate * (fit - self.recent)
+        dropped = self.dropped
         self.low = self.low + 1 if dropped else 0
-        if is_concentrated and fit >= cfg.converged_fit and not dropped:
-            # what the converged filter sees (a drop does not pull it down)
-            self.baseline = fit if base is None else base + cfg.baseline_rate * (fit - base)
-        self.unfit = self.unfit + 1 if is_concentrated and fit < cfg.converged_fit else 0
+        base = self.baseline
+        if (is_concentrated and fit >= cfg.converged_fit and not dropped
+                and (base is None or fit >= base - cfg.recovery_drop)):
+            # what the converged filter sees: quick to rise, ten times slower to fall (a
+            # drop does not pull it down; a fit that half holds erodes it slowly)
+            rate = cfg.baseline_rate * (1.0 if base is None or fit >= base else 0.1)
+            self.baseline = fit if base is None else base + rate * (fit - base)
+        self.unfit = (self.unfit + 1 if is_concentrated and self.recent < cfg.converged_fit
+                      else 0)
         if cfg.recovery != "evidence":
             return False
         if self.low >= cfg.recovery_updates or self.unfit >= cfg.recovery_updates:
-            self.baseline, self.low, self.unfit = None, 0, 0
+            self.baseline, self.recent, self.low, self.unfit = None, None, 0, 0
             return True
         return False
 

@@ -45,7 +45,7 @@ from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, field_floor, log_likelihood_field, resample_grid
-from .mapfit import ConvergenceConfig, FitMonitor, MapFit, concentrated
+from .mapfit import ConvergenceConfig, FitMonitor, MapFit, RivalCheck, concentrated
 from .mcl import odometry_decomposition
 from .progress import Progress, no_progress
 from .schema import check_items, check_order, param, require, section
@@ -68,6 +68,10 @@ class GridMarkovConfig:
     beams: int = param(60, "beams used per scan", min=1, max=4096)
     sigma_hit: float = param(0.1, "likelihood-field std (about a cell)", unit="m",
                              min=0.0, min_exclusive=True)
+    sigma_hit_global: float = param(0.2, "the likelihood field's std until the belief has "
+                                    "converged (the true pose seldom lies at a cell's centre; "
+                                    "a narrow field favours poses the map half explains "
+                                    "everywhere)", unit="m", min=0.0, min_exclusive=True)
     z_hit: float = param(0.9, "weight of the hit component", min=0.0, max=1.0)
     z_rand: float = param(0.1, "weight of the uniform component", min=0.0, max=1.0)
     likelihood_power: float = param(0.3, "exponent on the scan likelihood (the product over "
@@ -179,7 +183,7 @@ class GridMarkov:
     """The belief and its two updates on one occupancy grid."""
 
     def __init__(self, grid: OccupancyGrid, cfg: GridMarkovConfig, range_max: float,
-                 window_only: bool = False):
+                 window_only: bool = False, field=None):
         """``window_only``: the fine level of a BeliefPyramid, which only ever holds a
         window, so the whole grid's belief may exceed MAX_BELIEF_CELLS (uniform() and
         mix_uniform() would then allocate it: the pyramid never calls them)."""
@@ -195,20 +199,36 @@ class GridMarkov:
                             "raise grid.resolution or grid.angular_resolution")
         self.res, self.res_t = grid.resolution, 2 * np.pi / self.T
         self.theta: F64 = -np.pi + (np.arange(self.T, dtype=np.float64) + 0.5) * self.res_t
-        llf = log_likelihood_field(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)
+        self.range_max = float(range_max)
         self.pad = int(math.ceil(range_max / self.res)) + 2
-        self.ll_out = field_floor(grid, cfg.sigma_hit, cfg.z_hit, cfg.z_rand, range_max)
-        # the field's spread about 0: z_hit + z_rand / range_max > 1 puts cells above 0
-        self.ll_span = max(float(llf.max()), 0.0) - min(self.ll_out, 0.0)
-        self.llpad = np.full((self.H + 2 * self.pad, self.W + 2 * self.pad), self.ll_out,
-                             np.float32)
-        self.llpad[self.pad:self.pad + self.H, self.pad:self.pad + self.W] = llf
+        self._fields: dict[float, tuple[F32, float, float]] = {}
         self._fixed_cache: dict = {}
+        self.use_field(cfg.sigma_hit, None if field is None else (lambda _s: field))
         self._buffers: dict = {}
         self.free = grid.free
         if not self.free.any():
             raise DataError("the occupancy grid has no free cell to place the robot in")
         self.cells_updated = 0
+
+    def use_field(self, sigma_hit: float, build=None) -> None:
+        """Score scans in the likelihood field of hit std ``sigma_hit`` from now on (each
+        field built once): the run switches between the tracking σ and the wider one of
+        the unconverged filter. ``build``: a callable giving the field (H, W) and its
+        off-map value for that σ, instead of the grid's own (the pyramid's coarse bound)."""
+        if sigma_hit not in self._fields:
+            cfg, grid = self.cfg, self.grid
+            if build is None:
+                llf = log_likelihood_field(grid, sigma_hit, cfg.z_hit, cfg.z_rand,
+                                           self.range_max)
+                ll_out = field_floor(grid, sigma_hit, cfg.z_hit, cfg.z_rand, self.range_max)
+            else:
+                llf, ll_out = build(sigma_hit)
+            pad = np.full((self.H + 2 * self.pad, self.W + 2 * self.pad), ll_out, np.float32)
+            pad[self.pad:self.pad + self.H, self.pad:self.pad + self.W] = llf
+            # the field's spread about 0: z_hit + z_rand / range_max > 1 puts cells above 0
+            self._fields[sigma_hit] = (pad, ll_out, max(float(llf.max()), 0.0) - min(ll_out, 0.0))
+        self.sigma_hit = sigma_hit
+        self.llpad, self.ll_out, self.ll_span = self._fields[sigma_hit]
 
     def _work(self, name: str, shape: tuple[int, ...], dtype) -> NDArray:
         """A reused work array: a fresh 60 MB array costs more in page faults than the
@@ -315,7 +335,7 @@ class GridMarkov:
         dt = np.int16 if scale >= 4.0 else np.int32
         if dt is np.int32:
             scale = 64.0
-        key = (dt, scale)
+        key = (dt, scale, self.sigma_hit)
         if key not in self._fixed_cache:
             self._fixed_cache[key] = np.rint(self.llpad * scale).astype(dt)
         return self._fixed_cache[key], scale
@@ -461,7 +481,8 @@ class GridMarkov:
     @property
     def field(self) -> F32:
         """The likelihood field on the grid (H, W): the padded table's inside."""
-        return self.llpad[self.pad:self.pad + self.H, self.pad:self.pad + self.W]
+        pad = self._fields[self.cfg.sigma_hit][0]
+        return pad[self.pad:self.pad + self.H, self.pad:self.pad + self.W]
 
     def mode_mass(self, win: Window, pose: F64, radius_m: float = 1.0,
                   radius_rad: float = 0.5) -> float:
@@ -525,9 +546,8 @@ class BeliefPyramid:
         self.g = g = _largest_divisor(self.T, int(cfg.pyramid_angular_factor))
         cgrid = resample_grid(grid, f * grid.resolution)
         ccfg = replace(cfg, resolution=cgrid.resolution,
-                       angular_resolution=360.0 / (self.T // g),
-                       sigma_hit=max(cfg.sigma_hit, cgrid.resolution))
-        self.coarse = GridMarkov(cgrid, ccfg, range_max)
+                       angular_resolution=360.0 / (self.T // g))
+        self.coarse = GridMarkov(cgrid, ccfg, range_max, field=self._bound(cfg.sigma_hit))
         hc, wc = cgrid.shape
         pad = np.zeros((hc * f, wc * f), bool)
         pad[:self.H, :self.W] = self.free
@@ -609,6 +629,29 @@ class BeliefPyramid:
         """GridMarkov.predict at the window's level."""
         return self._at(self._gm(win).predict(win, delta), win.level)
 
+    def use_field(self, sigma_hit: float) -> None:
+        """Both levels score in the field of ``sigma_hit`` from now on (`GridMarkov.
+        use_field`; the coarse level in its bound of the fine one)."""
+        self.fine.use_field(sigma_hit)
+        self.coarse.use_field(sigma_hit, self._bound)
+
+    def _bound(self, sigma_hit: float) -> tuple[F32, float]:
+        """The coarse field: at each coarse cell the most any end point in it could score
+        in the fine field of ``sigma_hit`` from a pose anywhere in the robot's coarse cell
+        (the fine field max-filtered over a coarse cell's width, then max-pooled into the
+        coarse cells), so that the coarse belief never scores a pose below the fine one
+        (the bound of Cartographer's branch-and-bound search); and the off-map value."""
+        self.fine.use_field(sigma_hit)
+        f, (H, W) = self.f, (self.H, self.W)
+        pad, ll_out, _ = self.fine._fields[sigma_hit]
+        p = self.fine.pad
+        m = ndimage.maximum_filter(pad[p:p + H, p:p + W], size=f + 1, mode="constant",
+                                   cval=ll_out)
+        hc, wc = -(-H // f), -(-W // f)
+        out = np.full((hc * f, wc * f), ll_out, np.float32)
+        out[:H, :W] = m
+        return out.reshape(hc, f, wc, f).max(axis=(1, 3)), ll_out
+
     def perceive(self, win: Window, ex: F64, ey: F64) -> tuple[Window, float]:
         """GridMarkov.perceive at the window's level; the average per-beam likelihood is
         the fine field's at either."""
@@ -625,8 +668,11 @@ class BeliefPyramid:
         on every s-th slice, row and column, s chosen for a sample of about 30000 cells
         (a monitor: a sample will do)."""
         fine, f = self.fine, self.f
-        if self._llmon is None:       # the fine field with f more cells of pad: the last
-            self._llmon = np.pad(fine.llpad, f, constant_values=fine.ll_out)  # centres
+        if self._llmon is None:
+            # the fine tracking field (whatever σ the levels score in now) with f more cells
+            # of pad: the last coarse row's centre may lie past the fine grid
+            pad, out, _ = fine._fields[self.cfg.sigma_hit]
+            self._llmon = np.pad(pad, f, constant_values=out)
         n, h, w = win.p.shape
         s = max(1, int(math.ceil((win.p.size / 30_000) ** (1 / 3))))
         q = win.p[::s, ::s, ::s]
@@ -727,6 +773,8 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
     acc = np.zeros(3)
     mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
     evidence = FitMonitor(cc)
+    rivals = RivalCheck(fitter, cc)
+    odo = np.zeros(3)
     est, cov, sp = gm.estimate(win)             # every run updates at its first scan
     fit = fit_ll = float("nan")
     converged = False
@@ -735,6 +783,7 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
     with progress("grid", S) as tick:
         for k in range(S):
             acc = compose2(acc, deltas[k])
+            odo = compose2(odo, deltas[k])
             gm.cells_updated = 0
             if upd[k]:
                 if k > 0:
@@ -742,14 +791,17 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
                 acc = np.zeros(3)
                 ok = np.isfinite(ex[k]) & np.isfinite(ey[k])
                 if ok.any():
+                    gm.use_field(cfg.sigma_hit if converged else cfg.sigma_hit_global)
                     win, w_avg = gm.perceive(win, ex[k][ok], ey[k][ok])
                     mon.update(w_avg)
                 est, cov, sp = gm.estimate(win)
                 mass = gm.mode_mass(win, est)
                 fit, fit_ll = fitter.score_points(est, ex[k], ey[k])
                 conc = concentrated(mass, sp, cc, cfg.converged_spread, cfg.converged_heading)
-                converged = conc and fit >= cc.converged_fit
                 lost = evidence.update(fit, conc)
+                rivals.push(odo, ex[k], ey[k])
+                converged = (conc and fit >= cc.converged_fit and not evidence.dropped
+                             and rivals.unique(est))
                 res.mode_mass[k] = mass
                 if pending and k >= pending[0]:
                     res.snapshots[k] = gm_snapshot(gm, win)

@@ -26,7 +26,7 @@ Everything is vectorised over particles and beams; only the loop over scans is P
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -37,7 +37,7 @@ from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
 from .gridmap import OccupancyGrid, field_floor, log_likelihood_field
-from .mapfit import ConvergenceConfig, FitMonitor, MapFit, concentrated
+from .mapfit import ConvergenceConfig, FitMonitor, MapFit, RivalCheck, concentrated
 from .progress import Progress, no_progress
 from .schema import check_items, check_order, param, require, section
 
@@ -77,6 +77,11 @@ class MclConfig:
         "trans, trans from rot)")
     sigma_hit: float = param(0.08, "likelihood field / beam model hit std", unit="m", min=0.0,
                              min_exclusive=True)
+    sigma_hit_global: float = param(0.2, "likelihood field: the hit std until the filter "
+                                    "has converged (a global start's particles seldom sit on "
+                                    "the true pose's narrow peak, and would lose to poses the "
+                                    "map half explains everywhere)", unit="m", min=0.0,
+                                    min_exclusive=True)
     z_hit: float = param(0.9, "weight of the hit component", min=0.0, max=1.0)
     z_rand: float = param(0.1, "weight of the uniform component", min=0.0, max=1.0)
     z_short: float = param(0.05, "beam model: weight of unexpected short readings", min=0.0,
@@ -416,11 +421,14 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
     S = len(deltas)
     cc = cfg.convergence
     sensor = SensorModel(grid, cfg, range_max, mount_xy)
+    wide = (SensorModel(grid, replace(cfg, sigma_hit=cfg.sigma_hit_global), range_max, mount_xy)
+            if cfg.model == "likelihood_field" and cfg.sigma_hit_global != cfg.sigma_hit
+            else sensor)
     fitter = MapFit(grid, cc.fit_tolerance, range_max, mount_xy, cfg.sigma_hit, cfg.z_hit,
                     cfg.z_rand, llf=sensor.llf.reshape(grid.shape))
     free = FreeSpace(grid)
     if initial is None:
-        p = informed_sample(free, sensor, cfg.particles_fixed or cfg.particles_max, ang[0],
+        p = informed_sample(free, wide, cfg.particles_fixed or cfg.particles_max, ang[0],
                             rng_[0], cfg, rng)
     else:
         n0 = cfg.particles_fixed or max(cfg.particles_min, min(cfg.particles_max, 2000))
@@ -436,6 +444,8 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
     acc = np.zeros(3)
     mon = RecoveryMonitor(cfg.alpha_slow, cfg.alpha_fast, cfg.recovery_ratio)
     evidence = FitMonitor(cc)
+    rivals = RivalCheck(fitter, cc, seed=int(rng.integers(2**31)))
+    odo = np.zeros(3)
     est, cov, sp, mass = weighted_mode(p, w)    # every run updates at its first scan
     fit = fit_ll = float("nan")
     converged = False
@@ -444,10 +454,11 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
     with progress("mcl", S) as tick:
         for k in range(S):
             acc = compose2(acc, deltas[k])
+            odo = compose2(odo, deltas[k])
             if upd[k]:
                 p = sample_motion(p, acc, cfg.alpha, rng)
                 acc = np.zeros(3)
-                ll, nb = sensor.loglik(p, ang[k], rng_[k])
+                ll, nb = (sensor if converged else wide).loglik(p, ang[k], rng_[k])
                 if nb:
                     # the average per-beam likelihood, weighted by the prior weights
                     # over the particles carried on from the last update: the freshly injected
@@ -461,8 +472,10 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                 mode_sp = np.sqrt([cov[0, 0] + cov[1, 1], cov[2, 2]])
                 conc = concentrated(mass, mode_sp, cc, cfg.converged_spread,
                                     cfg.converged_heading)
-                converged = conc and fit >= cc.converged_fit
                 lost = evidence.update(fit, conc)
+                rivals.push(odo, *fitter.end_points(ang[k], rng_[k]))
+                converged = (conc and fit >= cc.converged_fit and not evidence.dropped
+                             and rivals.unique(est))
                 if pending and k >= pending[0]:
                     res.snapshots[k] = (p.copy(), w.copy())
                     pending = [s for s in pending if s > k]
@@ -501,7 +514,7 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                 fresh = np.zeros(n + n_new, bool)
                 fresh[n:] = True
                 if n_new:
-                    p = np.concatenate([p, informed_sample(free, sensor, n_new, ang[k],
+                    p = np.concatenate([p, informed_sample(free, wide, n_new, ang[k],
                                                            rng_[k], cfg, rng)])
                     w = np.concatenate([w * n / (n + n_new), np.full(n_new, 1.0 / (n + n_new))])
                     if lost or not res.recoveries or k - res.recoveries[-1] > 20:

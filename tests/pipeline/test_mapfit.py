@@ -15,7 +15,13 @@ from loctool.pipeline.gridmap import (
     log_likelihood_field,
     rasterise_segments,
 )
-from loctool.pipeline.mapfit import ConvergenceConfig, FitMonitor, MapFit, fit_metrics
+from loctool.pipeline.mapfit import (
+    ConvergenceConfig,
+    FitMonitor,
+    MapFit,
+    RivalCheck,
+    fit_metrics,
+)
 from loctool.pipeline.markov import GridMarkovConfig, run_grid
 from loctool.pipeline.mcl import MclConfig, run_mcl
 from loctool.pipeline.simulate import raycast
@@ -119,34 +125,126 @@ def test_tolerance_is_the_distance_to_the_nearest_wall(grid):
         assert MapFit(grid, 0.35, 8.0).score_points(pose, ex, ey)[0] == 1.0
 
 
+def test_shares_of_many_poses_are_each_poses_own_fit(grid):
+    """MapFit.shares over a batch (poses inside, beside and off the map) is, pose by pose,
+    the share score_points gives for that pose alone."""
+    pose = np.array([3.0, 1.8, 0.4])
+    r = _scan(pose)
+    fit = MapFit(grid, 0.2, 8.0)
+    ex, ey = fit.end_points(ANG, r)
+    rng = np.random.default_rng(2)
+    poses = np.column_stack([rng.uniform(-3, 9, 200), rng.uniform(-3, 7, 200),
+                             rng.uniform(-np.pi, np.pi, 200)])
+    poses[0] = pose
+    got = fit.shares(poses, ex, ey)
+    assert got[0] == 1.0
+    assert got.tolist() == [fit.score_points(q, ex, ey)[0] for q in poses]
+
+
+#: a 6 × 4 m room with two boxes, each the other's image under a half turn about (3, 2)
+_SYM = np.array([[0, 0, 6, 0], [6, 0, 6, 4], [6, 4, 0, 4], [0, 4, 0, 0],
+                 [1.0, 1.0, 1.6, 1.0], [1.6, 1.0, 1.6, 1.5], [1.6, 1.5, 1.0, 1.5],
+                 [1.0, 1.5, 1.0, 1.0],
+                 [5.0, 3.0, 4.4, 3.0], [4.4, 3.0, 4.4, 2.5], [4.4, 2.5, 5.0, 2.5],
+                 [5.0, 2.5, 5.0, 3.0]], float)
+
+
+def _history(segments, S=20):
+    """A short drive's odometry poses and their ray-cast end points in base_link."""
+    truth, _, _, _ = _drive((2.2, 0.6, 0.3), S, step=(0.08, 0.0, 0.04))
+    world = World(segments)
+    out = []
+    for p in truth:
+        r, _ = raycast(world, p[None, :2], (p[2] + ANG)[None, :], 8.0)
+        out.append((p, r[0] * np.cos(ANG), r[0] * np.sin(ANG)))
+    return truth, out
+
+
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_a_mode_with_a_mirror_image_has_a_rival(symmetric):
+    """In a room symmetric under a half turn, the true pose's image explains the last
+    scans as well as the truth does: neither the truth nor its image is unique, and the
+    rival found explains them within rival_margin. In the L-shaped room (no pose looks like
+    another) the truth is unique. With rival_candidates 0 there is no check."""
+    segs = _SYM if symmetric else _ROOM
+    grid = rasterise_segments(segs, 0.05, margin=0.5)
+    truth, hist = _history(segs)
+    cfg = ConvergenceConfig()
+    fit = MapFit(grid, cfg.fit_tolerance, 8.0)
+    image = np.array([6.0 - truth[-1][0], 4.0 - truth[-1][1], truth[-1][2] + np.pi])
+    for est in (truth[-1], image) if symmetric else (truth[-1],):
+        rc = RivalCheck(fit, cfg, seed=3)
+        for odo, ex, ey in hist:
+            rc.push(odo, ex, ey)
+        assert rc.unique(est) is not symmetric
+        assert rc.last_rival is not None
+        if symmetric:
+            assert rc.last_rival >= 1.0 - cfg.rival_margin
+        else:
+            assert rc.last_rival < 0.9
+    rc = RivalCheck(fit, ConvergenceConfig(rival_candidates=0))
+    for odo, ex, ey in hist:
+        rc.push(odo, ex, ey)
+    assert rc.unique(truth[-1]) and rc.last_rival is None
+
+
 def _feed(mon, fits, conc=True):
     return [mon.update(f, conc) for f in fits]
 
 
 def test_recovery_needs_a_sustained_drop_below_the_converged_fit():
-    """Converged at 0.95: nine updates 0.3 below start nothing, the tenth in a row starts a
-    recovery; one good update in between starts the count again; a drop of 0.2 (within
-    recovery_drop 0.25) never does; the drop does not pull the baseline down; NaN fits are
-    skipped."""
+    """Converged at 0.95: a fall to 0.65 (0.3 below) starts a recovery, but not before
+    recovery_updates (10) updates of it, and one good update among the bad ones does not
+    restart the count; a fit wavering between 0.6 and 0.8 (a wrong pose that half fits)
+    is a drop too; a short dip (5 updates) and a fall of 0.15 (within recovery_drop 0.2)
+    never start one; NaN fits are skipped; meanwhile `dropped` says the filter is not to
+    count as converged."""
     cfg = ConvergenceConfig()
     mon = FitMonitor(cfg)
     assert not any(_feed(mon, [0.95] * 20))
     base = mon.baseline
     assert base == pytest.approx(0.95)
-    assert _feed(mon, [0.65] * 10) == [False] * 9 + [True]
-    assert mon.baseline is None                                # starts afresh
+    assert not mon.dropped
+    first = next(i for i in range(30) if mon.update(0.65, True))
+    assert cfg.recovery_updates <= first < 2 * cfg.recovery_updates
+    assert mon.baseline is None and not mon.dropped            # starts afresh
     mon = FitMonitor(cfg)
     _feed(mon, [0.95] * 20)
-    assert not any(_feed(mon, [0.65] * 9 + [0.95] + [0.65] * 9))
+    out = _feed(mon, [0.65] * 12 + [0.95] + [0.65] * 6)
+    assert True in out and out.index(True) < first + 2         # the good one did not reset
+    mon = FitMonitor(cfg)
+    _feed(mon, [0.95] * 20)
+    assert True in _feed(mon, [0.6, 0.8] * 15)                 # wavering about 0.75
+    mon = FitMonitor(cfg)
+    _feed(mon, [0.95] * 20)
+    assert not any(_feed(mon, [0.3] * 5 + [0.95] * 30))        # a short occlusion
     assert not any(_feed(mon, [float("nan")] * 5))
-    assert _feed(mon, [0.65]) == [True]                        # NaN left the run unbroken
     mon = FitMonitor(cfg)
     _feed(mon, [0.95] * 20)
-    assert not any(_feed(mon, [0.75] * 100))                   # 0.2 below: no evidence
-    mon = FitMonitor(cfg)
-    _feed(mon, [0.95] * 20)
-    _feed(mon, [0.6] * 5)
+    out = _feed(mon, [0.65] * 8)
+    assert mon.dropped and not any(out)
     assert mon.baseline == pytest.approx(base)                 # not pulled down by a drop
+    assert not any(_feed(mon, [float("nan")] * 5))
+    twin = FitMonitor(cfg)
+    _feed(twin, [0.95] * 20 + [0.65] * 8)
+    out = _feed(mon, [0.65] * 10)
+    assert True in out and out == _feed(twin, [0.65] * 10)     # NaN left the run unbroken
+    mon = FitMonitor(cfg)
+    _feed(mon, [0.95] * 20)
+    assert not any(_feed(mon, [0.8] * 100))                    # 0.15 below: no evidence
+
+
+def test_the_baseline_rises_quickly_and_falls_slowly():
+    """What the converged filter saw rises at baseline_rate and falls ten times slower: a
+    fit that half holds after a kidnapping does not drag it down to its own level."""
+    cfg = ConvergenceConfig()
+    mon = FitMonitor(cfg)
+    _feed(mon, [0.7] + [1.0] * 20)
+    up = mon.baseline
+    assert up == pytest.approx(1.0 - 0.3 * (1 - cfg.baseline_rate) ** 20, rel=1e-9)
+    _feed(mon, [0.8] * 20)
+    assert mon.baseline == pytest.approx(0.8 + (up - 0.8) * (1 - cfg.baseline_rate / 10) ** 20,
+                                         rel=1e-9)
 
 
 def test_recovery_when_committed_where_the_map_does_not_fit():

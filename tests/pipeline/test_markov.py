@@ -1219,9 +1219,12 @@ def test_make_belief_keeps_one_dense_belief_on_small_maps():
 def test_pyramid_levels_by_hand():
     """The coarse level: f = 4 fine cells in x and y, g = the largest divisor of the fine
     bins' count up to pyramid_angular_factor (36 bins, 5: 4; 51 bins, 4: 3), its θ bins the
-    unions of g fine ones, the likelihood field's σ widened to the coarse cell; a coarse
-    cell is occupied if one of its fine cells is (resample_grid) and holds belief if one of
-    them is free; the fine level is built without the whole-belief size limit."""
+    unions of g fine ones; its likelihood field bounds the fine one: each coarse cell holds
+    the highest fine value within half a coarse cell of it (a loop over the fine cells; off
+    the map the off-map value), which no end point from a pose inside the robot's coarse
+    cell can beat; a coarse cell is occupied if one of its fine cells is (resample_grid)
+    and holds belief if one of them is free; the fine level is built without the
+    whole-belief size limit."""
     import loctool.pipeline.markov as mk
     from loctool.pipeline.gridmap import resample_grid
 
@@ -1229,7 +1232,13 @@ def test_pyramid_levels_by_hand():
     assert (pm.f, pm.g, pm.coarse.T, pm.coarse.res) == (4, 4, 9, pytest.approx(0.6))
     np.testing.assert_allclose(pm.coarse.theta, pm.theta.reshape(9, 4).mean(axis=1),
                                atol=1e-12)
-    assert pm.coarse.cfg.sigma_hit == pytest.approx(0.6) and pm.fine.cfg.sigma_hit == 0.2
+    assert pm.coarse.cfg.sigma_hit == pm.fine.cfg.sigma_hit == 0.2
+    fine, coarse, out = pm.fine.field, pm.coarse.field, pm.fine.ll_out
+    for R in range(8):
+        for C in range(9):
+            vals = [fine[r, c] if 0 <= r < 30 and 0 <= c < 34 else out
+                    for r in range(4 * R - 2, 4 * R + 6) for c in range(4 * C - 2, 4 * C + 6)]
+            assert coarse[R, C] == max(vals)
     np.testing.assert_array_equal(pm.coarse.grid.cells, resample_grid(pm.grid, 0.6).cells)
     cells = pm.grid.cells
     pad = np.zeros((32, 36), bool)

@@ -868,9 +868,10 @@ def test_run_mcl_progress_timing_and_convergence_flags(progress_log):
     import time
 
     truth, deltas, ang, r = _drive(S=6)
-    # plain resampling: with a fixed count the flags then change nothing else in the run
+    # plain resampling and one field: with a fixed count the flags then change nothing
+    # else in the run
     base = dict(particles_fixed=300, update_min_d=0.0, update_min_a=0.0,
-                cluster_min_particles=0)
+                cluster_min_particles=0, sigma_hit_global=MclConfig().sigma_hit)
     init = (truth[0], np.array([0.1, 0.1, 0.05]))
     ref = run_mcl(deltas, ang, r, 6.0, _room_grid(), MclConfig(**base),
                   np.random.default_rng(5), initial=init)
@@ -977,7 +978,7 @@ def test_run_mcl_injection_bookkeeping(reset_share):
     cfg = MclConfig(particles_fixed=200, particles_min=10, particles_max=400,
                     update_min_d=0.0, update_min_a=0.0, alpha_slow=0.001, alpha_fast=0.5,
                     reset_share=reset_share, convergence=ConvergenceConfig(recovery="augmented"),
-                    cluster_min_particles=0, global_candidates=0)
+                    cluster_min_particles=0, global_candidates=0, sigma_hit_global=0.08)
     grid = _room_grid()
     res = run_mcl(deltas, ang, r, 6.0, grid, cfg, np.random.default_rng(6),
                   initial=(truth[0], np.array([0.05, 0.05, 0.02])),
