@@ -218,8 +218,9 @@ class RivalCheck:
                | (np.abs(wrap_angle(cand[:, 2] - est[2])) >= MODE_RADIUS_RAD))
         cand = cand[far]
         sel = np.linspace(0, ex.size - 1, min(12, ex.size)).round().astype(int)
-        top = np.concatenate([self.rivals,
-                              cand[np.argsort(-self.fitter.shares(cand, ex[sel], ey[sel]))[:32]]])
+        score = np.concatenate([self.fitter.shares(cand[i:i + 50_000], ex[sel], ey[sel])
+                                for i in range(0, len(cand), 50_000)])   # ~10 MB at a time
+        top = np.concatenate([self.rivals, cand[np.argsort(-score)[:32]]])
         o = np.linspace(-1.0, 1.0, 5)
         lattice = np.stack(np.meshgrid(0.2 * o, 0.2 * o, 0.06 * o, indexing="ij"), -1)
         near = (top[:, None, :] + lattice.reshape(1, -1, 3)).reshape(-1, 3)
