@@ -24,7 +24,10 @@ kidnap ≥ 90 %. Beside them, AMCL (`amcl` binding, bench extra: beam model, tra
 the true start; it cannot start globally) and loctool's MCL tracking the same way, ATE.
 
     python benchmarks/global_localization.py [--only N ...] [--methods mcl grid] [--quick]
-        [--keep DIR] [--json OUT.json] [--no-amcl]
+        [--keep DIR] [--json OUT.json] [--no-amcl] [--amcl-cases N] [--jobs N]
+
+``--jobs`` (2) cases run side by side, each in its own worker; each localization is one
+process, so updates/s are measured with the other cases running beside it.
 
 ``--quick`` is the test's subset (tests/pipeline/test_world_family.py).
 """
