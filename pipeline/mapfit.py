@@ -106,23 +106,23 @@ class MapFit:
         ok = np.isfinite(ex) & np.isfinite(ey)
         if not ok.any():
             return float("nan"), float("nan")
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        x = pose[0] + c * ex[ok] - s * ey[ok]
-        y = pose[1] + s * ex[ok] + c * ey[ok]
-        res, (x0, y0, _) = self.grid.resolution, self.grid.origin
-        col = np.floor((x - x0) / res).astype(np.int64)
-        row = np.floor((y - y0) / res).astype(np.int64)
-        h, w = self.grid.shape
-        inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-        row, col = np.where(inside, row, 0), np.where(inside, col, 0)
+        row, col, inside = self._cells(np.asarray(pose, float)[None], ex[ok], ey[ok])
         hit = self.explained[row, col] & inside
         ll = np.where(inside, self.llf[row, col], self.ll_out)
         return float(hit.mean()), float(ll.mean())
 
-
     def shares(self, poses: F64, ex: F64, ey: F64) -> F64:
         """The share of the end points (ex, ey) in base_link (finite) that the map explains,
         for each of the poses (N, 3) at once."""
+        if not ex.size:
+            return np.zeros(len(poses))
+        row, col, inside = self._cells(poses, ex, ey)
+        return (self.explained[row, col] & inside).mean(axis=1)
+
+    def _cells(self, poses: F64, ex: F64, ey: F64
+               ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
+        """The grid cells (N, B) of the end points seen from each pose, (0, 0) where off the
+        map, and which are on it."""
         c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
         x = poses[:, 0:1] + c * ex - s * ey
         y = poses[:, 1:2] + s * ex + c * ey
@@ -131,8 +131,7 @@ class MapFit:
         row = np.floor((y - y0) / res).astype(np.int64)
         h, w = self.grid.shape
         inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-        hit = self.explained[np.where(inside, row, 0), np.where(inside, col, 0)] & inside
-        return hit.mean(axis=1) if ex.size else np.zeros(len(poses))
+        return np.where(inside, row, 0), np.where(inside, col, 0), inside
 
 
 class RivalCheck:
