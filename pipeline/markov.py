@@ -183,10 +183,11 @@ class GridMarkov:
     """The belief and its two updates on one occupancy grid."""
 
     def __init__(self, grid: OccupancyGrid, cfg: GridMarkovConfig, range_max: float,
-                 window_only: bool = False, field=None):
+                 window_only: bool = False, build=None):
         """``window_only``: the fine level of a BeliefPyramid, which only ever holds a
         window, so the whole grid's belief may exceed MAX_BELIEF_CELLS (uniform() and
-        mix_uniform() would then allocate it: the pyramid never calls them)."""
+        mix_uniform() would then allocate it: the pyramid never calls them). ``build``: how
+        its likelihood fields are made (`use_field`)."""
         if abs(grid.resolution - cfg.resolution) > 1e-9:
             raise DataError(f"grid resolution {grid.resolution} m differs from the belief's "
                             f"{cfg.resolution} m; rasterise the map at the belief's resolution")
@@ -203,20 +204,22 @@ class GridMarkov:
         self.pad = int(math.ceil(range_max / self.res)) + 2
         self._fields: dict[float, tuple[F32, float, float]] = {}
         self._fixed_cache: dict = {}
-        self.use_field(cfg.sigma_hit, None if field is None else (lambda _s: field))
+        self.build = build
+        self.use_field(cfg.sigma_hit)
         self._buffers: dict = {}
         self.free = grid.free
         if not self.free.any():
             raise DataError("the occupancy grid has no free cell to place the robot in")
         self.cells_updated = 0
 
-    def use_field(self, sigma_hit: float, build=None) -> None:
+    def use_field(self, sigma_hit: float) -> None:
         """Score scans in the likelihood field of hit std ``sigma_hit`` from now on (each
         field built once): the run switches between the tracking σ and the wider one of
-        the unconverged filter. ``build``: a callable giving the field (H, W) and its
-        off-map value for that σ, instead of the grid's own (the pyramid's coarse bound)."""
+        the unconverged filter. The field is the grid's own, or what ``build`` (given to
+        the constructor) returns for that σ with its off-map value: the pyramid's coarse
+        bound."""
         if sigma_hit not in self._fields:
-            cfg, grid = self.cfg, self.grid
+            cfg, grid, build = self.cfg, self.grid, self.build
             if build is None:
                 llf = log_likelihood_field(grid, sigma_hit, cfg.z_hit, cfg.z_rand,
                                            self.range_max)
@@ -547,7 +550,7 @@ class BeliefPyramid:
         cgrid = resample_grid(grid, f * grid.resolution)
         ccfg = replace(cfg, resolution=cgrid.resolution,
                        angular_resolution=360.0 / (self.T // g))
-        self.coarse = GridMarkov(cgrid, ccfg, range_max, field=self._bound(cfg.sigma_hit))
+        self.coarse = GridMarkov(cgrid, ccfg, range_max, build=self._bound)
         hc, wc = cgrid.shape
         pad = np.zeros((hc * f, wc * f), bool)
         pad[:self.H, :self.W] = self.free
@@ -633,7 +636,7 @@ class BeliefPyramid:
         """Both levels score in the field of ``sigma_hit`` from now on (`GridMarkov.
         use_field`; the coarse level in its bound of the fine one)."""
         self.fine.use_field(sigma_hit)
-        self.coarse.use_field(sigma_hit, self._bound)
+        self.coarse.use_field(sigma_hit)
 
     def _bound(self, sigma_hit: float) -> tuple[F32, float]:
         """The coarse field: at each coarse cell the most any end point in it could score
