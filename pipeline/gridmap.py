@@ -173,6 +173,24 @@ def distance_field(grid: OccupancyGrid, max_distance: float = np.inf) -> NDArray
     return np.minimum(d, max_distance).astype(np.float32)
 
 
+class FreeSpace:
+    """Uniform poses over the grid's free cells."""
+
+    def __init__(self, grid: OccupancyGrid):
+        self.grid = grid
+        self.cells = np.flatnonzero(grid.free)
+        if self.cells.size == 0:
+            raise DataError("the occupancy grid has no free cell to place the robot in")
+
+    def sample(self, n: int, rng: np.random.Generator) -> F64:
+        k = self.cells[rng.integers(0, self.cells.size, n)]
+        row, col = np.divmod(k, self.grid.shape[1])
+        res, (ox, oy, _) = self.grid.resolution, self.grid.origin
+        return np.column_stack([ox + (col + rng.random(n)) * res,
+                                oy + (row + rng.random(n)) * res,
+                                rng.uniform(-np.pi, np.pi, n)])
+
+
 def far_distance(grid: OccupancyGrid, sigma_hit: float) -> float:
     """Where the likelihood field stops growing: 3σ and a cell."""
     return 3.0 * sigma_hit + grid.resolution

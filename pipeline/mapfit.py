@@ -29,7 +29,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .geometry import compose2, wrap_angle
-from .gridmap import OccupancyGrid, distance_field, field_floor, log_likelihood_field
+from .gridmap import (
+    FreeSpace,
+    OccupancyGrid,
+    distance_field,
+    field_floor,
+    log_likelihood_field,
+)
 from .posegraph import se2_between
 from .schema import param
 
@@ -153,7 +159,7 @@ class RivalCheck:
     def __init__(self, fitter: MapFit, cfg: ConvergenceConfig, seed: int = 0):
         self.fitter, self.cfg = fitter, cfg
         g = fitter.grid
-        self.free = np.argwhere(g.free) if cfg.rival_candidates else np.zeros((0, 2), int)
+        self.free = FreeSpace(g) if cfg.rival_candidates and g.free.any() else None
         self.hist: deque[tuple[F64, F64, F64]] = deque(maxlen=cfg.rival_scans)
         self.rng = np.random.default_rng(seed)
         self.checked: F64 | None = None     # the mode found unique, carried by odometry
@@ -176,7 +182,7 @@ class RivalCheck:
     def unique(self, est: F64) -> bool:
         """Whether the filter's mode ``est`` has no rival (checked now if need be)."""
         cfg = self.cfg
-        if not cfg.rival_candidates or not self.hist or self.free.size == 0:
+        if self.free is None or not self.hist:
             return True
         if self.checked is not None:
             d = self.checked - est
@@ -206,13 +212,10 @@ class RivalCheck:
         return tot / len(self.hist)
 
     def _best_rival(self, est: F64) -> tuple[float, float]:
-        g, n = self.fitter.grid, self.cfg.rival_candidates
         _, ex, ey = self.hist[-1]
-        if ex.size == 0:
+        if ex.size == 0 or self.free is None:
             return 0.0, 1.0
-        cells = self.free[self.rng.integers(len(self.free), size=n)]
-        xy = np.asarray(g.origin[:2]) + (cells[:, ::-1] + self.rng.random((n, 2))) * g.resolution
-        cand = np.column_stack([xy, self.rng.uniform(-np.pi, np.pi, n)])
+        cand = self.free.sample(self.cfg.rival_candidates, self.rng)
         far = ((np.hypot(cand[:, 0] - est[0], cand[:, 1] - est[1]) >= MODE_RADIUS_M)
                | (np.abs(wrap_angle(cand[:, 2] - est[2])) >= MODE_RADIUS_RAD))
         cand = cand[far]

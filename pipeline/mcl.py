@@ -33,10 +33,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import norm
 
-from .errors import DataError
 from .filters import FilterResult, RecoveryMonitor, accumulate_updates
 from .geometry import compose2, wrap_angle
-from .gridmap import OccupancyGrid, field_floor, log_likelihood_field
+from .gridmap import FreeSpace, OccupancyGrid, field_floor, log_likelihood_field
 from .mapfit import ConvergenceConfig, FitMonitor, MapFit, RivalCheck, concentrated
 from .progress import Progress, no_progress
 from .schema import check_items, check_order, param, require, section
@@ -340,24 +339,6 @@ def sample_motion(p: F64, delta: F64, alpha: tuple[float, float, float, float],
     out[:, 1] = p[:, 1] + tr * np.sin(h)
     out[:, 2] = wrap_angle(h + r2)
     return out
-
-
-class FreeSpace:
-    """Uniform poses over the grid's free cells."""
-
-    def __init__(self, grid: OccupancyGrid):
-        self.grid = grid
-        self.cells = np.flatnonzero(grid.free)
-        if self.cells.size == 0:
-            raise DataError("the occupancy grid has no free cell to place the robot in")
-
-    def sample(self, n: int, rng: np.random.Generator) -> F64:
-        k = self.cells[rng.integers(0, self.cells.size, n)]
-        row, col = np.divmod(k, self.grid.shape[1])
-        res, (ox, oy, _) = self.grid.resolution, self.grid.origin
-        return np.column_stack([ox + (col + rng.random(n)) * res,
-                                oy + (row + rng.random(n)) * res,
-                                rng.uniform(-np.pi, np.pi, n)])
 
 
 def _bin_key(b: NDArray[np.int64]) -> NDArray[np.int64]:
