@@ -9,13 +9,16 @@ import click
 
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.calibration import read_square_path_tape, simulated_logs, truth_direction
+from loctool.formats.trajectory import read_tum
 from loctool.pipeline.calibration import (
     CalibrationLog,
+    Reference,
     calibrate_odometry,
     calibrate_square_path,
     nominal_square,
     square_runs_from_logs,
 )
+from loctool.pipeline.errors import UsageError
 from loctool.pipeline.stages import CalibrateStage
 
 from .common import progress, resolve_config, run_folder, stage_options, write
@@ -61,12 +64,24 @@ def square_path(inputs: tuple[Path, ...], configs: tuple[Path, ...],
 
 @calibrate.command("odometry")
 @click.argument("logs", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+@click.option("--reference", "references", multiple=True, type=click.Path(
+              exists=True, dir_okay=False, path_type=Path), metavar="TRAJ.tum",
+              help="A reference trajectory (TUM) of base_link for each log, in order, instead "
+                   "of the logs' ground truth: e.g. build-map's trajectory.tum of the log, "
+                   "made with the same config. The laser's mounting is fitted too.")
 @stage_options
-def odometry_cal(logs: tuple[Path, ...], configs: tuple[Path, ...],
-                 overrides: tuple[str, ...], out: Path, seed: int, force: bool) -> None:
-    """Least-squares wheel diameters, wheelbase, k_r and k_l from logs with ground truth."""
+def odometry_cal(logs: tuple[Path, ...], references: tuple[Path, ...],
+                 configs: tuple[Path, ...], overrides: tuple[str, ...], out: Path, seed: int,
+                 force: bool) -> None:
+    """Least-squares wheel diameters, wheelbase, k_r and k_l from logs with ground truth,
+    or from any odometry (wheels, poses, twists) against --reference trajectories."""
     cfg = resolve_config(CalibrateStage, configs, overrides)
     paths = simulated_logs(logs)
-    with run_folder(out, "calibrate-odometry", cfg, inputs=paths, seed=seed, force=force) as rf:
+    if references and len(references) != len(paths):
+        raise UsageError(f"--reference is given {len(references)} time(s) for {len(paths)} "
+                         "log(s): give one reference trajectory per log, in the logs' order")
+    refs = [Reference(*read_tum(p)) for p in references] if references else None
+    with run_folder(out, "calibrate-odometry", cfg, inputs=paths + list(references),
+                    seed=seed, force=force) as rf:
         write(rf, calibrate_odometry(_logs(paths, cfg), cfg.calibrate, cfg.robot, len(paths),
-                                     progress))
+                                     progress, refs))

@@ -6,6 +6,8 @@ robot:
   wheel_diameter_right: 0.15  # right wheel diameter D_R [m]
   wheelbase: 0.34  # distance b between the wheel contact points [m]
   encoder_ticks_per_rev: 4096  # encoder resolution [ticks/rev]
+  odometry_wheel_diameter: null  # the wheel diameter the log's odometry poses or twists were computed with (the robot's own value; calibrate odometry --reference writes it): they are rescaled to wheel_diameter_left/right; null: taken as they are [m]
+  odometry_wheelbase: null  # the wheelbase the log's odometry was computed with: its turns are rescaled to wheelbase; null: taken as they are [m]
   k_r: 1.0e-05  # non-systematic error constant of the right wheel: var(ds_r) = k_r*|ds_r| [m]
   k_l: 1.0e-05  # non-systematic error constant of the left wheel: var(ds_l) = k_l*|ds_l| [m]
   left_wheel_joint: wheel_left_joint  # JointState name of the left wheel

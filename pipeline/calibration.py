@@ -27,13 +27,17 @@ from .odometry import (
     Increments,
     _from_wheels,
     integrate,
+    motion_increments,
+    motion_source,
     propagate_segments,
+    reported_wheels,
     wheel_increments,
 )
 from .progress import Progress, no_progress
 from .results import Figure, StageResult
 from .robot import RobotProfile
 from .schema import param
+from .sensors import planar_mount
 from .streams import Dataset, interpolate_poses
 
 F64 = NDArray[np.float64]
@@ -49,6 +53,9 @@ class CalibrateConfig:
                             "turns counted as wheel travel)", unit="m", min=0.1)
     max_diff_s: float = param(0.05, "largest stamp difference for associating ground truth",
                               unit="s", min=0.0, min_exclusive=True)
+    source: str = param("auto", "calibrate odometry --reference: the motion fitted (wheels, "
+                        "pose or twist; auto: the one every stage takes)",
+                        choices=("auto", "wheels", "pose", "twist"))
     umbmark_refine: bool = param(True, "square-path: solve the square's geometry exactly, "
                                  "starting from Borenstein's first-order formulas (false: the "
                                  "mean of the x- and y-based formula values)")
@@ -182,11 +189,34 @@ def square_path_error(gt_xy: F64, gt_yaw0: float, odom_final_xy: F64) -> F64:
 
 @dataclass(frozen=True)
 class CalibrationRun:
-    """One run: wheel angles and the ground-truth pose (x, y, yaw) at each encoder stamp."""
+    """One run: wheel angles and the ground-truth pose (x, y, yaw) at each encoder stamp.
+
+    With ``laser`` (the reference's poses of the laser, (N, 3)) the laser's mounting is
+    fitted too: the truth is then the base that the mounting (x, y; yaw ``laser_yaw``)
+    puts under those laser poses, the reference the scans themselves fix."""
 
     stamps: NDArray[np.int64]
     wheel_angles: F64     # (N, 2) left, right (rad)
     truth: F64            # (N, 3)
+    laser: F64 | None = None
+    laser_yaw: float = 0.0
+
+
+def base_under(laser: F64, mount: F64, laser_yaw: float) -> F64:
+    """The base poses (N, 3) under laser poses (N, 3) for a laser mounted at ``mount``
+    (x, y) with ``laser_yaw``: the laser pose ⊖ the mounting."""
+    th = wrap_angle(laser[:, 2] - laser_yaw)
+    c, s = np.cos(th), np.sin(th)
+    return np.column_stack([laser[:, 0] - c * mount[0] + s * mount[1],
+                            laser[:, 1] - s * mount[0] - c * mount[1], th])
+
+
+def laser_over(base: F64, mount: tuple[float, float, float]) -> F64:
+    """The laser poses (N, 3) over base poses for the mounting (x, y, yaw)."""
+    c, s = np.cos(base[:, 2]), np.sin(base[:, 2])
+    return np.column_stack([base[:, 0] + c * mount[0] - s * mount[1],
+                            base[:, 1] + s * mount[0] + c * mount[1],
+                            wrap_angle(base[:, 2] + mount[2])])
 
 
 @dataclass(frozen=True)
@@ -201,6 +231,7 @@ class OdometryCalibration:
     std: dict[str, float]
     windows: int
     residual_rms: F64
+    laser_xy: tuple[float, float] | None = None
 
 
 def _windows(run: CalibrationRun, b: float, window_m: float) -> NDArray[np.int64]:
@@ -236,7 +267,9 @@ class _Windows:
 def fit_odometry(runs: list[CalibrationRun], nominal: RobotProfile, window_m: float
                  ) -> OdometryCalibration:
     """Least squares (scipy) for D_L, D_R, b on windowed relative poses, then k_r, k_l by
-    maximum likelihood of the window residuals under the chapter's error model."""
+    maximum likelihood of the window residuals under the chapter's error model. Runs with
+    the reference's laser poses fit the laser's mounting (x, y) as well: the point the
+    robot turns about is where the odometry's model puts base_link."""
     if not runs:
         raise DataError("calibrate odometry needs at least one run with wheel encoders and "
                         "ground truth")
@@ -245,15 +278,27 @@ def fit_odometry(runs: list[CalibrationRun], nominal: RobotProfile, window_m: fl
     if win.count < 6:
         raise DataError(f"only {win.count} windows of {window_m} m: drive further or shorten "
                         "calibrate.window_m")
+    mount = all(r.laser is not None for r in runs)
     p0 = np.array([nominal.wheel_diameter_left, nominal.wheel_diameter_right, nominal.wheelbase])
-    p = least_squares(lambda q: _residuals(q, win), p0, x_scale=p0, method="lm").x
+    scale = p0
+    if mount:
+        p0 = np.concatenate([p0, [nominal.laser.x, nominal.laser.y]])
+        scale = np.concatenate([scale, [0.1, 0.1]])
+    # a reference trajectory (SLAM's) has its own failures: a robust loss for it
+    robust: dict[str, Any] = {"method": "lm"}
+    if mount:
+        robust = {"method": "trf", "loss": "cauchy", "f_scale": REFERENCE_SCALE}
+    p = least_squares(lambda q: _residuals(q, win), p0, x_scale=scale, **robust).x
     A, B, E = _window_covariances(p, win)
-    k_r, k_l, cov_logk = _noise_fit(A, B, E, nominal)
+    keep = _inliers(E) if mount else np.ones(len(E), bool)
+    k_r, k_l, cov_logk = _noise_fit(A[keep], B[keep], E[keep], nominal)
     # geometry: whitened Gauss-Newton covariance at the solution with the fitted k
     L = np.linalg.cholesky(np.linalg.inv(k_r * A + k_l * B + _JITTER))
     W = np.transpose(L, (0, 2, 1))
     wl = np.split(W, np.cumsum([len(w) - 1 for w in win.bounds])[:-1])
-    fit_w = least_squares(lambda q: _residuals(q, win, wl), p, x_scale=p0, method="lm")
+    if mount:
+        robust["f_scale"] = 3.0                  # whitened residuals: 3 sigma
+    fit_w = least_squares(lambda q: _residuals(q, win, wl), p, x_scale=scale, **robust)
     J = fit_w.jac
     cov_p = np.linalg.inv(J.T @ J)
     p = fit_w.x
@@ -261,10 +306,18 @@ def fit_odometry(runs: list[CalibrationRun], nominal: RobotProfile, window_m: fl
            "wheel_diameter_right": float(np.sqrt(cov_p[1, 1])),
            "wheelbase": float(np.sqrt(cov_p[2, 2])),
            "k_r": float(k_r * np.sqrt(cov_logk[0, 0])), "k_l": float(k_l * np.sqrt(cov_logk[1, 1]))}
+    laser_xy = None
+    if mount:
+        laser_xy = (float(p[3]), float(p[4]))
+        std.update(laser_x=float(np.sqrt(cov_p[3, 3])), laser_y=float(np.sqrt(cov_p[4, 4])))
     rms = np.sqrt(np.mean(E ** 2, axis=0))
     return OdometryCalibration(float(p[0]), float(p[1]), float(p[2]), float(k_r), float(k_l),
-                               std, win.count, rms)
+                               std, win.count, rms, laser_xy)
 
+
+#: a reference trajectory's window residuals beyond this (m, rad) count less and less
+#: (Cauchy): SLAM's own failures are not the odometry's error
+REFERENCE_SCALE = 0.05
 
 #: added to each window covariance: the windows of a start known exactly are singular
 _JITTER = np.eye(3) * 1e-12
@@ -289,12 +342,21 @@ def _window_errors(p: F64, r: CalibrationRun, w: NDArray[np.int64], g: F64) -> F
     return e
 
 
+def _truths(p: F64, win: _Windows) -> list[F64]:
+    """Each run's truth over its windows: as given, or (``p`` with a mounting, runs with
+    laser poses) the base that mounting puts under the reference's laser poses."""
+    if len(p) == 3:
+        return win.truth
+    return [_relative(base_under(r.laser, p[3:5], r.laser_yaw), w)
+            if r.laser is not None else g for r, w, g in zip(win.runs, win.bounds, win.truth)]
+
+
 def _residuals(p: F64, win: _Windows, whiten: list[F64] | None = None) -> F64:
     """Every window's error, stacked; whitened by ``whiten`` (each window's Pᵀᐟ²) when
     given (metres and radians are of the same order over ~2 m windows otherwise)."""
     out = []
-    for i, (r, w, g) in enumerate(zip(win.runs, win.bounds, win.truth)):
-        e = _window_errors(p, r, w, g)
+    for i, (r, w, g) in enumerate(zip(win.runs, win.bounds, _truths(p, win))):
+        e = _window_errors(p[:3], r, w, g)
         if whiten is not None:
             e = np.einsum("nij,nj->ni", whiten[i], e)
         out.append(e.reshape(-1))
@@ -307,17 +369,25 @@ def _window_covariances(p: F64, win: _Windows) -> tuple[F64, F64, F64]:
     A: list[F64] = []
     B: list[F64] = []
     E: list[F64] = []
-    for r, w, g in zip(win.runs, win.bounds, win.truth):
+    for r, w, g in zip(win.runs, win.bounds, _truths(p, win)):
         for k_r, k_l, sink in ((1.0, 0.0, A), (0.0, 1.0, B)):
-            inc, poses = _chain(p, r, k_r, k_l)
+            inc, poses = _chain(p[:3], r, k_r, k_l)
             th = poses[:-1, 2] + inc.u[:, 1] / 2
             # each window's relative pose covariance, in the window's start frame
             m = th[w[0]:w[-1]] - np.repeat(poses[w[:-1], 2], np.diff(w))
             steps = slice(w[0], w[-1])
             sink.append(propagate_segments(inc.u[steps, 0], np.cos(m), np.sin(m),
                                            inc.cov[steps], w[:-1] - w[0], w[1:] - w[0]))
-        E.append(_window_errors(p, r, w, g))
+        E.append(_window_errors(p[:3], r, w, g))
     return np.concatenate(A), np.concatenate(B), np.concatenate(E)
+
+
+def _inliers(E: F64) -> NDArray[np.bool_]:
+    """Windows whose error lies within 3 robust standard deviations (1.4826 MAD) in every
+    component: a reference's failures left out of the noise fit."""
+    dev = np.abs(E - np.median(E, axis=0))
+    sig = np.maximum(1.4826 * np.median(dev, axis=0), 1e-9)
+    return np.all(dev <= 3 * sig, axis=1)
 
 
 def _nll(logk: F64, A: F64, B: F64, E: F64) -> float:
@@ -494,26 +564,93 @@ def calibration_run(log: CalibrationLog, max_diff_s: float) -> CalibrationRun:
     return CalibrationRun(np.array(w.stamps)[ok], np.array(w["position"])[ok], truth)
 
 
+@dataclass(frozen=True)
+class Reference:
+    """A reference trajectory for a log without ground truth (e.g. build-map's
+    trajectory.tum): stamps (N,), positions (N, 3), quaternions x, y, z, w (N, 4) of
+    base_link, as the log's laser mounting (or the profile's) defined it."""
+
+    stamps: NDArray[np.int64]
+    position: F64
+    orientation: F64
+
+
+def reference_run(log: CalibrationLog, ref: Reference, robot: RobotProfile, source: str,
+                  max_diff_s: float) -> tuple[CalibrationRun, RobotProfile, bool]:
+    """A log's motion against a reference trajectory: the wheel angles (wheel encoders, or
+    for odometry poses or twists the wheel travels behind them, in the geometry the robot
+    computed them with) and the reference's base and laser poses at their stamps. Returns
+    the run, the nominal profile the fit starts from (for reported odometry: its own
+    wheel diameter and wheelbase, so that the start reproduces the log's odometry) and
+    whether the odometry was reported (poses or twists) rather than wheel encoders."""
+    ds = log.ds
+    scans = ds.get("scan")
+    lm = robot.laser
+    mount = planar_mount(ds, robot, scans) if scans is not None else (lm.x, lm.y, lm.yaw)
+    chosen = motion_source(ds, source)
+    raw = replace(robot, odometry_wheel_diameter=None, odometry_wheelbase=None)
+    inc = motion_increments(ds, raw, chosen)
+    nominal = robot
+    if chosen == "wheels":
+        angles = np.asarray(ds.require("wheels")["position"], float)
+    else:
+        d0 = robot.odometry_wheel_diameter or 0.5 * (robot.wheel_diameter_left
+                                                     + robot.wheel_diameter_right)
+        nominal = replace(robot, wheel_diameter_left=d0, wheel_diameter_right=d0,
+                          wheelbase=robot.odometry_wheelbase or robot.wheelbase)
+        ds_r, ds_l = reported_wheels(inc.u[:, 0], inc.u[:, 1], raw)
+        angles = np.column_stack([np.concatenate([[0.0], np.cumsum(ds_l)]),
+                                  np.concatenate([[0.0], np.cumsum(ds_r)])]) / (d0 / 2)
+    a = interpolate_poses(ref.stamps, ref.position, ref.orientation, inc.stamps,
+                          int(max_diff_s * 1e9 * 20))
+    ok = a.valid
+    if ok.sum() < 10:
+        raise DataError(f"{log.name}: its odometry and the reference trajectory do not "
+                        "overlap in time (is the reference of this log?)")
+    truth = np.column_stack([a.position[ok, :2], quat_to_yaw(a.orientation[ok])])
+    nominal = replace(nominal, laser=replace(nominal.laser, x=mount[0], y=mount[1]))
+    return CalibrationRun(inc.stamps[ok], angles[ok], truth, laser_over(truth, mount),
+                          mount[2]), nominal, chosen != "wheels"
+
+
 def calibrate_odometry(logs: Iterable[CalibrationLog], cfg: CalibrateConfig,
                        robot: RobotProfile, total: int | None = None,
-                       progress: Progress = no_progress) -> StageResult:
+                       progress: Progress = no_progress,
+                       references: list[Reference] | None = None) -> StageResult:
     """`loctool calibrate odometry`: least-squares wheel diameters and wheelbase, and k_r,
-    k_l by maximum likelihood, from logs with wheel encoders and ground truth
+    k_l by maximum likelihood, from logs with wheel encoders and ground truth, or (with
+    ``references``, one per log, of base_link as the log's laser mounting defines it) from
+    any odometry against a reference trajectory, the laser's mounting fitted too
     (calibration.yaml); ``progress`` ticks per log read."""
     runs = []
+    nominal, reported = robot, False
     with progress("logs", total) as tick:
-        for log in logs:
-            runs.append(calibration_run(log, cfg.max_diff_s))
+        for i, log in enumerate(logs):
+            if references is None:
+                runs.append(calibration_run(log, cfg.max_diff_s))
+            else:
+                run, nominal, reported = reference_run(log, references[i], robot, cfg.source,
+                                                       cfg.max_diff_s)
+                runs.append(run)
             tick(1)
-    c = fit_odometry(runs, robot, cfg.window_m)
-    frag = {"robot": {"wheel_diameter_left": c.wheel_diameter_left,
-                      "wheel_diameter_right": c.wheel_diameter_right,
-                      "wheelbase": c.wheelbase, "k_r": c.k_r, "k_l": c.k_l}}
+    c = fit_odometry(runs, nominal, cfg.window_m)
+    prof: dict[str, Any] = {"wheel_diameter_left": c.wheel_diameter_left,
+                            "wheel_diameter_right": c.wheel_diameter_right,
+                            "wheelbase": c.wheelbase, "k_r": c.k_r, "k_l": c.k_l}
     metrics = {"wheel_diameter_left_m": c.wheel_diameter_left,
                "wheel_diameter_right_m": c.wheel_diameter_right, "wheelbase_m": c.wheelbase,
                "k_r_m": c.k_r, "k_l_m": c.k_l, "std": {f"{k}_m": v for k, v in c.std.items()},
                "windows": c.windows, "residual_rms": c.residual_rms, "logs": len(runs)}
     summary = (f"D_L {c.wheel_diameter_left:.6f} m, D_R {c.wheel_diameter_right:.6f} m, "
                f"b {c.wheelbase:.6f} m, k_r {c.k_r:.3g} m, k_l {c.k_l:.3g} m")
+    if reported:        # odometry poses or twists: the geometry they were computed with
+        prof.update(odometry_wheel_diameter=nominal.wheel_diameter_left,
+                    odometry_wheelbase=nominal.wheelbase)
+        metrics.update(odometry_wheel_diameter_m=nominal.wheel_diameter_left,
+                       odometry_wheelbase_m=nominal.wheelbase)
+    if c.laser_xy is not None:
+        prof["laser"] = {"x": c.laser_xy[0], "y": c.laser_xy[1]}
+        metrics.update(laser_x_m=c.laser_xy[0], laser_y_m=c.laser_xy[1])
+        summary += f", laser at ({c.laser_xy[0]:.3f}, {c.laser_xy[1]:.3f}) m"
     return StageResult(metrics, summary, documents={"calibration.yaml": (
-        "loctool calibrate odometry: apply with --config calibration.yaml", frag)})
+        "loctool calibrate odometry: apply with --config calibration.yaml", {"robot": prof})})

@@ -101,8 +101,28 @@ def twist_increments(stamps: NDArray[np.int64], v: F64, w: F64, robot: RobotProf
     dt = np.diff(t) * 1e-9
     ds = 0.5 * (v[1:] + v[:-1]) * dt
     dth = 0.5 * (w[1:] + w[:-1]) * dt
-    b = robot.wheelbase
-    return _from_wheels(t, ds + dth * b / 2, ds - dth * b / 2, robot, "twist")
+    return _from_reported(t, ds, dth, robot, "twist")
+
+
+def reported_wheels(ds: F64, dth: F64, robot: RobotProfile) -> tuple[F64, F64]:
+    """The wheel travels (right, left) behind odometry that reports (Δs, Δθ): split with the
+    wheelbase the robot computed them with (``odometry_wheelbase``, else the profile's)
+    and rescaled from its wheel diameter (``odometry_wheel_diameter``) to the profile's."""
+    b0 = robot.odometry_wheelbase or robot.wheelbase
+    ds_r, ds_l = ds + dth * b0 / 2, ds - dth * b0 / 2
+    d0 = robot.odometry_wheel_diameter
+    if d0:
+        ds_r, ds_l = ds_r * (robot.wheel_diameter_right / d0), ds_l * (
+            robot.wheel_diameter_left / d0)
+    return ds_r, ds_l
+
+
+def _from_reported(stamps: NDArray[np.int64], ds: F64, dth: F64, robot: RobotProfile,
+                   source: str) -> Increments:
+    """Increments from reported (Δs, Δθ), in the profile's geometry, with its error model
+    (without odometry_* keys: the reported motion as it is)."""
+    ds_r, ds_l = reported_wheels(ds, dth, robot)
+    return _from_wheels(np.asarray(stamps, np.int64), ds_r, ds_l, robot, source)
 
 
 def pose_increments(stamps: NDArray[np.int64], xy: F64, yaw: F64, robot: RobotProfile
@@ -112,9 +132,7 @@ def pose_increments(stamps: NDArray[np.int64], xy: F64, yaw: F64, robot: RobotPr
     dth = wrap_angle(np.diff(yaw))
     mid = yaw[:-1] + dth / 2
     ds = d[:, 0] * np.cos(mid) + d[:, 1] * np.sin(mid)
-    b = robot.wheelbase
-    return _from_wheels(np.asarray(stamps, np.int64), ds + dth * b / 2, ds - dth * b / 2, robot,
-                        "pose")
+    return _from_reported(stamps, ds, dth, robot, "pose")
 
 
 def fuse_gyro(inc: Increments, gyro_stamps: NDArray[np.int64], yaw_rate: F64,

@@ -39,6 +39,14 @@ class RobotProfile:
     wheelbase: float = param(0.34, "distance b between the wheel contact points", unit="m",
                              min=0.0, min_exclusive=True)
     encoder_ticks_per_rev: int = param(4096, "encoder resolution", unit="ticks/rev", min=1)
+    odometry_wheel_diameter: float | None = param(
+        None, "the wheel diameter the log's odometry poses or twists were computed with (the "
+        "robot's own value; calibrate odometry --reference writes it): they are rescaled to "
+        "wheel_diameter_left/right; null: taken as they are", unit="m", min=0.0,
+        min_exclusive=True)
+    odometry_wheelbase: float | None = param(
+        None, "the wheelbase the log's odometry was computed with: its turns are rescaled to "
+        "wheelbase; null: taken as they are", unit="m", min=0.0, min_exclusive=True)
     k_r: float = param(1e-5, "non-systematic error constant of the right wheel: "
                        "var(ds_r) = k_r*|ds_r|", unit="m", min=0.0)
     k_l: float = param(1e-5, "non-systematic error constant of the left wheel: "

@@ -1005,3 +1005,61 @@ def test_noise_fit_with_few_windows_and_without_errors():
     np.testing.assert_allclose(cov, np.linalg.inv(0.5 * (H + H.T)), rtol=1e-2)
     _, _, none = _noise_fit(A, B, np.zeros_like(E), RobotProfile())
     assert none.shape == (2, 2) and np.all(np.isnan(none))
+
+
+@pytest.mark.parametrize("source", ["pose", "twist"])
+def test_calibrate_odometry_against_a_reference_trajectory(loctool, tmp_path, source):
+    """--reference: the robot's odometry poses (or twists), computed with its nominal
+    wheelbase while the true one is 2 % longer, against a reference whose base_link sits
+    0.25 m ahead of the point the robot turns about (a SLAM run with the laser's mounting
+    wrong by that much): the fit finds the true wheelbase, and the laser 0.25 m further
+    back than the log's mounting (0.1 m) says; applied, it makes the odometry follow the
+    reference's laser poses."""
+    from loctool.formats import load_dataset
+    from loctool.formats.trajectory import write_tum
+    from loctool.pipeline.geometry import quat_to_yaw, yaw_to_quat
+    from tests.logs_helpers import simulate
+
+    log = simulate(tmp_path, "mcap", extra=("--set", "simulate.errors.E_b=1.02"))
+    gt = load_dataset(log).require("ground_truth")
+    truth = np.column_stack([np.asarray(gt["position"])[:, :2],
+                             quat_to_yaw(np.asarray(gt["orientation"]))])
+    ahead = truth[:, :2] + 0.25 * np.column_stack([np.cos(truth[:, 2]), np.sin(truth[:, 2])])
+    ref = tmp_path / "reference.tum"
+    write_tum(ref, np.asarray(gt.stamps), np.column_stack([ahead, np.zeros(len(ahead))]),
+              yaw_to_quat(truth[:, 2]))
+    out = tmp_path / "cal"
+    r = loctool("calibrate", "odometry", log, "--reference", ref, "-o", out, "--set",
+                "calibrate.window_m=0.5", "--set", f"calibrate.source={source}")
+    assert r.code == 0, r
+    m = json.loads((out / "metrics.json").read_text())
+    # the twists' trapezoid integration adds its own error (about 1 %)
+    assert m["wheelbase_m"] == pytest.approx(0.34 * 1.02, rel=0.01 if source == "pose" else 0.02)
+    assert m["laser_x_m"] == pytest.approx(0.35, abs=0.02)
+    assert abs(m["laser_y_m"]) < 0.02
+    frag = yaml.safe_load((out / "calibration.yaml").read_text())["robot"]
+    assert frag["odometry_wheelbase"] == 0.34 and frag["laser"]["x"] == m["laser_x_m"]
+    assert loctool("config", "validate", out / "calibration.yaml").code == 0
+    # one reference per log
+    r = loctool("calibrate", "odometry", log, log, "--reference", ref, "-o", tmp_path / "x")
+    assert r.code == 2 and "--reference is given 1 time(s) for 2 log(s)" in r.err
+
+
+def test_reported_odometry_rescaled_to_the_profile():
+    """odometry_wheel_diameter / odometry_wheelbase: reported (Δs, Δθ) become the wheel
+    travels the robot measured, rescaled to the profile's geometry; without them the
+    reported motion is kept as it is."""
+    from loctool.pipeline.odometry import pose_increments
+
+    t = np.arange(3, dtype=np.int64) * 10**8
+    xy = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 0.0]])
+    yaw = np.array([0.0, 0.0, 0.2])
+    plain = pose_increments(t, xy, yaw, RobotProfile())
+    assert plain.u == pytest.approx(np.array([[0.1, 0.0], [0.0, 0.2]]))
+    # wheels 10 % smaller than the firmware's, wheelbase 0.4 against its 0.34
+    prof = RobotProfile(wheel_diameter_left=0.135, wheel_diameter_right=0.135, wheelbase=0.4,
+                        odometry_wheel_diameter=0.15, odometry_wheelbase=0.34)
+    u = pose_increments(t, xy, yaw, prof).u
+    assert u[0] == pytest.approx([0.09, 0.0])
+    # turning in place: each wheel travelled ±0.2 · 0.34 / 2, 0.9 of it really, over 0.4
+    assert u[1] == pytest.approx([0.0, 0.2 * 0.34 * 0.9 / 0.4])
