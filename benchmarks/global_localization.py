@@ -189,7 +189,7 @@ def localize(case: Case, prep: dict[str, Any], method: str, out: Path,
                            None if kid is None else (kid - stamps[0]) * 1e-9)
     return {"case": case.name, "method": method, "wall_s": wall,
             "updates_per_second": m.get("updates_per_second"), "ate_rmse_m": m.get("ate_rmse_m"),
-            "map_fit_median": m.get("map_fit_median"), **sc}
+            "map_fit_median": m.get("map_fit_median"), "localized": m.get("localized"), **sc}
 
 
 def _travel(log: Path) -> tuple[np.ndarray, np.ndarray]:

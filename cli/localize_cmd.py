@@ -12,7 +12,7 @@ from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.dataset import read_string_topic
 from loctool.formats.mapio import read_map
 from loctool.formats.maps import map_kind, read_beacon_map
-from loctool.pipeline.errors import UsageError
+from loctool.pipeline.errors import DataError, UsageError
 from loctool.pipeline.localization import LocalizeRequest
 from loctool.pipeline.methods import METHODS
 from loctool.pipeline.methods import localize as run_localize
@@ -56,15 +56,19 @@ def _snapshot_times(text: str) -> tuple[float, ...]:
               help="Beacon map (or world file) for --initial-pose triangulation.")
 @click.option("--snapshots", default="0,5,20", metavar="T1,T2,...",
               help="grid, mcl: belief_*.png at these times (s from the first scan).")
+@click.option("--strict", is_flag=True, help="Exit 1 when the run did not localize the robot "
+              "(metrics.json's localized: false; the run folder is written all the same).")
 @stage_options
 def localize(log_path: Path, method: str, map_path: Path, initial_pose: str | None,
-             beacons_path: Path | None, snapshots: str, configs: tuple[Path, ...],
+             beacons_path: Path | None, snapshots: str, strict: bool, configs: tuple[Path, ...],
              overrides: tuple[str, ...], out: Path, seed: int, force: bool) -> None:
     """Localize the robot of LOG in a map.
 
     ekf and triangulation start from a known pose (--initial-pose, the config, or the first
     ground-truth pose); grid and mcl start from an unknown pose (global localization)
-    unless --initial-pose is given; topological starts uniform over the nodes."""
+    unless --initial-pose is given; topological starts uniform over the nodes. Every run
+    says in metrics.json whether it localized the robot (localized, localized_reason) and
+    warns when not; --strict makes that exit 1."""
     cfg = resolve_config(LocalizeStage, configs, overrides)
     fix = initial_pose == "triangulation"
     if fix and beacons_path is None:
@@ -79,4 +83,8 @@ def localize(log_path: Path, method: str, map_path: Path, initial_pose: str | No
             load_dataset(log_path, opts), read_map(map_path, kind), pose,
             read_beacon_map(beacons_path) if fix and beacons_path else None, snaps,
             lambda topic: read_string_topic(log_path, topic, opts))
-        write(rf, run_localize(req, method, cfg, np.random.default_rng(seed), progress))
+        res = run_localize(req, method, cfg, np.random.default_rng(seed), progress)
+        write(rf, res)
+    if strict and not res.metrics["localized"]:
+        raise DataError(f"{log_path}: {method} did not localize the robot in {map_path} "
+                        f"({res.metrics['localized_reason']}); results in {out} (--strict)")

@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 
 from .geometry import compose2
 from .gridmap import OccupancyGrid
-from .mapfit import fit_metrics
+from .mapfit import Assessment, ConvergenceConfig, assess, fit_metrics
 from .metrics import filter_metrics, pose_errors
 from .results import Figure, StageResult, Table, Trajectory
 
@@ -111,14 +111,16 @@ def status_table(stamps: NDArray[np.int64], res: FilterResult, err: F64 | None, 
 
 
 def filter_run_result(method: str, res: FilterResult, stamps: NDArray[np.int64],
-                      dist: F64, truth: F64 | None, grid: OccupancyGrid, unit: str
-                      ) -> StageResult:
+                      dist: F64, truth: F64 | None, grid: OccupancyGrid, unit: str,
+                      cc: ConvergenceConfig) -> StageResult:
     """The StageResult of a grid or MCL run: trajectory, status.csv, metrics, the belief
     snapshots (belief_TTTT.TTs.png) and localize.png."""
     err = pose_errors(res.poses, truth) if truth is not None else None
     metrics = filter_metrics(method, res, stamps, dist, err, unit)
     if res.fit.size:
         metrics.update(fit_metrics(res.fit, res.converged, res.updated))
+    verdict = filter_assessment(res, cc, len(res.recoveries))
+    metrics.update(verdict.metrics())
     t_rel = (stamps - stamps[0]) * 1e-9
     figures = {}
     for k, snap in res.snapshots.items():
@@ -144,20 +146,20 @@ def filter_run_result(method: str, res: FilterResult, stamps: NDArray[np.int64],
         line += ", never converged"
     if metrics.get("ate_rmse_m") is not None:
         line += f", ATE after convergence {metrics['ate_rmse_m']:.3f} m"
+    line += "" if verdict.localized else " (not localized)"
     return StageResult(metrics, line, Trajectory.planar(stamps, res.poses),
                        tables={"status.csv": status_table(stamps, res, err, unit)},
-                       figures=figures, warnings=filter_warnings(method, metrics))
+                       figures=figures, warnings=verdict.warnings(method))
 
 
-def filter_warnings(method: str, metrics: dict[str, Any]) -> list[str]:
-    """One line when the run did not work: it never converged, or at its end the map did
-    not explain the scans (not converged over the last updates)."""
-    if metrics.get("converged_at_s") is None:
-        return [f"{method} never converged: the map never explained the scans from one pose "
-                "(wrong map, wrong laser mounting, or a start the map does not show)"]
-    if not metrics.get("converged_at_end", True):
-        fit = metrics.get("map_fit_median")
-        return [f"{method} lost its pose: not converged at the end of the log (median map fit "
-                f"{fit:.2f}); check the map and the recoveries in status.csv"
-                if fit is not None else f"{method} lost its pose: not converged at the end"]
-    return []
+def filter_assessment(res: FilterResult, cc: ConvergenceConfig, recoveries: int
+                      ) -> Assessment:
+    """A grid or MCL run's verdict: converged, lost (not converged) for little of the log
+    since, and the median map fit over the updates since its first convergence."""
+    conv = np.nonzero(res.converged)[0]
+    first = int(conv[0]) if conv.size else None
+    fit = None
+    if first is not None and res.fit.size:
+        f = res.fit[first:][res.updated[first:] & np.isfinite(res.fit[first:])]
+        fit = float(np.median(f)) if f.size else None
+    return assess(first, ~res.converged, fit, cc, recoveries=recoveries)

@@ -75,6 +75,13 @@ class ConvergenceConfig:
     baseline_rate: float = param(0.05, "rate at which the converged fit's running average rises "
                                  "(it falls ten times slower)",
                                  min=0.0, min_exclusive=True, max=1.0)
+    localized_fit: float = param(0.7, "metrics.json's localized: true needs the map to explain "
+                                 "this share of the beams at the estimate (median over the "
+                                 "updates from the first convergence; ekf: the share of the "
+                                 "observed lines matched) ...", min=0.0, max=1.0)
+    localized_lost: float = param(0.1, "... and the filter lost (not converged, ekf: lost) for "
+                                  "at most this share of the scans from its first convergence",
+                                  min=0.0, max=1.0)
 
 
 class MapFit:
@@ -303,3 +310,45 @@ def fit_metrics(fit: F64, converged: NDArray[np.bool_], updated: NDArray[np.bool
     return {"map_fit_median": float(np.median(f)) if f.size else None,
             "map_fit_converged_median": float(np.median(fc)) if fc.size else None,
             "map_fit_low_share": float((f < 0.5).mean()) if f.size else None}
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """A run's verdict on itself: ``localized`` and the reason, in words."""
+
+    localized: bool
+    reason: str
+
+    def metrics(self) -> dict[str, bool | str]:
+        """metrics.json's keys."""
+        return {"localized": self.localized, "localized_reason": self.reason}
+
+    def warnings(self, method: str) -> list[str]:
+        """The one warning line of a run that did not localize."""
+        return [] if self.localized else [f"{method} did not localize: {self.reason}"]
+
+
+def assess(first: int | None, lost: NDArray[np.bool_], fit: float | None,
+           cc: ConvergenceConfig, fit_words: str = "of the beams explained by the map",
+           recoveries: int = 0) -> Assessment:
+    """Whether a run localized the robot: it converged (``first``: the first converged scan,
+    None: never), was ``lost`` (per scan) for at most ``localized_lost`` of the scans from
+    then on, and the map explains ``fit`` ≥ ``localized_fit`` there (the median map fit;
+    the EKF's share of matched lines)."""
+    if first is None:
+        return Assessment(False, "never converged: the map never explained the scans from one "
+                          "pose (wrong map, wrong laser mounting, or a start the map does not "
+                          "show)")
+    share = float(lost[first:].mean()) if lost.size > first else 0.0
+    rec = f", {recoveries} recover{'y' if recoveries == 1 else 'ies'}" if recoveries else ""
+    if share > cc.localized_lost:
+        return Assessment(False, f"lost for {share:.0%} of the scans after converging{rec} "
+                          f"(localized_lost {cc.localized_lost:.0%}): the map or the robot "
+                          "profile does not match the log")
+    if fit is None or not np.isfinite(fit) or fit < cc.localized_fit:
+        words = "no map fit" if fit is None or not np.isfinite(fit) else \
+            f"only {fit:.0%} {fit_words}"
+        return Assessment(False, f"{words} at the estimate (median; localized_fit "
+                          f"{cc.localized_fit:.0%}): wrong map, or the estimate is off")
+    return Assessment(True, f"converged, lost for {share:.0%} of the scans after{rec}, "
+                      f"{fit:.0%} {fit_words}")

@@ -54,7 +54,7 @@ METRICS: dict[str, frozenset[str]] = {k: frozenset(v | _EVERY_RUN) for k, v in {
         "particles_per_update_mean", "particles_per_update_max", "updates_per_second",
         "within_20cm_5deg_at_s", "within_20cm_5deg_after_m", "error_share_over_0.5m",
         "converged_at_end", "false_convergence_share", "map_fit_median",
-        "map_fit_converged_median", "map_fit_low_share",
+        "map_fit_converged_median", "map_fit_low_share", "localized", "localized_reason",
         "events", "nodes", "final_node", "final_belief", "correct_share_after_3",
         "correct_share", "events_at_a_node"},
     # pipeline.optimization.optimize_graph

@@ -26,4 +26,7 @@ def localize(req: LocalizeRequest, method: str, cfg: Any, rng: np.random.Generat
     """Localize the request's log in its map with ``method`` (a key of METHODS)."""
     m = METHODS[method]
     m.check_map(req.map.kind, req.map.source)
-    return m.run(req, cfg, rng, progress)
+    res = m.run(req, cfg, rng, progress)
+    # every method says whether it localized (metrics.json's localized, localized_reason)
+    assert isinstance(res.metrics.get("localized"), bool), method
+    return res

@@ -21,7 +21,7 @@ from ..localization import (
     known_start,
     trajectory_figure,
 )
-from ..mapfit import ConvergenceConfig, MapFit
+from ..mapfit import Assessment, ConvergenceConfig, MapFit, assess
 from ..metrics import localization_metrics, nis_share_inside
 from ..progress import Progress
 from ..results import StageResult, Trajectory
@@ -65,19 +65,37 @@ def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Prog
         out = _result(ds, start, res, time.perf_counter() - t0, "ekf", segs, len(m.line_map))
         if len(segs):
             _add_map_fit(out, s, mount, segs, res.poses, cfg.ekf.convergence)
+        _assess(out, res, cfg.ekf.convergence, "of the observed lines matched to the map")
         return out
     if m.beacons is None:
         raise DataError(f"{m.source}: no beacons")
     res = _beacon_run(start, m.beacons, mount, cfg.ekf, cfg.beacons, progress)
-    return _result(ds, start, res, time.perf_counter() - t0, "ekf-beacons", None,
-                   len(m.beacons))
+    out = _result(ds, start, res, time.perf_counter() - t0, "ekf-beacons", None,
+                  len(m.beacons))
+    _assess(out, res, cfg.ekf.convergence, "of the observed beacons matched to the map")
+    return out
+
+
+def _assess(out: StageResult, res: EkfResult, cc: ConvergenceConfig, words: str) -> None:
+    """metrics.json's localized and its reason (the EKF starts converged; lost as its
+    monitor says; fit: the match rate), and the run's one warning line when not: a line
+    map that explains less than converged_fit of the beams at the poses fails it too."""
+    v = assess(0, res.lost, out.metrics["match_rate"], cc, words)
+    beams = out.metrics.get("map_fit_median")
+    if v.localized and beams is not None and beams < cc.converged_fit:
+        v = Assessment(False, f"the map explains only {beams:.0%} of the beams at its poses "
+                       f"(median; converged_fit {cc.converged_fit:.0%}): the filter is lost "
+                       "or the map does not match the log; check the initial pose and the map")
+    out.metrics.update(v.metrics())
+    out.warnings.extend(v.warnings(out.metrics["method"]))
+    if not v.localized:
+        out.summary += " (not localized)"
 
 
 def _add_map_fit(out: StageResult, motion: ScanMotion, mount: tuple[float, float, float],
                  segs: np.ndarray, poses: np.ndarray, cc: ConvergenceConfig) -> None:
     """metrics.json's map fit of the scans at the EKF's poses against the line map's
-    segments (rasterised at 5 cm), and one warning line when the map explains less than
-    converged_fit of the beams at most of them: the filter is lost, whatever it reports."""
+    segments (rasterised at 5 cm): the share of the beams the map explains."""
     grid = rasterise_segments(segs, 0.05)
     ang, rng_, rmax = select_beams(motion.scans, motion.index, FIT_BEAMS, mount[2])
     fitter = MapFit(grid, cc.fit_tolerance, float(np.nanmax(rmax)), (mount[0], mount[1]))
@@ -86,11 +104,6 @@ def _add_map_fit(out: StageResult, motion: ScanMotion, mount: tuple[float, float
     med = float(np.median(fit[ok])) if ok.any() else None
     low = float((fit[ok] < cc.converged_fit).mean()) if ok.any() else None
     out.metrics.update(map_fit_median=med, map_fit_low_share=low)
-    if med is not None and med < cc.converged_fit:
-        out.warnings.append(
-            f"ekf: the map explains only {med:.0%} of the beams at its poses (median; "
-            f"{low:.0%} of the scans below {cc.converged_fit:.0%}): the filter is lost or "
-            "the map does not match the log; check the initial pose and the map")
 
 
 def _beacon_run(start: KnownStart, beacons: np.ndarray, mount: tuple[float, float, float],

@@ -32,7 +32,7 @@ def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Prog
     res = run_grid(b.motion.deltas, ex, ey, b.range_max, grid, gc, b.initial,
                    snapshot_scans(b.motion.stamps, req.snapshot_s), progress)
     return filter_run_result("grid", res, b.motion.stamps, path_distance(b.motion.deltas),
-                             truth_at(req.dataset, b.motion.stamps), grid, "cells")
+                             truth_at(req.dataset, b.motion.stamps), grid, "cells", gc.convergence)
 
 
 METHOD = LocalizationMethod(

@@ -30,7 +30,8 @@ def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Prog
                   (b.mount[0], b.mount[1]), snapshot_scans(b.motion.stamps, req.snapshot_s),
                   progress)
     return filter_run_result("mcl", res, b.motion.stamps, path_distance(b.motion.deltas),
-                             truth_at(req.dataset, b.motion.stamps), grid, "particles")
+                             truth_at(req.dataset, b.motion.stamps), grid, "particles",
+                             mc.convergence)
 
 
 METHOD = LocalizationMethod(

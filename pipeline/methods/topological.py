@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 from ..errors import DataError
 from ..gridmap import select_beams
 from ..localization import LocalizationMethod, LocalizeRequest
+from ..mapfit import Assessment
 from ..odometry import Increments, relative_motion
 from ..progress import Progress
 from ..results import Figure, StageResult, Table
@@ -119,6 +120,12 @@ def _result(tmap: TopoMap, events: list[Event], stamps: NDArray[np.int64], dist:
                          "final_belief": float(beliefs[-1, mode[-1]])}
     if truth is not None:
         m.update(node_accuracy(mode, true_node))
+    p = m["final_belief"]
+    verdict = Assessment(p >= 0.5, f"the most likely node, {m['final_node']}, holds {p:.0%} of "
+                         "the belief at the end" + ("" if p >= 0.5 else
+                                                     " (less than half: the events did not tell "
+                                                     "the nodes apart)"))
+    m.update(verdict.metrics())
     fig = Figure("topological", {
         "beliefs": beliefs, "names": names, "t": (stamps[ev_k] - stamps[0]) * 1e-9,
         "true_node": true_node, "labels": [f"{a[0][:1]}{b[0][:1]}" for _, (a, b) in events]})
@@ -126,7 +133,8 @@ def _result(tmap: TopoMap, events: list[Event], stamps: NDArray[np.int64], dist:
     if m.get("correct_share_after_3") is not None:
         line += f"; right node {100 * m['correct_share_after_3']:.0f}% after the first three"
     return StageResult(m, line, tables={"events.csv": Table(cols, fmts, crlf=True)},
-                       arrays={"beliefs.npy": beliefs}, figures={"topological.png": fig})
+                       arrays={"beliefs.npy": beliefs}, figures={"topological.png": fig},
+                       warnings=verdict.warnings("topological"))
 
 
 METHOD = LocalizationMethod(

@@ -17,6 +17,7 @@ from ..localization import (
     known_start,
     trajectory_figure,
 )
+from ..mapfit import Assessment
 from ..metrics import localization_metrics, rmse
 from ..progress import Progress
 from ..results import StageResult, Trajectory
@@ -56,10 +57,15 @@ def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Prog
     line = f"triangulation: {int(fixed.sum())} fixes in {s.stamps.size} scans"
     if "ate_rmse_m" in metrics:
         line += f", ATE {metrics['ate_rmse_m']:.3f} m"
+    verdict = (Assessment(True, f"three beacons fixed the pose at {int(fixed.sum())} scans "
+                          f"({fixed.mean():.0%})") if fixed.any() else
+               Assessment(False, "no three-beacon fix: the map's beacons were never seen three "
+                          "at a time (wrong beacon map, or beacons.* detection settings)"))
+    metrics.update(verdict.metrics())
     fig = trajectory_figure(poses, None, truth_xy, f"triangulation: {int(fixed.sum())} fixes "
                             f"from {len(beacons)} beacons", "triangulation")
     return StageResult(metrics, line, Trajectory.planar(s.stamps, poses), covariances=covs,
-                       figures={"localize.png": fig})
+                       figures={"localize.png": fig}, warnings=verdict.warnings("triangulation"))
 
 
 METHOD = LocalizationMethod(

@@ -79,7 +79,9 @@ def test_a_wrong_start_is_reported_by_the_map_fit(loctool, line_map, tmp_path):
     assert r.code == 0, r
     m = json.loads((out / "metrics.json").read_text())
     assert m["map_fit_median"] < 0.5
-    assert sum("ekf: the map explains only" in x for x in r.err.splitlines()) == 1
+    assert m["localized"] is False and "lost for" in m["localized_reason"]
+    warnings = [x for x in r.err.splitlines() if "WARNING" in x or "warning" in x]
+    assert len(warnings) == 1 and "ekf did not localize: lost for" in warnings[0], r.err
 
 
 @pytest.mark.slow

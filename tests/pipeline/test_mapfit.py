@@ -325,3 +325,32 @@ def test_grid_recovers_on_evidence_and_mass_decides_convergence():
     assert res.converged[:15].all() and res.converged[-1]
     assert np.hypot(*(res.poses[-1, :2] - far[-1, :2])) < 0.2
     assert np.all(res.mode_mass[res.converged] >= 0.9)
+
+
+def test_assess_names_the_first_rule_a_run_breaks():
+    """localized: converged, lost (not converged) for at most localized_lost of the scans
+    from the first convergence, the map explaining at least localized_fit there; the reason
+    names the rule broken, with its figure."""
+    from loctool.pipeline.mapfit import assess
+
+    cc = ConvergenceConfig(localized_fit=0.7, localized_lost=0.1)
+    lost = np.zeros(100, bool)
+    v = assess(None, lost, 0.9, cc)
+    assert not v.localized and v.reason.startswith("never converged")
+    # lost before the first convergence does not count; after it, 11 of 80 scans do
+    lost[:20] = True
+    assert assess(20, lost, 0.9, cc).localized
+    lost[50:61] = True
+    v = assess(20, lost, 0.9, cc, recoveries=2)
+    assert not v.localized and "lost for 14% of the scans after converging, 2 recoveries" \
+        in v.reason
+    lost[58:61] = False                                   # 8 of 80: within 10 %
+    assert assess(20, lost, 0.9, cc).localized
+    v = assess(20, lost, 0.69, cc)
+    assert not v.localized and "only 69% of the beams explained by the map" in v.reason
+    assert not assess(20, lost, None, cc).localized
+    v = assess(0, np.zeros(5, bool), 0.7, cc, "of the observed lines matched")
+    assert v.localized and v.reason.endswith(", 70% of the observed lines matched")
+    assert v.metrics() == {"localized": True, "localized_reason": v.reason}
+    assert v.warnings("ekf") == []
+    assert assess(None, lost, 0.9, cc).warnings("mcl")[0].startswith("mcl did not localize: ")

@@ -6,6 +6,7 @@ by metrics.global_run_scores."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -44,3 +45,21 @@ def test_global_localization_on_generated_buildings(prepared, method):
         assert r["success"], r
         assert r["false_convergence_steps"] == 0, r
         assert r["spurious_recoveries"] == 0, r
+        assert r["localized"] is True, r
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["mcl", "grid"])
+def test_a_log_in_another_buildings_map_is_not_localized(prepared, loctool, tmp_path, method):
+    """Each building's log in the other's map: metrics.json says localized: false with its
+    reason, one warning line says so, and --strict exits 1 (the run folder written)."""
+    _, _, cases = prepared
+    (_, a), (_, b) = cases
+    out = tmp_path / method
+    r = loctool("localize", a["log"], "--method", method, "--map", b["map"], "-o", out,
+                "--snapshots", "", "--strict")
+    assert r.code == 1, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["localized"] is False and m["localized_reason"], m
+    assert f"{method} did not localize the robot in" in r.err and "(--strict)" in r.err
+    assert sum(f"{method} did not localize:" in x for x in r.err.splitlines()) == 1, r.err

@@ -1,0 +1,22 @@
+# Robot profile for the CARMEN log fr-clinic_robotlaser.clf.bz2: Freiburg hospital (ROBOTLASER1 lines carry the laser's mounting, which wins over this profile's).
+# Fitted from the log itself (its robot's geometry is not published with it):
+#   loctool build-map fr-clinic_robotlaser.clf.bz2 -o MAP        (default profile)
+#   loctool calibrate odometry fr-clinic_robotlaser.clf.bz2 --reference MAP/trajectory.tum -o CAL
+# The wheel geometry is relative to odometry_wheel_diameter / odometry_wheelbase, the
+# profile's defaults the odometry poses were read with: only the ratios matter. laser.x,
+# y place base_link where the robot turns about (what a differential drive's motion
+# model needs), std 0.004 m / 0.003 m; 1446 windows of 1 m.
+# Use: loctool localize LOG --config THIS.yaml ... (and build-map with it too).
+robot:
+  wheel_diameter_left: 0.15167
+  wheel_diameter_right: 0.15167
+  wheelbase: 0.33638
+  k_r: 0.00043
+  k_l: 0.00042
+  odometry_wheel_diameter: 0.15
+  odometry_wheelbase: 0.34
+  laser:
+    frame_id: laser
+    x: 0.229
+    y: -0.01
+    z: 0.2

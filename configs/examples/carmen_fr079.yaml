@@ -1,0 +1,22 @@
+# Robot profile for the CARMEN log fr079.clf.bz2: Freiburg building 079 (a SICK LMS of 180 beams).
+# Fitted from the log itself (its robot's geometry is not published with it):
+#   loctool build-map fr079.clf.bz2 -o MAP        (default profile)
+#   loctool calibrate odometry fr079.clf.bz2 --reference MAP/trajectory.tum -o CAL
+# The wheel geometry is relative to odometry_wheel_diameter / odometry_wheelbase, the
+# profile's defaults the odometry poses were read with: only the ratios matter. laser.x,
+# y place base_link where the robot turns about (what a differential drive's motion
+# model needs), std 0.002 m / 0.002 m; 446 windows of 1 m.
+# Use: loctool localize LOG --config THIS.yaml ... (and build-map with it too).
+robot:
+  wheel_diameter_left: 0.14974
+  wheel_diameter_right: 0.15057
+  wheelbase: 0.34805
+  k_r: 0.00081
+  k_l: 0.00094
+  odometry_wheel_diameter: 0.15
+  odometry_wheelbase: 0.34
+  laser:
+    frame_id: laser
+    x: -0.045
+    y: 0.007
+    z: 0.2

@@ -1,0 +1,22 @@
+# Robot profile for the CARMEN log intel.clf.bz2: Intel Research Lab, Seattle (a SICK LMS of 180 beams).
+# Fitted from the log itself (its robot's geometry is not published with it):
+#   loctool build-map intel.clf.bz2 -o MAP        (default profile)
+#   loctool calibrate odometry intel.clf.bz2 --reference MAP/trajectory.tum -o CAL
+# The wheel geometry is relative to odometry_wheel_diameter / odometry_wheelbase, the
+# profile's defaults the odometry poses were read with: only the ratios matter. laser.x,
+# y place base_link where the robot turns about (what a differential drive's motion
+# model needs), std 0.001 m / 0.001 m; 656 windows of 1 m.
+# Use: loctool localize LOG --config THIS.yaml ... (and build-map with it too).
+robot:
+  wheel_diameter_left: 0.1427
+  wheel_diameter_right: 0.14567
+  wheelbase: 0.33526
+  k_r: 0.00108
+  k_l: 0.00112
+  odometry_wheel_diameter: 0.15
+  odometry_wheelbase: 0.34
+  laser:
+    frame_id: laser
+    x: 0.095
+    y: 0.004
+    z: 0.2

@@ -1,0 +1,22 @@
+# Robot profile for the CARMEN log laserazosSM3.log: the MbICP experiment's log (a SICK, 361 beams over 180 deg).
+# Fitted from the log itself (its robot's geometry is not published with it):
+#   loctool build-map laserazosSM3.log -o MAP        (default profile)
+#   loctool calibrate odometry laserazosSM3.log --reference MAP/trajectory.tum -o CAL
+# The wheel geometry is relative to odometry_wheel_diameter / odometry_wheelbase, the
+# profile's defaults the odometry poses were read with: only the ratios matter. laser.x,
+# y place base_link where the robot turns about (what a differential drive's motion
+# model needs), std 0.011 m / 0.013 m; 73 windows of 1 m.
+# Use: loctool localize LOG --config THIS.yaml ... (and build-map with it too).
+robot:
+  wheel_diameter_left: 0.13542
+  wheel_diameter_right: 0.13516
+  wheelbase: 0.33218
+  k_r: 0.00145
+  k_l: 0.03381
+  odometry_wheel_diameter: 0.15
+  odometry_wheelbase: 0.34
+  laser:
+    frame_id: laser
+    x: 0.711
+    y: -0.011
+    z: 0.2

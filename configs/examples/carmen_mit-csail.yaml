@@ -1,0 +1,22 @@
+# Robot profile for the CARMEN log mit-csail.clf.bz2: MIT CSAIL (180 beams; odometry only inside FLASER).
+# Fitted from the log itself (its robot's geometry is not published with it):
+#   loctool build-map mit-csail.clf.bz2 -o MAP        (default profile)
+#   loctool calibrate odometry mit-csail.clf.bz2 --reference MAP/trajectory.tum -o CAL
+# The wheel geometry is relative to odometry_wheel_diameter / odometry_wheelbase, the
+# profile's defaults the odometry poses were read with: only the ratios matter. laser.x,
+# y place base_link where the robot turns about (what a differential drive's motion
+# model needs), std 0.005 m / 0.007 m; 416 windows of 1 m.
+# Use: loctool localize LOG --config THIS.yaml ... (and build-map with it too).
+robot:
+  wheel_diameter_left: 0.15235
+  wheel_diameter_right: 0.15243
+  wheelbase: 0.34968
+  k_r: 0.01355
+  k_l: 0.01543
+  odometry_wheel_diameter: 0.15
+  odometry_wheelbase: 0.34
+  laser:
+    frame_id: laser
+    x: -0.053
+    y: 0.018
+    z: 0.2
