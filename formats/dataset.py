@@ -716,7 +716,11 @@ def load_dataset(path: Path | str, opts: ReadOptions | None = None,
         return read_dataset(path)
     tmp = scratch_dir("ingest")
     ingest_log(path, tmp, opts or ReadOptions(), progress)
-    return read_dataset(tmp)
+    ds = read_dataset(tmp)
+    # a run of `loctool simulate` has its truth.yaml beside the log: its robot is the
+    # profile's by construction
+    simulated = (path.parent / "truth.yaml").is_file()
+    return dataclasses.replace(ds, info={**ds.info, "simulated": simulated})
 
 
 # --------------------------------------------------------------------------------------------

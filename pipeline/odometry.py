@@ -569,6 +569,8 @@ def odometry(ds: Dataset, cfg: OdometryConfig, robot: RobotProfile,
     """`loctool odometry`: dead reckoning (``imu_mount``: the IMU's rotation in base_link,
     x y z w, for --fuse imu), compared with the log's ground truth when it has one, and the
     trajectory figure with 3σ ellipses."""
+    from .sensors import check_profile  # sensors builds on this module
+    check_profile(ds, robot)
     res = dead_reckon(ds, cfg, robot, imu_mount)
     steps = np.linalg.norm(np.diff(res.positions, axis=0), axis=1)
     metrics: dict[str, Any] = {

@@ -72,9 +72,39 @@ def motion_increments_of(ds: Dataset, robot: RobotProfile, source: str = "auto"
     return motion_increments(ds, robot, chosen)
 
 
+#: the logs already warned about running on the built-in profile (one line per log)
+_WARNED: set[str] = set()
+
+
+def check_profile(ds: Dataset, robot: RobotProfile, sigma_range: float | None = None,
+                  default_sigma_range: float | None = None) -> None:
+    """One warning line when a log loctool did not simulate runs on the built-in robot
+    profile (made for the simulator), naming the defaults it applies: the odometry's error
+    constants and geometry, the laser's mounting where the log has none, and σ_ρ when the
+    stage uses it at its default."""
+    if ds.info.get("simulated", True) or ds.source in _WARNED:
+        return
+    used = []
+    if robot == RobotProfile():
+        lm = robot.laser
+        used += [f"k_r = k_l = {robot.k_r:g} m", f"wheelbase {robot.wheelbase:g} m",
+                 f"the laser at ({lm.x:g}, {lm.y:g}, {lm.z:g}) m unless the log's /tf_static "
+                 "places it"]
+        if ds.get("imu") is not None:
+            used.append("the IMU mounted as base_link unless /tf_static says otherwise")
+    if sigma_range is not None and sigma_range == default_sigma_range:
+        used.append(f"σ_ρ = {sigma_range * 100:g} cm (lines.sigma_range)")
+    if used:
+        _WARNED.add(ds.source)
+        log.warning("%s runs on the built-in defaults, made for loctool's simulator: %s; fit "
+                    "a profile with `loctool calibrate odometry LOG --reference TRAJ.tum` or "
+                    "pass one (configs/examples/) with --config", ds.source, ", ".join(used))
+
+
 def scan_motion(ds: Dataset, robot: RobotProfile, source: str = "auto") -> ScanMotion:
     """The scans inside the motion's time range and the odometry between them; scans
     outside it cannot be predicted to and are left out (with a warning)."""
+    check_profile(ds, robot)
     scans = ds.require("scan")
     stamps = np.asarray(scans.stamps)
     inc = motion_increments_of(ds, robot, source)

@@ -25,7 +25,7 @@ from ..mapfit import Assessment, ConvergenceConfig, MapFit, assess
 from ..metrics import localization_metrics, nis_share_inside
 from ..progress import Progress
 from ..results import StageResult, Trajectory
-from ..sensors import ScanMotion, planar_mount, scan_motion
+from ..sensors import ScanMotion, check_profile, planar_mount, scan_motion
 from ..streams import Dataset
 
 #: beams of each scan the map fit is scored on (as many as MCL and grid use by default)
@@ -48,6 +48,8 @@ def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Prog
         ) -> StageResult:
     """Localize the log's scans with the EKF from a known start."""
     ds, m = req.dataset, req.map
+    if m.kind == "lines":
+        check_profile(ds, cfg.robot, cfg.lines.sigma_range, LinesConfig().sigma_range)
     motion = scan_motion(ds, cfg.robot, cfg.odometry.source)
     mount = planar_mount(ds, cfg.robot, motion.scans)
     start = known_start(req, motion, mount, cfg.ekf.initial_pose, cfg.ekf.initial_sigma,

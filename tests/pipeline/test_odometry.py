@@ -1035,3 +1035,24 @@ def test_odometry_stage_metrics_figure_and_summary_by_hand():
         assert res.summary == "odometry: 3 poses, 2.00 m"
         assert res.figures["odometry.png"].args["truth_xy"] is None
         assert "final_position_error_m" not in res.metrics
+
+
+def test_a_real_log_on_the_built_in_profile_gets_one_warning(loctool, tmp_path):
+    """A log loctool did not simulate, run on the built-in robot profile: one warning line
+    naming the defaults applied; none with a profile of its own, none for a simulated run."""
+    from tests.logs_helpers import write_carmen
+
+    log = tmp_path / "real.clf"
+    write_carmen(log, n=30)
+    r = loctool("odometry", log, "-o", tmp_path / "a")
+    assert r.code == 0, r
+    warn = [x for x in r.err.splitlines() if "runs on the built-in defaults" in x]
+    assert len(warn) == 1 and "k_r = k_l = 1e-05 m" in warn[0] and "wheelbase 0.34 m" in warn[0]
+    assert "calibrate odometry LOG --reference" in warn[0]
+    prof = tmp_path / "robot.yaml"
+    prof.write_text("robot:\n  wheelbase: 0.4\n  k_r: 1.0e-3\n  k_l: 1.0e-3\n")
+    r = loctool("odometry", log, "--config", prof, "-o", tmp_path / "b")
+    assert r.code == 0 and "built-in defaults" not in r.err, r
+    sim = simulate(tmp_path, "mcap")
+    r = loctool("odometry", sim, "-o", tmp_path / "c")
+    assert r.code == 0 and "built-in defaults" not in r.err, r
