@@ -209,16 +209,31 @@ class RivalCheck:
         self.ambiguous_at, self.checked = None, np.asarray(est, float).copy()
         return True
 
-    def _history_fit(self, poses: F64) -> F64:
-        """Mean share explained over the history, for current poses (N, 3)."""
+    def better(self, est: F64) -> bool:
+        """Whether a pose away from ``est`` explains the scans of the last
+        ``recovery_updates`` updates better than ``est`` by more than ``rival_margin``: the
+        evidence a recovery needs besides a falling fit. Where the map explains the scans
+        less well at the right pose (a crowd, furniture moved, a place mapped from afar), no
+        pose does better and the filter keeps its pose; after a kidnapping the true pose
+        does."""
+        if self.free is None or not self.hist:
+            return True
+        rival, mine = self._best_rival(np.asarray(est, float), self.cfg.recovery_updates)
+        self.checked = None                   # whatever happens next, check afresh
+        return rival > mine + self.cfg.rival_margin
+
+    def _history_fit(self, poses: F64, last: int | None = None) -> F64:
+        """Mean share explained over the history (its ``last`` updates), for current poses
+        (N, 3)."""
         odo_now = self.hist[-1][0]
+        hist = list(self.hist)[-last:] if last else self.hist
         tot = np.zeros(len(poses))
-        for odo, ex, ey in self.hist:
+        for odo, ex, ey in hist:
             back = compose2(poses, se2_between(odo_now, odo))
             tot += self.fitter.shares(back, ex, ey)
-        return tot / len(self.hist)
+        return tot / len(hist)
 
-    def _best_rival(self, est: F64) -> tuple[float, float]:
+    def _best_rival(self, est: F64, last: int | None = None) -> tuple[float, float]:
         _, ex, ey = self.hist[-1]
         if ex.size == 0 or self.free is None:
             return 0.0, 1.0
@@ -237,14 +252,14 @@ class RivalCheck:
                     | (np.abs(wrap_angle(near[:, 2] - est[2])) >= MODE_RADIUS_RAD)]
         cur = self.fitter.shares(near, ex, ey)
         best = near[np.argsort(-cur)[:32]]
-        hf = self._history_fit(best)
+        hf = self._history_fit(best, last)
         # the best 8 once more on a lattice four times finer, scored over the history (the
         # mode is the filter's own best pose; a rival a few cm off would look worse)
         best = best[np.argsort(-hf)[:8]]
         fine = (best[:, None, :] + 0.25 * lattice.reshape(1, -1, 3)).reshape(-1, 3)
-        hf = self._history_fit(fine)
+        hf = self._history_fit(fine, last)
         self.rivals = fine[np.argsort(-hf)[:8]]
-        return float(hf.max()), float(self._history_fit(est[None])[0])
+        return float(hf.max()), float(self._history_fit(est[None], last)[0])
 
 
 def concentrated(mode_mass: float, spread: F64, cfg: ConvergenceConfig, max_spread: float,

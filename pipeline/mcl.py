@@ -455,6 +455,8 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                                     cfg.converged_heading)
                 lost = evidence.update(fit, conc)
                 rivals.push(odo, *fitter.end_points(ang[k], rng_[k]))
+                if lost and not rivals.better(est):
+                    lost = False          # the fit fell, but no other pose explains the scans
                 converged = (conc and fit >= cc.converged_fit and not evidence.dropped
                              and rivals.unique(est))
                 if pending and k >= pending[0]:

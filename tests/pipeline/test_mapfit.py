@@ -354,3 +354,31 @@ def test_assess_names_the_first_rule_a_run_breaks():
     assert v.metrics() == {"localized": True, "localized_reason": v.reason}
     assert v.warnings("ekf") == []
     assert assess(None, lost, 0.9, cc).warnings("mcl")[0].startswith("mcl did not localize: ")
+
+
+def test_a_recovery_needs_a_pose_that_explains_the_scans_better():
+    """RivalCheck.better, asked when the fit has fallen: in the L-shaped room, at the true
+    pose of a drive whose last scans half the map explains (a crowd: half the beams cut
+    short), no other pose explains those scans better: no recovery. At a pose 1.5 m off
+    (kidnapped: the odometry never saw the move) the true pose does."""
+    grid = rasterise_segments(_ROOM, 0.05, margin=0.5)
+    truth, hist = _history(_ROOM)
+    cfg = ConvergenceConfig()
+    fit = MapFit(grid, cfg.fit_tolerance, 8.0)
+    crowd = []
+    for i, (odo, ex, ey) in enumerate(hist):
+        if i >= len(hist) - cfg.recovery_updates:       # every other beam ends 0.5 m out
+            s = np.ones(ex.size)
+            s[::2] = 0.5 / np.maximum(np.hypot(ex[::2], ey[::2]), 0.5)
+            ex, ey = ex * s, ey * s
+        crowd.append((odo, ex, ey))
+    rc = RivalCheck(fit, cfg, seed=3)
+    for odo, ex, ey in crowd:
+        rc.push(odo, ex, ey)
+    assert fit.score_points(truth[-1], *crowd[-1][1:])[0] < 0.7
+    assert rc.better(truth[-1]) is False
+    wrong = truth[-1] + np.array([1.5, 0.8, 0.0])
+    rc = RivalCheck(fit, cfg, seed=3)
+    for odo, ex, ey in hist:
+        rc.push(odo, ex, ey)
+    assert rc.better(wrong) is True

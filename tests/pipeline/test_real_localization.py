@@ -1,0 +1,67 @@
+"""Localization on a real log nobody on this project recorded (LOCTOOL_DATA's laserazosSM3,
+a SICK log of the MbICP experiment), through benchmarks/real_localization.py's own steps:
+build-map of the log with its fitted profile (configs/examples/carmen_laserazosSM3.yaml),
+mcl from an unknown start and the EKF on the line map from the SLAM poses, judged at the
+SLAM keyframes after the first 10 m; and the same log in a map of a building it never saw."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location(
+        "real_localization", REPO / "benchmarks" / "real_localization.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def azos(shared_data, tmp_path_factory):
+    os.environ["LOCTOOL_DATA"] = str(shared_data)
+    return _bench(), tmp_path_factory.mktemp("real")
+
+
+@pytest.mark.slow
+def test_mcl_and_ekf_localize_laserazos_in_its_own_map(azos):
+    """mcl (unknown start) and ekf (from the reference's first pose): APE at the keyframes
+    ≤ 0.10 m after 10 m, no recovery, mcl converged within 10 m, both localized: true."""
+    bench, work = azos
+    rows = {r["method"]: r for r in bench.run_log("laserazosSM3", work, ["mcl", "ekf"],
+                                                  "fitted")}
+    for method in ("mcl", "ekf"):
+        r = rows[method]
+        assert "error" not in r, r
+        assert r["ape_rmse_m"] <= bench.TARGET_APE[method], r
+        assert r["recoveries"] == 0 and r["localized"] is True, r
+    assert rows["mcl"]["converged_after_m"] <= 10.0
+
+
+@pytest.mark.slow
+def test_laserazos_in_a_building_it_never_saw_is_not_localized(azos, loctool, tmp_path):
+    """The log in a generated building's map: localized: false, and --strict exits 1."""
+    from loctool.formats.worldio import write_world
+    from loctool.pipeline.floorplans import generate
+
+    bench, _ = azos
+    world = tmp_path / "world.yaml"
+    write_world(world, generate(1003, "rooms", (20.0, 15.0)).world)
+    log = bench.data_dir() / bench.LOGS["laserazosSM3"]
+    out = tmp_path / "mcl"
+    r = loctool("localize", log, "--method", "mcl", "--map", world, "--config",
+                REPO / "configs/examples/carmen_laserazosSM3.yaml", "-o", out,
+                "--snapshots", "", "--strict")
+    assert r.code == 1, r
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["localized"] is False, m
