@@ -9,10 +9,12 @@ import click
 
 from loctool.formats import ReadOptions, load_dataset
 from loctool.formats.calibration import read_square_path_tape, simulated_logs, truth_direction
+from loctool.formats.mapio import read_map
 from loctool.formats.trajectory import read_tum
 from loctool.pipeline.calibration import (
     CalibrationLog,
     Reference,
+    calibrate_laser,
     calibrate_odometry,
     calibrate_square_path,
     nominal_square,
@@ -26,7 +28,8 @@ from .common import progress, resolve_config, run_folder, stage_options, write
 
 @click.group()
 def calibrate() -> None:
-    """Odometry calibration: UMBmark square path, or least squares against ground truth."""
+    """Odometry calibration (UMBmark square path, or least squares against ground truth or a
+    reference trajectory) and the laser's range noise."""
 
 
 def _logs(paths: list[Path], cfg: CalibrateStage, directions: bool = False
@@ -85,3 +88,27 @@ def odometry_cal(logs: tuple[Path, ...], references: tuple[Path, ...],
                     seed=seed, force=force) as rf:
         write(rf, calibrate_odometry(_logs(paths, cfg), cfg.calibrate, cfg.robot, len(paths),
                                      progress, refs))
+
+
+@calibrate.command("laser")
+@click.argument("log_path", metavar="LOG", type=click.Path(exists=True, path_type=Path))
+@click.option("--map", "map_path", required=True, type=click.Path(
+              exists=True, dir_okay=False, path_type=Path),
+              help="The map the residuals are taken against: a world file (exact ray "
+                   "casting) or a map_server map.yaml (e.g. build-map's of the log).")
+@click.option("--reference", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              metavar="TRAJ.tum", help="The poses of base_link (TUM) at which the scans are "
+              "compared with the map; default: the log's ground truth.")
+@stage_options
+def laser_cal(log_path: Path, map_path: Path, reference: Path | None,
+              configs: tuple[Path, ...], overrides: tuple[str, ...], out: Path, seed: int,
+              force: bool) -> None:
+    """The laser's range noise σ_ρ from its beams' residuals against a map (calibration.yaml
+    sets lines.sigma_range)."""
+    cfg = resolve_config(CalibrateStage, configs, overrides)
+    inputs = [log_path, map_path] + ([reference] if reference else [])
+    with run_folder(out, "calibrate-laser", cfg, inputs=inputs, seed=seed, force=force) as rf:
+        ref = Reference(*read_tum(reference)) if reference else None
+        ds = load_dataset(log_path, ReadOptions(cfg.ingest, cfg.robot))
+        write(rf, calibrate_laser(ds, read_map(map_path), cfg.robot, ref,
+                                  cfg.calibrate.max_diff_s))

@@ -23,6 +23,9 @@ from scipy.optimize import least_squares, minimize
 
 from .errors import DataError
 from .geometry import quat_to_yaw, wrap_angle
+from .gridmap import OccupancyGrid, select_beams
+from .localization import MapInput
+from .mcl import MclConfig, SensorModel
 from .odometry import (
     Increments,
     _from_wheels,
@@ -37,8 +40,10 @@ from .progress import Progress, no_progress
 from .results import Figure, StageResult
 from .robot import RobotProfile
 from .schema import param
-from .sensors import planar_mount
+from .sensors import planar_mount, truth_at
+from .simulate import raycast
 from .streams import Dataset, interpolate_poses
+from .worlds import World
 
 F64 = NDArray[np.float64]
 
@@ -654,3 +659,135 @@ def calibrate_odometry(logs: Iterable[CalibrationLog], cfg: CalibrateConfig,
         summary += f", laser at ({c.laser_xy[0]:.3f}, {c.laser_xy[1]:.3f}) m"
     return StageResult(metrics, summary, documents={"calibration.yaml": (
         "loctool calibrate odometry: apply with --config calibration.yaml", {"robot": prof})})
+
+
+# -----------------------------------------------------------------------------------------
+# the laser's range noise from scan-to-map residuals: `loctool calibrate laser`
+
+#: residuals beyond this (m) are no range noise (a person, a door, a wrong association)
+LASER_GATE_M = 0.3
+#: scans and beams per scan the residuals are taken from
+LASER_SCANS, LASER_BEAMS = 2000, 180
+
+
+def range_residuals(ang: F64, rng_: F64, poses: F64, mount: tuple[float, float, float],
+                    segments: F64 | None, grid: OccupancyGrid | None, range_max: float
+                    ) -> tuple[F64, NDArray[np.int64] | None]:
+    """Measured minus expected range of every beam (S, B) with a return, at the poses:
+    expected by exact ray casting against a world's wall segments, or against the
+    occupied cells' faces of a grid (open3d's ray casting, as the beam model does). NaN
+    where the beam has no return or the map none along it. With a grid, also the cell
+    each beam's expected end point lies in (S, B; -1: none)."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    origin = np.column_stack([poses[:, 0] + c * mount[0] - s * mount[1],
+                              poses[:, 1] + s * mount[0] + c * mount[1]])
+    world_ang = poses[:, 2:3] + ang
+    out = np.full(ang.shape, np.nan)
+    ok = np.isfinite(rng_) & np.isfinite(ang)
+    if segments is not None:
+        world = World(np.asarray(segments, float))
+        for i in range(0, len(poses), 64):        # S × B × walls at a time
+            sl = slice(i, i + 64)
+            exp, _ = raycast(world, origin[sl], np.where(ok[sl], world_ang[sl], 0.0),
+                             range_max)
+            out[sl] = rng_[sl] - exp
+        out[~ok | ~np.isfinite(out)] = np.nan
+        return out, None
+    assert grid is not None
+    sm = SensorModel(grid, MclConfig(model="beam"), range_max)
+    cells = np.full(ang.shape, -1, np.int64)
+    h, w = grid.shape
+    for k in range(len(poses)):
+        a = np.where(ok[k], world_ang[k], 0.0)
+        exp = sm.expected_ranges(np.array([[*origin[k], 0.0]]), a)[0].astype(float)
+        hit = exp < range_max
+        # the cell just behind the face the ray hit: the wall cell the beam measures
+        d = exp + 0.5 * grid.resolution
+        col, row = grid.to_cell(origin[k, 0] + d * np.cos(a), origin[k, 1] + d * np.sin(a))
+        inside = hit & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+        cells[k] = np.where(inside, row * w + col, -1)
+        out[k] = np.where(hit, rng_[k] - exp, np.nan)
+    out[~ok | ~np.isfinite(out)] = np.nan
+    return out, cells
+
+
+def sigma_from_residuals(res: F64, cells: NDArray[np.int64] | None = None
+                         ) -> tuple[float, float]:
+    """σ_ρ from range residuals: 1.4826 × their median absolute deviation within
+    LASER_GATE_M. Against a grid (``cells``: the wall cell each beam hit) each cell's own
+    median residual is taken out first: where the wall lies inside its cell is the map's
+    error, not the laser's (cells hit fewer than 5 times are left out; the spread about
+    a median of n is scaled by n/(n-1)). Returns σ_ρ and the share inside the gate."""
+    ok = np.isfinite(res)
+    if cells is not None:
+        ok &= cells >= 0
+    r = res[ok]
+    if r.size < 100:
+        raise DataError(f"only {r.size} beams end on the map's walls: not enough to estimate "
+                        "the range noise (check the poses and the map)")
+    gate = np.abs(r) < LASER_GATE_M
+    inside = float(gate.mean())
+    r = r[gate]
+    if cells is None:
+        dev = r - np.median(r)
+    else:
+        c = cells[ok][gate]
+        order = np.argsort(c, kind="stable")
+        c, r = c[order], r[order]
+        first = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+        n = np.diff(np.r_[first, c.size])
+        med = np.array([np.median(r[a:a + k]) for a, k in zip(first, n)])
+        keep = np.repeat(n >= 5, n)
+        nn = np.repeat(n, n).astype(float)
+        dev = ((r - np.repeat(med, n)) * np.sqrt(nn / np.maximum(nn - 1, 1)))[keep]
+        if dev.size < 100:
+            raise DataError("too few map cells were hit 5 times or more to estimate the "
+                            "range noise against this grid")
+    return 1.4826 * float(np.median(np.abs(dev))), inside
+
+
+def calibrate_laser(ds: Dataset, m: MapInput, robot: RobotProfile,
+                    ref: Reference | None, max_diff_s: float) -> StageResult:
+    """`loctool calibrate laser`: the laser's range noise σ_ρ from the residuals of its
+    beams against the map at the reference's poses (or the log's ground truth);
+    calibration.yaml sets lines.sigma_range."""
+    scans = ds.require("scan")
+    stamps = np.asarray(scans.stamps)
+    idx = np.unique(np.linspace(0, len(stamps) - 1, min(LASER_SCANS, len(stamps))).astype(int))
+    if ref is not None:
+        a = interpolate_poses(ref.stamps, ref.position, ref.orientation, stamps[idx],
+                              int(max_diff_s * 1e9 * 20))
+        ok = a.valid
+        poses = np.column_stack([a.position[:, :2], quat_to_yaw(a.orientation)])
+        source = "the reference trajectory"
+    else:
+        poses = truth_at(ds, stamps[idx])
+        if poses is None:
+            raise DataError(f"{ds.source} has no ground truth: give --reference TRAJ.tum "
+                            "(e.g. build-map's trajectory.tum of the log)")
+        ok = np.all(np.isfinite(poses), axis=1)
+        source = "the ground truth"
+    if ok.sum() < 10:
+        raise DataError(f"{ds.source}: the poses cover fewer than 10 of its scans")
+    idx, poses = idx[ok], poses[ok]
+    mount = planar_mount(ds, robot, scans)
+    ang, rng_, rmax = select_beams(scans, idx, LASER_BEAMS, mount[2])
+    grid = None if m.segments is not None else _laser_grid(m)
+    res, cells = range_residuals(ang, rng_, poses, mount, m.segments, grid,
+                                 float(np.nanmax(rmax)))
+    sigma, inside = sigma_from_residuals(res, cells)
+    metrics = {"sigma_range_m": sigma, "beams": int(np.isfinite(res).sum()),
+               "scans": int(len(idx)), "inside_gate_share": inside,
+               "gate_m": LASER_GATE_M, "poses": source,
+               "map_cell_m": grid.resolution if grid is not None else None}
+    summary = (f"σ_ρ {sigma * 1000:.1f} mm from {metrics['beams']} beams of {len(idx)} scans "
+               f"against the map at {source} ({inside:.0%} within {LASER_GATE_M} m)")
+    return StageResult(metrics, summary, documents={"calibration.yaml": (
+        "loctool calibrate laser: apply with --config calibration.yaml",
+        {"lines": {"sigma_range": sigma}})})
+
+
+def _laser_grid(m: MapInput) -> OccupancyGrid:
+    if m.grid is None:
+        raise DataError(f"{m.source}: calibrate laser needs a map_server map or a world file")
+    return m.grid

@@ -1063,3 +1063,34 @@ def test_reported_odometry_rescaled_to_the_profile():
     assert u[0] == pytest.approx([0.09, 0.0])
     # turning in place: each wheel travelled ±0.2 · 0.34 / 2, 0.9 of it really, over 0.4
     assert u[1] == pytest.approx([0.0, 0.2 * 0.34 * 0.9 / 0.4])
+
+
+@pytest.mark.parametrize("sigma", [0.005, 0.03])
+def test_calibrate_laser_recovers_the_simulated_range_noise(loctool, tmp_path, sigma):
+    """calibrate laser on a simulated log with a known σ_ρ, at the ground truth: within 20 %
+    against the world file (exact ray casting) and against a map_server map of it (5 cm
+    cells, each cell's own offset taken out); calibration.yaml sets lines.sigma_range."""
+    from loctool.formats.gridmap import write_grid_map
+    from loctool.formats.worldio import read_world
+    from loctool.pipeline.gridmap import world_grid
+    from tests.logs_helpers import simulate
+
+    log = simulate(tmp_path, "mcap", extra=("--set", f"simulate.laser.sigma={sigma}"))
+    world = log.parents[1] / "world.yaml"
+    grid = tmp_path / "grid" / "map.yaml"
+    grid.parent.mkdir()
+    write_grid_map(grid, world_grid(read_world(world), 0.05))
+    for i, mp in enumerate((world, grid)):
+        out = tmp_path / f"cal{i}"
+        r = loctool("calibrate", "laser", log, "--map", mp, "-o", out)
+        assert r.code == 0, r
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["sigma_range_m"] == pytest.approx(sigma, rel=0.2), (mp, m)
+        frag = yaml.safe_load((out / "calibration.yaml").read_text())
+        assert frag == {"lines": {"sigma_range": m["sigma_range_m"]}}
+    # a log without ground truth needs --reference
+    nogt = tmp_path / "real.clf"
+    from tests.logs_helpers import write_carmen
+    write_carmen(nogt)
+    r = loctool("calibrate", "laser", nogt, "--map", world, "-o", tmp_path / "x")
+    assert r.code == 1 and "has no ground truth: give --reference" in r.err
