@@ -231,8 +231,9 @@ def second_visit(name: str, work: Path, which: str) -> list[dict[str, Any]]:
         raise RuntimeError(f"{name}: the halves share no stamps with the full log")
     al = umeyama(fP[ia, :2], hP[ib, :2])
     ref_st, ref_P = keyframe_reference(full)
-    xy = ref_P[:, :2] @ al.R.T + al.t
-    ref_P = np.column_stack([xy, wrap_angle(ref_P[:, 2] + np.arctan2(al.R[1, 0], al.R[0, 0]))])
+    Rm = al.rotation
+    ref_P = np.column_stack([al.apply(ref_P[:, :2]),
+                             wrap_angle(ref_P[:, 2] + np.arctan2(Rm[1, 0], Rm[0, 0]))])
     sec = ref_st > (hst[-1] if hst.size else 0)
     out = []
     for method in ("mcl", "grid"):

@@ -3,6 +3,7 @@
 lines:
   extractor: split_and_merge  # line extractor
   sigma_range: 0.01  # range noise sigma_rho of the laser [m]
+  wall_sigma: 0.0  # the walls' own deviation from a straight line (real walls bow and carry skirting, pillars, clutter; it does not average out over a line's points): added to each line's r variance, and as a tilt over the line's length to its alpha variance; 0: walls as straight as the simulator's [m]
   sigma_bearing: 0.0  # bearing noise sigma_theta (0: bearings exact) [rad]
   split_distance: 0.04  # split-and-merge: split where a point is further than this from the chord [m]
   discontinuity: 0.15  # a range jump larger than this (plus 5% of the range) between neighbouring beams starts a new segment [m]

@@ -39,6 +39,11 @@ class LinesConfig:
         "split_and_merge", "line extractor")
     sigma_range: float = param(0.01, "range noise sigma_rho of the laser", unit="m", min=0.0,
                                min_exclusive=True)
+    wall_sigma: float = param(0.0, "the walls' own deviation from a straight line (real walls "
+                              "bow and carry skirting, pillars, clutter; it does not average "
+                              "out over a line's points): added to each line's r variance, and "
+                              "as a tilt over the line's length to its alpha variance; 0: walls "
+                              "as straight as the simulator's", unit="m", min=0.0)
     sigma_bearing: float = param(0.0, "bearing noise sigma_theta (0: bearings exact)",
                                  unit="rad", min=0.0)
     split_distance: float = param(0.04, "split-and-merge: split where a point is further than "
@@ -170,7 +175,15 @@ def _fit_points(x: F64, y: F64, theta: F64, idx: I64, sid: I64, nseg: int, cfg: 
     last = np.full(nseg, -1, np.int64)
     first[sid[::-1]] = idx[::-1]
     last[sid] = idx
-    return alpha, r, cov, project(first), project(last)
+    p0, p1 = project(first), project(last)
+    if cfg.wall_sigma > 0:
+        # a deviation w of the wall from its line, independent of the beams: var(r) += w²,
+        # and the tilt it allows over the length L (uniform along it): var(α) += 12 w² / L²
+        w2 = cfg.wall_sigma ** 2
+        L2 = np.maximum(np.sum((p1 - p0) ** 2, axis=1), 1e-4)
+        cov = cov + np.stack([np.stack([12 * w2 / L2, np.zeros(nseg)], -1),
+                              np.stack([np.zeros(nseg), np.full(nseg, w2)], -1)], -2)
+    return alpha, r, cov, p0, p1
 
 
 def _split_and_merge(x: F64, y: F64, starts: I64, stops: I64, cfg: LinesConfig

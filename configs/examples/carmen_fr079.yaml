@@ -6,6 +6,8 @@
 # profile's defaults the odometry poses were read with: only the ratios matter. laser.x,
 # y place base_link where the robot turns about (what a differential drive's motion
 # model needs), std 0.002 m / 0.002 m; 446 windows of 1 m.
+# lines.wall_sigma: real walls are no straight lines to within the laser's noise (the
+# EKF matched 59 % of the lines on laserazosSM3 without it, NIS 74 times its expectation).
 # Use: loctool localize LOG --config THIS.yaml ... (and build-map with it too).
 robot:
   wheel_diameter_left: 0.14974
@@ -20,3 +22,5 @@ robot:
     x: -0.045
     y: 0.007
     z: 0.2
+lines:
+  wall_sigma: 0.02

@@ -1135,3 +1135,31 @@ def test_fit_points_with_lines_without_points():
         assert r[2 * j] == pytest.approx(r_k, rel=1e-12)
     assert np.isfinite(alpha[1::2]).all() and np.isfinite(r[1::2]).all()
     assert np.isfinite(cov[1::2]).all()
+
+
+def test_wall_sigma_covariance_matches_monte_carlo():
+    """lines.wall_sigma w: walls that are no straight lines (each redraw of the wall moved
+    along its normal by N(0, w²) and tilted about the middle of the part seen by
+    N(0, 12 w² / L²)) give fits whose spread the propagated covariance predicts, with the
+    laser's own noise on top; without it the prediction is far too small."""
+    w, sig = 0.02, 0.01
+    ang = np.linspace(-0.3, 0.7, 60)           # symmetric about the wall's normal, 0.2
+    L_seen = 2 * 3.0 * np.tan(0.5)
+    rng = np.random.default_rng(5)
+    n = 4000
+    d = w * rng.standard_normal(n)
+    tau = np.sqrt(12) * w / L_seen * rng.standard_normal(n)
+    a_true, r_true = 0.2 + tau, 3.0 + d
+    R = r_true[:, None] / np.cos(ang[None, :] - a_true[:, None])
+    R = R + sig * rng.standard_normal(R.shape)
+    A = np.broadcast_to(ang, R.shape)
+    for ws, ok in ((w, True), (0.0, False)):
+        cfg = LinesConfig(sigma_range=sig, min_length=0.0, wall_sigma=ws, split_distance=0.2)
+        L = lines_of_ranges(R, A, np.full(n, 20.0), cfg)
+        single = np.bincount(L.scan, minlength=n)[L.scan] == 1
+        whole = single & (L.n_points >= 55)
+        assert whole.sum() >= 0.95 * n
+        emp = np.cov(np.stack([L.alpha[whole], L.r[whole]]))
+        pred = L.cov[whole].mean(axis=0)
+        close = np.allclose(np.diag(emp), np.diag(pred), rtol=0.15)
+        assert close is ok, (ws, emp, pred)
