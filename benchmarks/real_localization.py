@@ -15,14 +15,16 @@ by `loctool calibrate odometry --reference`; ``--profile default`` runs the buil
   trajectory SE(2)-aligned onto the first half's;
 - kidnapping (``--kidnap LOG``): 30 s cut out of the log's middle; mcl's estimate must be
   back within 20 cm and 5° of the reference within 15 s of the cut;
-- wrong map: laserazosSM3 in mit-csail's map, every method: localized must be false.
+- wrong map: laserazosSM3 in mit-csail's map, every method: localized must be false;
+- AMCL beside (``--amcl``, the bench extra's binding): tracking from the reference's first
+  pose, AMCL and loctool's MCL, APE after 10 m.
 Targets (issue 19): APE ≤ 0.10 m (mcl, ekf), ≤ 0.15 m (grid); 0 recoveries; converged
 within 10 m on at least 4 of the 5 logs; the kidnapping recovered within 15 s; every
 right-map run localized: true, every wrong-map run false.
 
     python benchmarks/real_localization.py [--logs NAME ...] [--methods mcl grid ekf]
         [--work DIR] [--second-visit] [--kidnap NAME] [--no-wrong-map]
-        [--profile fitted|default] [--json OUT.json]
+        [--profile fitted|default] [--amcl] [--json OUT.json]
 
 ``--work`` keeps the maps between runs (they are rebuilt only when missing).
 """
@@ -171,10 +173,24 @@ def run_log(name: str, work: Path, methods: list[str], which: str) -> list[dict[
     return out
 
 
-def cut_log(src: Path, dst: Path, keep) -> None:
+def _odometry_fields(tok: list[str]) -> list[int]:
+    """The token indices of the (x, y, θ) poses a FLASER or ODOM line carries."""
+    if tok[0] == "ODOM":
+        return [1]
+    if tok[0] == "FLASER":
+        n = int(tok[1])
+        return [2 + n, 5 + n]             # the laser's pose, then the odometry's
+    return []
+
+
+def cut_log(src: Path, dst: Path, keep, kidnap: bool = False) -> None:
     """A CARMEN log with only the laser and odometry lines ``keep(t, i)`` accepts (t: the
-    line's timestamp, None without one; i: its index among the timed lines)."""
+    line's timestamp, None without one; i: its index among the timed lines). With
+    ``kidnap``, the odometry after a cut continues from where it stopped (FLASER and ODOM
+    lines), so that the robot is carried across the cut unseen."""
     opener = bz2.open if src.suffix == ".bz2" else open
+    last = first_after = None
+    dropped = False
     with opener(src, "rt") as fh, open(dst, "w") as out:
         i = 0
         for ln in fh:
@@ -189,8 +205,37 @@ def cut_log(src: Path, dst: Path, keep) -> None:
                 except ValueError:               # "... ipc_timestamp hostname logger_t"
                     t = float(tok[-3])
             if keep(t, i):
+                fields = _odometry_fields(tok) if kidnap else []
+                if fields:
+                    j = fields[-1]
+                    pose = np.array([float(v) for v in tok[j:j + 3]])
+                    if dropped and first_after is None:
+                        first_after = pose
+                    if first_after is not None and last is not None:
+                        # P ↦ last ⊕ (first_after⁻¹ ⊕ P), for each pose on the line
+                        for f in fields:
+                            q = np.array([float(v) for v in tok[f:f + 3]])
+                            d = _between(first_after, q)
+                            tok[f:f + 3] = [f"{v:.6f}" for v in _compose(last, d)]
+                        ln = " ".join(tok) + "\n"
+                    elif first_after is None:
+                        last = pose
                 out.write(ln)
+            else:
+                dropped = True
             i += 1
+
+
+def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[2]), np.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])])
+
+
+def _compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1],
+                     wrap_angle(a[2] + d[2])])
 
 
 def line_times(src: Path) -> tuple[float, float, int]:
@@ -209,14 +254,20 @@ def line_times(src: Path) -> tuple[float, float, int]:
     return (min(ts), max(ts), n) if ts else (0.0, 0.0, n)
 
 
+def _halfway(name: str, work: Path, which: str, sub: str
+             ) -> tuple[Path, list[str], float, int, Path]:
+    """A log, its profile's arguments, the middle of its lines' time span, their count,
+    and a folder ``sub`` of the log's work folder for the case."""
+    log = data_dir() / LOGS[name]
+    t0, t1, n = line_times(log)
+    d = work / name / sub
+    d.mkdir(parents=True, exist_ok=True)
+    return log, profile(name, which), 0.5 * (t0 + t1), n, d
+
+
 def second_visit(name: str, work: Path, which: str) -> list[dict[str, Any]]:
     """The map of the first half, the second half localized in it (mcl, grid)."""
-    log = data_dir() / LOGS[name]
-    prof = profile(name, which)
-    t0, t1, n = line_times(log)
-    mid = 0.5 * (t0 + t1)
-    d = work / name / "halves"
-    d.mkdir(parents=True, exist_ok=True)
+    log, prof, mid, n, d = _halfway(name, work, which, "halves")
     first, second = d / "first.clf", d / "second.clf"
     if not second.exists():
         cut_log(log, first, lambda t, i: (t <= mid) if t is not None else i < n // 2)
@@ -247,14 +298,9 @@ def second_visit(name: str, work: Path, which: str) -> list[dict[str, Any]]:
 
 def kidnap(name: str, work: Path, which: str) -> dict[str, Any]:
     """30 s cut out of the log's middle; mcl's recovery time after the cut."""
-    log = data_dir() / LOGS[name]
-    prof = profile(name, which)
-    t0, t1, _ = line_times(log)
-    a = 0.5 * (t0 + t1)
-    d = work / name / "kidnap"
-    d.mkdir(parents=True, exist_ok=True)
+    log, prof, a, _, d = _halfway(name, work, which, "kidnap")
     cut = d / "cut.clf"
-    cut_log(log, cut, lambda t, i: t is None or not (a <= t < a + KIDNAP_CUT_S))
+    cut_log(log, cut, lambda t, i: t is None or not (a <= t < a + KIDNAP_CUT_S), kidnap=True)
     mp = build(log, work / name / "map", prof)
     ref_st, ref_P = keyframe_reference(mp)
     run = d / "mcl"
@@ -266,9 +312,9 @@ def kidnap(name: str, work: Path, which: str) -> dict[str, Any]:
     ok = (i < len(st)) & (st[np.minimum(i, len(st) - 1)] == ref_st)
     rs, e = ref_st[ok], P[i[ok]] - ref_P[ok]
     good = (np.hypot(e[:, 0], e[:, 1]) < OK_M) & (np.abs(wrap_angle(e[:, 2])) < OK_RAD)
-    # the first keyframe after the cut: the reference's stamps jump by the cut
-    gap = np.diff(rs) > int(0.8 * KIDNAP_CUT_S * 1e9)
-    k_cut = int(np.argmax(gap)) + 1 if gap.any() else None
+    # the first keyframe after the cut (the lines' stamps are the scans')
+    k_cut = int(np.searchsorted(rs, int((a + KIDNAP_CUT_S) * 1e9)))
+    k_cut = k_cut if k_cut < len(rs) else None
     rec_s = None
     if k_cut is not None:
         later = np.nonzero(good[k_cut:])[0]
@@ -307,6 +353,63 @@ def wrong_map(work: Path, which: str) -> list[dict[str, Any]]:
     return out
 
 
+def _ape(stamps: np.ndarray, poses: np.ndarray, ref_st: np.ndarray, ref_P: np.ndarray
+         ) -> float | None:
+    """APE RMSE of poses at their stamps against the keyframes, after 10 m."""
+    i = np.searchsorted(stamps, ref_st)
+    ok = (i < len(stamps)) & (stamps[np.minimum(i, len(stamps) - 1)] == ref_st)
+    e = np.hypot(*(poses[i[ok], :2] - ref_P[ok, :2]).T)
+    after = travel(ref_P[ok]) > SCORE_AFTER_M
+    return float(np.sqrt(np.mean(e[after] ** 2))) if after.any() else None
+
+
+def amcl_tracking(name: str, work: Path, which: str) -> dict[str, Any]:
+    """AMCL (its Python binding, bench extra: beam model, 2000 particles; it cannot start
+    globally) and loctool's MCL, both tracking from the reference's first pose in the
+    log's build-map map with the log's profile; APE of each after 10 m."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from mcl import run_amcl  # the binding's driver (benchmarks/mcl.py)
+
+    from loctool.formats import ReadOptions, load_dataset
+    from loctool.formats.config import load_config
+    from loctool.formats.gridmap import grid_from_map_file
+    from loctool.pipeline.mcl import MclConfig
+    from loctool.pipeline.odometry import integrate
+    from loctool.pipeline.sensors import planar_mount, scan_motion
+    from loctool.pipeline.stages import LocalizeStage
+    log = data_dir() / LOGS[name]
+    prof = profile(name, which)
+    mp = build(log, work / name / "map", prof)
+    ref_st, ref_P = keyframe_reference(mp)
+    fst, fP = planar(mp / "trajectory.tum")
+    cfg = load_config(LocalizeStage, [Path(p) for p in prof[1::2]], [])
+    ds = load_dataset(log, ReadOptions(cfg.ingest, cfg.robot))
+    motion = scan_motion(ds, cfg.robot, cfg.odometry.source)
+    if not np.array_equal(motion.index, np.arange(len(motion.scans))):
+        return {"log": name, "case": "tracking", "method": "amcl",
+                "error": "scans outside the odometry: the AMCL driver needs every scan"}
+    mount = planar_mount(ds, cfg.robot, motion.scans)
+    dr = integrate(motion.increments)
+    odo = np.column_stack([np.interp(motion.stamps, dr.stamps, dr.poses[:, 0]),
+                           np.interp(motion.stamps, dr.stamps, dr.poses[:, 1]),
+                           np.interp(motion.stamps, dr.stamps, np.unwrap(dr.poses[:, 2]))])
+    start = fP[np.searchsorted(fst, motion.stamps[0])]
+    grid = grid_from_map_file(mp / "map.yaml", "grid", 0.05)
+    t0 = time.perf_counter()
+    poses, per_update = run_amcl(motion.scans, grid, motion.deltas,
+                                 np.tile(start, (len(motion.stamps), 1)), odo,
+                                 MclConfig(model="beam"), (mount[0], mount[1]))
+    amcl_s = time.perf_counter() - t0
+    run = work / name / "mcl_tracking"
+    r = localize(log, "mcl", mp / "map.yaml", run, prof, "--initial-pose",
+                 ",".join(f"{v:.6f}" for v in start))
+    ours = score(run, ref_st, ref_P) if "error" not in r else {}
+    return {"log": name, "case": "tracking", "method": "amcl",
+            "amcl_ape_rmse_m": _ape(motion.stamps, poses, ref_st, ref_P), "amcl_s": amcl_s,
+            "amcl_ms_per_update": per_update * 1e3, "mcl_ape_rmse_m": ours.get("ape_rmse_m"),
+            "mcl_s": r.get("wall_s")}
+
+
 def _f(v: Any, nd: int = 3) -> str:
     return "—" if v is None else f"{v:.{nd}f}" if isinstance(v, float) else str(v)
 
@@ -315,6 +418,11 @@ def report(rows: list[dict[str, Any]]) -> None:
     for r in rows:
         if "error" in r:
             print(f"{r['log']:13s} {r['case']:15s} {r['method']:5s} {r['error']}")
+            continue
+        if r["case"] == "tracking":
+            print(f"{r['log']:13s} tracking from the reference's first pose: AMCL APE "
+                  f"{_f(r['amcl_ape_rmse_m'])} m ({_f(r['amcl_s'], 1)} s), loctool MCL APE "
+                  f"{_f(r['mcl_ape_rmse_m'])} m ({_f(r['mcl_s'], 1)} s)")
             continue
         if r["case"] == "kidnap":
             print(f"{r['log']:13s} kidnap (30 s cut) mcl   recovered after "
@@ -341,6 +449,7 @@ def main() -> None:
     ap.add_argument("--second-visit", action="store_true")
     ap.add_argument("--kidnap", default=None, choices=list(LOGS))
     ap.add_argument("--no-wrong-map", action="store_true")
+    ap.add_argument("--amcl", action="store_true", help="AMCL beside (bench extra)")
     ap.add_argument("--profile", choices=("fitted", "default"), default="fitted")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
@@ -353,6 +462,10 @@ def main() -> None:
         if a.second_visit:
             rows += second_visit(name, work, a.profile)
             report(rows[-2:])
+    if a.amcl:
+        for name in a.logs:
+            rows.append(amcl_tracking(name, work, a.profile))
+            report(rows[-1:])
     if a.kidnap:
         rows.append(kidnap(a.kidnap, work, a.profile))
         report(rows[-1:])

@@ -201,3 +201,17 @@ def write_contract_logs(folder: Path) -> dict[str, list[Path]]:
         "carmen": [carmen, folder / "log.clf.bz2"],
         "dataset": [dataset],
     }
+
+
+def load_benchmark(name: str):
+    """A script of benchmarks/ as a module (the tests drive the benchmarks' own steps)."""
+    import importlib.util
+    import sys
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod          # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod

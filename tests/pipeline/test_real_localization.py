@@ -6,30 +6,24 @@ SLAM keyframes after the first 10 m; and the same log in a map of a building it 
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import os
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests.logs_helpers import load_benchmark
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location(
-        "real_localization", REPO / "benchmarks" / "real_localization.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("real_localization")
 
 
 @pytest.fixture(scope="module")
 def azos(shared_data, tmp_path_factory):
-    os.environ["LOCTOOL_DATA"] = str(shared_data)
+    """The benchmark module (it reads LOCTOOL_DATA, which shared_data found set) and a work
+    folder."""
     return _bench(), tmp_path_factory.mktemp("real")
 
 
