@@ -385,9 +385,11 @@ def amcl_tracking(name: str, work: Path, which: str) -> dict[str, Any]:
     cfg = load_config(LocalizeStage, [Path(p) for p in prof[1::2]], [])
     ds = load_dataset(log, ReadOptions(cfg.ingest, cfg.robot))
     motion = scan_motion(ds, cfg.robot, cfg.odometry.source)
-    if not np.array_equal(motion.index, np.arange(len(motion.scans))):
+    if not np.array_equal(motion.index, np.arange(len(motion.index))):
+        # the driver walks the scan stream from its first scan: scans may only be left
+        # out at the end
         return {"log": name, "case": "tracking", "method": "amcl",
-                "error": "scans outside the odometry: the AMCL driver needs every scan"}
+                "error": "scans before the odometry starts: the AMCL driver needs them all"}
     mount = planar_mount(ds, cfg.robot, motion.scans)
     dr = integrate(motion.increments)
     odo = np.column_stack([np.interp(motion.stamps, dr.stamps, dr.poses[:, 0]),
