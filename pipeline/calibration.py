@@ -761,10 +761,11 @@ def calibrate_laser(ds: Dataset, m: MapInput, robot: RobotProfile,
         poses = np.column_stack([a.position[:, :2], quat_to_yaw(a.orientation)])
         source = "the reference trajectory"
     else:
-        poses = truth_at(ds, stamps[idx])
-        if poses is None:
+        truth = truth_at(ds, stamps[idx])
+        if truth is None:
             raise DataError(f"{ds.source} has no ground truth: give --reference TRAJ.tum "
                             "(e.g. build-map's trajectory.tum of the log)")
+        poses = truth
         ok = np.all(np.isfinite(poses), axis=1)
         source = "the ground truth"
     if ok.sum() < 10:
