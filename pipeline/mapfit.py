@@ -211,8 +211,9 @@ class RivalCheck:
 
     def better(self, est: F64) -> bool:
         """Whether a pose away from ``est`` explains the scans of the last
-        ``recovery_updates`` updates better than ``est`` by more than ``rival_margin``: the
-        evidence a recovery needs besides a falling fit. Where the map explains the scans
+        ``recovery_updates`` updates better than ``est`` does: the evidence a recovery needs
+        besides a falling fit (after a kidnapping into a look-alike room the true pose may
+        fit them only a few beams in a hundred better). Where the map explains the scans
         less well at the right pose (a crowd, furniture moved, a place mapped from afar), no
         pose does better and the filter keeps its pose; after a kidnapping the true pose
         does."""
@@ -220,7 +221,7 @@ class RivalCheck:
             return True
         rival, mine = self._best_rival(np.asarray(est, float), self.cfg.recovery_updates)
         self.checked = None                   # whatever happens next, check afresh
-        return rival > mine + self.cfg.rival_margin
+        return rival > mine
 
     def _history_fit(self, poses: F64, last: int | None = None) -> F64:
         """Mean share explained over the history (its ``last`` updates), for current poses
