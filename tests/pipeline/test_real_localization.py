@@ -44,16 +44,17 @@ def test_mcl_and_ekf_localize_laserazos_in_its_own_map(azos):
 
 @pytest.mark.slow
 def test_laserazos_in_a_building_it_never_saw_is_not_localized(azos, loctool, tmp_path):
-    """The log in a generated building's map: localized: false, and --strict exits 1."""
+    """The log in a generated building's map: grid says localized: false, and --strict
+    exits 1 (mcl's wrong-map verdict: tests/pipeline/test_world_family.py)."""
     from loctool.formats.worldio import write_world
     from loctool.pipeline.floorplans import generate
 
     bench, _ = azos
     world = tmp_path / "world.yaml"
-    write_world(world, generate(1003, "rooms", (20.0, 15.0)).world)
+    write_world(world, generate(1003, "rooms", (12.0, 10.0)).world)
     log = bench.data_dir() / bench.LOGS["laserazosSM3"]
-    out = tmp_path / "mcl"
-    r = loctool("localize", log, "--method", "mcl", "--map", world, "--config",
+    out = tmp_path / "grid"
+    r = loctool("localize", log, "--method", "grid", "--map", world, "--config",
                 REPO / "configs/examples/carmen_laserazosSM3.yaml", "-o", out,
                 "--snapshots", "", "--strict")
     assert r.code == 1, r

@@ -43,10 +43,11 @@ def test_global_localization_on_generated_buildings(prepared, method):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["mcl", "grid"])
+@pytest.mark.parametrize("method", ["mcl"])
 def test_a_log_in_another_buildings_map_is_not_localized(prepared, loctool, tmp_path, method):
-    """Each building's log in the other's map: metrics.json says localized: false with its
-    reason, one warning line says so, and --strict exits 1 (the run folder written)."""
+    """A building's log in the other's map: metrics.json says localized: false with its
+    reason, one warning line says so, and --strict exits 1 (the run folder written). (grid's
+    wrong-map verdict: tests/pipeline/test_real_localization.py, on a real log.)"""
     _, _, cases = prepared
     (_, a), (_, b) = cases
     out = tmp_path / method
