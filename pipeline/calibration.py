@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares, minimize
 
 from .errors import DataError
-from .geometry import quat_to_yaw, wrap_angle
+from .geometry import quat_to_yaw, sensor_poses, unmount, wrap_angle
 from .gridmap import OccupancyGrid, select_beams
 from .localization import MapInput
 from .mcl import MclConfig, SensorModel
@@ -207,23 +207,6 @@ class CalibrationRun:
     laser_yaw: float = 0.0
 
 
-def base_under(laser: F64, mount: F64, laser_yaw: float) -> F64:
-    """The base poses (N, 3) under laser poses (N, 3) for a laser mounted at ``mount``
-    (x, y) with ``laser_yaw``: the laser pose ⊖ the mounting."""
-    th = wrap_angle(laser[:, 2] - laser_yaw)
-    c, s = np.cos(th), np.sin(th)
-    return np.column_stack([laser[:, 0] - c * mount[0] + s * mount[1],
-                            laser[:, 1] - s * mount[0] - c * mount[1], th])
-
-
-def laser_over(base: F64, mount: tuple[float, float, float]) -> F64:
-    """The laser poses (N, 3) over base poses for the mounting (x, y, yaw)."""
-    c, s = np.cos(base[:, 2]), np.sin(base[:, 2])
-    return np.column_stack([base[:, 0] + c * mount[0] - s * mount[1],
-                            base[:, 1] + s * mount[0] + c * mount[1],
-                            wrap_angle(base[:, 2] + mount[2])])
-
-
 @dataclass(frozen=True)
 class OdometryCalibration:
     """Estimated parameters with their standard deviations."""
@@ -352,7 +335,7 @@ def _truths(p: F64, win: _Windows) -> list[F64]:
     laser poses) the base that mounting puts under the reference's laser poses."""
     if len(p) == 3:
         return win.truth
-    return [_relative(base_under(r.laser, p[3:5], r.laser_yaw), w)
+    return [_relative(unmount(r.laser, (p[3], p[4], r.laser_yaw)), w)
             if r.laser is not None else g for r, w, g in zip(win.runs, win.bounds, win.truth)]
 
 
@@ -614,7 +597,7 @@ def reference_run(log: CalibrationLog, ref: Reference, robot: RobotProfile, sour
                         "overlap in time (is the reference of this log?)")
     truth = np.column_stack([a.position[ok, :2], quat_to_yaw(a.orientation[ok])])
     nominal = replace(nominal, laser=replace(nominal.laser, x=mount[0], y=mount[1]))
-    return CalibrationRun(inc.stamps[ok], angles[ok], truth, laser_over(truth, mount),
+    return CalibrationRun(inc.stamps[ok], angles[ok], truth, sensor_poses(truth, *mount),
                           mount[2]), nominal, chosen != "wheels"
 
 
@@ -678,10 +661,8 @@ def range_residuals(ang: F64, rng_: F64, poses: F64, mount: tuple[float, float, 
     occupied cells' faces of a grid (open3d's ray casting, as the beam model does). NaN
     where the beam has no return or the map none along it. With a grid, also the cell
     each beam's expected end point lies in (S, B; -1: none)."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    origin = np.column_stack([poses[:, 0] + c * mount[0] - s * mount[1],
-                              poses[:, 1] + s * mount[0] + c * mount[1]])
-    world_ang = poses[:, 2:3] + ang
+    origin = sensor_poses(poses, *mount)[:, :2]
+    world_ang = poses[:, 2:3] + ang            # ang: in base_link
     out = np.full(ang.shape, np.nan)
     ok = np.isfinite(rng_) & np.isfinite(ang)
     if segments is not None:
@@ -695,19 +676,19 @@ def range_residuals(ang: F64, rng_: F64, poses: F64, mount: tuple[float, float, 
         return out, None
     assert grid is not None
     sm = SensorModel(grid, MclConfig(model="beam"), range_max)
-    cells = np.full(ang.shape, -1, np.int64)
+    a = np.where(ok, world_ang, 0.0)
+    ox = np.broadcast_to(origin[:, :1], a.shape)
+    oy = np.broadcast_to(origin[:, 1:], a.shape)
+    exp = sm.cast(ox.ravel(), oy.ravel(), a.ravel()).reshape(a.shape).astype(float)
+    hit = exp < range_max
+    # the cell just behind the face the ray hit: the wall cell the beam measures
+    d = exp + 0.5 * grid.resolution
+    col, row = grid.to_cell(ox + d * np.cos(a), oy + d * np.sin(a))
     h, w = grid.shape
-    for k in range(len(poses)):
-        a = np.where(ok[k], world_ang[k], 0.0)
-        exp = sm.expected_ranges(np.array([[*origin[k], 0.0]]), a)[0].astype(float)
-        hit = exp < range_max
-        # the cell just behind the face the ray hit: the wall cell the beam measures
-        d = exp + 0.5 * grid.resolution
-        col, row = grid.to_cell(origin[k, 0] + d * np.cos(a), origin[k, 1] + d * np.sin(a))
-        inside = hit & (row >= 0) & (row < h) & (col >= 0) & (col < w)
-        cells[k] = np.where(inside, row * w + col, -1)
-        out[k] = np.where(hit, rng_[k] - exp, np.nan)
-    out[~ok | ~np.isfinite(out)] = np.nan
+    inside = hit & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    cells = np.where(inside, row * w + col, -1)
+    out = np.where(hit & ok, rng_ - exp, np.nan)
+    out[~np.isfinite(out)] = np.nan
     return out, cells
 
 
@@ -732,11 +713,11 @@ def sigma_from_residuals(res: F64, cells: NDArray[np.int64] | None = None
         dev = r - np.median(r)
     else:
         c = cells[ok][gate]
-        order = np.argsort(c, kind="stable")
+        order = np.lexsort((r, c))              # by cell, then by residual within it
         c, r = c[order], r[order]
         first = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
         n = np.diff(np.r_[first, c.size])
-        med = np.array([np.median(r[a:a + k]) for a, k in zip(first, n)])
+        med = 0.5 * (r[first + (n - 1) // 2] + r[first + n // 2])
         keep = np.repeat(n >= 5, n)
         nn = np.repeat(n, n).astype(float)
         dev = ((r - np.repeat(med, n)) * np.sqrt(nn / np.maximum(nn - 1, 1)))[keep]

@@ -119,7 +119,7 @@ def filter_run_result(method: str, res: FilterResult, stamps: NDArray[np.int64],
     metrics = filter_metrics(method, res, stamps, dist, err, unit)
     if res.fit.size:
         metrics.update(fit_metrics(res.fit, res.converged, res.updated))
-    verdict = filter_assessment(res, cc, len(res.recoveries))
+    verdict = filter_assessment(res, cc)
     metrics.update(verdict.metrics())
     t_rel = (stamps - stamps[0]) * 1e-9
     figures = {}
@@ -152,8 +152,7 @@ def filter_run_result(method: str, res: FilterResult, stamps: NDArray[np.int64],
                        figures=figures, warnings=verdict.warnings(method))
 
 
-def filter_assessment(res: FilterResult, cc: ConvergenceConfig, recoveries: int
-                      ) -> Assessment:
+def filter_assessment(res: FilterResult, cc: ConvergenceConfig) -> Assessment:
     """A grid or MCL run's verdict: converged, lost (not converged) for little of the log
     since, and the median map fit over the updates since its first convergence."""
     conv = np.nonzero(res.converged)[0]
@@ -162,4 +161,4 @@ def filter_assessment(res: FilterResult, cc: ConvergenceConfig, recoveries: int
     if first is not None and res.fit.size:
         f = res.fit[first:][res.updated[first:] & np.isfinite(res.fit[first:])]
         fit = float(np.median(f)) if f.size else None
-    return assess(first, ~res.converged, fit, cc, recoveries=recoveries)
+    return assess(first, ~res.converged, fit, cc, recoveries=len(res.recoveries))

@@ -74,11 +74,14 @@ def mount_pose(x: F64, mount: tuple[float, float, float]) -> tuple[float, float,
 
 
 def unmount(sensor: F64, mount: tuple[float, float, float]) -> F64:
-    """The robot pose whose sensor sits at ``sensor`` (x, y, θ): the mounting undone."""
+    """The robot pose(s) (…, 3) whose sensor sits at ``sensor`` (…, 3) (x, y, θ): the
+    mounting undone."""
+    sensor = np.asarray(sensor, dtype=np.float64)
     mx, my, mth = mount
-    th = float(wrap_angle(sensor[2] - mth))
+    th = wrap_angle(sensor[..., 2] - mth)
     c, s = np.cos(th), np.sin(th)
-    return np.array([sensor[0] - (c * mx - s * my), sensor[1] - (s * mx + c * my), th])
+    return np.stack([sensor[..., 0] - (c * mx - s * my), sensor[..., 1] - (s * mx + c * my),
+                     th], axis=-1)
 
 
 def chain2(deltas: F64) -> F64:

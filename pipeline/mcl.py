@@ -240,16 +240,19 @@ class SensorModel:
     def expected_ranges(self, poses: F64, ang: F64) -> NDArray[np.float32]:
         """Ranges (N, B) along each beam to the first occupied cell's face (open3d's
         Embree ray casting), ``range_max`` where nothing is hit."""
-        scene, o3d = self.scene
         N, B = len(poses), ang.size
         a = (poses[:, 2:3] + ang[None, :]).ravel()
-        rays = np.zeros((N * B, 6), np.float32)
-        rays[:, 0] = np.repeat(poses[:, 0], B)
-        rays[:, 1] = np.repeat(poses[:, 1], B)
-        rays[:, 3] = np.cos(a)
-        rays[:, 4] = np.sin(a)
+        return self.cast(np.repeat(poses[:, 0], B), np.repeat(poses[:, 1], B), a).reshape(N, B)
+
+    def cast(self, x: F64, y: F64, a: F64) -> NDArray[np.float32]:
+        """Ranges of rays (M,) from (x, y) at world angles ``a`` to the first occupied
+        cell's face, ``range_max`` where nothing is hit."""
+        scene, o3d = self.scene
+        rays = np.zeros((a.size, 6), np.float32)
+        rays[:, 0], rays[:, 1] = x, y
+        rays[:, 3], rays[:, 4] = np.cos(a), np.sin(a)
         t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        return np.minimum(t, np.float32(self.range_max)).reshape(N, B)
+        return np.minimum(t, np.float32(self.range_max))
 
     def _beam(self, poses: F64, ang: F64, rng: F64) -> tuple[F64, int]:
         cfg = self.cfg

@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 
 from .errors import DataError
 from .geometry import pose_matrices, quat_to_yaw, rpy_to_quat, se3_inv
+from .lines import LinesConfig
 from .odometry import Increments, motion_increments, motion_source, relative_motion
 from .robot import Mount, RobotProfile
 from .streams import Dataset, MountChoice, Stream, TfBuffer, interpolate_poses, sensor_mount
@@ -76,12 +77,11 @@ def motion_increments_of(ds: Dataset, robot: RobotProfile, source: str = "auto"
 _WARNED: set[str] = set()
 
 
-def check_profile(ds: Dataset, robot: RobotProfile, sigma_range: float | None = None,
-                  default_sigma_range: float | None = None) -> None:
+def check_profile(ds: Dataset, robot: RobotProfile, lines: LinesConfig | None = None) -> None:
     """One warning line when a log loctool did not simulate runs on the built-in robot
     profile (made for the simulator), naming the defaults it applies: the odometry's error
     constants and geometry, the laser's mounting where the log has none, and σ_ρ when the
-    stage uses it at its default."""
+    stage uses ``lines`` with its default."""
     if ds.info.get("simulated", True) or ds.source in _WARNED:
         return
     used = []
@@ -92,8 +92,8 @@ def check_profile(ds: Dataset, robot: RobotProfile, sigma_range: float | None = 
                  "places it"]
         if ds.get("imu") is not None:
             used.append("the IMU mounted as base_link unless /tf_static says otherwise")
-    if sigma_range is not None and sigma_range == default_sigma_range:
-        used.append(f"σ_ρ = {sigma_range * 100:g} cm (lines.sigma_range)")
+    if lines is not None and lines.sigma_range == LinesConfig().sigma_range:
+        used.append(f"σ_ρ = {lines.sigma_range * 100:g} cm (lines.sigma_range)")
     if used:
         _WARNED.add(ds.source)
         log.warning("%s runs on the built-in defaults, made for loctool's simulator: %s; fit "

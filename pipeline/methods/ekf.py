@@ -49,7 +49,7 @@ def run(req: LocalizeRequest, cfg: Any, rng: np.random.Generator, progress: Prog
     """Localize the log's scans with the EKF from a known start."""
     ds, m = req.dataset, req.map
     if m.kind == "lines":
-        check_profile(ds, cfg.robot, cfg.lines.sigma_range, LinesConfig().sigma_range)
+        check_profile(ds, cfg.robot, cfg.lines)
     motion = scan_motion(ds, cfg.robot, cfg.odometry.source)
     mount = planar_mount(ds, cfg.robot, motion.scans)
     start = known_start(req, motion, mount, cfg.ekf.initial_pose, cfg.ekf.initial_sigma,
