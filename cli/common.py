@@ -20,6 +20,7 @@ from loctool.formats.runfolder import RunFolder
 from loctool.formats.scratch import defer_signal
 from loctool.pipeline.progress import Tick
 from loctool.pipeline.results import StageResult
+from loctool.pipeline.stages import SECTIONS
 
 log = logging.getLogger("loctool")
 
@@ -104,8 +105,9 @@ def stage_options(func: Callable[..., Any]) -> Callable[..., Any]:
 
 def resolve_config(cls: type, configs: tuple[Path, ...], overrides: tuple[str, ...],
                    base: dict[str, Any] | None = None) -> Any:
-    """The stage's frozen config from defaults, files and overrides (strict)."""
-    cfg = load_config(cls, configs, overrides, base=base)
+    """The stage's frozen config from defaults, files and overrides (strict; a file may also
+    hold other stages' sections, as a robot profile does, each checked by its own class)."""
+    cfg = load_config(cls, configs, overrides, base=base, shared=SECTIONS)
     for f in configs:
         log.info("config file: %s", f)
     return cfg

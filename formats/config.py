@@ -323,10 +323,14 @@ def load_config(
     files: Iterable[Path] = (),
     overrides: Iterable[str] = (),
     base: Mapping[str, Any] | None = None,
+    shared: Mapping[str, type] | None = None,
 ) -> Any:
     """Defaults, then ``base``, then each file, then each ``--set`` override, validated.
     Each source is checked alone (its errors name it); a cross-field disagreement is judged
-    on the merged result, and named by the source that alone has it when one does."""
+    on the merged result, and named by the source that alone has it when one does.
+    ``shared``: config sections (name → class) a file may hold for other stages (a robot
+    profile with its laser's ``lines`` settings): validated by their own class, not used
+    here."""
     merged: dict[str, Any] = dict(base or {})
     alone: list[_CrossFieldError] = []
 
@@ -338,8 +342,13 @@ def load_config(
 
     if base:
         check(base, "built-in settings")
+    own = {f.name for f in dataclasses.fields(cls)}
     for f in files:
         data = read_yaml(Path(f))
+        if shared and isinstance(data, dict):
+            other = {k: v for k, v in data.items() if k not in own and k in shared}
+            validate_sections(other, shared, str(f))
+            data = {k: v for k, v in data.items() if k not in other}
         check(data, str(f))  # attribute errors to the file that has them
         merged = _merge(merged, data or {})
     for text in overrides:

@@ -133,3 +133,22 @@ def test_exponent_without_dot_is_a_number(tmp_path):
     assert cfg.robot.k_r == 1e-7 and cfg.simulate.errors.k_l == 2e-7
     with pytest.raises(ConfigError, match="must be a number"):
         load_config(SimulateStage, [], ["simulate.errors.k_l=1e-7x"])
+
+
+def test_a_profile_may_carry_other_stages_sections(tmp_path):
+    """A robot profile with its laser's `lines` settings loads for a stage without a
+    `lines` section (odometry): those are checked by their own class, not used; a typo in
+    them, or a section no stage has, is still refused."""
+    from loctool.pipeline.stages import OdometryStage
+
+    prof = tmp_path / "profile.yaml"
+    prof.write_text("robot:\n  wheelbase: 0.4\nlines:\n  wall_sigma: 0.02\n")
+    assert load_config(OdometryStage, [prof], shared=SECTIONS).robot.wheelbase == 0.4
+    with pytest.raises(ConfigError, match="unknown key `lines`"):
+        load_config(OdometryStage, [prof])
+    prof.write_text("robot:\n  wheelbase: 0.4\nlines:\n  wall_sigmma: 0.02\n")
+    with pytest.raises(ConfigError, match="unknown key `lines.wall_sigmma`"):
+        load_config(OdometryStage, [prof], shared=SECTIONS)
+    prof.write_text("robot:\n  wheelbase: 0.4\nline:\n  wall_sigma: 0.02\n")
+    with pytest.raises(ConfigError, match="unknown key `line`"):
+        load_config(OdometryStage, [prof], shared=SECTIONS)
