@@ -45,8 +45,9 @@ from typing import Any
 import numpy as np
 
 from loctool.formats.trajectory import read_tum
-from loctool.pipeline.geometry import quat_to_yaw, wrap_angle
+from loctool.pipeline.geometry import compose2, quat_to_yaw, wrap_angle
 from loctool.pipeline.metrics import umeyama
+from loctool.pipeline.posegraph import se2_between
 
 REPO = Path(__file__).resolve().parents[1]
 LOCTOOL = str(Path(sys.executable).with_name("loctool"))
@@ -118,21 +119,35 @@ def travel(P: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(P[:, :2], axis=0).T))])
 
 
+def at_keyframes(st: np.ndarray, P: np.ndarray, ref_st: np.ndarray, ref_P: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The estimate's poses at the reference's stamps it has, the reference's there, and
+    those stamps."""
+    i = np.searchsorted(st, ref_st)
+    ok = (i < len(st)) & (st[np.minimum(i, len(st) - 1)] == ref_st)
+    return P[i[ok]], ref_P[ok], ref_st[ok]
+
+
+def ape_stats(est: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
+    """APE of matched poses after the first 10 m of the reference's travel."""
+    e = np.hypot(*(est[:, :2] - ref[:, :2]).T)
+    eth = np.abs(wrap_angle(est[:, 2] - ref[:, 2]))
+    after = travel(ref) > SCORE_AFTER_M
+    if not after.any():
+        return {"ape_rmse_m": None, "ape_median_m": None, "ape_rot_rmse_deg": None,
+                "share_over_0.5m": None, "keyframes_scored": 0}
+    return {"ape_rmse_m": float(np.sqrt(np.mean(e[after] ** 2))),
+            "ape_median_m": float(np.median(e[after])),
+            "ape_rot_rmse_deg": float(np.degrees(np.sqrt(np.mean(eth[after] ** 2)))),
+            "share_over_0.5m": float((e[after] > 0.5).mean()),
+            "keyframes_scored": int(after.sum())}
+
+
 def score(run: Path, ref_st: np.ndarray, ref_P: np.ndarray) -> dict[str, Any]:
     """The run's APE against the reference at the reference's stamps, after 10 m."""
     m = json.loads((run / "metrics.json").read_text())
-    st, P = planar(run / "trajectory.tum")
-    i = np.searchsorted(st, ref_st)
-    ok = (i < len(st)) & (st[np.minimum(i, len(st) - 1)] == ref_st)
-    e = np.hypot(*(P[i[ok], :2] - ref_P[ok, :2]).T)
-    eth = np.abs(wrap_angle(P[i[ok], 2] - ref_P[ok, 2]))
-    after = travel(ref_P[ok]) > SCORE_AFTER_M
-    return {"ape_rmse_m": float(np.sqrt(np.mean(e[after] ** 2))) if after.any() else None,
-            "ape_median_m": float(np.median(e[after])) if after.any() else None,
-            "ape_rot_rmse_deg": float(np.degrees(np.sqrt(np.mean(eth[after] ** 2))))
-            if after.any() else None,
-            "share_over_0.5m": float((e[after] > 0.5).mean()) if after.any() else None,
-            "keyframes_scored": int(after.sum()),
+    est, ref, _ = at_keyframes(*planar(run / "trajectory.tum"), ref_st, ref_P)
+    return {**ape_stats(est, ref),
             "recoveries": m.get("recoveries", 0), "converged_after_m": m.get("converged_after_m"),
             "localized": m.get("localized"), "localized_reason": m.get("localized_reason"),
             "match_rate": m.get("match_rate"), "map_fit_median": m.get("map_fit_median")}
@@ -215,8 +230,8 @@ def cut_log(src: Path, dst: Path, keep, kidnap: bool = False) -> None:
                         # P ↦ last ⊕ (first_after⁻¹ ⊕ P), for each pose on the line
                         for f in fields:
                             q = np.array([float(v) for v in tok[f:f + 3]])
-                            d = _between(first_after, q)
-                            tok[f:f + 3] = [f"{v:.6f}" for v in _compose(last, d)]
+                            d = se2_between(first_after, q)
+                            tok[f:f + 3] = [f"{v:.6f}" for v in compose2(last, d)]
                         ln = " ".join(tok) + "\n"
                     elif first_after is None:
                         last = pose
@@ -224,18 +239,6 @@ def cut_log(src: Path, dst: Path, keep, kidnap: bool = False) -> None:
             else:
                 dropped = True
             i += 1
-
-
-def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a[2]), np.sin(a[2])
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])])
-
-
-def _compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a[2]), np.sin(a[2])
-    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1],
-                     wrap_angle(a[2] + d[2])])
 
 
 def line_times(src: Path) -> tuple[float, float, int]:
@@ -307,10 +310,8 @@ def kidnap(name: str, work: Path, which: str) -> dict[str, Any]:
     r = localize(cut, "mcl", mp / "map.yaml", run, prof)
     if "error" in r:
         return {"log": name, "case": "kidnap", "method": "mcl", **r}
-    st, P = planar(run / "trajectory.tum")
-    i = np.searchsorted(st, ref_st)
-    ok = (i < len(st)) & (st[np.minimum(i, len(st) - 1)] == ref_st)
-    rs, e = ref_st[ok], P[i[ok]] - ref_P[ok]
+    est, ref, rs = at_keyframes(*planar(run / "trajectory.tum"), ref_st, ref_P)
+    e = est - ref
     good = (np.hypot(e[:, 0], e[:, 1]) < OK_M) & (np.abs(wrap_angle(e[:, 2])) < OK_RAD)
     # the first keyframe after the cut (the lines' stamps are the scans')
     k_cut = int(np.searchsorted(rs, int((a + KIDNAP_CUT_S) * 1e9)))
@@ -351,16 +352,6 @@ def wrong_map(work: Path, which: str) -> list[dict[str, Any]]:
                      recoveries=m.get("recoveries"))
         out.append({"log": "laserazosSM3", "case": "mit-csail's map", "method": method, **r})
     return out
-
-
-def _ape(stamps: np.ndarray, poses: np.ndarray, ref_st: np.ndarray, ref_P: np.ndarray
-         ) -> float | None:
-    """APE RMSE of poses at their stamps against the keyframes, after 10 m."""
-    i = np.searchsorted(stamps, ref_st)
-    ok = (i < len(stamps)) & (stamps[np.minimum(i, len(stamps) - 1)] == ref_st)
-    e = np.hypot(*(poses[i[ok], :2] - ref_P[ok, :2]).T)
-    after = travel(ref_P[ok]) > SCORE_AFTER_M
-    return float(np.sqrt(np.mean(e[after] ** 2))) if after.any() else None
 
 
 def amcl_tracking(name: str, work: Path, which: str) -> dict[str, Any]:
@@ -407,7 +398,9 @@ def amcl_tracking(name: str, work: Path, which: str) -> dict[str, Any]:
                  ",".join(f"{v:.6f}" for v in start))
     ours = score(run, ref_st, ref_P) if "error" not in r else {}
     return {"log": name, "case": "tracking", "method": "amcl",
-            "amcl_ape_rmse_m": _ape(motion.stamps, poses, ref_st, ref_P), "amcl_s": amcl_s,
+            "amcl_ape_rmse_m": ape_stats(*at_keyframes(motion.stamps, poses, ref_st,
+                                                       ref_P)[:2])["ape_rmse_m"],
+            "amcl_s": amcl_s,
             "amcl_ms_per_update": per_update * 1e3, "mcl_ape_rmse_m": ours.get("ape_rmse_m"),
             "mcl_s": r.get("wall_s")}
 

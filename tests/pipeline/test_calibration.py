@@ -1045,24 +1045,46 @@ def test_calibrate_odometry_against_a_reference_trajectory(loctool, tmp_path, so
     assert r.code == 2 and "--reference is given 1 time(s) for 2 log(s)" in r.err
 
 
-def test_reported_odometry_rescaled_to_the_profile():
-    """odometry_wheel_diameter / odometry_wheelbase: reported (Δs, Δθ) become the wheel
-    travels the robot measured, rescaled to the profile's geometry; without them the
-    reported motion is kept as it is."""
-    from loctool.pipeline.odometry import pose_increments
+def test_reported_odometry_rescaled_to_the_profile(tmp_path):
+    """odometry_wheel_diameter / odometry_wheelbase: a simulated robot whose wheels differ
+    (D_R/D_L = 1.01) and whose wheelbase is 2 % longer than the firmware's 0.15 m / 0.34 m
+    that computed its odometry poses; read with the true geometry and those keys, the
+    dead-reckoned poses follow the ground truth far closer than the poses as they are;
+    without the keys the reported motion is kept as it is."""
+    from loctool.formats import load_dataset
+    from loctool.pipeline.geometry import quat_to_yaw
+    from loctool.pipeline.odometry import integrate, motion_increments, pose_increments
+    from loctool.pipeline.simulate import TrueErrors, TrueRobot
+    from tests.logs_helpers import simulate
 
+    log = simulate(tmp_path, "mcap", extra=(
+        "--set", "simulate.errors.E_d=1.01", "--set", "simulate.errors.E_b=1.02",
+        "--set", "simulate.errors.k_r=1e-9", "--set", "simulate.errors.k_l=1e-9"))
+    ds = load_dataset(log)
+    true = TrueRobot.from_errors(RobotProfile(), TrueErrors(E_d=1.01, E_b=1.02))
+    fixed = RobotProfile(wheel_diameter_left=true.d_left, wheel_diameter_right=true.d_right,
+                         wheelbase=true.wheelbase, odometry_wheel_diameter=0.15,
+                         odometry_wheelbase=0.34)
+    gt = ds.require("ground_truth")
+    g_xy = np.asarray(gt["position"])[:, :2]
+    g_yaw = quat_to_yaw(np.asarray(gt["orientation"]))
+    g_t = np.asarray(gt.stamps)
+
+    def final_error(prof):
+        inc = motion_increments(ds, prof, "pose")
+        k0 = np.searchsorted(g_t, inc.stamps[0])
+        p = integrate(inc, start=np.r_[g_xy[k0], g_yaw[k0]]).poses[-1]
+        k1 = min(np.searchsorted(g_t, inc.stamps[-1]), len(g_t) - 1)
+        return np.hypot(*(p[:2] - g_xy[k1]))
+
+    plain, corrected = final_error(RobotProfile()), final_error(fixed)
+    assert corrected < 0.2 * plain, (plain, corrected)
+    # no odometry_* keys: the reported (Δs, Δθ) as they are, whatever the geometry
     t = np.arange(3, dtype=np.int64) * 10**8
-    xy = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 0.0]])
-    yaw = np.array([0.0, 0.0, 0.2])
-    plain = pose_increments(t, xy, yaw, RobotProfile())
-    assert plain.u == pytest.approx(np.array([[0.1, 0.0], [0.0, 0.2]]))
-    # wheels 10 % smaller than the firmware's, wheelbase 0.4 against its 0.34
-    prof = RobotProfile(wheel_diameter_left=0.135, wheel_diameter_right=0.135, wheelbase=0.4,
-                        odometry_wheel_diameter=0.15, odometry_wheelbase=0.34)
-    u = pose_increments(t, xy, yaw, prof).u
-    assert u[0] == pytest.approx([0.09, 0.0])
-    # turning in place: each wheel travelled ±0.2 · 0.34 / 2, 0.9 of it really, over 0.4
-    assert u[1] == pytest.approx([0.0, 0.2 * 0.34 * 0.9 / 0.4])
+    xy, yaw = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 0.0]]), np.array([0.0, 0.0, 0.2])
+    for prof in (RobotProfile(), RobotProfile(wheelbase=0.5, wheel_diameter_left=0.1)):
+        assert pose_increments(t, xy, yaw, prof).u == pytest.approx(
+            np.array([[0.1, 0.0], [0.0, 0.2]]))
 
 
 @pytest.mark.parametrize("sigma", [0.005, 0.03])
