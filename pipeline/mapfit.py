@@ -12,11 +12,14 @@
   ``converged_heading``) and the map explains at least ``converged_fit`` of the scan's beams
   at the estimate. A tight cluster while other clusters carry mass is not convergence.
 - **Recovery on evidence** (``recovery: evidence``): a recovery starts only when the map
-  stops explaining the scans: ``recovery_updates`` updates in a row whose fit is below
+  stops explaining the scans (the fit over the beams it has a say on,
+  :meth:`MapFit.known_fit`): ``recovery_updates`` updates in a row whose fit is below
   the fit the converged filter saw (its running average) by ``recovery_drop``, or, for a
   filter that has concentrated on one mode, below ``converged_fit`` (committed to a pose
   the map does not explain). A low likelihood alone (a crowd, a glass wall, a sharper
-  sensor) starts nothing while the fit holds. ``recovery: augmented`` keeps augmented MCL's
+  sensor) starts nothing while the fit holds, and a recovery needs a pose that explains
+  the recent scans better than any near the estimate (:meth:`RivalCheck.better`).
+  ``recovery: augmented`` keeps augmented MCL's
   w_slow / w_fast rule (AMCL's), ``off`` none.
 """
 
@@ -44,6 +47,9 @@ F64 = NDArray[np.float64]
 #: the heaviest mode's neighbourhood: particles or cells within this distance and heading
 MODE_RADIUS_M = 1.0
 MODE_RADIUS_RAD = 0.5
+#: the poses about an estimate a recovery's rival must beat: ±0.8 m by 0.1 m, ±0.1 rad
+LOCAL_LATTICE = np.stack(np.meshgrid(np.linspace(-0.8, 0.8, 17), np.linspace(-0.8, 0.8, 17),
+                                     np.linspace(-0.1, 0.1, 9), indexing="ij"), -1).reshape(-1, 3)
 
 
 @dataclass(frozen=True)
@@ -94,9 +100,12 @@ class MapFit:
         """``llf``: the filter's own likelihood field of these parameters (H, W), so that it
         is not computed twice."""
         self.grid = grid
+        self.tolerance = float(tolerance)
         # unknown cells by their distance too: the inside of a map_server map's thick walls
         # is unknown, and an end point a few cm into a wall is explained
         self.explained = (distance_field(grid, tolerance + grid.resolution) <= tolerance)
+        # an end point the map contradicts: in space it knows to be free, far from any wall
+        self.contradicted = grid.free & ~self.explained
         self.llf = (log_likelihood_field(grid, sigma_hit, z_hit, z_rand, range_max)
                     if llf is None else llf)
         self.ll_out = field_floor(grid, sigma_hit, z_hit, z_rand, range_max)
@@ -123,6 +132,56 @@ class MapFit:
         hit = self.explained[row, col] & inside
         ll = np.where(inside, self.llf[row, col], self.ll_out)
         return float(hit.mean()), float(ll.mean())
+
+    def known_fit(self, pose: F64, ex: F64, ey: F64) -> float:
+        """The share explained of the end points (ex, ey) in base_link on which the map has
+        a say at ``pose``. It has a say on a beam it explains, and on one it contradicts:
+        the end point lies in space the map knows to be free, far from a wall (a short
+        return), or the beam passed through a wall on its way (:meth:`passes`). A beam
+        that leaves the known space before reaching its end point counts for neither. NaN
+        when fewer than a tenth of the beams are such (or there are none). Where the robot
+        enters a part the map never saw the fit falls, but this share holds: a recovery
+        there would only trade the pose for one that explains the scans by chance."""
+        ok = np.isfinite(ex) & np.isfinite(ey)
+        if not ok.any():
+            return float("nan")
+        ex, ey = ex[ok], ey[ok]
+        pose = np.asarray(pose, float)
+        row, col, inside = self._cells(pose[None], ex, ey)
+        hit = (self.explained[row, col] & inside)[0]
+        short = (self.contradicted[row, col] & inside)[0]
+        hits = int(hit.sum())
+        said = hits + int((~hit & (short | self.passes(pose, ex, ey))).sum())
+        return hits / said if said and said >= 0.1 * ex.size else float("nan")
+
+    def passes(self, pose: F64, ex: F64, ey: F64) -> NDArray[np.bool_]:
+        """Which beams to the end points (ex, ey) in base_link (finite) pass through an
+        occupied cell more than ``tolerance`` before their end point, seen from ``pose``
+        (rays from the laser at ``mount_xy``, sampled a cell apart)."""
+        mx, my = self.mount
+        dx, dy = ex - mx, ey - my
+        r = np.hypot(dx, dy)
+        if not r.size:
+            return np.zeros(0, bool)
+        res = self.grid.resolution
+        s = np.arange(int(np.ceil(r.max() / res)) + 1) * res
+        f = np.minimum(s[None, :] / np.maximum(r[:, None], 1e-9), 1.0)
+        before = s[None, :] < r[:, None] - self.tolerance
+        row, col, inside = self._cells(np.asarray(pose, float)[None],
+                                       (mx + f * dx[:, None]).ravel(),
+                                       (my + f * dy[:, None]).ravel())
+        occ = (self.grid.occupied[row, col] & inside).reshape(f.shape)
+        return np.asarray((occ & before).any(axis=1))
+
+    def clear_shares(self, poses: F64, ex: F64, ey: F64) -> F64:
+        """:meth:`shares`, a beam counting only when it also passes through no wall on its
+        way: a place the map fills with clutter explains any end point by its nearness
+        alone, but not the rays."""
+        if not ex.size:
+            return np.zeros(len(poses))
+        row, col, inside = self._cells(poses, ex, ey)
+        hit = self.explained[row, col] & inside
+        return np.array([(h & ~self.passes(q, ex, ey)).mean() for q, h in zip(poses, hit)])
 
     def shares(self, poses: F64, ex: F64, ey: F64) -> F64:
         """The share of the end points (ex, ey) in base_link (finite) that the map explains,
@@ -211,27 +270,41 @@ class RivalCheck:
 
     def better(self, est: F64) -> bool:
         """Whether a pose away from ``est`` explains the scans of the last
-        ``recovery_updates`` updates better than ``est`` does: the evidence a recovery needs
-        besides a falling fit (after a kidnapping into a look-alike room the true pose may
-        fit them only a few beams in a hundred better). Where the map explains the scans
-        less well at the right pose (a crowd, furniture moved, a place mapped from afar), no
-        pose does better and the filter keeps its pose; after a kidnapping the true pose
-        does."""
+        ``recovery_updates`` updates better than ``est`` or any pose within 0.8 m and
+        0.1 rad of it does, by the ends of the beams and by their rays: the evidence a
+        recovery needs besides a falling fit (after a kidnapping into a look-alike room the
+        true pose may fit them only a few beams in a hundred better). Where the map
+        explains the scans less well at the right pose (a crowd, furniture moved, a place
+        mapped from afar), no pose does better and the filter keeps its pose; after a
+        kidnapping the true pose does."""
         if self.free is None or not self.hist:
             return True
-        rival, mine = self._best_rival(np.asarray(est, float), self.cfg.recovery_updates)
+        est = np.asarray(est, float)
+        last = self.cfg.recovery_updates
+        rival, _ = self._best_rival(est, last)
         self.checked = None                   # whatever happens next, check afresh
-        return rival > mine
+        # the estimate stands for the poses about it: a filter whose fit fell has often
+        # slid off the truth a little way (a wheel slipped), and the truth is near
+        near = est + LOCAL_LATTICE
+        fit = self._history_fit(near, last)
+        if rival <= fit.max():
+            return False
+        # the best rivals and the best near pose once more, the rays too: a rival in a part
+        # of the map dense with clutter explains the end points by nearness alone
+        clear = self._history_fit(self.rivals, last, clear=True)
+        return bool(clear.max() > self._history_fit(near[[int(np.argmax(fit))]], last,
+                                                     clear=True)[0])
 
-    def _history_fit(self, poses: F64, last: int | None = None) -> F64:
+    def _history_fit(self, poses: F64, last: int | None = None, clear: bool = False) -> F64:
         """Mean share explained over the history (its ``last`` updates), for current poses
-        (N, 3)."""
+        (N, 3); ``clear``: by :meth:`MapFit.clear_shares`."""
+        share = self.fitter.clear_shares if clear else self.fitter.shares
         odo_now = self.hist[-1][0]
         hist = list(self.hist)[-last:] if last else self.hist
         tot = np.zeros(len(poses))
         for odo, ex, ey in hist:
             back = compose2(poses, se2_between(odo_now, odo))
-            tot += self.fitter.shares(back, ex, ey)
+            tot += share(back, ex, ey)
         return tot / len(hist)
 
     def _best_rival(self, est: F64, last: int | None = None) -> tuple[float, float]:
@@ -271,8 +344,10 @@ def concentrated(mode_mass: float, spread: F64, cfg: ConvergenceConfig, max_spre
 
 
 class FitMonitor:
-    """Recovery on evidence: fed each update's fit (share explained) and whether the filter
-    is concentrated; says when to start a recovery. The fit is judged by its short running
+    """Recovery on evidence: fed each update's fit and whether the filter is concentrated;
+    says when to start a recovery. The filters feed it the fit over the beams the map has a
+    say on (:meth:`MapFit.known_fit`) rather than the share explained, so that a part of
+    the building the map never saw starts no recovery. The fit is judged by its short running
     mean (over about ``recovery_updates`` updates), so that a fit wavering about the
     threshold, as at a wrong pose that half fits, is a drop, and one good scan does not
     restart the count."""

@@ -801,7 +801,7 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
                 mass = gm.mode_mass(win, est)
                 fit, fit_ll = fitter.score_points(est, ex[k], ey[k])
                 conc = concentrated(mass, sp, cc, cfg.converged_spread, cfg.converged_heading)
-                lost = evidence.update(fit, conc)
+                lost = evidence.update(fitter.known_fit(est, ex[k], ey[k]), conc)
                 rivals.push(odo, ex[k], ey[k])
                 if lost and not rivals.better(est):
                     lost = False          # the fit fell, but no other pose explains the scans

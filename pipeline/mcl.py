@@ -452,12 +452,13 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                         mon.update(float(np.exp(ll / nb) @ q) / float(q.sum()))
                     w = tempered_weights(w, ll, cfg.likelihood_power, cfg.min_ess)
                 est, cov, sp, mass = weighted_mode(p, w)
-                fit, fit_ll = fitter.score(est, ang[k], rng_[k])
+                ex, ey = fitter.end_points(ang[k], rng_[k])
+                fit, fit_ll = fitter.score_points(est, ex, ey)
                 mode_sp = np.sqrt([cov[0, 0] + cov[1, 1], cov[2, 2]])
                 conc = concentrated(mass, mode_sp, cc, cfg.converged_spread,
                                     cfg.converged_heading)
-                lost = evidence.update(fit, conc)
-                rivals.push(odo, *fitter.end_points(ang[k], rng_[k]))
+                lost = evidence.update(fitter.known_fit(est, ex, ey), conc)
+                rivals.push(odo, ex, ey)
                 if lost and not rivals.better(est):
                     lost = False          # the fit fell, but no other pose explains the scans
                 converged = (conc and fit >= cc.converged_fit and not evidence.dropped

@@ -382,3 +382,60 @@ def test_a_recovery_needs_a_pose_that_explains_the_scans_better():
     for odo, ex, ey in hist:
         rc.push(odo, ex, ey)
     assert rc.better(wrong) is True
+
+
+def _unknown_beyond(grid, x):
+    """The grid with every cell right of ``x`` unknown: a part the map never saw."""
+    cells = grid.cells.copy()
+    xs, _ = grid.centres()
+    cells[:, xs > x] = UNKNOWN
+    return OccupancyGrid(cells, grid.resolution, grid.origin)
+
+
+def test_rays_that_pass_through_a_wall_are_found(grid):
+    """MapFit.passes against the simulator's ray casting: the true ranges pass through no
+    wall; ranges 1 m longer pass through the wall each beam hit (every beam in the closed
+    room), and clear_shares counts only the former."""
+    pose = np.array([3.0, 1.8, 0.4])
+    r = _scan(pose)
+    fit = MapFit(grid, 0.2, 8.0)
+    ex, ey = r * np.cos(ANG), r * np.sin(ANG)
+    assert not fit.passes(pose, ex, ey).any()
+    assert fit.passes(pose, (r + 1.0) * np.cos(ANG), (r + 1.0) * np.sin(ANG)).all()
+    assert fit.clear_shares(pose[None], ex, ey)[0] == 1.0
+    assert fit.clear_shares(pose[None], (r + 1.0) * np.cos(ANG),
+                            (r + 1.0) * np.sin(ANG))[0] == 0.0
+
+
+def test_known_fit_holds_where_the_map_never_saw(grid):
+    """The right part of the room unknown (x > 3.8): at the true pose in that part the
+    share explained falls to the beams that reach the known part, but the map contradicts
+    none of them (known_fit 1); 0.5 m off, it contradicts most; with every end point in
+    unknown space it has no say (NaN)."""
+    part = _unknown_beyond(grid, 3.8)
+    fit = MapFit(part, 0.2, 8.0)
+    pose = np.array([4.6, 1.2, 0.0])
+    r = _scan(pose)
+    ex, ey = r * np.cos(ANG), r * np.sin(ANG)
+    assert fit.score_points(pose, ex, ey)[0] < 0.6
+    assert fit.known_fit(pose, ex, ey) == 1.0
+    assert fit.known_fit(pose + [-0.5, 0.3, 0.0], ex, ey) < 0.5
+    right = np.cos(ANG) > 0.9                       # the beams towards the east wall
+    assert math.isnan(fit.known_fit(pose, ex[right], ey[right]))
+
+
+def test_mcl_enters_a_part_the_map_never_saw_without_recovering(grid):
+    """Tracking from the true pose along the room into its unknown right part: the share
+    explained falls below what the converged filter saw by more than recovery_drop for
+    more than recovery_updates updates, yet no recovery starts (the map contradicts none
+    of the beams), and the filter ends within 0.3 m of the truth."""
+    part = _unknown_beyond(grid, 3.8)
+    truth, deltas, ang, r = _drive((2.0, 1.2, 0.0), 60, step=(0.05, 0.0, 0.0))
+    cfg = MclConfig(particles_min=300, particles_max=20000, particles_unconverged=3000,
+                    update_min_d=0.0, update_min_a=0.0)
+    res = run_mcl(deltas, ang, r, 8.0, part, cfg, np.random.default_rng(2),
+                  (truth[0], np.array([0.05, 0.05, 0.02])))
+    cc = ConvergenceConfig()
+    assert np.sum(res.fit < np.nanmax(res.fit[:10]) - cc.recovery_drop) > cc.recovery_updates
+    assert res.recoveries == []
+    assert np.hypot(*(res.poses[-1, :2] - truth[-1, :2])) < 0.3
