@@ -12,7 +12,9 @@ by `loctool calibrate odometry --reference`; ``--profile default`` runs the buil
   map's frame is the reference's), recoveries, the travel until converged, localized;
 - second visit (``--second-visit``): the map of the log's first half, the second half
   localized in it (mcl, grid, unknown start); the reference is the full log's SLAM
-  trajectory SE(2)-aligned onto the first half's;
+  trajectory SE(2)-aligned onto the first half's; APE over all its keyframes, and over
+  those within 1 m of the first half's path alone (``revisited``: the second half also
+  drives where the first half never went, and the map knows nothing there);
 - kidnapping (``--kidnap LOG``): 30 s cut out of the log's middle; mcl's estimate must be
   back within 20 cm and 5° of the reference within 15 s of the cut;
 - wrong map: laserazosSM3 in mit-csail's map, every method: localized must be false;
@@ -43,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from loctool.formats.trajectory import read_tum
 from loctool.pipeline.geometry import compose2, quat_to_yaw, wrap_angle
@@ -58,6 +61,8 @@ SCORE_AFTER_M = 10.0
 TARGET_APE = {"mcl": 0.10, "ekf": 0.10, "grid": 0.15}
 KIDNAP_CUT_S, KIDNAP_WITHIN_S = 30.0, 15.0
 OK_M, OK_RAD = 0.2, float(np.radians(5.0))
+#: second visit: a keyframe revisits a place when the first half passed this close to it
+REVISIT_M = 1.0
 
 
 def data_dir() -> Path:
@@ -128,11 +133,15 @@ def at_keyframes(st: np.ndarray, P: np.ndarray, ref_st: np.ndarray, ref_P: np.nd
     return P[i[ok]], ref_P[ok], ref_st[ok]
 
 
-def ape_stats(est: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
-    """APE of matched poses after the first 10 m of the reference's travel."""
+def ape_stats(est: np.ndarray, ref: np.ndarray, keep: np.ndarray | None = None
+              ) -> dict[str, Any]:
+    """APE of matched poses after the first 10 m of the reference's travel (of those
+    ``keep`` marks, when given)."""
     e = np.hypot(*(est[:, :2] - ref[:, :2]).T)
     eth = np.abs(wrap_angle(est[:, 2] - ref[:, 2]))
     after = travel(ref) > SCORE_AFTER_M
+    if keep is not None:
+        after &= keep
     if not after.any():
         return {"ape_rmse_m": None, "ape_median_m": None, "ape_rot_rmse_deg": None,
                 "share_over_0.5m": None, "keyframes_scored": 0}
@@ -143,11 +152,20 @@ def ape_stats(est: np.ndarray, ref: np.ndarray) -> dict[str, Any]:
             "keyframes_scored": int(after.sum())}
 
 
-def score(run: Path, ref_st: np.ndarray, ref_P: np.ndarray) -> dict[str, Any]:
-    """The run's APE against the reference at the reference's stamps, after 10 m."""
+def score(run: Path, ref_st: np.ndarray, ref_P: np.ndarray,
+          revisited: np.ndarray | None = None) -> dict[str, Any]:
+    """The run's APE against the reference at the reference's stamps, after 10 m; with
+    ``revisited`` (stamps), also at those alone (``revisited_*``)."""
     m = json.loads((run / "metrics.json").read_text())
-    est, ref, _ = at_keyframes(*planar(run / "trajectory.tum"), ref_st, ref_P)
-    return {**ape_stats(est, ref),
+    est, ref, st = at_keyframes(*planar(run / "trajectory.tum"), ref_st, ref_P)
+    extra: dict[str, Any] = {}
+    if revisited is not None:
+        keep = np.isin(st, revisited)
+        rv = ape_stats(est, ref, keep)
+        extra = {"revisited_ape_rmse_m": rv["ape_rmse_m"],
+                 "revisited_ape_median_m": rv["ape_median_m"],
+                 "revisited_share": float(keep.mean()) if keep.size else None}
+    return {**ape_stats(est, ref), **extra,
             "recoveries": m.get("recoveries", 0), "converged_after_m": m.get("converged_after_m"),
             "localized": m.get("localized"), "localized_reason": m.get("localized_reason"),
             "match_rate": m.get("match_rate"), "map_fit_median": m.get("map_fit_median")}
@@ -289,12 +307,15 @@ def second_visit(name: str, work: Path, which: str) -> list[dict[str, Any]]:
     ref_P = np.column_stack([al.apply(ref_P[:, :2]),
                              wrap_angle(ref_P[:, 2] + np.arctan2(Rm[1, 0], Rm[0, 0]))])
     sec = ref_st > (hst[-1] if hst.size else 0)
+    # the places the first half went: where the map saw the robot's surroundings up close
+    near, _ = cKDTree(hP[:, :2]).query(ref_P[sec, :2])
+    revisited = ref_st[sec][near <= REVISIT_M]
     out = []
     for method in ("mcl", "grid"):
         run = d / method
         r = localize(second, method, mp / "map.yaml", run, prof)
         if "error" not in r:
-            r.update(score(run, ref_st[sec], ref_P[sec]))
+            r.update(score(run, ref_st[sec], ref_P[sec], revisited))
         out.append({"log": name, "case": "second visit", "method": method, **r})
     return out
 
@@ -434,6 +455,10 @@ def report(rows: list[dict[str, Any]]) -> None:
               f" {_f(r['share_over_0.5m'], 3)} over 0.5 m), recoveries {r['recoveries']}, "
               f"converged after {_f(r['converged_after_m'], 1)} m, localized {r['localized']}, "
               f"{_f(r.get('wall_s'), 1)} s")
+        if r.get("revisited_share") is not None:
+            print(f"{'':13s} {'':15s} {'':5s} revisited places ({r['revisited_share']:.0%} of "
+                  f"the keyframes): APE {_f(r['revisited_ape_rmse_m'])} m (median "
+                  f"{_f(r['revisited_ape_median_m'])})")
 
 
 def main() -> None:
