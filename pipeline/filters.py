@@ -152,13 +152,28 @@ def filter_run_result(method: str, res: FilterResult, stamps: NDArray[np.int64],
                        figures=figures, warnings=verdict.warnings(method))
 
 
+def sustained(lost: NDArray[np.bool_], updated: NDArray[np.bool_], updates: int
+              ) -> NDArray[np.bool_]:
+    """``lost`` (per scan) where its stretch spans at least ``updates`` filter updates: a
+    mode that dips below converged_mass for an update or two in a turn has not lost the
+    robot."""
+    out = lost.copy()
+    edge = np.diff(np.concatenate([[0], lost.astype(np.int8), [0]]))
+    for a, b in zip(np.flatnonzero(edge == 1), np.flatnonzero(edge == -1)):
+        if int(updated[a:b].sum()) < updates:
+            out[a:b] = False
+    return out
+
+
 def filter_assessment(res: FilterResult, cc: ConvergenceConfig) -> Assessment:
-    """A grid or MCL run's verdict: converged, lost (not converged) for little of the log
-    since, and the median map fit over the updates since its first convergence."""
+    """A grid or MCL run's verdict: converged, lost (not converged for ``recovery_updates``
+    updates or more in a row) for little of the log since, and the median map fit over the
+    updates since its first convergence."""
     conv = np.nonzero(res.converged)[0]
     first = int(conv[0]) if conv.size else None
     fit = None
     if first is not None and res.fit.size:
         f = res.fit[first:][res.updated[first:] & np.isfinite(res.fit[first:])]
         fit = float(np.median(f)) if f.size else None
-    return assess(first, ~res.converged, fit, cc, recoveries=len(res.recoveries))
+    lost = sustained(~res.converged, res.updated, cc.recovery_updates)
+    return assess(first, lost, fit, cc, recoveries=len(res.recoveries))
