@@ -85,7 +85,8 @@ class ConvergenceConfig:
                                  "this share of the beams at the estimate (median over the "
                                  "updates from the first convergence; ekf: the share of the "
                                  "observed lines matched) ...", min=0.0, max=1.0)
-    localized_lost: float = param(0.1, "... and the filter lost (not converged, ekf: lost) for "
+    localized_lost: float = param(0.1, "... and the filter lost (not converged for "
+                                  "recovery_updates updates in a row or more; ekf: lost) for "
                                   "at most this share of the scans from its first convergence",
                                   min=0.0, max=1.0)
 
@@ -173,16 +174,6 @@ class MapFit:
         occ = (self.grid.occupied[row, col] & inside).reshape(f.shape)
         return np.asarray((occ & before).any(axis=1))
 
-    def clear_shares(self, poses: F64, ex: F64, ey: F64) -> F64:
-        """:meth:`shares`, a beam counting only when it also passes through no wall on its
-        way: a place the map fills with clutter explains any end point by its nearness
-        alone, but not the rays."""
-        if not ex.size:
-            return np.zeros(len(poses))
-        row, col, inside = self._cells(poses, ex, ey)
-        hit = self.explained[row, col] & inside
-        return np.array([(h & ~self.passes(q, ex, ey)).mean() for q, h in zip(poses, hit)])
-
     def shares(self, poses: F64, ex: F64, ey: F64) -> F64:
         """The share of the end points (ex, ey) in base_link (finite) that the map explains,
         for each of the poses (N, 3) at once."""
@@ -268,43 +259,40 @@ class RivalCheck:
         self.ambiguous_at, self.checked = None, np.asarray(est, float).copy()
         return True
 
-    def better(self, est: F64) -> bool:
+    def better(self, est: F64, need: float | None = None) -> bool:
         """Whether a pose away from ``est`` explains the scans of the last
         ``recovery_updates`` updates better than ``est`` or any pose within 0.8 m and
-        0.1 rad of it does, by the ends of the beams and by their rays: the evidence a
-        recovery needs besides a falling fit (after a kidnapping into a look-alike room the
-        true pose may fit them only a few beams in a hundred better). Where the map
-        explains the scans less well at the right pose (a crowd, furniture moved, a place
-        mapped from afar), no pose does better and the filter keeps its pose; after a
-        kidnapping the true pose does."""
+        0.1 rad of it does: the evidence a recovery needs besides a falling fit (after a
+        kidnapping into a look-alike room the true pose may fit them only a few beams in a
+        hundred better). Where the map explains the scans less well at the right pose (a
+        crowd, furniture moved, a place mapped from afar), no pose does better and the
+        filter keeps its pose; after a kidnapping the true pose does. ``need``: the rival
+        must also explain at least this share (the map explains a kidnapped robot's scans
+        at its true pose as well as it did before; where it explains them poorly at the
+        truth, a pose elsewhere that does a little better is chance)."""
         if self.free is None or not self.hist:
             return True
         est = np.asarray(est, float)
         last = self.cfg.recovery_updates
         rival, _ = self._best_rival(est, last)
         self.checked = None                   # whatever happens next, check afresh
+        if need is not None and rival < need:
+            return False
         # the estimate stands for the poses about it: a filter whose fit fell has often
         # slid off the truth a little way (a wheel slipped), and the truth is near
         near = est + LOCAL_LATTICE
         fit = self._history_fit(near, last)
-        if rival <= fit.max():
-            return False
-        # the best rivals and the best near pose once more, the rays too: a rival in a part
-        # of the map dense with clutter explains the end points by nearness alone
-        clear = self._history_fit(self.rivals, last, clear=True)
-        return bool(clear.max() > self._history_fit(near[[int(np.argmax(fit))]], last,
-                                                     clear=True)[0])
+        return bool(rival > fit.max())
 
-    def _history_fit(self, poses: F64, last: int | None = None, clear: bool = False) -> F64:
+    def _history_fit(self, poses: F64, last: int | None = None) -> F64:
         """Mean share explained over the history (its ``last`` updates), for current poses
-        (N, 3); ``clear``: by :meth:`MapFit.clear_shares`."""
-        share = self.fitter.clear_shares if clear else self.fitter.shares
+        (N, 3)."""
         odo_now = self.hist[-1][0]
         hist = list(self.hist)[-last:] if last else self.hist
         tot = np.zeros(len(poses))
         for odo, ex, ey in hist:
             back = compose2(poses, se2_between(odo_now, odo))
-            tot += share(back, ex, ey)
+            tot += self.fitter.shares(back, ex, ey)
         return tot / len(hist)
 
     def _best_rival(self, est: F64, last: int | None = None) -> tuple[float, float]:
@@ -358,6 +346,7 @@ class FitMonitor:
         self.recent: float | None = None     # the fit's short running mean
         self.low = 0          # updates in a row the recent fit is recovery_drop below
         self.unfit = 0        # updates in a row concentrated where the map does not fit
+        self.tracked: float | None = None   # the baseline when the last recovery started
 
     @property
     def dropped(self) -> bool:
@@ -387,6 +376,8 @@ class FitMonitor:
         if cfg.recovery != "evidence":
             return False
         if self.low >= cfg.recovery_updates or self.unfit >= cfg.recovery_updates:
+            if self.baseline is not None:   # (a trigger before re-converging keeps it)
+                self.tracked = self.baseline
             self.baseline, self.recent, self.low, self.unfit = None, None, 0, 0
             return True
         return False

@@ -803,7 +803,8 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
                 conc = concentrated(mass, sp, cc, cfg.converged_spread, cfg.converged_heading)
                 lost = evidence.update(fitter.known_fit(est, ex[k], ey[k]), conc)
                 rivals.push(odo, ex[k], ey[k])
-                if lost and not rivals.better(est):
+                if lost and not rivals.better(est, None if evidence.tracked is None
+                                             else evidence.tracked - cc.recovery_drop):
                     lost = False          # the fit fell, but no other pose explains the scans
                 converged = (conc and fit >= cc.converged_fit and not evidence.dropped
                              and rivals.unique(est))

@@ -395,16 +395,13 @@ def _unknown_beyond(grid, x):
 def test_rays_that_pass_through_a_wall_are_found(grid):
     """MapFit.passes against the simulator's ray casting: the true ranges pass through no
     wall; ranges 1 m longer pass through the wall each beam hit (every beam in the closed
-    room), and clear_shares counts only the former."""
+    room)."""
     pose = np.array([3.0, 1.8, 0.4])
     r = _scan(pose)
     fit = MapFit(grid, 0.2, 8.0)
     ex, ey = r * np.cos(ANG), r * np.sin(ANG)
     assert not fit.passes(pose, ex, ey).any()
     assert fit.passes(pose, (r + 1.0) * np.cos(ANG), (r + 1.0) * np.sin(ANG)).all()
-    assert fit.clear_shares(pose[None], ex, ey)[0] == 1.0
-    assert fit.clear_shares(pose[None], (r + 1.0) * np.cos(ANG),
-                            (r + 1.0) * np.sin(ANG))[0] == 0.0
 
 
 def test_known_fit_holds_where_the_map_never_saw(grid):
@@ -439,3 +436,19 @@ def test_mcl_enters_a_part_the_map_never_saw_without_recovering(grid):
     assert np.sum(res.fit < np.nanmax(res.fit[:10]) - cc.recovery_drop) > cc.recovery_updates
     assert res.recoveries == []
     assert np.hypot(*(res.poses[-1, :2] - truth[-1, :2])) < 0.3
+
+
+def test_lost_counts_only_stretches_of_recovery_updates():
+    """filters.sustained: unconverged stretches spanning fewer than the given number of
+    updates (a mode dipping below converged_mass in a turn) are not lost; a stretch of
+    that many updates is, scans between the updates included."""
+    from loctool.pipeline.filters import sustained
+    lost = np.zeros(40, bool)
+    lost[3:5] = True                   # 2 scans, 1 update
+    lost[10:30] = True                 # 20 scans, 10 updates
+    updated = np.zeros(40, bool)
+    updated[::2] = True
+    got = sustained(lost, updated, 10)
+    assert not got[:10].any() and got[10:30].all() and not got[30:].any()
+    assert not sustained(lost, updated, 11).any()
+    assert sustained(lost, updated, 1).tolist() == lost.tolist()
