@@ -74,6 +74,11 @@ class MclConfig:
     alpha: tuple[float, float, float, float] = param(
         (0.1, 0.1, 0.1, 0.1), "motion noise α1–α4 (rot from rot, rot from trans, trans from "
         "trans, trans from rot)")
+    slip_share: float = param(0.0, "this share of the particles moves with slip_scale "
+                              "times the translation noise (an odometry's heavy tail: wheels "
+                              "that spin while the robot stands)",
+                              min=0.0, max=1.0)
+    slip_scale: float = param(4.0, "... the noise's factor for them", min=1.0)
     sigma_hit: float = param(0.08, "likelihood field / beam model hit std", unit="m", min=0.0,
                              min_exclusive=True)
     sigma_hit_global: float = param(0.2, "likelihood field: the hit std until the filter "
@@ -325,16 +330,21 @@ def odometry_decomposition(delta: F64) -> tuple[float, float, float]:
 
 
 def sample_motion(p: F64, delta: F64, alpha: tuple[float, float, float, float],
-                  rng: np.random.Generator) -> F64:
-    """The odometry sample motion model for every particle at once."""
+                  rng: np.random.Generator, slip: tuple[float, float] = (0.0, 1.0)) -> F64:
+    """The odometry sample motion model for every particle at once; ``slip`` (share,
+    scale): that share of the particles, drawn at random, with the translation noise's
+    standard deviation that many times larger (the heavy tail of a real odometry's error:
+    wheels that spin while the robot stands, a push)."""
     rot1, trans, rot2 = odometry_decomposition(delta)
     a1, a2, a3, a4 = alpha
     n = len(p)
     s1 = np.sqrt(a1 * rot1 ** 2 + a2 * trans ** 2)
     st = np.sqrt(a3 * trans ** 2 + a4 * (rot1 ** 2 + rot2 ** 2))
     s2 = np.sqrt(a1 * rot2 ** 2 + a2 * trans ** 2)
+    share, scale = slip
+    k = np.where(rng.random(n) < share, scale, 1.0) if share > 0 else 1.0
     r1 = rot1 + s1 * rng.standard_normal(n)
-    tr = trans + st * rng.standard_normal(n)
+    tr = trans + k * st * rng.standard_normal(n)
     r2 = rot2 + s2 * rng.standard_normal(n)
     out = np.empty_like(p)
     h = p[:, 2] + r1
@@ -440,7 +450,7 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
             acc = compose2(acc, deltas[k])
             odo = compose2(odo, deltas[k])
             if upd[k]:
-                p = sample_motion(p, acc, cfg.alpha, rng)
+                p = sample_motion(p, acc, cfg.alpha, rng, (cfg.slip_share, cfg.slip_scale))
                 acc = np.zeros(3)
                 ll, nb = (sensor if converged else wide).loglik(p, ang[k], rng_[k])
                 if nb:
@@ -459,7 +469,8 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                                     cfg.converged_heading)
                 lost = evidence.update(fitter.known_fit(est, ex, ey), conc)
                 rivals.push(odo, ex, ey)
-                if lost and not rivals.better(est):
+                if lost and not rivals.better(est, None if evidence.tracked is None
+                                             else evidence.tracked - cc.recovery_drop):
                     lost = False          # the fit fell, but no other pose explains the scans
                 converged = (conc and fit >= cc.converged_fit and not evidence.dropped
                              and rivals.unique(est))

@@ -8,6 +8,10 @@
 # model needs), std 0.004 m / 0.003 m; 1446 windows of 1 m.
 # lines.wall_sigma: real walls are no straight lines to within the laser's noise (the
 # EKF matched 59 % of the lines on laserazosSM3 without it, NIS 74 times its expectation).
+# mcl.slip_share: a real odometry's heavy tail. On fr079 at 183 s the wheels turned 0.6 m
+# while the robot stood still (by its SLAM trajectory); with Gaussian motion noise alone
+# MCL slid 1 m off and needed a recovery. A tenth of the particles moving with four times
+# the translation noise follows such a slip (fr079 5 -> 2 recoveries, fr-clinic 2 -> 0).
 # Use: loctool localize LOG --config THIS.yaml ... (and build-map with it too).
 robot:
   wheel_diameter_left: 0.15167
@@ -24,3 +28,5 @@ robot:
     z: 0.2
 lines:
   wall_sigma: 0.02
+mcl:
+  slip_share: 0.1

@@ -978,7 +978,8 @@ def test_run_mcl_injection_bookkeeping(reset_share):
     cfg = MclConfig(particles_fixed=200, particles_min=10, particles_max=400,
                     update_min_d=0.0, update_min_a=0.0, alpha_slow=0.001, alpha_fast=0.5,
                     reset_share=reset_share, convergence=ConvergenceConfig(recovery="augmented"),
-                    cluster_min_particles=0, global_candidates=0, sigma_hit_global=0.08)
+                    cluster_min_particles=0, global_candidates=0, sigma_hit_global=0.08,
+                    slip_share=0.0)
     grid = _room_grid()
     res = run_mcl(deltas, ang, r, 6.0, grid, cfg, np.random.default_rng(6),
                   initial=(truth[0], np.array([0.05, 0.05, 0.02])),
