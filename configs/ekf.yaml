@@ -23,4 +23,4 @@ ekf:
     rival_margin: 0.05  # ... a pose whose mean fit over them comes within this of the mode's is a rival: not converged while one exists
     baseline_rate: 0.05  # rate at which the converged fit's running average rises (it falls ten times slower)
     localized_fit: 0.7  # metrics.json's localized: true needs the map to explain this share of the beams at the estimate (median over the updates from the first convergence; ekf: the share of the observed lines matched) ...
-    localized_lost: 0.1  # ... and the filter lost (not converged, ekf: lost) for at most this share of the scans from its first convergence
+    localized_lost: 0.1  # ... and the filter lost (not converged for recovery_updates updates in a row or more; ekf: lost) for at most this share of the scans from its first convergence

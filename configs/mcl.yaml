@@ -10,6 +10,8 @@ mcl:
   kld_z: 0.99  # KLD-sampling's quantile (1 − delta)
   kld_bin: [0.5, 0.5, 0.1745]  # KLD histogram bin size (x, y, theta) [m, m, rad]
   alpha: [0.1, 0.1, 0.1, 0.1]  # motion noise α1–α4 (rot from rot, rot from trans, trans from trans, trans from rot)
+  slip_share: 0.0  # this share of the particles moves with slip_scale times the translation noise (an odometry's heavy tail: wheels that spin while the robot stands)
+  slip_scale: 4.0  # ... the noise's factor for them
   sigma_hit: 0.08  # likelihood field / beam model hit std [m]
   sigma_hit_global: 0.2  # likelihood field: the hit std until the filter has converged (a global start's particles seldom sit on the true pose's narrow peak, and would lose to poses the map half explains everywhere) [m]
   z_hit: 0.9  # weight of the hit component
@@ -47,4 +49,4 @@ mcl:
     rival_margin: 0.05  # ... a pose whose mean fit over them comes within this of the mode's is a rival: not converged while one exists
     baseline_rate: 0.05  # rate at which the converged fit's running average rises (it falls ten times slower)
     localized_fit: 0.7  # metrics.json's localized: true needs the map to explain this share of the beams at the estimate (median over the updates from the first convergence; ekf: the share of the observed lines matched) ...
-    localized_lost: 0.1  # ... and the filter lost (not converged, ekf: lost) for at most this share of the scans from its first convergence
+    localized_lost: 0.1  # ... and the filter lost (not converged for recovery_updates updates in a row or more; ekf: lost) for at most this share of the scans from its first convergence

@@ -55,6 +55,7 @@ MODULES: dict[str, list[str]] = {
     "triangulation": ["tests/pipeline/test_triangulation.py"],
     "markov": ["tests/pipeline/test_multihyp.py", "tests/pipeline/test_markov.py"],
     "mcl": ["tests/pipeline/test_multihyp.py", "tests/pipeline/test_mcl.py"],
+    "mapfit": ["tests/pipeline/test_mapfit.py"],
     "topological": ["tests/pipeline/test_topological.py"],
     "posegraph": ["tests/pipeline/test_posegraph.py"],
     "evaluate": ["tests/pipeline/test_evaluate.py"],
