@@ -452,3 +452,138 @@ def test_lost_counts_only_stretches_of_recovery_updates():
     assert not got[:10].any() and got[10:30].all() and not got[30:].any()
     assert not sustained(lost, updated, 11).any()
     assert sustained(lost, updated, 1).tolist() == lost.tolist()
+
+
+def _checked(grid, hist, cfg=None):
+    cfg = cfg or ConvergenceConfig()
+    rc = RivalCheck(MapFit(grid, cfg.fit_tolerance, 8.0), cfg, seed=3)
+    for odo, ex, ey in hist:
+        rc.push(odo, ex, ey)
+    return rc
+
+
+def test_a_rival_must_beat_the_poses_near_the_estimate_and_fit_as_well_as_tracking_did():
+    """RivalCheck.better on the L room's drive: an estimate 0.5 m and 0.05 rad off the
+    truth (within the 0.8 m, 0.1 rad the near poses cover) has no better rival (the truth
+    is one of its near poses); 1.5 m off it has, unless the rival must explain more than it
+    can (need above the truth's fit, 1)."""
+    grid = rasterise_segments(_ROOM, 0.05, margin=0.5)
+    truth, hist = _history(_ROOM)
+    assert _checked(grid, hist).better(truth[-1] + np.array([0.5, -0.3, 0.05])) is False
+    wrong = truth[-1] + np.array([1.5, 0.8, 0.0])
+    assert _checked(grid, hist).better(wrong, need=0.9) is True
+    assert _checked(grid, hist).better(wrong, need=1.01) is False
+
+
+def test_the_monitor_keeps_the_tracked_fit_through_a_trigger_before_reconverging():
+    """FitMonitor.tracked: the baseline at a recovery's start; a second trigger before the
+    filter converged again (the baseline then unset) keeps the first one's."""
+    cfg = ConvergenceConfig()
+    mon = FitMonitor(cfg)
+    for _ in range(30):
+        mon.update(0.95, True)
+    base = mon.baseline
+    assert mon.tracked is None
+    fired = [mon.update(0.3, True) for _ in range(40)]
+    assert sum(fired) >= 2 and mon.tracked == base and mon.baseline is None
+
+
+def test_passes_and_known_fit_at_their_thresholds(grid):
+    """A beam 0.1 m beyond its wall (tolerance 0.2) has not passed through it, one 0.35 m
+    beyond has; known_fit has a say when a tenth of the beams are explained or contradicted
+    (4 of 40), not of 41."""
+    pose = np.array([3.0, 1.8, 0.4])
+    r = _scan(pose)
+    fit = MapFit(grid, 0.2, 8.0)
+    for d, want in ((0.1, False), (0.35, True)):
+        assert (fit.passes(pose, (r + d) * np.cos(ANG), (r + d) * np.sin(ANG)) == want).all()
+    part = _unknown_beyond(grid, 3.8)
+    pf = MapFit(part, 0.2, 8.0)
+    at = np.array([4.6, 1.2, 0.0])
+    r2 = _scan(at)
+    ex, ey = r2 * np.cos(ANG), r2 * np.sin(ANG)
+    row, col = part.to_cell(at[0] + ex, at[1] + ey)
+    known = part.cells[row, col] != UNKNOWN
+    say = np.flatnonzero(pf.explained[row, col] & known)
+    dark = np.flatnonzero(~known & ~pf.explained[row, col])
+    for n, finite in ((40, True), (41, False)):
+        pick = np.concatenate([say[:4], dark[:n - 4]])
+        assert pick.size == n
+        assert math.isfinite(pf.known_fit(at, ex[pick], ey[pick])) is finite
+
+
+def test_verdicts_word_for_word_and_at_their_boundaries():
+    """assess, concentrated and fit_metrics at the edges of their rules: the exact reasons
+    (one recovery, several, none), localized False (not merely falsy), the share of a log
+    lost when it ends at the first convergence, a mode mass exactly converged_mass and a
+    spread exactly at its bound, a fit exactly 0.5 (not low), no converged update."""
+    from loctool.pipeline.mapfit import assess, concentrated
+
+    cc = ConvergenceConfig(localized_fit=0.7, localized_lost=0.1)
+    never = assess(None, np.zeros(3, bool), 0.9, cc)
+    assert never.localized is False and never.reason == (
+        "never converged: the map never explained the scans from one pose (wrong map, wrong "
+        "laser mounting, or a start the map does not show)")
+    lost = np.zeros(10, bool)
+    lost[5:] = True
+    for rec, words in ((0, ""), (1, ", 1 recovery"), (3, ", 3 recoveries")):
+        v = assess(0, lost, 0.9, cc, recoveries=rec)
+        assert v.localized is False and v.reason == (
+            f"lost for 50% of the scans after converging{words} (localized_lost 10%): the map "
+            "or the robot profile does not match the log")
+    assert assess(0, lost, 0.9, cc).reason == assess(0, lost, 0.9, cc, recoveries=0).reason
+    ok = assess(10, lost, 0.9, cc)                 # converged at the last scan: 0 % lost
+    assert ok.localized is True and ok.reason == (
+        "converged, lost for 0% of the scans after, 90% of the beams explained by the map")
+    poor = assess(0, np.zeros(4, bool), float("nan"), cc)
+    assert poor.localized is False and poor.reason == (
+        "no map fit at the estimate (median; localized_fit 70%): wrong map, or the estimate "
+        "is off")
+    assert assess(0, np.zeros(4, bool), 0.5, cc).localized is False
+    good = ConvergenceConfig()
+    sp = np.array([0.1, 0.1])
+    assert concentrated(good.converged_mass, sp, good, 0.3, 0.15)
+    assert not concentrated(np.nextafter(good.converged_mass, 0), sp, good, 0.3, 0.15)
+    assert not concentrated(1.0, np.array([0.3, 0.1]), good, 0.3, 0.15)
+    assert not concentrated(1.0, np.array([0.1, 0.15]), good, 0.3, 0.15)
+    assert not concentrated(1.0, np.array([0.1, 0.2]), good, 0.3, 0.15)
+    assert not concentrated(1.0, np.array([0.35, 0.1]), good, 0.3, 0.15)
+    assert concentrated(1.0, np.array([0.29, 0.14]), good, 0.3, 0.15)
+    assert not concentrated(0.5, sp, good, 0.3, 0.15)
+    m = fit_metrics(np.array([0.5, 0.5, 0.4]), np.zeros(3, bool), np.ones(3, bool))
+    assert m["map_fit_converged_median"] is None
+    assert m["map_fit_low_share"] == pytest.approx(1 / 3)
+    assert fit_metrics(np.full(2, np.nan), np.ones(2, bool), np.ones(2, bool)) == {
+        "map_fit_median": None, "map_fit_converged_median": None, "map_fit_low_share": None}
+
+
+def test_map_fit_of_partly_finite_end_points_and_of_a_mounted_laser(grid):
+    """An end point with one coordinate NaN is no end point (score_points, known_fit,
+    RivalCheck.push leave it out); end_points drops beams without a return; passes casts
+    from the laser's mounting, so that the true ranges of a laser 0.3 m ahead and 0.2 m
+    left pass through no wall, while cast from base_link they would; known_fit of no end
+    point is NaN; passes of none is empty."""
+    pose = np.array([3.2, 1.0, 0.2])
+    mount = (0.3, 0.2)
+    r = _scan(pose, mount)
+    fit = MapFit(grid, 0.2, 8.0, mount)
+    ex, ey = fit.end_points(ANG, r)
+    assert ex.size == np.isfinite(r).sum()
+    r2 = r.copy()
+    r2[::3] = np.inf
+    assert fit.end_points(ANG, r2)[0].size == np.isfinite(r2).sum()
+    assert not fit.passes(pose, ex, ey).any()
+    assert MapFit(grid, 0.2, 8.0).passes(pose, ex, ey).any()
+    assert fit.passes(pose, ex - 0.6, ey - 0.4).any()
+    bad = ey.copy()
+    bad[:45] = np.nan                              # half the end points lose their y
+    assert fit.score_points(pose, ex, bad)[0] == 1.0
+    assert fit.known_fit(pose, ex, bad) == 1.0
+    assert math.isnan(fit.known_fit(pose, ex[:0], ey[:0]))
+    assert fit.passes(pose, ex[:0], ey[:0]).shape == (0,)
+    rc = RivalCheck(fit, ConvergenceConfig(), seed=1)
+    rc.push(np.zeros(3), ex, bad)
+    assert rc.hist[-1][1].size == 45 and np.isfinite(rc.hist[-1][2]).all()
+    assert rc.updates == 1
+    rc.push(np.array([0.1, 0.0, 0.0]), ex, ey)
+    assert rc.updates == 2 and rc.rivals.shape == (0, 3)
