@@ -587,3 +587,64 @@ def test_map_fit_of_partly_finite_end_points_and_of_a_mounted_laser(grid):
     assert rc.updates == 1
     rc.push(np.array([0.1, 0.0, 0.0]), ex, ey)
     assert rc.updates == 2 and rc.rivals.shape == (0, 3)
+
+
+def test_the_monitor_starts_recoveries_after_exactly_recovery_updates():
+    """FitMonitor's timing: a fit of 0.95 that falls to 0 has its running mean (rate
+    2 / (recovery_updates + 1)) below the baseline less recovery_drop from the second low
+    update on, and starts a recovery at the eleventh; then, still concentrated on a pose
+    the map does not explain, another after ten more; not concentrated, none. A constant fit
+    of exactly converged_fit is learned as the baseline and is no misfit."""
+    cfg = ConvergenceConfig()
+    mon = FitMonitor(cfg)
+    for _ in range(30):
+        assert mon.update(0.95, True) is False
+    assert mon.baseline == pytest.approx(0.95)
+    fired = [mon.update(0.0, True) for _ in range(25)]
+    assert [i for i, f in enumerate(fired) if f] == [10, 20]
+    mon = FitMonitor(cfg)
+    for _ in range(30):
+        mon.update(0.95, False)
+    assert mon.baseline is None
+    assert not any(mon.update(0.0, False) for _ in range(40))
+    mon = FitMonitor(cfg)
+    assert not any(mon.update(cfg.converged_fit, True) for _ in range(40))
+    assert mon.baseline == cfg.converged_fit and mon.unfit == 0 and mon.low == 0
+    mon = FitMonitor(cfg)
+    mon.update(0.9, True)
+    mon.update(0.9 - cfg.recovery_drop, True)      # at the edge: still what it sees
+    assert mon.baseline < 0.9
+
+
+def test_a_unique_mode_is_not_checked_again_until_it_jumps():
+    """RivalCheck.unique: once the mode is found unique, the same mode carried on (a few cm,
+    a few degrees) is not checked again (no candidates drawn); a mode 0.6 rad off, or 1.2 m
+    away, is. A mode found ambiguous is not checked again for rival_scans / 2 updates."""
+    grid = rasterise_segments(_ROOM, 0.05, margin=0.5)
+    truth, hist = _history(_ROOM)
+    rc = _checked(grid, hist)
+    def draws():                 # a check draws its candidates from the check's rng
+        return rc.rng.bit_generator.state["state"]["state"]
+
+    assert rc.unique(truth[-1]) is True
+    seen = draws()
+    assert rc.unique(truth[-1] + np.array([0.05, -0.03, 0.02])) is True
+    assert draws() == seen
+    rc.unique(truth[-1] + np.array([0.1, 0.0, 0.6]))
+    assert draws() != seen
+    rc = _checked(grid, hist)
+    assert rc.unique(truth[-1]) is True
+    seen = draws()
+    rc.unique(truth[-1] + np.array([0.0, 1.2, 0.0]))
+    assert draws() != seen
+    sym = rasterise_segments(_SYM, 0.05, margin=0.5)
+    t2, h2 = _history(_SYM)
+    rc = _checked(sym, h2)
+    assert rc.unique(t2[-1]) is False
+    first = rc.ambiguous_at
+    assert first == rc.updates
+    for _ in range(rc.cfg.rival_scans // 2 - 1):
+        rc.push(*h2[-1])
+        assert rc.unique(t2[-1]) is False and rc.ambiguous_at == first
+    rc.push(*h2[-1])
+    assert rc.unique(t2[-1]) is False and rc.ambiguous_at == first + rc.cfg.rival_scans // 2
