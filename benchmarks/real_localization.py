@@ -139,7 +139,7 @@ def ape_stats(est: np.ndarray, ref: np.ndarray, keep: np.ndarray | None = None
     ``keep`` marks, when given)."""
     e = np.hypot(*(est[:, :2] - ref[:, :2]).T)
     eth = np.abs(wrap_angle(est[:, 2] - ref[:, 2]))
-    after = travel(ref) > SCORE_AFTER_M
+    after = (travel(ref) > SCORE_AFTER_M)[:len(e)]      # (travel has one row for none)
     if keep is not None:
         after &= keep
     if not after.any():
