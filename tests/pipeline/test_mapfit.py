@@ -648,3 +648,66 @@ def test_a_unique_mode_is_not_checked_again_until_it_jumps():
         assert rc.unique(t2[-1]) is False and rc.ambiguous_at == first
     rc.push(*h2[-1])
     assert rc.unique(t2[-1]) is False and rc.ambiguous_at == first + rc.cfg.rival_scans // 2
+
+
+
+def test_map_fit_at_the_grid_edges_and_with_its_own_field():
+    """The grid's first row and column are on the map (an end point there is explained by
+    the occupied cell it lands on); the mean log-likelihood is the given field's (a field
+    of zeros scores 0) and, by default, that of sigma_hit 0.15 m (end points 0.1 m off the
+    walls tell the σ apart); shares of no end points are zeros, one per pose; a fresh
+    monitor has tracked nothing."""
+    cells = np.zeros((4, 5), np.int8)
+    cells[0, :] = 100
+    cells[:, 0] = 100
+    g = OccupancyGrid(cells, 0.5, (0.0, 0.0, 0.0))
+    fit = MapFit(g, 0.2, 8.0)
+    at = np.array([1.3, 1.3, 0.0])
+    assert fit.score_points(at, np.array([-1.05]), np.array([0.2]))[0] == 1.0    # column 0
+    assert fit.score_points(at, np.array([0.7]), np.array([-1.05]))[0] == 1.0    # row 0
+    pose = np.array([3.0, 1.8, 0.4])
+    r = _scan(pose) - 0.1
+    room = rasterise_segments(_ROOM, 0.05, margin=0.5)
+    ll = MapFit(room, 0.2, 8.0).score(pose, ANG, r)[1]
+    want = MapFit(room, 0.2, 8.0, llf=log_likelihood_field(room, 0.15, 0.9, 0.1, 8.0))
+    assert ll == pytest.approx(want.score(pose, ANG, r)[1], rel=1e-9)
+    wide = MapFit(room, 0.2, 8.0, sigma_hit=0.3).score(pose, ANG, r)[1]
+    assert abs(wide - ll) > 0.1
+    zero = MapFit(room, 0.2, 8.0, llf=np.zeros(room.shape, np.float32))
+    assert zero.score(pose, ANG, r)[1] == 0.0
+    assert MapFit(room, 0.2, 8.0).shares(np.zeros((3, 3)), np.zeros(0), np.zeros(0)).tolist() \
+        == [0.0, 0.0, 0.0]
+    assert FitMonitor(ConvergenceConfig()).tracked is None
+
+
+def test_history_fit_is_over_the_last_updates_asked():
+    """RivalCheck's history fit with 15 updates held and the last 10 asked: the mean of
+    MapFit.shares over those 10 scans, each at the pose the odometry since carries the
+    current one back to (not over the last 5, nor all 15)."""
+    from loctool.pipeline.geometry import compose2
+    from loctool.pipeline.posegraph import se2_between
+
+    grid = rasterise_segments(_ROOM, 0.05, margin=0.5)
+    truth, hist = _history(_ROOM, S=15)
+    rc = _checked(grid, hist)
+    poses = np.array([truth[-1], truth[-1] + [0.3, 0.0, 0.1]])
+    got = rc._history_fit(poses, 10)
+    now = hist[-1][0]
+    want = np.mean([rc.fitter.shares(compose2(poses, se2_between(now, odo)), ex, ey)
+                    for odo, ex, ey in hist[-10:]], axis=0)
+    assert got == pytest.approx(want, rel=1e-12)
+    five = np.mean([rc.fitter.shares(compose2(poses, se2_between(now, odo)), ex, ey)
+                    for odo, ex, ey in hist[-5:]], axis=0)
+    assert not np.allclose(got, five)
+
+
+def test_without_scans_held_a_recovery_is_not_held_back():
+    """RivalCheck.better before any update was pushed (nothing to judge a rival by), or
+    with rival_candidates 0 (no search): True, the recovery goes ahead; unique likewise."""
+    grid = rasterise_segments(_ROOM, 0.05, margin=0.5)
+    rc = RivalCheck(MapFit(grid, 0.2, 8.0), ConvergenceConfig(), seed=1)
+    assert rc.better(np.array([2.0, 2.0, 0.0])) is True
+    assert rc.unique(np.array([2.0, 2.0, 0.0])) is True
+    _, hist = _history(_ROOM)
+    off = _checked(grid, hist, ConvergenceConfig(rival_candidates=0))
+    assert off.better(np.array([2.0, 2.0, 0.0])) is True
