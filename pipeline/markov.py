@@ -795,7 +795,15 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
                 ok = np.isfinite(ex[k]) & np.isfinite(ey[k])
                 if ok.any():
                     gm.use_field(cfg.sigma_hit if converged else cfg.sigma_hit_global)
-                    win, w_avg = gm.perceive(win, ex[k][ok], ey[k][ok])
+                    try:
+                        win, w_avg = gm.perceive(win, ex[k][ok], ey[k][ok])
+                    except DataError:
+                        # the belief emptied (the odometry carried all of it off the map:
+                        # the robot left what the map shows): start over, globally
+                        gm.use_field(cfg.sigma_hit_global)
+                        win, w_avg = gm.perceive(gm.uniform(), ex[k][ok], ey[k][ok])
+                        res.recoveries.append(k)
+                        converged = False
                     mon.update(w_avg)
                 est, cov, sp = gm.estimate(win)
                 mass = gm.mode_mass(win, est)
