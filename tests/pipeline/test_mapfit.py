@@ -711,3 +711,31 @@ def test_without_scans_held_a_recovery_is_not_held_back():
     _, hist = _history(_ROOM)
     off = _checked(grid, hist, ConvergenceConfig(rival_candidates=0))
     assert off.better(np.array([2.0, 2.0, 0.0])) is True
+
+
+def test_a_checked_mode_is_carried_by_the_odometry_between_updates():
+    """After a unique check, pushing the next update carries the checked mode (and the
+    rivals) by the odometry step: the mode carried likewise is not checked again, nor the
+    time after; after a jump found ambiguous, asking again is no error. passes of no end
+    point is an empty boolean array."""
+    grid = rasterise_segments(_ROOM, 0.05, margin=0.5)
+    truth, hist = _history(_ROOM, S=21)
+    rc = _checked(grid, hist[:20])
+
+    def draws():
+        return rc.rng.bit_generator.state["state"]["state"]
+
+    assert rc.unique(truth[19]) is True
+    before = rc.rivals.copy()
+    seen = draws()
+    rc.push(*hist[20])
+    from loctool.pipeline.geometry import compose2
+    from loctool.pipeline.posegraph import se2_between
+    step = se2_between(hist[19][0], hist[20][0])
+    assert np.allclose(rc.rivals, compose2(before, step))
+    assert rc.unique(truth[20]) is True and draws() == seen
+    assert rc.unique(truth[20] + np.array([0.02, 0.0, 0.01])) is True and draws() == seen
+    rc.unique(truth[20] + np.array([0.1, 0.0, 0.6]))
+    rc.unique(truth[20] + np.array([0.1, 0.0, 0.6]))
+    e = MapFit(grid, 0.2, 8.0).passes(truth[0], np.zeros(0), np.zeros(0))
+    assert e.dtype == bool and e.shape == (0,)
