@@ -594,3 +594,6 @@ loctool.pipeline.mapfit.xǁFitMonitorǁ__init____mutmut_4: "the first update can
 loctool.pipeline.mapfit.xǁFitMonitorǁ__init____mutmut_5: "the first update cannot have dropped (no baseline yet), so it sets low to 0 whatever it was"
 loctool.pipeline.mapfit.xǁFitMonitorǁupdate__mutmut_41: "at fit == base the baseline moves by rate × 0 whichever rate is chosen"
 loctool.pipeline.mapfit.xǁRivalCheckǁ__init____mutmut_1: "the default seed of the rival search's draws: one seed is as good as another"
+loctool.pipeline.mapfit.xǁFitMonitorǁupdate__mutmut_67: "after a recovery the baseline is unset, so the next update cannot have dropped and sets low to 0 whatever it was"
+loctool.pipeline.mapfit.xǁMapFitǁpasses__mutmut_36: "a sample only counts before r − tolerance, where s / r < 1: the cap on f is never reached there"
+loctool.pipeline.mapfit.xǁMapFitǁpasses__mutmut_24: "the extra sample lies past the longest beam, where the before-mask leaves it out"

@@ -602,6 +602,10 @@ def test_the_monitor_starts_recoveries_after_exactly_recovery_updates():
     assert mon.baseline == pytest.approx(0.95)
     fired = [mon.update(0.0, True) for _ in range(25)]
     assert [i for i, f in enumerate(fired) if f] == [10, 20]
+    mon = FitMonitor(cfg)                 # a fall to 0.72: the mean is below 0.75 from the
+    for _ in range(30):                   # eleventh update on, the recovery at the 20th
+        mon.update(0.95, True)
+    assert [i for i in range(30) if mon.update(0.72, True)] == [19]
     mon = FitMonitor(cfg)
     for _ in range(30):
         mon.update(0.95, False)
@@ -632,11 +636,12 @@ def test_a_unique_mode_is_not_checked_again_until_it_jumps():
     assert draws() == seen
     rc.unique(truth[-1] + np.array([0.1, 0.0, 0.6]))
     assert draws() != seen
-    rc = _checked(grid, hist)
-    assert rc.unique(truth[-1]) is True
-    seen = draws()
-    rc.unique(truth[-1] + np.array([0.0, 1.2, 0.0]))
-    assert draws() != seen
+    for jump in ([0.0, 1.2, 0.0], [1.2, 0.0, 0.0]):
+        rc = _checked(grid, hist)
+        assert rc.unique(truth[-1]) is True
+        seen = draws()
+        rc.unique(truth[-1] + np.array(jump))
+        assert draws() != seen
     sym = rasterise_segments(_SYM, 0.05, margin=0.5)
     t2, h2 = _history(_SYM)
     rc = _checked(sym, h2)
