@@ -355,6 +355,13 @@ class FitMonitor:
         return (self.baseline is not None and self.recent is not None
                 and self.recent < self.baseline - self.cfg.recovery_drop)
 
+    @property
+    def need(self) -> float | None:
+        """What a recovery's rival must explain (:meth:`RivalCheck.better`): the fit the
+        filter tracked with when the last recovery started, less ``recovery_drop``; None
+        before any."""
+        return None if self.tracked is None else self.tracked - self.cfg.recovery_drop
+
     def update(self, fit: float, is_concentrated: bool) -> bool:
         """True when a recovery should start now (the monitor then starts afresh)."""
         cfg = self.cfg

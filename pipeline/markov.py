@@ -167,6 +167,10 @@ def _add_shifted(dst: F32, src: F32, dy: int, dx: int, wgt: float) -> None:
         dst[..., y0:y1, x0:x1] += np.float32(wgt) * s
 
 
+class EmptyBelief(DataError):
+    """No cell of the belief holds mass any more (the odometry carried it off the map)."""
+
+
 @dataclass
 class Window:
     """The part of the belief that holds mass: θ slices t0 … t0+n−1 (mod T), rows r0 …,
@@ -399,7 +403,7 @@ class GridMarkov:
             self.cells_updated += int((b - a) * (d - c))
         # posterior ∝ prior · exp(β ll), in place; cells without prior stay 0
         if not nz.any():
-            raise DataError("the scan ruled out every cell of the belief")
+            raise EmptyBelief("the scan ruled out every cell of the belief")
         top = int(np.max(acc, where=nz, initial=np.iinfo(acc.dtype).min))
         sub = (slice(None, None, 4), slice(None, None, 3), slice(None, None, 3)) \
             if acc.size > 10**6 else (slice(None),) * 3     # a monitor: a sample will do
@@ -797,7 +801,7 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
                     gm.use_field(cfg.sigma_hit if converged else cfg.sigma_hit_global)
                     try:
                         win, w_avg = gm.perceive(win, ex[k][ok], ey[k][ok])
-                    except DataError:
+                    except EmptyBelief:
                         # the belief emptied (the odometry carried all of it off the map:
                         # the robot left what the map shows): start over, globally
                         gm.use_field(cfg.sigma_hit_global)
@@ -811,8 +815,7 @@ def run_grid(deltas: F64, ex: F64, ey: F64, range_max: float, grid: OccupancyGri
                 conc = concentrated(mass, sp, cc, cfg.converged_spread, cfg.converged_heading)
                 lost = evidence.update(fitter.known_fit(est, ex[k], ey[k]), conc)
                 rivals.push(odo, ex[k], ey[k])
-                if lost and not rivals.better(est, None if evidence.tracked is None
-                                             else evidence.tracked - cc.recovery_drop):
+                if lost and not rivals.better(est, evidence.need):
                     lost = False          # the fit fell, but no other pose explains the scans
                 converged = (conc and fit >= cc.converged_fit and not evidence.dropped
                              and rivals.unique(est))

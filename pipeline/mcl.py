@@ -469,8 +469,7 @@ def run_mcl(deltas: F64, ang: F64, rng_: F64, range_max: float, grid: OccupancyG
                                     cfg.converged_heading)
                 lost = evidence.update(fitter.known_fit(est, ex, ey), conc)
                 rivals.push(odo, ex, ey)
-                if lost and not rivals.better(est, None if evidence.tracked is None
-                                             else evidence.tracked - cc.recovery_drop):
+                if lost and not rivals.better(est, evidence.need):
                     lost = False          # the fit fell, but no other pose explains the scans
                 converged = (conc and fit >= cc.converged_fit and not evidence.dropped
                              and rivals.unique(est))
