@@ -686,25 +686,22 @@ def test_map_fit_at_the_grid_edges_and_with_its_own_field():
 
 
 def test_history_fit_is_over_the_last_updates_asked():
-    """RivalCheck's history fit with 15 updates held and the last 10 asked: the mean of
-    MapFit.shares over those 10 scans, each at the pose the odometry since carries the
-    current one back to (not over the last 5, nor all 15)."""
-    from loctool.pipeline.geometry import compose2
-    from loctool.pipeline.posegraph import se2_between
-
+    """RivalCheck's history fit at the true pose, 15 updates held, those 5 to 10 back
+    scans from 1.5 m away: over the last 5 the map explains every beam; over the last 10,
+    half of which are the wrong scans, less than over all 15, of which a third are, and
+    both less than 1."""
     grid = rasterise_segments(_ROOM, 0.05, margin=0.5)
     truth, hist = _history(_ROOM, S=15)
+    world = World(_ROOM)
+    for i in range(5, 10):
+        p = truth[i] + np.array([1.5, 0.8, 0.0])
+        r, _ = raycast(world, p[None, :2], (p[2] + ANG)[None, :], 8.0)
+        hist[i] = (hist[i][0], r[0] * np.cos(ANG), r[0] * np.sin(ANG))
     rc = _checked(grid, hist)
-    poses = np.array([truth[-1], truth[-1] + [0.3, 0.0, 0.1]])
-    got = rc._history_fit(poses, 10)
-    now = hist[-1][0]
-    want = np.mean([rc.fitter.shares(compose2(poses, se2_between(now, odo)), ex, ey)
-                    for odo, ex, ey in hist[-10:]], axis=0)
-    assert got == pytest.approx(want, rel=1e-12)
-    five = np.mean([rc.fitter.shares(compose2(poses, se2_between(now, odo)), ex, ey)
-                    for odo, ex, ey in hist[-5:]], axis=0)
-    assert not np.allclose(got, five)
-
+    at = truth[-1][None]
+    last5, last10, all15 = (rc._history_fit(at, n)[0] for n in (5, 10, 15))
+    assert last5 == 1.0
+    assert last10 < all15 < 1.0
 
 def test_without_scans_held_a_recovery_is_not_held_back():
     """RivalCheck.better before any update was pushed (nothing to judge a rival by), or
